@@ -1,0 +1,1 @@
+"""The Online3R application: CLI, run configuration, process orchestration and outputs."""

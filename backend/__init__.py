@@ -1,0 +1,1 @@
+"""SLAM backend: keyframe graph, global optimisation, loop closure and relocalisation."""

@@ -1,0 +1,1 @@
+"""Trajectory and reconstruction metrics, and the benchmark-suite runner."""

@@ -1,0 +1,1 @@
+"""Pure geometry: Sim(3), cameras and rays, alignment."""

@@ -1,0 +1,1 @@
+"""The MASt3R two-view network with online-tunable visual prompts."""

@@ -1,0 +1,1 @@
+"""Procedural indoor scenes with exact ground truth for training and testing."""

@@ -1,0 +1,31 @@
+"""Shared test fixtures.
+
+The real data and the official-model fixtures live in ``../shared`` beside the checkout (never copied
+into the repository). Set ``ONLINE3R_SHARED`` to point elsewhere. Under CI (``CI=true``) a missing
+``shared/`` is an error, not a skip, so that no test silently stops checking anything.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _shared_dir() -> Path:
+    env = os.environ.get("ONLINE3R_SHARED")
+    return Path(env) if env else REPO_ROOT.parent / "shared"
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    """Path of the read-only ``shared/`` folder (data, fixtures, research notes)."""
+    path = _shared_dir()
+    if not path.is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"shared data folder not found at {path}; set ONLINE3R_SHARED")
+        pytest.skip(f"shared data folder not found at {path}")
+    return path

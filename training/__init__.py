@@ -1,0 +1,1 @@
+"""Training the bundled demo network on synthetic scenes."""

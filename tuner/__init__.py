@@ -1,0 +1,1 @@
+"""Online prompt tuning: the local-global self-supervised adaptation of the visual prompts."""

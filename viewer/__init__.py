@@ -1,0 +1,1 @@
+"""The browser viewer (viser): the live map, trajectory, panels and controls."""
