@@ -25,7 +25,9 @@ message             sender -> receivers                      socket / meaning
 Hello               app -> all workers                       bus; repeated until every worker said Ready
 Ready               each worker -> app                       bus; answers Hello once its sockets work
 Heartbeat           each worker -> app                       bus; every ``heartbeat_s``; liveness
-Control             app, viewer -> tracker, tuner, backend   bus; pause / resume, tuning on-off
+Control             app, viewer -> ingest, tracker, tuner    bus; pause / resume, tuning on-off (ingestion
+                                                             starts paused: the app's first Control(paused=False)
+                                                             after the handshake lets frames flow)
 Shutdown            app -> all workers                       bus; stop now (finish the step, flush, exit)
 WorkerError         any worker -> app                        bus; an error the worker reports before exiting
 Finished            each worker -> app                       bus; last message of a worker, with its summary
@@ -175,6 +177,8 @@ class Shutdown(Message):
 
     reason: str = ""
     """Why (``done``, ``interrupted``, ``backend died``, ...)."""
+    drain: bool = False
+    """True at the normal end of a run: finish the pending work (queued keyframes, the last solve) first."""
 
 
 @message("worker_error")

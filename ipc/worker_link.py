@@ -13,17 +13,23 @@ A worker module (``frontend/worker.py``, ``backend/worker.py``, ``tuner/worker.p
         link.heartbeat()                       # rate-limited to spec.heartbeat_s
     link.finish(summary={...})                 # Finished + close
 
+Most workers need no loop of their own: write the component as a :class:`Node` (``handle`` a message, ``step`` idle
+work, both returning the messages to publish) and call :func:`run_node`. ``online3r-app --single-process`` drives
+the very same nodes in one process (``app.single``), routing each published message to the nodes whose
+``SUBSCRIBE`` tuple lists its type, in a fixed order, so results are deterministic.
+
 A worker on another machine builds the same ``WorkerSpec`` with ``tcp://`` endpoints (``Endpoints.tcp``) and
 ``keyframe_dir=None`` (it gets keyframe data from ``KeyframeAdded`` messages instead of shared memory).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 from ipc.schema import Finished, Heartbeat, Hello, Message, Ready, Shutdown, WorkerError
 from ipc.transport import BusClient, Endpoints
@@ -122,3 +128,85 @@ class WorkerLink:
     def close(self) -> None:
         """Close the bus connection (pending messages are flushed)."""
         self.bus.close()
+
+
+@runtime_checkable
+class Node(Protocol):
+    """A process's component seen by the runtime: message in, messages out. No sockets, no threads."""
+
+    ROLE: ClassVar[str]
+    """Worker role (``tracker``, ``backend``, ``tuner``, ``viewer``)."""
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]]
+    """Message types delivered to :meth:`handle` (Shutdown is always delivered)."""
+
+    def handle(self, msg: Message) -> list[Message]:
+        """React to one message; return the messages to publish (in order)."""
+        ...
+
+    def step(self) -> list[Message]:
+        """Do one bounded unit of pending work (e.g. one solve, one tuning step); ``[]`` when there is none."""
+        ...
+
+    def summary(self) -> dict[str, Any]:
+        """Plain-data summary for ``summary.json`` (counts, per-stage seconds)."""
+        ...
+
+    def close(self) -> None:
+        """Release resources (called once, also after errors)."""
+        ...
+
+
+def run_node(spec: WorkerSpec, node: Node, *, info: dict[str, Any] | None = None,
+             idle_sleep_s: float = 0.005) -> int:
+    """The standard worker loop around ``node``; returns the process exit code (0 ok, 1 error).
+
+    Handshake, then until Shutdown: deliver bus messages to ``node.handle``, run ``node.step`` when no message is
+    waiting, publish what both return, heartbeat. On ``Shutdown(drain=True)`` the node's ``step`` runs until it
+    returns ``[]`` before Finished is sent. An exception is reported as a WorkerError and gives exit code 1.
+    """
+    log = logging.getLogger(f"online3r.{spec.role}")
+    link = WorkerLink(spec, subscribe=node.SUBSCRIBE)
+    code = 0
+    try:
+        if not link.handshake(info=info):
+            if not link.stopping:
+                log.error("%s: no Hello from the app within %.0f s", spec.role, spec.handshake_timeout_s)
+                return 1
+            return 0
+        while not link.stopping:
+            msgs = link.poll(timeout_s=0.0)
+            for msg in msgs:
+                if isinstance(msg, Shutdown):
+                    if msg.drain:
+                        while _publish_all(link, node.step()):
+                            link.heartbeat(busy="draining")
+                    break
+                _publish_all(link, node.handle(msg))
+            if link.stopping:
+                break
+            if not msgs and not _publish_all(link, node.step()):
+                time.sleep(idle_sleep_s)
+            link.heartbeat()
+    except Exception as exc:  # reported to the app, which decides what the run does
+        log.exception("%s failed", spec.role)
+        code = 1
+        try:
+            link.error(f"{spec.role} failed: {type(exc).__name__}: {exc}", fatal=True)
+        except Exception:
+            log.debug("could not report the error", exc_info=True)
+    finally:
+        try:
+            summary = node.summary()
+        except Exception as exc:
+            summary = {"summary_error": str(exc)}
+        try:
+            node.close()
+        finally:
+            link.finish(summary=summary)
+    return code
+
+
+def _publish_all(link: WorkerLink, msgs: list[Message]) -> bool:
+    for m in msgs:
+        link.publish(m)
+    return bool(msgs)

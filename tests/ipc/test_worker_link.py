@@ -1,0 +1,115 @@
+"""Worker link: handshake, heartbeats, run_node loop with drain-on-shutdown, error reporting, in a real process."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from typing import Any, ClassVar
+
+from ipc.schema import Finished, Heartbeat, Hello, Message, Ready, Shutdown, TuningStats, WorkerError
+from ipc.transport import Broker, BusClient, Endpoints, make_runtime_dir
+from ipc.worker_link import Node, WorkerSpec, run_node
+
+
+class CountingNode:
+    """Echoes TuningStats with step + 100."""
+
+    ROLE: ClassVar[str] = "tuner"
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (TuningStats,)
+
+    def __init__(self, fail_on: int = -1) -> None:
+        self.seen = 0
+        self.fail_on = fail_on
+
+    def handle(self, msg: Message) -> list[Message]:
+        assert isinstance(msg, TuningStats)
+        if msg.step == self.fail_on:
+            raise RuntimeError("boom")
+        if msg.step >= 100:  # our own echo: the bus delivers a node's messages to itself too
+            return []
+        self.seen += 1
+        return [TuningStats(version=0, step=msg.step + 100)]
+
+    def step(self) -> list[Message]:
+        return []
+
+    def summary(self) -> dict[str, Any]:
+        return {"seen": self.seen}
+
+    def close(self) -> None:
+        pass
+
+
+def _entry(spec: WorkerSpec, fail_on: int) -> None:
+    raise SystemExit(run_node(spec, CountingNode(fail_on)))
+
+
+def _start(tmp_path, fail_on=-1):
+    eps = Endpoints.ipc(make_runtime_dir(tmp_path))
+    broker = Broker(eps)
+    app = BusClient(eps)
+    spec = WorkerSpec(role="tuner", run_id="r1", endpoints=eps, heartbeat_s=0.05, handshake_timeout_s=20)
+    proc = mp.get_context("spawn").Process(target=_entry, args=(spec, fail_on))
+    proc.start()
+    deadline = time.monotonic() + 30
+    ready = None
+    while ready is None and time.monotonic() < deadline:
+        app.publish(Hello(run_id="r1"))
+        m = app.recv(0.1)
+        if isinstance(m, Ready):
+            ready = m
+    assert ready is not None and ready.role == "tuner" and ready.pid == proc.pid
+    return broker, app, proc
+
+
+def _collect(app, until, timeout=20.0):
+    got = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = app.recv(0.1)
+        if m is not None:
+            got.append(m)
+            if until(m):
+                break
+    return got
+
+
+def test_protocol_is_satisfied():
+    assert isinstance(CountingNode(), Node)
+
+
+def test_run_node_handshake_echo_heartbeat_and_finish(tmp_path):
+    broker, app, proc = _start(tmp_path)
+    try:
+        app.publish(TuningStats(version=0, step=1))
+        got = _collect(app, lambda m: isinstance(m, TuningStats) and m.step == 101)
+        assert any(isinstance(m, TuningStats) and m.step == 101 for m in got)
+        got = _collect(app, lambda m: isinstance(m, Heartbeat))
+        assert any(isinstance(m, Heartbeat) and m.role == "tuner" for m in got)
+        app.publish(Shutdown(reason="done", drain=True))
+        got = _collect(app, lambda m: isinstance(m, Finished))
+        fin = [m for m in got if isinstance(m, Finished)]
+        assert fin and fin[0].summary == {"seen": 1}
+        proc.join(20)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        app.close()
+        broker.close()
+
+
+def test_run_node_reports_errors_and_exits_1(tmp_path):
+    broker, app, proc = _start(tmp_path, fail_on=5)
+    try:
+        app.publish(TuningStats(version=0, step=5))
+        got = _collect(app, lambda m: isinstance(m, Finished))
+        errs = [m for m in got if isinstance(m, WorkerError)]
+        assert errs and "boom" in errs[0].message and errs[0].fatal
+        proc.join(20)
+        assert proc.exitcode == 1
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        app.close()
+        broker.close()
