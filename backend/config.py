@@ -1,0 +1,93 @@
+"""Backend configuration (defaults follow MASt3R-SLAM's ``local_opt``, ``retrieval`` and ``reloc`` sections)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Global Gauss-Newton over keyframe Sim(3) poses."""
+
+    use_calib: bool = False
+    """Pixel + log-depth residuals with known intrinsics (True) or ray + distance residuals (False)."""
+    max_iters: int = 10
+    """Maximum Gauss-Newton iterations per optimisation."""
+    delta_norm: float = 1e-8
+    """Stop when the norm of the full step (all poses) falls below this."""
+    Q_conf: float = 1.5
+    """A correspondence is used only if its match quality Q exceeds this."""
+    C_conf: float = 0.0
+    """Both points of a correspondence need an average confidence above this (0 is inert since C >= 1)."""
+    sigma_ray: float = 0.003
+    """Standard deviation of the ray-direction residual (unit-vector components)."""
+    sigma_dist: float = 10.0
+    """Standard deviation of the ray-distance residual (pointmap units)."""
+    sigma_pixel: float = 1.0
+    """Standard deviation of the reprojection residual, pixels (calibrated mode)."""
+    sigma_depth: float = 10.0
+    """Standard deviation of the log-depth residual (calibrated mode)."""
+    pixel_border: float = -10.0
+    """Calibrated mode: projections may fall up to ``-pixel_border`` pixels outside the image."""
+    depth_eps: float = 1e-6
+    """Calibrated mode: minimum depth of a valid point."""
+    huber: float = 1.345
+    """Huber threshold on the whitened residual."""
+    n_fixed: int = 1
+    """Number of keyframes (smallest ids) held fixed; 1 removes the 7 Sim(3) gauge freedoms."""
+    max_pixels_per_edge: int | None = None
+    """Use at most this many valid correspondences per directed edge (evenly strided); None uses all."""
+    chunk_pixels: int = 2_000_000
+    """Correspondences processed at once when building the normal equations (bounds peak memory)."""
+    dense_solve_max: int = 1400
+    """Solve the normal equations densely (torch Cholesky) up to this many unknowns, sparsely (SciPy) above."""
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Edge creation for a new keyframe."""
+
+    n_consec: int = 1
+    """Edges to this many previous keyframes are always added (they skip the match-fraction test)."""
+    min_match_frac: float = 0.1
+    """An edge needs at least this fraction of valid (match and Q) pixels in both directions."""
+    Q_conf: float = 1.5
+    """Match-quality gate used for the match fraction."""
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """Loop-closure retrieval from pooled, whitened encoder tokens."""
+
+    k: int = 3
+    """Number of candidates returned by a query."""
+    min_score: float = 0.4
+    """Candidates need a cosine similarity above this."""
+    shrinkage: float = 0.1
+    """Whitening regulariser: covariance + shrinkage * mean eigenvalue * I."""
+    exclude_recent: int = 0
+    """Keyframes this close (in id) to the query are not returned (0 keeps all, as MASt3R-SLAM)."""
+
+
+@dataclass(frozen=True)
+class RelocConfig:
+    """Relocalisation after a tracking failure."""
+
+    min_match_frac: float = 0.3
+    """Candidate edges need this match fraction in both directions."""
+    strict: bool = True
+    """Every candidate must pass (True) or at least one (False)."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Everything the backend component needs."""
+
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    """Global optimisation."""
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    """Edge creation."""
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    """Loop-closure retrieval."""
+    reloc: RelocConfig = field(default_factory=RelocConfig)
+    """Relocalisation."""

@@ -1,0 +1,439 @@
+"""Global Gauss-Newton over keyframe Sim(3) poses (mast3r_slam.md §7.2-§7.3), fully vectorised.
+
+Every directed edge ``(i, j)`` moves the points of keyframe ``j`` into keyframe ``i`` with ``T_ij = T_WCi^-1·T_WCj``
+and compares them with the matched points of ``i``:
+
+* ray mode (uncalibrated, 4 rows): ``e = (P/|P| - X_i/|X_i|, |P| - |X_i|)``, sqrt-information ``sqrt(q)/sigma_ray``
+  for the ray rows and ``sqrt(q)/sigma_dist`` for the distance row;
+* calibrated mode (3 rows): pointmaps are first constrained to their pixel rays (only MASt3R's depth is kept),
+  ``e = (fx·x/z + cx - u_m, fy·y/z + cy - v_m, log z - log z_i[m])`` with ``sqrt(q)/sigma_pixel`` and
+  ``sqrt(q)/sigma_depth``; points behind the camera or projecting more than ``-pixel_border`` pixels outside the image
+  are dropped at every iteration.
+
+Each scalar residual gets the IRLS Huber weight ``info · min(1, k/|sqrt(info)·e|)``. The per-edge 7x7 blocks are
+reduced in the edge's local frame (one batched matrix product over the edge's correspondences) and moved to the two
+poses with the adjoint: ``J_j = J_local·Adj(T_WCi^-1)``, ``J_i = -J_j``. The normal equations are assembled per edge
+in float64, the smallest-id keyframe(s) held fixed, and solved with a dense Cholesky (torch) or a sparse LU (SciPy);
+a failed factorisation gives a zero step. Poses are updated with the left retraction ``T <- Exp(delta)·T``.
+
+Shapes: ``poses [N, 8]`` (``T_world_cam`` per keyframe id), ``points [N, HW, 3]`` (canonical pointmaps, each in its
+own camera frame, linear pixel index ``u + W·v``), ``conf [N, HW]`` (average confidences). Keyframe ids index these
+tensors directly; keyframes that no edge touches are left alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from backend.config import SolverConfig
+from backend.errors import BackendError
+from backend.graph import Correspondences
+from geometry import sim3
+from geometry.camera import Intrinsics
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Outcome of one global optimisation."""
+
+    poses: torch.Tensor
+    """``[N, 8]`` optimised ``T_world_cam`` (same dtype as the input)."""
+    n_iters: int
+    """Gauss-Newton iterations run."""
+    costs: list[float]
+    """Robust cost ``0.5·sum(w·e^2)`` at each linearisation point."""
+    step_norms: list[float]
+    """Norm of each full step."""
+    fixed: list[int]
+    """Keyframe ids held fixed."""
+    optimised: list[int]
+    """Keyframe ids optimised."""
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Residuals and local Jacobians (pure functions on batched tensors).
+
+
+def ray_residuals(P: torch.Tensor, X_i: torch.Tensor, q: torch.Tensor, *, sigma_ray: float, sigma_dist: float
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Ray + distance residuals of predicted points ``P [..., 3]`` against measured points ``X_i [..., 3]``.
+
+    Both are in keyframe ``i``'s camera frame. ``q [...]`` is the match quality (0 marks padding). Returns
+    ``(e [..., 4], J [..., 4, 7], sqrt_info [..., 4])`` with ``J`` the Jacobian of ``e`` w.r.t. a left perturbation
+    ``Exp(delta)·P`` (``delta = [tau, omega, sigma]``). Zero-length points get zero information (no NaN).
+    """
+    d = P.norm(dim=-1)
+    di = X_i.norm(dim=-1)
+    ok = (d > 0) & (di > 0) & (q > 0)
+    d_safe = torch.where(ok, d, torch.ones_like(d))
+    di_safe = torch.where(ok, di, torch.ones_like(di))
+    r = P / d_safe[..., None]
+    ri = X_i / di_safe[..., None]
+    e = torch.cat([r - ri, (d - di)[..., None]], dim=-1)
+    e = torch.where(ok[..., None], e, torch.zeros_like(e))
+    rx, ry, rz = r.unbind(-1)
+    inv = 1.0 / d_safe
+    z = torch.zeros_like(d)
+    # Ray rows: [(I - r r^T)/|P| | -[r]x | 0]; distance row: [r^T | 0 | |P|].
+    J = torch.stack([
+        (1 - rx * rx) * inv, -rx * ry * inv, -rx * rz * inv, z, rz, -ry, z,
+        -ry * rx * inv, (1 - ry * ry) * inv, -ry * rz * inv, -rz, z, rx, z,
+        -rz * rx * inv, -rz * ry * inv, (1 - rz * rz) * inv, ry, -rx, z, z,
+        rx, ry, rz, z, z, z, d_safe,
+    ], dim=-1).reshape(*P.shape[:-1], 4, 7)
+    sq = torch.sqrt(torch.clamp(q, min=0.0)) * ok
+    sqrt_info = torch.stack([sq / sigma_ray, sq / sigma_ray, sq / sigma_ray, sq / sigma_dist], dim=-1)
+    return e, J, sqrt_info
+
+
+def calib_residuals(P: torch.Tensor, target_uv: torch.Tensor, target_z: torch.Tensor, q: torch.Tensor, *,
+                    K: Intrinsics, sigma_pixel: float, sigma_depth: float, pixel_border: float, depth_eps: float
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pixel + log-depth residuals of predicted points ``P [..., 3]`` (camera frame of ``i``).
+
+    ``target_uv [..., 2]`` is the matched pixel ``(u, v)`` of keyframe ``i`` and ``target_z [...]`` its depth.
+    Returns ``(e [..., 3], J [..., 3, 7], sqrt_info [..., 3])``; points with ``z <= depth_eps``, targets with
+    ``target_z <= depth_eps`` and projections beyond the border get zero information.
+    """
+    x, y, zz = P.unbind(-1)
+    ok = (zz > depth_eps) & (target_z > depth_eps) & (q > 0)
+    z_safe = torch.where(ok, zz, torch.ones_like(zz))
+    zt_safe = torch.where(ok, target_z, torch.ones_like(target_z))
+    xb, yb = x / z_safe, y / z_safe
+    u = K.fx * xb + K.cx
+    v = K.fy * yb + K.cy
+    b = pixel_border
+    ok = ok & (u > b) & (u < K.width - 1 - b) & (v > b) & (v < K.height - 1 - b)
+    e = torch.stack([u - target_uv[..., 0], v - target_uv[..., 1], torch.log(z_safe) - torch.log(zt_safe)], dim=-1)
+    e = torch.where(ok[..., None], e, torch.zeros_like(e))
+    iz = 1.0 / z_safe
+    o = torch.zeros_like(zz)
+    fx, fy = K.fx, K.fy
+    J = torch.stack([
+        fx * iz, o, -fx * xb * iz, -fx * xb * yb, fx * (1 + xb * xb), -fx * yb, o,
+        o, fy * iz, -fy * yb * iz, -fy * (1 + yb * yb), fy * xb * yb, fy * xb, o,
+        o, o, iz, yb, -xb, o, torch.ones_like(zz),
+    ], dim=-1).reshape(*P.shape[:-1], 3, 7)
+    sq = torch.sqrt(torch.clamp(q, min=0.0)) * ok
+    sqrt_info = torch.stack([sq / sigma_pixel, sq / sigma_pixel, sq / sigma_depth], dim=-1)
+    return e, J, sqrt_info
+
+
+def huber_weights(e: torch.Tensor, sqrt_info: torch.Tensor, *, k: float) -> torch.Tensor:
+    """IRLS weights ``info · min(1, k/|x|)`` with ``x = sqrt_info·e`` (same shape as ``e``)."""
+    x = (sqrt_info * e).abs()
+    rob = torch.where(x < k, torch.ones_like(x), k / torch.clamp(x, min=1e-30))
+    return sqrt_info * sqrt_info * rob
+
+
+def constrain_to_rays(points: torch.Tensor, *, K: Intrinsics) -> torch.Tensor:
+    """Replace each pixel's point by ``z·((u - cx)/fx, (v - cy)/fy, 1)``: ``[..., H·W, 3]`` -> same shape."""
+    hw = points.shape[-2]
+    if hw != K.width * K.height:
+        raise BackendError(f"constrain_to_rays: pointmaps have {hw} pixels but the intrinsics are "
+                           f"{K.width}x{K.height}; pass intrinsics of the network-resolution image")
+    uv = pixel_grid(K.width, K.height, dtype=points.dtype, device=points.device)
+    zz = points[..., 2:3]
+    rays = torch.stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, torch.ones_like(uv[:, 0])], dim=-1)
+    return zz * rays
+
+
+def pixel_grid(width: int, height: int, *, dtype: torch.dtype = torch.float32,
+               device: torch.device | str | None = None) -> torch.Tensor:
+    """``[H·W, 2]`` pixel coordinates ``(u, v)`` in linear order ``u + W·v``."""
+    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
+                          torch.arange(width, dtype=dtype, device=device), indexing="ij")
+    return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Batching correspondences per edge.
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    edges: torch.Tensor  # [Ec] directed-edge ids
+    flat_j: torch.Tensor  # [Ec, N] long, jj*HW + k (padding 0)
+    flat_i: torch.Tensor  # [Ec, N] long, ii*HW + m
+    m: torch.Tensor  # [Ec, N] long, pixel of i
+    q: torch.Tensor  # [Ec, N] quality, 0 = padding
+
+
+def subsample(corr: Correspondences, *, max_per_edge: int | None) -> Correspondences:
+    """Keep at most ``max_per_edge`` correspondences per directed edge, evenly strided (None keeps all)."""
+    if max_per_edge is None:
+        return corr
+    if max_per_edge < 1:
+        raise BackendError(f"max_pixels_per_edge must be >= 1 or None, got {max_per_edge}")
+    counts = corr.offsets[1:] - corr.offsets[:-1]
+    if counts.numel() == 0 or int(counts.max()) <= max_per_edge:
+        return corr
+    e = corr.edge_of()
+    rank = torch.arange(corr.k.numel()) - corr.offsets[:-1][e]
+    stride = torch.clamp(torch.div(counts + max_per_edge - 1, max_per_edge, rounding_mode="floor"), min=1)
+    keep = (rank % stride[e]) == 0
+    new_counts = torch.zeros_like(counts).index_add_(0, e[keep], torch.ones_like(e[keep]))
+    return Correspondences(ii=corr.ii, jj=corr.jj, offsets=torch.cat([counts.new_zeros(1), new_counts.cumsum(0)]),
+                           k=corr.k[keep], m=corr.m[keep], q=corr.q[keep])
+
+
+def _chunks(corr: Correspondences, hw: int, *, chunk_pixels: int, dtype: torch.dtype, device: torch.device
+            ) -> list[_Chunk]:
+    counts = (corr.offsets[1:] - corr.offsets[:-1]).tolist()
+    out: list[_Chunk] = []
+    start = 0
+    n_e = corr.n_edges
+    while start < n_e:
+        stop, nmax = start, 0
+        while stop < n_e:
+            cand = max(nmax, counts[stop], 1)
+            if stop > start and cand * (stop - start + 1) > chunk_pixels:
+                break
+            nmax, stop = cand, stop + 1
+        edges = torch.arange(start, stop)
+        ec = stop - start
+        k = torch.zeros(ec, nmax, dtype=torch.long)
+        m = torch.zeros(ec, nmax, dtype=torch.long)
+        q = torch.zeros(ec, nmax, dtype=dtype)
+        for r, e in enumerate(range(start, stop)):
+            a, b = int(corr.offsets[e]), int(corr.offsets[e + 1])
+            k[r, : b - a] = corr.k[a:b].long()
+            m[r, : b - a] = corr.m[a:b].long()
+            q[r, : b - a] = corr.q[a:b].to(dtype)
+        ii = corr.ii[edges][:, None]
+        jj = corr.jj[edges][:, None]
+        out.append(_Chunk(edges=edges.to(device), flat_j=(jj * hw + k).to(device), flat_i=(ii * hw + m).to(device),
+                          m=m.to(device), q=q.to(device)))
+        start = stop
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Normal equations.
+
+
+@dataclass(frozen=True)
+class _Problem:
+    points: torch.Tensor  # [N*HW, 3] (ray-constrained in calib mode)
+    conf: torch.Tensor  # [N*HW]
+    chunks: list[_Chunk]
+    corr: Correspondences
+    K: Intrinsics | None
+    uv: torch.Tensor | None  # [HW, 2] pixel grid (calib)
+
+
+def _edge_blocks(prob: _Problem, poses: torch.Tensor, cfg: SolverConfig
+                 ) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Local per-directed-edge ``H [E, 7, 7]``, ``g [E, 7]`` (in float64) and the robust cost."""
+    E = prob.corr.n_edges
+    T_rel = sim3.relative(poses[prob.corr.ii], poses[prob.corr.jj])  # [E, 8]
+    M = sim3.to_matrix(T_rel)
+    sR, t = M[:, :3, :3], M[:, :3, 3]
+    H = torch.zeros(E, 7, 7, dtype=torch.float64, device=poses.device)
+    g = torch.zeros(E, 7, dtype=torch.float64, device=poses.device)
+    cost = 0.0
+    for ch in prob.chunks:
+        Xj = prob.points[ch.flat_j]  # [Ec, N, 3]
+        Xi = prob.points[ch.flat_i]
+        P = torch.bmm(Xj, sR[ch.edges].transpose(1, 2)) + t[ch.edges][:, None, :]
+        q = ch.q
+        if cfg.C_conf > 0:
+            q = torch.where((prob.conf[ch.flat_i] > cfg.C_conf) & (prob.conf[ch.flat_j] > cfg.C_conf), q,
+                            torch.zeros_like(q))
+        if prob.K is None:
+            e, J, si = ray_residuals(P, Xi, q, sigma_ray=cfg.sigma_ray, sigma_dist=cfg.sigma_dist)
+        else:
+            e, J, si = calib_residuals(P, prob.uv[ch.m], Xi[..., 2], q, K=prob.K, sigma_pixel=cfg.sigma_pixel,
+                                       sigma_depth=cfg.sigma_depth, pixel_border=cfg.pixel_border,
+                                       depth_eps=cfg.depth_eps)
+        w = huber_weights(e, si, k=cfg.huber)
+        sw = torch.sqrt(w)
+        A = (J * sw[..., None]).reshape(J.shape[0], -1, 7)
+        b = (e * sw).reshape(J.shape[0], -1, 1)
+        H[ch.edges] = torch.bmm(A.transpose(1, 2), A).double()
+        g[ch.edges] = torch.bmm(A.transpose(1, 2), b)[..., 0].double()
+        cost += 0.5 * float((w * e * e).sum())
+    return H, g, cost
+
+
+def _assemble(prob: _Problem, poses: torch.Tensor, H_loc: torch.Tensor, g_loc: torch.Tensor, var_of: torch.Tensor,
+              n_var: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Global ``H [7n, 7n]`` and ``g [7n]`` (float64) from local edge blocks; blocks of fixed nodes are dropped."""
+    ii, jj = prob.corr.ii, prob.corr.jj
+    Adj = sim3.adjoint(sim3.inverse(poses[ii])).double()  # [E, 7, 7]
+    Hjj = Adj.transpose(1, 2) @ H_loc @ Adj
+    gj = (Adj.transpose(1, 2) @ g_loc[..., None])[..., 0]
+    vi, vj = var_of[ii], var_of[jj]
+    dev = H_loc.device
+    Hg = torch.zeros(n_var + 1, n_var + 1, 7, 7, dtype=torch.float64, device=dev)  # slot n_var = fixed (dropped)
+    gg = torch.zeros(n_var + 1, 7, dtype=torch.float64, device=dev)
+    vi_s = torch.where(vi < 0, n_var, vi)
+    vj_s = torch.where(vj < 0, n_var, vj)
+    flat = Hg.view(-1, 7, 7)
+    s = n_var + 1
+    flat.index_add_(0, vi_s * s + vi_s, Hjj)  # J_i = -J_j: H_ii = H_jj
+    flat.index_add_(0, vj_s * s + vj_s, Hjj)
+    flat.index_add_(0, vi_s * s + vj_s, -Hjj)
+    flat.index_add_(0, vj_s * s + vi_s, -Hjj.transpose(1, 2))
+    gg.index_add_(0, vi_s, -gj)
+    gg.index_add_(0, vj_s, gj)
+    Hm = Hg[:n_var, :n_var].permute(0, 2, 1, 3).reshape(7 * n_var, 7 * n_var)
+    return Hm, gg[:n_var].reshape(-1)
+
+
+def _solve_linear(H: torch.Tensor, g: torch.Tensor, *, dense_max: int) -> torch.Tensor:
+    """``delta = -H^-1 g`` in float64; zeros if the system is not positive definite."""
+    n = H.shape[0]
+    if n <= dense_max:
+        L, info = torch.linalg.cholesky_ex(H)
+        if int(info) != 0:
+            return torch.zeros_like(g)
+        return -torch.cholesky_solve(g[:, None], L)[:, 0]
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    Hn = H.cpu().numpy()
+    S = scipy.sparse.csc_matrix(Hn)
+    try:
+        lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A")
+        x = lu.solve(-g.cpu().numpy())
+    except RuntimeError:  # singular factor
+        return torch.zeros_like(g)
+    if not np.all(np.isfinite(x)):
+        return torch.zeros_like(g)
+    return torch.from_numpy(x).to(g.device)
+
+
+def _check_inputs(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences) -> None:
+    if poses.dim() != 2 or poses.shape[1] != 8:
+        raise BackendError(f"solve: poses must be [N, 8], got {tuple(poses.shape)}")
+    n = poses.shape[0]
+    if points.dim() != 3 or points.shape[0] != n or points.shape[2] != 3:
+        raise BackendError(f"solve: points must be [N={n}, HW, 3], got {tuple(points.shape)}")
+    if conf.shape != points.shape[:2]:
+        raise BackendError(f"solve: conf must be [N, HW] = {tuple(points.shape[:2])}, got {tuple(conf.shape)}")
+    if corr.n_edges and (int(corr.ii.max()) >= n or int(corr.jj.max()) >= n or int(corr.ii.min()) < 0):
+        raise BackendError(f"solve: an edge refers to a keyframe id outside [0, {n}); pass poses for every id")
+
+
+@dataclass(frozen=True)
+class _Setup:
+    prob: _Problem
+    fixed: list[int]
+    free: list[int]
+    var_of: torch.Tensor
+
+
+def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
+           config: SolverConfig, intrinsics: Intrinsics | None) -> _Setup:
+    _check_inputs(poses, points, conf, corr)
+    if config.use_calib and intrinsics is None:
+        raise BackendError("solve: use_calib needs intrinsics; pass intrinsics= or set use_calib=False")
+    if config.max_iters < 0 or config.n_fixed < 1:
+        raise BackendError(f"solve: need max_iters >= 0 and n_fixed >= 1, got {config.max_iters}, {config.n_fixed}")
+    dtype, dev = poses.dtype, poses.device
+    n, hw = points.shape[0], points.shape[1]
+    nodes = torch.unique(torch.cat([corr.ii, corr.jj])).tolist() if corr.n_edges else []
+    fixed, free = nodes[: config.n_fixed], nodes[config.n_fixed:]
+    var_of = torch.full((n,), -1, dtype=torch.long)
+    if free:
+        var_of[torch.tensor(free)] = torch.arange(len(free))
+    pts = points.to(device=dev, dtype=dtype)
+    K = intrinsics if config.use_calib else None
+    uv = None
+    if K is not None:
+        pts = constrain_to_rays(pts, K=K)
+        uv = pixel_grid(K.width, K.height, dtype=dtype, device=dev)
+    cs = subsample(corr, max_per_edge=config.max_pixels_per_edge)
+    cs = Correspondences(ii=cs.ii.to(dev), jj=cs.jj.to(dev), offsets=cs.offsets, k=cs.k, m=cs.m, q=cs.q)
+    prob = _Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1),
+                    chunks=_chunks(cs, hw, chunk_pixels=config.chunk_pixels, dtype=dtype, device=dev),
+                    corr=cs, K=K, uv=uv)
+    return _Setup(prob=prob, fixed=fixed, free=free, var_of=var_of.to(dev))
+
+
+@dataclass(frozen=True)
+class Linearisation:
+    """The normal equations at the given poses (float64)."""
+
+    H: torch.Tensor
+    """``[7F, 7F]`` Gauss-Newton Hessian ``sum w J^T J`` over the ``F`` free keyframes."""
+    g: torch.Tensor
+    """``[7F]`` gradient ``sum w J^T e`` (the step is ``-H^-1 g``)."""
+    cost: float
+    """Robust cost ``0.5·sum(w·e^2)``."""
+    free: list[int]
+    """Keyframe ids of the blocks, in order."""
+
+
+def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
+              config: SolverConfig | None = None, intrinsics: Intrinsics | None = None) -> Linearisation:
+    """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`)."""
+    config = config or SolverConfig()
+    st = _setup(poses, points, conf, corr, config, intrinsics)
+    H_loc, g_loc, cost = _edge_blocks(st.prob, poses, config)
+    H, g = _assemble(st.prob, poses, H_loc, g_loc, st.var_of, len(st.free))
+    return Linearisation(H=H, g=g, cost=cost, free=st.free)
+
+
+def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
+              config: SolverConfig | None = None, intrinsics: Intrinsics | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Residuals ``e [M, r]`` and sqrt-information ``[M, r]`` of every correspondence, in ``corr`` order.
+
+    ``r`` is 4 (ray mode) or 3 (calibrated). Subsampling (``max_pixels_per_edge``) is ignored here.
+    """
+    config = config or SolverConfig()
+    st = _setup(poses, points, conf, corr, replace(config, max_pixels_per_edge=None), intrinsics)
+    prob = st.prob
+    T_rel = sim3.relative(poses[prob.corr.ii], poses[prob.corr.jj])
+    out_e, out_s = [], []
+    for ch in prob.chunks:
+        Xj, Xi = prob.points[ch.flat_j], prob.points[ch.flat_i]
+        P = sim3.act(T_rel[ch.edges][:, None, :], Xj)
+        q = ch.q
+        if config.C_conf > 0:
+            q = torch.where((prob.conf[ch.flat_i] > config.C_conf) & (prob.conf[ch.flat_j] > config.C_conf), q,
+                            torch.zeros_like(q))
+        if prob.K is None:
+            e, _, si = ray_residuals(P, Xi, q, sigma_ray=config.sigma_ray, sigma_dist=config.sigma_dist)
+        else:
+            e, _, si = calib_residuals(P, prob.uv[ch.m], Xi[..., 2], q, K=prob.K, sigma_pixel=config.sigma_pixel,
+                                       sigma_depth=config.sigma_depth, pixel_border=config.pixel_border,
+                                       depth_eps=config.depth_eps)
+        counts = (prob.corr.offsets[1:] - prob.corr.offsets[:-1])[ch.edges.cpu()]
+        for r, c in enumerate(counts.tolist()):
+            out_e.append(e[r, :c])
+            out_s.append(si[r, :c])
+    return torch.cat(out_e), torch.cat(out_s)
+
+
+def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
+          config: SolverConfig | None = None, intrinsics: Intrinsics | None = None) -> SolveResult:
+    """Optimise the poses of every keyframe touched by ``corr`` (see the module docstring for shapes).
+
+    ``intrinsics`` (of the ``W x H`` network image, ``W·H = HW``) is required when ``config.use_calib``. Computation
+    runs in the dtype and on the device of ``poses``; the normal equations are solved in float64.
+    """
+    config = config or SolverConfig()
+    st = _setup(poses, points, conf, corr, config, intrinsics)
+    if not st.free:
+        return SolveResult(poses=poses.clone(), n_iters=0, costs=[], step_norms=[], fixed=st.fixed, optimised=[])
+    T = poses.clone()
+    free_t = torch.tensor(st.free, device=poses.device)
+    costs: list[float] = []
+    steps: list[float] = []
+    for _ in range(config.max_iters):
+        H_loc, g_loc, cost = _edge_blocks(st.prob, T, config)
+        Hm, gm = _assemble(st.prob, T, H_loc, g_loc, st.var_of, len(st.free))
+        delta = _solve_linear(Hm, gm, dense_max=config.dense_solve_max)
+        costs.append(cost)
+        steps.append(float(delta.norm()))
+        T[free_t] = sim3.retract(T[free_t], delta.reshape(-1, 7).to(T.dtype))
+        if steps[-1] < config.delta_norm:
+            break
+    return SolveResult(poses=T, n_iters=len(steps), costs=costs, step_norms=steps, fixed=st.fixed,
+                       optimised=st.free)
