@@ -1,0 +1,86 @@
+"""Reconstruction metrics: Accuracy, Completion and Chamfer distance between point clouds (paper §4.2).
+
+Protocol (both clouds in the same world frame and units, metres):
+
+* Accuracy = mean over estimated points of the distance to the nearest ground-truth point;
+* Completion = mean over ground-truth points of the distance to the nearest estimated point;
+* Chamfer = (Accuracy + Completion) / 2;
+* distances above ``threshold`` (0.5 m) are outliers and are discarded from each mean (the fraction kept is
+  reported as ``accuracy_inliers`` / ``completion_inliers``); when every distance is an outlier the mean is
+  ``threshold`` (the cap).
+
+Nearest neighbours come from SciPy's ``cKDTree``. No alignment is done here: align the estimate first (for example
+with the trajectory's Sim(3)) if it lives in another frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass(frozen=True)
+class ReconstructionMetrics:
+    """Cloud-to-cloud metrics; distances in the clouds' units."""
+
+    accuracy: float
+    """Mean distance estimate -> nearest ground truth, outliers discarded."""
+    completion: float
+    """Mean distance ground truth -> nearest estimate, outliers discarded."""
+    chamfer: float
+    """(accuracy + completion) / 2."""
+    accuracy_inliers: float
+    """Fraction of estimated points within ``threshold`` of the ground truth."""
+    completion_inliers: float
+    """Fraction of ground-truth points within ``threshold`` of the estimate."""
+    threshold: float
+    """Outlier threshold used."""
+    n_est: int
+    """Number of estimated points."""
+    n_gt: int
+    """Number of ground-truth points."""
+
+    def summary(self) -> dict:
+        """JSON-ready dict."""
+        return asdict(self)
+
+
+def nearest_distances(query: np.ndarray, reference: np.ndarray, *, workers: int = 1) -> np.ndarray:
+    """Distance from each ``query [N, 3]`` point to its nearest ``reference [M, 3]`` point, ``[N]``."""
+    tree = cKDTree(np.asarray(reference, dtype=np.float64))
+    d, _ = tree.query(np.asarray(query, dtype=np.float64), k=1, workers=workers)
+    return d
+
+
+def _clean(points: np.ndarray, name: str) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} cloud must be [N, 3], got {p.shape}")
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) == 0:
+        raise ValueError(f"{name} cloud has no finite points")
+    return p
+
+
+def _inlier_mean(d: np.ndarray, threshold: float) -> tuple[float, float]:
+    keep = d <= threshold
+    frac = float(keep.mean())
+    return (float(d[keep].mean()) if keep.any() else float(threshold)), frac
+
+
+def reconstruction_metrics(est: np.ndarray, gt: np.ndarray, *, threshold: float = 0.5,
+                           workers: int = 1) -> ReconstructionMetrics:
+    """Accuracy / Completion / Chamfer of ``est [N, 3]`` against ``gt [M, 3]`` (see the module docstring).
+
+    Non-finite points are dropped. Raises ``ValueError`` for empty clouds or a non-positive threshold.
+    """
+    if not threshold > 0:
+        raise ValueError(f"threshold must be > 0, got {threshold}")
+    e = _clean(est, "estimated")
+    g = _clean(gt, "ground-truth")
+    acc, acc_in = _inlier_mean(nearest_distances(e, g, workers=workers), threshold)
+    comp, comp_in = _inlier_mean(nearest_distances(g, e, workers=workers), threshold)
+    return ReconstructionMetrics(accuracy=acc, completion=comp, chamfer=0.5 * (acc + comp), accuracy_inliers=acc_in,
+                                 completion_inliers=comp_in, threshold=float(threshold), n_est=len(e), n_gt=len(g))

@@ -1,0 +1,82 @@
+"""Accuracy / Completion / Chamfer on analytic shapes, and PLY I/O."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evaluation.ply import PlyError, read_ply, write_ply
+from evaluation.reconstruction import reconstruction_metrics
+
+
+def _plane(n=120, z=0.0, extent=2.0):
+    u = np.linspace(-extent / 2, extent / 2, n)
+    x, y = np.meshgrid(u, u)
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+
+
+def test_plane_against_shifted_plane_gives_the_shift():
+    gt = _plane()
+    m = reconstruction_metrics(_plane(z=0.05), gt)
+    assert m.accuracy == pytest.approx(0.05, abs=1e-9)
+    assert m.completion == pytest.approx(0.05, abs=1e-9)
+    assert m.chamfer == pytest.approx(0.05, abs=1e-9)
+    assert m.accuracy_inliers == 1.0 and m.n_gt == gt.shape[0]
+
+
+def test_partial_estimate_completion_and_outliers():
+    gt = _plane(n=101, extent=2.0)
+    half = gt[gt[:, 0] <= 0]  # exact points, half the plane
+    m = reconstruction_metrics(half, gt)
+    assert m.accuracy == pytest.approx(0.0, abs=1e-12)
+    # each missing ground-truth point at x > 0 is x away from the half plane; those beyond 0.5 m are discarded
+    x = gt[:, 0]
+    d = np.where(x > 0, x, 0.0)
+    keep = d <= 0.5
+    assert m.completion == pytest.approx(d[keep].mean(), rel=1e-9)
+    assert m.completion_inliers == pytest.approx(keep.mean())
+    far = np.vstack([half, [[0.0, 0.0, 10.0]]])  # an outlier 10 m away: discarded from accuracy
+    m2 = reconstruction_metrics(far, gt)
+    assert m2.accuracy == pytest.approx(0.0, abs=1e-12) and m2.accuracy_inliers < 1.0
+    m3 = reconstruction_metrics(far, gt, threshold=20.0)
+    assert m3.accuracy == pytest.approx(10.0 / len(far), rel=1e-9)
+
+
+def test_sphere_radius_shift():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(20000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    m = reconstruction_metrics(1.1 * v, v)  # concentric spheres 0.1 apart: both means are ~0.1
+    assert m.accuracy == pytest.approx(0.1, abs=0.01) and m.completion == pytest.approx(0.1, abs=0.01)
+
+
+def test_bad_clouds():
+    with pytest.raises(ValueError, match="no finite points"):
+        reconstruction_metrics(np.full((3, 3), np.nan), _plane())
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        reconstruction_metrics(np.zeros((3, 2)), _plane())
+    with pytest.raises(ValueError, match="threshold"):
+        reconstruction_metrics(_plane(), _plane(), threshold=0)
+
+
+def test_ply_round_trip_and_ascii(tmp_path):
+    pts = np.random.default_rng(1).normal(size=(50, 3)).astype(np.float32)
+    cols = np.random.default_rng(2).integers(0, 256, (50, 3)).astype(np.uint8)
+    write_ply(tmp_path / "a.ply", pts, cols)
+    p, c = read_ply(tmp_path / "a.ply")
+    np.testing.assert_array_equal(p, pts.astype(np.float64))
+    np.testing.assert_array_equal(c, cols)
+    write_ply(tmp_path / "b.ply", pts)
+    assert read_ply(tmp_path / "b.ply")[1] is None
+    (tmp_path / "c.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+                                    "property float z\nelement face 0\nproperty list uchar int vertex_indices\n"
+                                    "end_header\n1 2 3\n4 5 6\n")
+    np.testing.assert_array_equal(read_ply(tmp_path / "c.ply")[0], [[1, 2, 3], [4, 5, 6]])
+    (tmp_path / "d.ply").write_bytes((tmp_path / "a.ply").read_bytes()[:-100])
+    with pytest.raises(PlyError, match="truncated"):
+        read_ply(tmp_path / "d.ply")
+    (tmp_path / "e.ply").write_text("hello")
+    with pytest.raises(PlyError, match="not a PLY"):
+        read_ply(tmp_path / "e.ply")
+    with pytest.raises(PlyError, match="does not exist"):
+        read_ply(tmp_path / "nope.ply")
