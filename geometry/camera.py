@@ -8,8 +8,12 @@ calibration says so: we never add or subtract 0.5 implicitly.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # torch is imported lazily so that Intrinsics stays cheap to import
+    import torch
 
 
 @dataclass(frozen=True)
@@ -57,3 +61,58 @@ class Intrinsics:
     def cropped(self, *, left: float, top: float, width: int, height: int) -> Intrinsics:
         """Intrinsics after cropping a ``width x height`` window whose top-left corner is ``(left, top)``."""
         return replace(self, cx=self.cx - left, cy=self.cy - top, width=int(width), height=int(height))
+
+
+# ----- pure projection functions (torch) -----------------------------------------------------------------------------
+# These ignore ``distortion`` (they model the ideal pinhole); undistort images first when it matters.
+
+def image_pixel_grid(width: int, height: int, *, dtype: torch.dtype | None = None,
+                     device: torch.device | str | None = None) -> torch.Tensor:
+    """Pixel coordinates ``[H, W, 2]`` = ``(u, v)`` (column, row) at integer pixel centres, as a torch tensor."""
+    import torch
+
+    v, u = torch.meshgrid(torch.arange(height, dtype=dtype or torch.float32, device=device),
+                          torch.arange(width, dtype=dtype or torch.float32, device=device), indexing="ij")
+    return torch.stack([u, v], dim=-1)
+
+
+def camera_rays(intrinsics: Intrinsics, *, dtype: torch.dtype | None = None,
+                device: torch.device | str | None = None) -> torch.Tensor:
+    """Per-pixel ray directions ``[H, W, 3]`` in the camera frame with ``z = 1``: ``((u - cx)/fx, (v - cy)/fy, 1)``."""
+    import torch
+
+    g = image_pixel_grid(intrinsics.width, intrinsics.height, dtype=dtype, device=device)
+    x = (g[..., 0] - intrinsics.cx) / intrinsics.fx
+    y = (g[..., 1] - intrinsics.cy) / intrinsics.fy
+    return torch.stack([x, y, torch.ones_like(x)], dim=-1)
+
+
+def depth_to_points(depth: torch.Tensor, intrinsics: Intrinsics) -> torch.Tensor:
+    """Back-project a depth map ``[..., H, W]`` (metres along z, 0 = invalid) to camera-frame points ``[..., H, W, 3]``.
+
+    Invalid pixels give the point ``(0, 0, 0)``. ``depth``'s last two dimensions must match the intrinsics' size.
+    """
+    if tuple(depth.shape[-2:]) != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"depth is {tuple(depth.shape[-2:])} but the intrinsics are for "
+                         f"{intrinsics.height}x{intrinsics.width}")
+    return depth[..., None] * camera_rays(intrinsics, dtype=depth.dtype, device=depth.device)
+
+
+def points_to_pixels(points: torch.Tensor, intrinsics: Intrinsics, *,
+                     min_depth: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project camera-frame points ``[..., 3]`` to pixels: returns ``(uv [..., 2], z [...], valid [...])``.
+
+    ``uv`` uses integer pixel centres; ``valid`` is ``z > min_depth`` and ``uv`` inside ``[-0.5, W - 0.5) x
+    [-0.5, H - 0.5)`` (the area of the image's pixels). Points behind the camera get ``uv = 0``.
+    """
+    import torch
+
+    z = points[..., 2]
+    front = z > min_depth
+    zs = torch.where(front, z, torch.ones_like(z))
+    u = intrinsics.fx * points[..., 0] / zs + intrinsics.cx
+    v = intrinsics.fy * points[..., 1] / zs + intrinsics.cy
+    u = torch.where(front, u, torch.zeros_like(u))
+    v = torch.where(front, v, torch.zeros_like(v))
+    inside = (u >= -0.5) & (u < intrinsics.width - 0.5) & (v >= -0.5) & (v < intrinsics.height - 0.5)
+    return torch.stack([u, v], dim=-1), z, front & inside
