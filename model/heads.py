@@ -1,0 +1,83 @@
+"""The ``catmlp+dpt`` downstream head and its post-processing.
+
+Per view, the head gets the list ``decout`` of ``L + 1`` token tensors ``[B, N, C]``: index 0 is the encoder
+output (after ``enc_norm``), index k the output of decoder block k (the last one after ``dec_norm``).
+- DPT on ``decout[hooks]`` -> xyz (3) + confidence logit (1) per pixel.
+- Local-feature MLP on ``cat(decout[0], decout[L])`` -> per token ``(desc_dim + two_confs) * 16 * 16`` values,
+  pixel-shuffled by 16 (output channel c at pixel (16y+i, 16x+j) is input channel c*256 + i*16 + j).
+Post-processing turns the raw channels into points (camera frame of view 1, metres for the metric checkpoint),
+confidences, unit descriptors and descriptor confidences.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.blocks import Mlp
+from model.config import MASt3RConfig
+from model.dpt import DPT
+
+
+def reg_dense_depth(xyz: Tensor, mode: tuple[str, float, float]) -> Tensor:
+    """Raw ``[..., 3]`` -> points: ``unit(xyz) * f(|xyz|)`` with ``f`` = expm1 (exp), square, or identity."""
+    kind = mode[0]
+    if kind == "linear":
+        return xyz
+    d = xyz.norm(dim=-1, keepdim=True)
+    unit = xyz / d.clamp(min=1e-8)
+    if kind == "square":
+        return unit * d.square()
+    return unit * torch.expm1(d)
+
+
+def reg_dense_conf(x: Tensor, mode: tuple[str, float, float]) -> Tensor:
+    """Raw confidence logits -> ``vmin + exp(x)`` (clipped at ``vmax``) or a sigmoid between the bounds."""
+    kind, vmin, vmax = mode
+    if kind == "exp":
+        return vmin + x.exp().clamp(max=vmax - vmin)
+    return (vmax - vmin) * torch.sigmoid(x) + vmin
+
+
+def postprocess(raw: Tensor, cfg: MASt3RConfig) -> dict[str, Tensor]:
+    """``[B, 4 + desc_dim + two_confs, H, W]`` raw channels -> pts3d ``[B,H,W,3]``, conf, desc, desc_conf."""
+    fmap = raw.permute(0, 2, 3, 1)
+    pts3d = reg_dense_depth(fmap[..., 0:3], cfg.depth_mode)
+    conf = reg_dense_conf(fmap[..., 3], cfg.conf_mode)
+    desc = fmap[..., 4 : 4 + cfg.desc_dim]
+    if cfg.desc_mode == "norm":
+        desc = desc / desc.norm(dim=-1, keepdim=True)
+    desc_conf = reg_dense_conf(fmap[..., 4 + cfg.desc_dim], cfg.desc_conf_mode) if cfg.two_confs else conf.clone()
+    return {"pts3d": pts3d, "conf": conf, "desc": desc, "desc_conf": desc_conf}
+
+
+class CatMLPDPTHead(nn.Module):
+    """DPT (xyz + conf) plus a local-feature MLP (descriptors + descriptor confidence), for one view."""
+
+    def __init__(self, cfg: MASt3RConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        dd, ed = cfg.dec_embed_dim, cfg.enc_embed_dim
+        self.dpt = DPT(token_dims=(ed, dd, dd, dd), layer_dims=tuple(cfg.dpt_layer_dims),
+                       feature_dim=cfg.dpt_feature_dim, last_dim=cfg.dpt_last_dim, num_channels=4)
+        in_dim = ed + dd
+        out_dim = (cfg.desc_dim + int(cfg.two_confs)) * cfg.patch_size ** 2
+        self.head_local_features = Mlp(in_dim, int(cfg.local_mlp_ratio * in_dim), out_dim)
+
+    def raw_dpt(self, decout: list[Tensor], *, grid: tuple[int, int]) -> Tensor:
+        """``[B, 4, H, W]`` raw DPT channels (xyz, confidence logit)."""
+        hooks = self.cfg.hooks
+        return self.dpt([decout[h] for h in hooks], grid=grid)
+
+    def raw_local(self, decout: list[Tensor], *, grid: tuple[int, int]) -> Tensor:
+        """``[B, desc_dim + two_confs, H, W]`` raw local-feature channels."""
+        ht, wt = grid
+        feats = self.head_local_features(torch.cat((decout[0], decout[-1]), dim=-1))  # [B, N, C*p*p]
+        b = feats.shape[0]
+        feats = feats.transpose(1, 2).reshape(b, -1, ht, wt)
+        return F.pixel_shuffle(feats, self.cfg.patch_size)
+
+    def forward(self, decout: list[Tensor], *, grid: tuple[int, int]) -> dict[str, Tensor]:
+        raw = torch.cat((self.raw_dpt(decout, grid=grid), self.raw_local(decout, grid=grid)), dim=1)
+        return postprocess(raw, self.cfg)
