@@ -1,18 +1,29 @@
-"""Headless Chromium helpers: a screenshot of the viewer page, and a browser kept connected in the background.
+"""Headless Chromium driven over the DevTools protocol: open the viewer page, wait until it has settled, screenshot.
 
 Uses Debian's ``chromium`` (or ``chromium-browser`` / ``google-chrome``, or the path in ``$ONLINE3R_CHROMIUM``) with
-the flags that give WebGL2 through SwiftShader with no GPU. Used by the tests, by ``online3r-view --screenshot``
-and by benchmarks that need "one browser connected".
+flags that give WebGL2 through SwiftShader on a machine with no GPU. A ``Browser`` stays connected until closed (one
+viewer client), so it also serves benchmarks that need "one browser connected". Used by the tests and by
+``online3r-view --screenshot``.
+
+A screenshot is taken once the page shows an expected text (e.g. a panel label) and two consecutive captures are
+identical, so it does not depend on how fast this machine renders.
 """
 
 from __future__ import annotations
 
+import base64
 import contextlib
+import json
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
+import time
+import urllib.request
 from pathlib import Path
+
+from websockets.sync.client import connect
 
 from viewer.errors import ViewerError
 
@@ -21,9 +32,10 @@ _CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-s
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--disable-features=AutofillServerCommunication,NetworkTimeServiceQuerying,OptimizationHints,MediaRouter",
-         "--hide-scrollbars", "--mute-audio")
-"""Flags known to work headless on a machine with no GPU (WebGL2 on SwiftShader). Never add --use-gl=swiftshader
-(it breaks WebGL) nor --host-resolver-rules (the screenshot run then hangs)."""
+         "--hide-scrollbars", "--mute-audio", "--disable-background-timer-throttling",
+         "--disable-renderer-backgrounding")
+"""Flags known to work headless with no GPU (WebGL2 on SwiftShader). Never add ``--use-gl=swiftshader`` (it breaks
+WebGL) nor ``--host-resolver-rules`` (page loads then hang)."""
 
 
 def find_chromium() -> str | None:
@@ -38,65 +50,152 @@ def find_chromium() -> str | None:
     return None
 
 
-def screenshot(url: str, out: Path, *, width: int = 1280, height: int = 800, budget_ms: int = 8000,
-               timeout_s: float = 90.0, chromium: str | None = None) -> Path:
-    """Open ``url`` in headless Chromium, let the page run ``budget_ms`` of virtual time, and save a PNG at ``out``.
+class Browser:
+    """One headless Chromium with one page. Use as a context manager, or call :meth:`close`."""
 
-    Raises ``ViewerError`` when no browser is installed, or it fails or times out.
-    """
-    exe = chromium or find_chromium()
-    if exe is None:
-        raise ViewerError("no Chromium found; install Debian's 'chromium' package or set ONLINE3R_CHROMIUM")
-    out = Path(out).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists():
-        out.unlink()
-    with tempfile.TemporaryDirectory(prefix="online3r-chromium-") as profile:
-        cmd = [exe, *FLAGS, f"--user-data-dir={profile}", f"--screenshot={out}", f"--window-size={width},{height}",
-               f"--virtual-time-budget={int(budget_ms)}", url]
-        try:
-            res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
-        except subprocess.TimeoutExpired as e:
-            raise ViewerError(f"chromium did not finish the screenshot of {url} within {timeout_s:.0f} s") from e
-    if res.returncode != 0 or not out.exists():
-        tail = (res.stderr or "").strip().splitlines()[-3:]
-        raise ViewerError(f"chromium failed to screenshot {url} (exit {res.returncode}): {' | '.join(tail)}")
-    return out
-
-
-class BackgroundBrowser:
-    """A headless Chromium that keeps ``url`` open (one connected viewer client) until :meth:`close`."""
-
-    def __init__(self, url: str, *, width: int = 1280, height: int = 800, chromium: str | None = None) -> None:
-        """Start the browser; raises ``ViewerError`` when none is installed."""
+    def __init__(self, *, width: int = 1280, height: int = 800, chromium: str | None = None,
+                 start_timeout_s: float = 30.0) -> None:
+        """Start the browser (``width x height`` CSS pixels, device scale 1); raises ``ViewerError`` on failure."""
         exe = chromium or find_chromium()
         if exe is None:
             raise ViewerError("no Chromium found; install Debian's 'chromium' package or set ONLINE3R_CHROMIUM")
+        self.width, self.height = int(width), int(height)
         self._profile = tempfile.TemporaryDirectory(prefix="online3r-chromium-")
         cmd = [exe, *FLAGS, f"--user-data-dir={self._profile.name}", f"--window-size={width},{height}",
-               "--remote-debugging-port=0", url]
+               "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1", "about:blank"]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                       start_new_session=True)
+        self._ws = None
+        self._id = 0
+        try:
+            port = self._wait_port(start_timeout_s)
+            self._ws = connect(self._page_ws_url(port, start_timeout_s), max_size=None, open_timeout=10)
+            self.call("Page.enable")
+            self.call("Emulation.setDeviceMetricsOverride",
+                      width=self.width, height=self.height, deviceScaleFactor=1, mobile=False)
+        except Exception:
+            self.close()
+            raise
 
-    @property
-    def running(self) -> bool:
-        """True while the browser process is alive."""
-        return self._proc.poll() is None
+    # ------------------------------------------------------------------------------------------- protocol
+
+    def _wait_port(self, timeout_s: float) -> int:
+        f = Path(self._profile.name) / "DevToolsActivePort"
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._proc.poll() is not None:
+                raise ViewerError(f"chromium exited at start (code {self._proc.returncode})")
+            if f.exists():
+                lines = f.read_text().split()
+                if lines:
+                    return int(lines[0])
+            time.sleep(0.05)
+        raise ViewerError(f"chromium did not open its DevTools port within {timeout_s:.0f} s")
+
+    @staticmethod
+    def _page_ws_url(port: int, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError, ValueError):
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as r:
+                    pages = [t for t in json.loads(r.read()) if t.get("type") == "page"]
+                if pages:
+                    return pages[0]["webSocketDebuggerUrl"]
+            time.sleep(0.05)
+        raise ViewerError("chromium shows no page to drive")
+
+    def call(self, method: str, *, timeout_s: float = 60.0, **params) -> dict:
+        """Send one DevTools command and return its result (events received meanwhile are dropped)."""
+        if self._ws is None:
+            raise ViewerError("the browser is closed")
+        self._id += 1
+        my_id = self._id
+        self._ws.send(json.dumps({"id": my_id, "method": method, "params": params}))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ViewerError(f"chromium did not answer {method} within {timeout_s:.0f} s")
+            msg = json.loads(self._ws.recv(timeout=left))
+            if msg.get("id") == my_id:
+                if "error" in msg:
+                    raise ViewerError(f"chromium refused {method}: {msg['error'].get('message')}")
+                return msg.get("result", {})
+
+    # ------------------------------------------------------------------------------------------- page
+
+    def open(self, url: str) -> None:
+        """Navigate the page to ``url`` (returns once navigation started; the page keeps loading)."""
+        res = self.call("Page.navigate", url=url)
+        if res.get("errorText"):
+            raise ViewerError(f"chromium cannot open {url}: {res['errorText']}")
+
+    def text(self) -> str:
+        """The page's visible text."""
+        res = self.call("Runtime.evaluate", expression="document.body ? document.body.innerText : ''",
+                        returnByValue=True)
+        return str(res.get("result", {}).get("value", ""))
+
+    def capture(self) -> bytes:
+        """A PNG of the page as it is now."""
+        return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+
+    def screenshot(self, out: Path, *, wait_text: tuple[str, ...] = (), timeout_s: float = 60.0,
+                   interval_s: float = 0.7) -> Path:
+        """Save a PNG at ``out`` once every string of ``wait_text`` is on the page and the image stopped changing.
+
+        Raises ``ViewerError`` when the texts do not appear within ``timeout_s``; if the image still changes at the
+        deadline (e.g. a live run), the last capture is saved.
+        """
+        out = Path(out)
+        deadline = time.monotonic() + timeout_s
+        missing = list(wait_text)
+        while missing:
+            page = self.text()
+            missing = [t for t in wait_text if t not in page]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                raise ViewerError(f"the page never showed {missing!r} within {timeout_s:.0f} s")
+            time.sleep(0.2)
+        last = self.capture()
+        while time.monotonic() < deadline:
+            time.sleep(interval_s)
+            png = self.capture()
+            if png == last:
+                break
+            last = png
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(last)
+        return out
 
     def close(self) -> None:
         """Stop this browser (its own process group only) and remove its profile."""
+        if self._ws is not None:
+            with contextlib.suppress(Exception):
+                self._ws.close()
+            self._ws = None
         if self._proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
-                os.killpg(self._proc.pid, 15)
+                os.killpg(self._proc.pid, signal.SIGTERM)
             try:
                 self._proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                os.killpg(self._proc.pid, 9)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self._proc.pid, signal.SIGKILL)
                 self._proc.wait(timeout=10)
         self._profile.cleanup()
 
-    def __enter__(self) -> BackgroundBrowser:
+    def __enter__(self) -> Browser:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def screenshot(url: str, out: Path, *, width: int = 1280, height: int = 800, wait_text: tuple[str, ...] = (),
+               timeout_s: float = 60.0, chromium: str | None = None) -> Path:
+    """Open ``url`` in a fresh headless Chromium and save a settled screenshot at ``out`` (see ``Browser``)."""
+    with Browser(width=width, height=height, chromium=chromium) as b:
+        b.open(url)
+        return b.screenshot(out, wait_text=wait_text, timeout_s=timeout_s)

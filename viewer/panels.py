@@ -22,7 +22,7 @@ SERIES_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564
 
 def stats_markdown(stats: RunStats) -> str:
     """The statistics table shown in the panel, as markdown."""
-    state = "paused" if stats.paused else (stats.status or "running")
+    state = "paused" if stats.paused and stats.status != "finished" else (stats.status or "running")
     tuning = "on" if stats.tuning_enabled else "off"
     rows = [
         ("state", state),

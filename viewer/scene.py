@@ -162,6 +162,26 @@ class MapScene:
             else:
                 self._draw_cloud(entry, name)
 
+    def update_cloud(self, kf_id: int, *, points_cam: np.ndarray, conf: np.ndarray) -> bool:
+        """Replace a keyframe's pointmap ``[H, W, 3]`` and confidence ``[H, W]`` (after fusion); pose and image stay.
+
+        Returns False for an unknown keyframe. Raises ``ViewerError`` if the size differs from the keyframe's.
+        """
+        with self._lock:
+            k = self._kfs.get(kf_id)
+            if k is None:
+                return False
+            pts = np.asarray(points_cam, dtype=np.float32)
+            c = np.asarray(conf, dtype=np.float32)
+            if pts.shape[-1:] != (3,) or pts.reshape(-1, 3).shape[0] != len(k.points) or c.size != len(k.points):
+                raise ViewerError(f"keyframe {kf_id}: updated pointmap {pts.shape} / conf {c.shape} do not match "
+                                  f"its {len(k.points)} pixels")
+            k.points = np.ascontiguousarray(pts.reshape(-1, 3))
+            k.conf = np.ascontiguousarray(c.reshape(-1))
+            k.conf_rgb = None
+            self._draw_cloud(k, f"/keyframes/{kf_id}")
+            return True
+
     def remove_keyframe(self, kf_id: int) -> None:
         """Remove a keyframe's cloud and frustum (no-op for an unknown id)."""
         with self._lock:

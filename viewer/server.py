@@ -111,6 +111,11 @@ class Viewer:
             view_dir = np.array([0.0, 0.0, 1.0])
         view_dir /= np.linalg.norm(view_dir)
         eye = target - view_dir * extent * 0.9 + np.array([0.0, -0.45 * extent, 0.0])
+        # look a little to the right of the map so that the side panel does not cover it
+        right = np.cross([0.0, 1.0, 0.0], view_dir)
+        if np.linalg.norm(right) > 1e-6:
+            shift = right / np.linalg.norm(right) * 0.2 * extent
+            eye, target = eye + shift, target + shift
         self.set_initial_view(eye=eye, target=target, move_clients=move_clients)
         self._framed = True
         return True

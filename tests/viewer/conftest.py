@@ -12,7 +12,7 @@ from viewer.browser import find_chromium
 from viewer.convert import pose_from_matrix
 from viewer.state import KeyframeData
 
-PALETTE = [(150, 0, 200), (0, 190, 200), (250, 120, 0), (0, 90, 255), (200, 0, 90), (120, 200, 0)]
+PALETTE = [(150, 0, 200), (0, 190, 200), (0, 90, 255), (120, 200, 0), (255, 0, 200), (110, 60, 20)]
 """Distinct flat colours, one per synthetic keyframe (so a screenshot shows which keyframes are drawn)."""
 
 
@@ -54,3 +54,23 @@ def chromium() -> str:
             pytest.fail("ONLINE3R_REQUIRE_BROWSER=1 but no chromium found; install Debian's 'chromium'")
         pytest.skip("chromium not installed (set ONLINE3R_REQUIRE_BROWSER=1 to make this a failure)")
     return path
+
+
+@pytest.fixture
+def make_viewer():
+    """Factory of viewers on 127.0.0.1 with a free port; all are closed after the test."""
+    from viewer.config import ViewerConfig
+    from viewer.server import Viewer
+
+    made = []
+
+    def make(**options):
+        options.setdefault("port", 0)
+        on_command = options.pop("on_command", None)
+        v = Viewer(config=ViewerConfig(**options), on_command=on_command)
+        made.append(v)
+        return v
+
+    yield make
+    for v in made:
+        v.close()

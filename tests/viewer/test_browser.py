@@ -1,0 +1,63 @@
+"""The page as a browser shows it: headless Chromium screenshots (needs Debian's chromium; see conftest)."""
+
+import numpy as np
+import pytest
+from conftest import PALETTE, synthetic_keyframe
+from pixels import count_colour, load_rgb
+
+from viewer.browser import Browser
+from viewer.state import FrameData, RunStats, TuningSample
+
+pytestmark = pytest.mark.browser
+
+W, H = 1280, 900
+PANEL_X = 840  # the control panel occupies the right ~400 px
+YELLOW = (255, 220, 0)
+
+
+def _feed(v, ids):
+    for i in ids:
+        kf = synthetic_keyframe(i)
+        v.add_keyframe(kf)
+        v.add_tuning(TuningSample(keyframe=i + 1, terms={"local": 1.0 / (i + 1), "global": 0.3}, prompt_version=i))
+        v.set_frame(FrameData(index=5 * i, T_world_cam=kf.T_world_cam, rgb=np.full((96, 128, 3), YELLOW, np.uint8)))
+    v.set_stats(RunStats(fps=20.0, frames=5 * len(ids), keyframes=len(ids), prompt_version=max(ids)))
+
+
+READY = ("backend iterations", "last keyframe")
+
+
+def test_points_and_panels_are_drawn_and_a_late_browser_gets_the_whole_map(make_viewer, chromium, tmp_path):
+    v = make_viewer(conf_percentile=0.0, point_size=0.03)
+    joined = []
+    v.server.on_client_connect(lambda client: joined.append(client.client_id))
+    _feed(v, [0, 1])
+    v.frame_map()
+    with Browser(width=W, height=H, chromium=chromium) as early:
+        early.open(v.url)
+        first = load_rgb(early.screenshot(tmp_path / "first.png", wait_text=READY))
+        for i in (0, 1):
+            assert count_colour(first, PALETTE[i], x1=PANEL_X) > 2000, f"keyframe {i} not drawn in the first browser"
+        assert count_colour(first, PALETTE[2], x1=PANEL_X) < 50
+
+        # the map grows and moves; a browser that joins now must see all of it, the early one must follow
+        _feed(v, [2, 3, 4])
+        T0 = v.scene.keyframe_pose(0)
+        T0[1] -= 0.3
+        v.set_poses({0: T0})
+        v.frame_map(move_clients=True)
+        with Browser(width=W, height=H, chromium=chromium) as late_browser:
+            late_browser.open(v.url)
+            late = load_rgb(late_browser.screenshot(tmp_path / "late.png", wait_text=READY + ("Display",)))
+        again = load_rgb(early.screenshot(tmp_path / "again.png", wait_text=READY))
+    assert len(set(joined)) == 2, f"expected two distinct browser clients, saw {joined}"
+    for name, img in (("late", late), ("early", again)):
+        for i in range(5):
+            assert count_colour(img, PALETTE[i], x1=PANEL_X) > 1000, f"{name} browser misses keyframe {i}"
+    # panels: current frame (yellow), last keyframe image (keyframe 4's colour), loss plot (red line)
+    assert count_colour(late, YELLOW, tol=25, x0=PANEL_X) > 1500, "current-frame image missing from the panel"
+    assert count_colour(late, PALETTE[4], tol=25, x0=PANEL_X) > 1500, "last-keyframe image missing from the panel"
+    assert count_colour(late, (214, 39, 40), tol=40, x0=PANEL_X) > 50, "tuning-loss plot missing from the panel"
+    # the panel is light with dark text (statistics, labels)
+    panel = late[:, PANEL_X + 20:W - 20].astype(int).sum(axis=-1)
+    assert (panel > 700).mean() > 0.5 and (panel < 200).sum() > 500

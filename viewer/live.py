@@ -1,0 +1,324 @@
+"""The live viewer component: takes the runtime's bus messages and draws the newest state.
+
+``LiveViewer.handle(msg)`` only records a message (cheap, never blocks); ``LiveViewer.step()`` draws what is
+pending, at most ``max_update_hz`` times a second. Between two draws newer state replaces older state: only the
+newest tracked frame is drawn as the current camera (all of them still extend the trajectory), only the newest
+fused pointmap of each keyframe and the newest backend poses are sent. So when the browser side is slow the
+viewer skips updates instead of queueing them, and the tracker (another process, publishing on an unbounded bus
+that this loop drains every iteration) never waits for it.
+
+Keyframe arrays come from ``KeyframeAdded`` / ``KeyframeUpdated`` when they carry them, else from the shared
+keyframe buffer (``ipc.keyframe_buffer``) when one is attached.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from ipc.schema import (
+    Control,
+    Finished,
+    KeyframeAdded,
+    KeyframeUpdated,
+    Message,
+    PosesUpdated,
+    TrackingState,
+    TuningStats,
+)
+from viewer.controls import Command
+from viewer.server import Viewer
+from viewer.state import FrameData, KeyframeData, RunStats, TuningSample
+
+log = logging.getLogger(__name__)
+
+SUBSCRIBE: tuple[type[Message], ...] = (TrackingState, KeyframeAdded, KeyframeUpdated, PosesUpdated, TuningStats,
+                                        Control, Finished)
+"""Bus messages the viewer listens to (``PromptVersion`` is not among them: its tensor is of no use here)."""
+
+
+@dataclass
+class LiveCounters:
+    """What the component has seen and drawn (for tests, logs and the worker's summary)."""
+
+    received: int = 0
+    """Messages handled."""
+    frames_seen: int = 0
+    """TrackingState messages handled."""
+    frames_drawn: int = 0
+    """Of those, drawn as the current camera (the rest were replaced by newer ones before a draw)."""
+    keyframes_drawn: int = 0
+    """Keyframe clouds sent (added or refreshed)."""
+    pose_updates_drawn: int = 0
+    """Backend pose updates applied."""
+    draws: int = 0
+    """Calls of ``step`` that drew something."""
+
+
+class _KeyframeSource:
+    """Reads keyframe fields from the shared buffer when a message came without them.
+
+    Takes an attached buffer, or the buffer's directory (attached on first use, as the tracker may create it
+    after the viewer started), or None.
+    """
+
+    def __init__(self, buffer) -> None:
+        self.buffer = None
+        self.directory = None
+        if isinstance(buffer, (str, Path)):
+            self.directory = Path(buffer)
+        else:
+            self.buffer = buffer
+
+    def _attach(self) -> None:
+        if self.buffer is None and self.directory is not None:
+            from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
+
+            try:
+                self.buffer = KeyframeBuffer.attach(self.directory, role="viewer", timeout_s=0.0)
+            except KeyframeBufferError as e:
+                log.warning("keyframe buffer not available yet: %s", e)
+
+    def close(self) -> None:
+        if self.buffer is not None and self.directory is not None:
+            self.buffer.close()
+        self.buffer = None
+
+    def read(self, kf_id: int, *names: str) -> dict[str, np.ndarray] | None:
+        self._attach()
+        if self.buffer is None or kf_id >= len(self.buffer):
+            return None
+        try:
+            return self.buffer.read(kf_id, *names)
+        except Exception as e:  # a dying tracker must not take the viewer down
+            log.warning("cannot read keyframe %d from the shared buffer: %s", kf_id, e)
+            return None
+
+
+class LiveViewer:
+    """The viewer process's component, an ``ipc.worker_link.Node``: ``handle`` records a message, ``step`` draws
+    when due and returns the browsers' ``Control`` requests to publish.
+
+    Not thread-safe for ``handle``/``step`` (one loop drives it); browser commands arrive from viser's threads and
+    are queued until the next ``step``.
+    """
+
+    ROLE: ClassVar[str] = "viewer"
+    """Worker role."""
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = SUBSCRIBE
+    """Message types the viewer handles."""
+
+    def __init__(self, viewer: Viewer, *, keyframe_buffer=None, clock: Callable[[], float] = time.monotonic,
+                 owns_viewer: bool = False) -> None:
+        """Draw into ``viewer``. ``keyframe_buffer``: an attached ``ipc.keyframe_buffer.KeyframeBuffer``, its
+        directory (attached when first needed) or None (keyframe messages must then carry their arrays). With
+        ``owns_viewer`` :meth:`close` also stops the viewer's web server."""
+        self._owns_viewer = owns_viewer
+        self.viewer = viewer
+        self.counters = LiveCounters()
+        self._source = _KeyframeSource(keyframe_buffer)
+        self._clock = clock
+        self._period = 1.0 / viewer.config.max_update_hz
+        self._last_draw = -float("inf")
+        self._new_kfs: dict[int, KeyframeAdded] = {}
+        self._kf_updates: dict[int, KeyframeUpdated] = {}
+        self._intrinsics: dict[int, list[float] | None] = {}
+        self._poses: dict[int, np.ndarray] = {}
+        self._frame: TrackingState | None = None
+        self._frame_rgb: np.ndarray | None = None
+        self._trajectory_dirty = False
+        self._positions: dict[int, np.ndarray] = {}
+        self._tuning: list[TuningStats] = []
+        self._stats = RunStats()
+        self._stats_dirty = True
+        self._rate: collections.deque[tuple[float, int]] = collections.deque(maxlen=30)
+        self._outbox: collections.deque[Control] = collections.deque()
+        self._outbox_lock = threading.Lock()
+
+    def panels_stats(self) -> RunStats:
+        """A copy of the statistics as last drawn or pending."""
+        return RunStats(**vars(self._stats))
+
+    def close(self) -> None:
+        """Release the keyframe buffer if this component attached it, and stop the viewer if it owns it."""
+        self._source.close()
+        if self._owns_viewer:
+            self.viewer.close()
+
+    # ------------------------------------------------------------------------------------------ browser side
+
+    def on_command(self, cmd: Command) -> None:
+        """Queue a browser command as a ``Control`` message (called from viser's threads)."""
+        msg = {"pause": Control(paused=True), "resume": Control(paused=False),
+               "tuning_on": Control(tuning=True), "tuning_off": Control(tuning=False)}[cmd.name]
+        with self._outbox_lock:
+            self._outbox.append(msg)
+
+    def take_controls(self) -> list[Control]:
+        """Control messages from browsers since the last call, oldest first (the worker publishes them)."""
+        with self._outbox_lock:
+            out = list(self._outbox)
+            self._outbox.clear()
+        return out
+
+    # ------------------------------------------------------------------------------------------ bus side
+
+    def handle(self, msg: Message) -> list[Message]:
+        """Record one bus message for the next draw (cheap; arrays of keyframes are copied). Returns ``[]``."""
+        self._record(msg)
+        return []
+
+    def step(self) -> list[Message]:
+        """Draw what is pending if due; return the ``Control`` messages browsers asked for since the last step."""
+        self.draw()
+        return list(self.take_controls())
+
+    def summary(self) -> dict:
+        """Counts of messages handled and updates drawn, and the viewer's URL."""
+        return {"url": self.viewer.url, **dataclasses.asdict(self.counters)}
+
+    def _record(self, msg: Message) -> None:
+        self.counters.received += 1
+        if isinstance(msg, TrackingState):
+            self._on_tracking(msg)
+        elif isinstance(msg, KeyframeAdded):
+            self._new_kfs[msg.kf_id] = _copy_arrays(msg)
+            self._intrinsics[msg.kf_id] = msg.intrinsics
+            self._poses.pop(msg.kf_id, None)
+        elif isinstance(msg, KeyframeUpdated):
+            self._kf_updates[msg.kf_id] = _copy_arrays(msg)
+        elif isinstance(msg, PosesUpdated):
+            ids = np.asarray(msg.kf_ids).reshape(-1)
+            T = np.asarray(msg.T_world_cam, np.float64).reshape(-1, 8)
+            for i, t in zip(ids.tolist(), T, strict=True):
+                self._poses[int(i)] = t.copy()
+            self._stats.backend_iterations = max(self._stats.backend_iterations, int(msg.version))
+            self._stats.relocalisations = max(self._stats.relocalisations, int(msg.n_relocalisations))
+            self._stats_dirty = True
+        elif isinstance(msg, TuningStats):
+            self._tuning.append(msg)
+            self._stats.prompt_version = max(self._stats.prompt_version, int(msg.version))
+            self._stats_dirty = True
+        elif isinstance(msg, Control):
+            if msg.paused is not None:
+                self._stats.paused = bool(msg.paused)
+            if msg.tuning is not None:
+                self._stats.tuning_enabled = bool(msg.tuning)
+            self._stats_dirty = True
+        elif isinstance(msg, Finished) and msg.role == "tracker":
+            self._stats.status = "finished"
+            self._stats_dirty = True
+
+    def _on_tracking(self, msg: TrackingState) -> None:
+        self.counters.frames_seen += 1
+        self._frame = msg
+        rgb = getattr(msg, "rgb", None)  # the schema may carry a small image; use it when present
+        self._frame_rgb = None if rgb is None else np.array(rgb)
+        self._trajectory_dirty = True
+        now = self._clock()
+        self._rate.append((now, int(msg.index)))
+        s = self._stats
+        s.frames = max(s.frames, int(msg.index) + 1)
+        s.keyframes = max(s.keyframes, int(msg.n_keyframes))
+        s.prompt_version = max(s.prompt_version, int(msg.prompt_version))
+        s.status = msg.state
+        if len(self._rate) >= 2 and self._rate[-1][0] > self._rate[0][0]:
+            (t0, i0), (t1, i1) = self._rate[0], self._rate[-1]
+            s.fps = (i1 - i0) / (t1 - t0)
+        self._stats_dirty = True
+        self._positions[int(msg.index)] = np.asarray(msg.T_world_cam, np.float64).reshape(8)[:3].copy()
+
+    # ------------------------------------------------------------------------------------------ drawing
+
+    def due(self) -> bool:
+        """True when a draw is allowed now (``max_update_hz``) and something is pending."""
+        pending = (self._new_kfs or self._kf_updates or self._poses or self._frame is not None or self._tuning
+                   or self._stats_dirty or self._trajectory_dirty)
+        return bool(pending) and self._clock() - self._last_draw >= self._period
+
+    def draw(self, *, force: bool = False) -> bool:
+        """Draw everything pending if due (or ``force``); returns True when something was drawn."""
+        if not (force or self.due()):
+            return False
+        self._last_draw = self._clock()
+        v = self.viewer
+        for kf_id in sorted(self._new_kfs):
+            kf = self._keyframe_data(self._new_kfs[kf_id])
+            if kf is not None:
+                v.add_keyframe(kf)
+                self.counters.keyframes_drawn += 1
+                self._kf_updates.pop(kf_id, None)
+        self._new_kfs.clear()
+        known = set(v.scene.keyframe_ids)
+        for kf_id, upd in sorted(self._kf_updates.items()):
+            if kf_id in known:
+                self._refresh_keyframe(kf_id, upd)
+        self._kf_updates = {k: u for k, u in self._kf_updates.items() if k not in known}
+        if self._poses:
+            v.set_poses(self._poses)
+            self.counters.pose_updates_drawn += 1
+            self._poses = {k: p for k, p in self._poses.items() if k not in known}
+        if self._frame is not None:
+            f = self._frame
+            v.scene.set_current(FrameData(index=f.index, T_world_cam=None if f.state == "lost" else f.T_world_cam,
+                                          rgb=None, timestamp=f.timestamp))
+            if self._frame_rgb is not None:
+                v.panels.set_current_image(self._frame_rgb)
+            self.counters.frames_drawn += 1
+            self._frame = None
+        if self._trajectory_dirty and self._positions:
+            v.set_trajectory(np.stack([self._positions[i] for i in sorted(self._positions)]))
+            self._trajectory_dirty = False
+        for t in self._tuning:
+            v.add_tuning(TuningSample(keyframe=max(self._stats.keyframes, len(known)),
+                                      terms={str(k): float(x) for k, x in t.losses.items()
+                                             if isinstance(x, (int, float))},
+                                      prompt_version=int(t.version)))
+        self._tuning.clear()
+        if self._stats_dirty:
+            self._stats.keyframes = max(self._stats.keyframes, len(v.scene.keyframe_ids))
+            v.set_stats(RunStats(**vars(self._stats)))
+            self._stats_dirty = False
+        self.counters.draws += 1
+        return True
+
+    def _keyframe_data(self, msg: KeyframeAdded) -> KeyframeData | None:
+        pm, conf, rgb = msg.pointmap, msg.conf, msg.rgb
+        if pm is None or conf is None or rgb is None:
+            got = self._source.read(msg.kf_id, "rgb", "pointmap", "conf")
+            if got is None:
+                log.warning("keyframe %d came without arrays and no keyframe buffer has it; not drawn", msg.kf_id)
+                return None
+            pm = got["pointmap"] if pm is None else pm
+            conf = got["conf"] if conf is None else conf
+            rgb = got["rgb"] if rgb is None else rgb
+        intr = msg.intrinsics
+        fy = float(intr[1]) if intr else None
+        return KeyframeData(kf_id=msg.kf_id, T_world_cam=np.asarray(msg.T_world_cam, np.float64),
+                            points_cam=pm, conf=conf, rgb=rgb, frame_index=msg.frame_index, fy=fy)
+
+    def _refresh_keyframe(self, kf_id: int, upd: KeyframeUpdated) -> None:
+        pm, conf = upd.pointmap, upd.conf
+        if pm is None or conf is None:
+            got = self._source.read(kf_id, "pointmap", "conf")
+            if got is None:
+                return
+            pm = got["pointmap"] if pm is None else pm
+            conf = got["conf"] if conf is None else conf
+        if self.viewer.scene.update_cloud(kf_id, points_cam=pm, conf=conf):
+            self.counters.keyframes_drawn += 1
+
+
+def _copy_arrays(msg):
+    """The same message with its array fields copied out of the receive buffers."""
+    changes = {name: np.array(getattr(msg, name)) for name in type(msg).ARRAYS if getattr(msg, name) is not None}
+    return dataclasses.replace(msg, **changes) if changes else msg

@@ -1,0 +1,68 @@
+"""The viewer process: the standard worker loop (``ipc.worker_link.run_node``) around ``LiveViewer``.
+
+``run_worker(spec)`` is started by ``online3r-app`` in its own process (``spec.role == "viewer"``). It serves the
+page, prints its URL on stderr, answers the readiness handshake, then loops: hand every waiting message to the
+component, let it draw the newest state (rate-limited) and publish the browsers' ``Control`` requests, heartbeat.
+``--single-process`` runs use ``make_node`` and drive the same component themselves. Exit codes: 0 ok, 1 internal
+error, 2 bad input (e.g. bad viewer options), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+from ipc.worker_link import WorkerLink, WorkerSpec, run_node
+from viewer.config import ViewerConfig
+from viewer.errors import ViewerError
+from viewer.live import LiveViewer
+from viewer.server import Viewer
+
+
+def viewer_config_from(run_config: dict) -> ViewerConfig:
+    """The ``ViewerConfig`` in a run config given as plain data.
+
+    Reads a nested ``"viewer"`` mapping with ``ViewerConfig`` field names, and the run-level ``viewer_host`` /
+    ``viewer_port`` options when present (they win). Unknown keys are ignored; bad values raise ``ViewerError``.
+    """
+    fields = {f.name for f in dataclasses.fields(ViewerConfig)}
+    nested = run_config.get("viewer") if isinstance(run_config.get("viewer"), dict) else {}
+    kwargs = {k: v for k, v in nested.items() if k in fields}
+    if run_config.get("viewer_host") is not None:
+        kwargs["host"] = str(run_config["viewer_host"])
+    if run_config.get("viewer_port") is not None:
+        kwargs["port"] = int(run_config["viewer_port"])
+    try:
+        return ViewerConfig(**kwargs).validate()
+    except TypeError as e:
+        raise ViewerError(f"bad viewer options: {e}") from e
+
+
+def make_node(run_config: dict, *, keyframe_buffer=None) -> LiveViewer:
+    """Build the viewer component (serving already) for a run config given as plain data; for single-process runs.
+
+    Raises ``ViewerError`` for bad viewer options.
+    """
+    holder: list[LiveViewer] = []
+    viewer = Viewer(config=viewer_config_from(run_config),
+                    on_command=lambda c: holder[0].on_command(c) if holder else None)
+    node = LiveViewer(viewer, keyframe_buffer=keyframe_buffer, owns_viewer=True)
+    holder.append(node)
+    return node
+
+
+def run_worker(spec: WorkerSpec) -> int:
+    """Run the viewer process until the app sends Shutdown; returns the exit code (2 for bad viewer options)."""
+    try:
+        node = make_node(spec.config, keyframe_buffer=spec.keyframe_dir)
+    except ViewerError as e:
+        link = WorkerLink(spec, subscribe=())
+        link.error(str(e), bad_input=True)
+        link.close()
+        return 2
+    print(f"online3r viewer: {node.viewer.url}", file=sys.stderr, flush=True)
+    try:
+        return run_node(spec, node, info={"url": node.viewer.url, "port": node.viewer.port})
+    except KeyboardInterrupt:
+        node.close()
+        return 130
