@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -57,16 +56,16 @@ def _read_official(path: Path, head: bytes) -> tuple[MASt3RConfig, dict[str, Ten
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=head.startswith(_ZIP_MAGIC))
-    except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path} is not a safe checkpoint (a weights-only load refused it: {first})") from None
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
-        text = str(exc)
-        if head.startswith(_ZIP_MAGIC) and ("zip" in text or "central directory" in text or "EOF" in text):
-            raise CheckpointError(f"{path} is truncated or corrupt (the zip archive cannot be read); download it "
-                                  "again") from None
-        raise CheckpointError(f"{path} is not a PyTorch checkpoint ({text.splitlines()[0] if text else exc!r})") \
-            from None
+    except Exception as exc:  # torch.load raises many types (UnpicklingError, RuntimeError, KeyError, EOFError...)
+        text = str(exc).strip()
+        first = text.splitlines()[0] if text else type(exc).__name__
+        if "Weights only load failed" in text:
+            raise CheckpointError(f"{path} is not a safe checkpoint: a weights-only load refused it ({first[:200]})"
+                                  ) from None
+        if head.startswith(_ZIP_MAGIC):
+            raise CheckpointError(f"{path} is truncated or corrupt (the zip archive cannot be read: {first[:120]}); "
+                                  "download it again") from None
+        raise CheckpointError(f"{path} is not a PyTorch checkpoint ({type(exc).__name__}: {first[:120]})") from None
     if not isinstance(ckpt, Mapping) or "model" not in ckpt or "args" not in ckpt:
         keys = list(ckpt)[:8] if isinstance(ckpt, Mapping) else type(ckpt).__name__
         raise CheckpointError(f"{path} is not an official MASt3R checkpoint: expected a dict with 'model' and "

@@ -45,10 +45,10 @@ class MASt3R(nn.Module):
         self.dec_blocks = nn.ModuleList(
             DecoderBlock(cfg.dec_embed_dim, cfg.dec_num_heads, mlp_ratio=cfg.mlp_ratio, eps=cfg.norm_eps)
             for _ in range(cfg.dec_depth))
-        self.dec_blocks2 = nn.ModuleList(
+        self.dec_norm = nn.LayerNorm(cfg.dec_embed_dim, eps=cfg.norm_eps)
+        self.dec_blocks2 = nn.ModuleList(  # registered after dec_norm, as in the official state dict
             DecoderBlock(cfg.dec_embed_dim, cfg.dec_num_heads, mlp_ratio=cfg.mlp_ratio, eps=cfg.norm_eps)
             for _ in range(cfg.dec_depth))
-        self.dec_norm = nn.LayerNorm(cfg.dec_embed_dim, eps=cfg.norm_eps)
         self.downstream_head1 = CatMLPDPTHead(cfg)
         self.downstream_head2 = CatMLPDPTHead(cfg)
         self.autocast_dtype: torch.dtype | None = None

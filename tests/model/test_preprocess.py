@@ -1,0 +1,72 @@
+"""Preprocessing: resize/crop geometry, intrinsics, normalisation."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import model
+from geometry.camera import Intrinsics
+from model.preprocess import target_geometry
+
+
+@pytest.mark.parametrize("w, h, out_w, out_h", [
+    (640, 480, 512, 384),   # 7-Scenes / TUM: no crop
+    (752, 480, 512, 320),   # EuRoC: 512x327 -> 512x320
+    (739, 458, 512, 304),   # ETH3D: 512x317 -> 512x304
+    (1024, 1024, 512, 384),  # square -> 3/4 height
+    (480, 640, 384, 512),   # portrait
+    (64, 48, 512, 384),     # upscaling
+])
+def test_geometry_512(w, h, out_w, out_h):
+    (nw, nh), (l, t, r, b) = target_geometry(w, h, size=512)
+    assert max(nw, nh) == 512
+    assert (r - l, b - t) == (out_w, out_h)
+
+
+def test_geometry_224():
+    (nw, nh), (l, t, r, b) = target_geometry(640, 480, size=224)
+    assert (nw, nh) == (299, 224) and (r - l, b - t) == (224, 224)
+
+
+def test_preprocess_image_and_intrinsics():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, size=(480, 752, 3), dtype=np.uint8)
+    k = Intrinsics(fx=458.0, fy=457.0, cx=367.0, cy=248.0, width=752, height=480)
+    pre = model.preprocess_image(rgb, intrinsics=k)
+    assert pre.img.shape == (1, 3, 320, 512) and pre.rgb.shape == (320, 512, 3)
+    assert pre.true_shape == (320, 512) and pre.resized_shape == (327, 512)
+    assert pre.img.min() >= -1 and pre.img.max() <= 1
+    s = 512 / 752
+    left, top = pre.crop_offset
+    assert (left, top) == (0, 3)
+    ki = pre.intrinsics
+    assert ki.width == 512 and ki.height == 320
+    assert ki.fx == pytest.approx(458.0 * s) and ki.cx == pytest.approx(367.0 * s - left)
+    assert ki.fy == pytest.approx(457.0 * 327 / 480) and ki.cy == pytest.approx(248.0 * 327 / 480 - top)
+
+
+def test_preprocess_rejects_bad_input():
+    with pytest.raises(model.ModelInputError, match="uint8"):
+        model.preprocess_image(np.zeros((48, 64, 3), dtype=np.float32))
+    with pytest.raises(model.ModelInputError, match="intrinsics are for"):
+        model.preprocess_image(np.zeros((48, 64, 3), dtype=np.uint8),
+                               intrinsics=Intrinsics(1, 1, 1, 1, width=640, height=480))
+    with pytest.raises(model.ModelInputError, match="512 or 224"):
+        model.preprocess_image(np.zeros((48, 64, 3), dtype=np.uint8), size=300)
+    with pytest.raises(model.ModelInputError, match="too thin"):
+        target_geometry(5000, 10)
+
+
+def test_normalize_matches_fixture_inputs(tiny_dir, ref):
+    rgb = cv2.cvtColor(cv2.imread(str(tiny_dir / "img1.png")), cv2.COLOR_BGR2RGB)
+    x = model.normalize_rgb(rgb)
+    assert torch.equal(x, torch.from_numpy(ref["input_img1"]))
+
+
+def test_preprocess_keeps_patch_multiple_image():
+    rgb = np.random.default_rng(1).integers(0, 256, size=(384, 512, 3), dtype=np.uint8)
+    pre = model.preprocess_image(rgb)
+    assert np.array_equal(pre.rgb, rgb)
