@@ -117,7 +117,16 @@ class WorkerLink:
         self.bus.publish(msg)
 
     def error(self, message: str, *, fatal: bool = True, bad_input: bool = False) -> None:
-        """Report an error (or a warning with ``fatal=False``) to the app."""
+        """Report an error (or a warning with ``fatal=False``) to the app.
+
+        Before the handshake a fresh PUB socket's messages would be lost (ZeroMQ's slow joiner), so an error raised
+        during start-up first answers the app's Hello (waiting up to 10 s) and is sent after Ready.
+        """
+        if not self._ready_sent and not self.stopping:
+            timeout = self.spec.handshake_timeout_s
+            self.spec = _with_timeout(self.spec, min(10.0, timeout))
+            self.handshake()
+            self.spec = _with_timeout(self.spec, timeout)
         self.bus.publish(WorkerError(role=self.spec.role, message=message, fatal=fatal, bad_input=bad_input))
 
     def finish(self, *, summary: dict[str, Any] | None = None) -> None:
@@ -128,6 +137,12 @@ class WorkerLink:
     def close(self) -> None:
         """Close the bus connection (pending messages are flushed)."""
         self.bus.close()
+
+
+def _with_timeout(spec: WorkerSpec, timeout: float) -> WorkerSpec:
+    import dataclasses
+
+    return dataclasses.replace(spec, handshake_timeout_s=timeout)
 
 
 @runtime_checkable

@@ -1,0 +1,121 @@
+"""``online3r-app``: run Online3R on a video, a dataset, a camera or the bundled demo.
+
+Exit codes: 0 ok, 1 internal error (or the tracker / backend / ingestion died), 2 bad input, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, load_config
+from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, BadInput
+
+EPILOG = """\
+outputs (in --out): trajectory.txt (every frame, TUM), keyframes.txt (TUM), map.ply, keyframes/,
+prompt.safetensors, summary.json, run.log.
+
+remote tuner or viewer: run with --bus tcp --bus-host 0.0.0.0 --bus-port P; a worker on another machine connects
+to tcp://HOST:P (publish) and tcp://HOST:P+1 (subscribe) and receives keyframe data in its messages.
+
+exit codes: 0 ok, 1 internal error (or the tracker/backend died), 2 bad input, 130 interrupted (outputs written).
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (every flag's help says what it does and its default)."""
+    p = argparse.ArgumentParser(prog="online3r-app", description="Real-time dense monocular SLAM with online "
+                                "visual-prompt tuning. Give one input: --video, --dataset, --camera or --demo.",
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_argument_group("input (exactly one)")
+    src.add_argument("--video", metavar="FILE", help="video file to run on (replay: no frame is dropped)")
+    src.add_argument("--dataset", metavar="DIR", help="dataset sequence folder: TUM RGB-D, 7-Scenes, NRGBD, EuRoC "
+                     "or a folder of images")
+    src.add_argument("--dataset-format", default=None, metavar="FMT",
+                     help="format of --dataset: auto (default), tum, 7scenes, nrgbd, euroc, folder")
+    src.add_argument("--camera", type=int, metavar="INDEX", help="live camera device index (live mode: frames are "
+                     "dropped when the tracker lags, and counted)")
+    src.add_argument("--demo", action="store_true", default=None, help="run on the bundled demo sequence")
+    sel = p.add_argument_group("frames")
+    sel.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames (default: all)")
+    sel.add_argument("--stride", type=int, metavar="N", help="use every N-th frame (default 1)")
+    sel.add_argument("--realtime", action="store_true", default=None, help="pace a video or dataset at its frame "
+                     "rate and drop frames when the tracker lags (tests live mode without a camera)")
+    sel.add_argument("--calib", metavar="FILE", help="calibration YAML (fx, fy, cx, cy[, distortion]) overriding "
+                     "the source's intrinsics")
+    mdl = p.add_argument_group("network")
+    mdl.add_argument("--checkpoint", metavar="FILE", help="MASt3R checkpoint (default: the bundled demo network)")
+    mdl.add_argument("--predictor", choices=("network", "oracle"), default=None,
+                     help="network (default) or oracle (ground-truth depth and poses; testing only)")
+    mdl.add_argument("--device", default=None, help="torch device: auto (default: cuda if available), cpu, cuda:N")
+    mdl.add_argument("--tuning", choices=TUNING_MODES, default=None,
+                     help="online prompt tuning: off, local, global, full (default full)")
+    mdl.add_argument("--prompt", metavar="FILE", help="start from this prompt (prompt.safetensors of an earlier run)")
+    view = p.add_argument_group("viewer")
+    view.add_argument("--no-viewer", action="store_true", default=None, help="run headless (default: viewer on)")
+    view.add_argument("--viewer-host", default=None, help="viewer interface (default 127.0.0.1; 0.0.0.0 = network)")
+    view.add_argument("--viewer-port", type=int, default=None, help="viewer port (default 8080; next free if busy)")
+    run = p.add_argument_group("run")
+    run.add_argument("--out", metavar="DIR", help="output folder (default: a new ./online3r-runs/<timestamp>/)")
+    run.add_argument("--single-process", action="store_true", default=None,
+                     help="run every component in this process, deterministically (tests, benchmarks)")
+    run.add_argument("--bus", choices=("ipc", "tcp"), default=None,
+                     help="message bus: ipc (default; private socket folder) or tcp (remote tuner / viewer)")
+    run.add_argument("--bus-host", default=None, help="tcp bus interface (default 127.0.0.1)")
+    run.add_argument("--bus-port", type=int, default=None, help="first tcp bus port (default 5750; uses P and P+1)")
+    run.add_argument("--config", metavar="FILE", help="YAML run config (app.config.RunConfig); flags override it")
+    run.add_argument("--log-level", default=None, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                     help="log level of run.log (default INFO)")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """RunConfig from ``--config`` (if any) with the given flags on top."""
+    cfg = load_config(args.config) if args.config else RunConfig()
+    flags = {
+        "source": {"video": args.video, "dataset": args.dataset, "dataset_format": args.dataset_format,
+                   "camera": args.camera, "demo": args.demo, "calib": args.calib, "max_frames": args.max_frames,
+                   "stride": args.stride, "realtime": args.realtime},
+        "model": {"checkpoint": args.checkpoint, "predictor": args.predictor, "device": args.device,
+                  "prompt": args.prompt},
+        "tuning": {"mode": args.tuning},
+        "viewer": {"enabled": None if args.no_viewer is None else not args.no_viewer, "host": args.viewer_host,
+                   "port": args.viewer_port},
+        "runtime": {"single_process": args.single_process, "bus": args.bus, "bus_host": args.bus_host,
+                    "bus_port": args.bus_port},
+        "output": {"out": args.out},
+        "log_level": args.log_level,
+    }
+
+    def given(d):
+        return {k: (given(v) if isinstance(v, dict) else v) for k, v in d.items()
+                if v is not None and not (isinstance(v, dict) and not given(v))}
+
+    return config_from_dict(given(flags), base=cfg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point; returns (and exits with) the exit code."""
+    from app.outputs import OutputError
+    from app.run import run
+    from frontend.sources import SourceError
+
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        return run(cfg)
+    except (BadInput, ConfigError, OutputError, SourceError) as exc:
+        print(f"online3r-app: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("online3r-app: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # a bug: one line for the user, the traceback in the log
+        logging.getLogger("online3r.app").exception("internal error")
+        print(f"online3r-app: internal error: {type(exc).__name__}: {exc} (details in run.log)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Process lifecycle pieces shared by both run modes: exit codes, logging, signals, worker modules, the child entry.
+
+Exit codes (``online3r-app``, ``online3r-bench``): ``0`` ok; ``1`` internal error (a bug, or the tracker / backend /
+ingestion died); ``2`` bad input (missing file, bad checkpoint, unwritable ``--out``, port in use, bad flag);
+``130`` interrupted (Ctrl-C or SIGTERM; the outputs are still written).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+ROLE_MODULES = {
+    "ingest": "frontend.ingest",
+    "tracker": "frontend.worker",
+    "backend": "backend.worker",
+    "tuner": "tuner.worker",
+    "viewer": "viewer.worker",
+}
+"""Module of each worker role; it defines ``run_worker(spec) -> int`` and (for single-process mode) ``make_node``."""
+
+ESSENTIAL_ROLES = ("ingest", "tracker", "backend")
+"""Roles whose death stops the run (exit 1). The tuner and the viewer may die: the run goes on with a warning."""
+
+
+class BadInput(ValueError):
+    """A user error found by the app (exit 2)."""
+
+
+def setup_logging(log_file: Path | None, *, level: str = "INFO", console: bool = True) -> None:
+    """Log to ``log_file`` (appending; every process of the run shares it) and, with ``console``, to stderr."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.setLevel(level.upper())
+    fmt = logging.Formatter("%(asctime)s %(processName)s %(name)s %(levelname)s: %(message)s")
+    if log_file is not None:
+        fh = logging.FileHandler(log_file, mode="a")
+        fh.setFormatter(fmt)
+        root.addHandler(fh)
+    if console:
+        sh = logging.StreamHandler(sys.stderr)
+        sh.setFormatter(logging.Formatter("online3r: %(levelname)s: %(message)s"))
+        sh.setLevel(max(logging.getLevelName(level.upper()), logging.WARNING))
+        root.addHandler(sh)
+    for noisy in ("matplotlib", "PIL", "websockets", "asyncio"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def module_for(role: str, overrides: dict[str, str] | None = None) -> str:
+    """Module name of ``role`` (``RuntimeConfig.worker_modules`` may override it)."""
+    return (overrides or {}).get(role, ROLE_MODULES[role])
+
+
+def load_role(role: str, overrides: dict[str, str] | None = None) -> Any | None:
+    """Import the module of ``role``; None when it does not exist (yet)."""
+    name = module_for(role, overrides)
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name and (name == exc.name or name.startswith(exc.name + ".")):
+            return None
+        raise
+
+
+def worker_main(module_name: str, spec: Any) -> None:
+    """Entry point of every spawned worker process: logging, signals, then ``module.run_worker(spec)``.
+
+    SIGINT is ignored (Ctrl-C reaches the whole process group; the app coordinates the stop with a Shutdown
+    message); SIGTERM keeps its default (the app uses it only on workers that do not stop by themselves).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
+    log = logging.getLogger(f"online3r.{spec.role}")
+    try:
+        module = importlib.import_module(module_name)
+        code = int(module.run_worker(spec) or 0)
+    except SystemExit:
+        raise
+    except BaseException:
+        log.exception("%s worker crashed", spec.role)
+        code = EXIT_INTERNAL
+    # Deliver what is still queued (Finished included), then leave at once: interpreter finalisation of the
+    # native libraries' threads can take seconds, which would hold up the app's stop for nothing.
+    import zmq
+
+    t0 = time.monotonic()
+    zmq.Context.instance().destroy(linger=2000)
+    log.debug("%s: sockets closed in %.2f s; exiting with %d", spec.role, time.monotonic() - t0, code)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+@dataclass
+class StopFlag:
+    """Set by SIGINT / SIGTERM handlers; the run loops poll it."""
+
+    requested: bool = False
+    """True once a stop was asked for."""
+    signal_name: str = ""
+    """Which signal asked."""
+    _old: dict = field(default_factory=dict)
+
+    def install(self) -> StopFlag:
+        """Install the handlers (a second Ctrl-C raises KeyboardInterrupt to force the stop)."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum, frame) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.signal_name = signal.Signals(signum).name
+
+    def restore(self) -> None:
+        """Put the previous handlers back."""
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()

@@ -1,0 +1,212 @@
+"""The run's output folder: trajectory, keyframes, map, prompt, summary, log.
+
+Files written into ``--out`` (every file is written even when the run stopped early; what is missing is said in
+``summary.json``):
+
+* ``trajectory.txt`` - every tracked frame, TUM (``timestamp tx ty tz qx qy qz qw``, ``T_world_cam``; the Sim(3)
+  scale is not part of the TUM format and is dropped: camera centres and orientations are kept);
+* ``keyframes.txt`` - keyframes only, same format;
+* ``map.ply`` - binary PLY, float32 ``x y z`` + uint8 ``red green blue``: every keyframe pointmap moved into the world
+  with its full Sim(3) pose, points with average confidence above ``conf_threshold`` only;
+* ``keyframes/`` - per keyframe ``NNNNNN.png`` (RGB image) and ``NNNNNN.npz`` (``pointmap [H, W, 3]`` float32 in the
+  keyframe's camera frame, ``conf [H, W]`` float32, ``T_world_cam [8]``, ``timestamp``, ``frame_index``);
+* ``prompt.safetensors`` - the newest visual prompt (tensor ``prompt``), when the run used one;
+* ``summary.json`` - counts, frames/s, per-stage seconds, tuning statistics, prompt versions, failures,
+  relocalisations, device, wall time, exit code, and ``ate_rmse`` / ``trajectory_length`` with ground truth;
+* ``run.log`` - the log (written by ``app.lifecycle.setup_logging`` during the run).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from app.metrics import ate
+from app.recorder import RunRecorder
+from evaluation.tum_io import write_tum
+from geometry import sim3
+
+log = logging.getLogger("online3r.app")
+
+
+class OutputError(ValueError):
+    """The output folder cannot be created or written."""
+
+
+def prepare_out_dir(out: str | None, *, base: str | Path = "online3r-runs") -> Path:
+    """Create (or reuse, if empty) the output folder and check it is writable; a fresh timestamped folder under
+    ``base`` when ``out`` is None. Raises :class:`OutputError` with what to do."""
+    if out is None:
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        path = Path(base) / stamp
+        n = 1
+        while path.exists():
+            path = Path(base) / f"{stamp}-{n}"
+            n += 1
+    else:
+        path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"--out {path} exists and is not a folder; pass a folder path")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"cannot write to the output folder {path}: {exc.strerror or exc}; pass a writable "
+                          "--out") from exc
+    return path
+
+
+def _tum_rows(poses8: np.ndarray) -> np.ndarray:
+    """``[N, 8]`` Sim(3) -> ``[N, 7]`` TUM rows (t, q_xyzw; scale dropped)."""
+    p = np.asarray(poses8, np.float64).reshape(-1, 8)
+    q = p[:, 3:7] / np.linalg.norm(p[:, 3:7], axis=1, keepdims=True).clip(1e-12)
+    return np.concatenate([p[:, :3], q], axis=1)
+
+
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary little-endian PLY of ``xyz [N, 3]`` float32 and ``rgb [N, 3]`` uint8."""
+    n = len(xyz)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
+    rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rec["r"], rec["g"], rec["b"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    with open(path, "wb") as f:
+        f.write(header)
+        f.write(rec.tobytes())
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY written by :func:`write_ply`: ``(xyz [N, 3] float32, rgb [N, 3] uint8)``."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode()
+    n = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
+    rec = np.frombuffer(data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
+                                           ("b", "u1")], count=n)
+    return np.stack([rec["x"], rec["y"], rec["z"]], 1), np.stack([rec["r"], rec["g"], rec["b"]], 1)
+
+
+def _keyframe_data(keyframe_dir: str | None) -> Any:
+    if keyframe_dir is None or not Path(keyframe_dir, "header.bin").exists():
+        return None
+    from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
+
+    try:
+        return KeyframeBuffer.attach(keyframe_dir, role="app")
+    except KeyframeBufferError as exc:
+        log.warning("keyframe buffer unreadable: %s", exc)
+        return None
+
+
+def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, conf_threshold: float,
+                  ground_truth: tuple[np.ndarray, np.ndarray] | None, extra: dict[str, Any],
+                  keyframe_files: bool = True) -> dict[str, Any]:
+    """Write every output file; return the summary dict (also written to ``summary.json``).
+
+    ``ground_truth`` is ``(timestamps [M], T_world_cam [M, 4, 4])`` from the source, or None. ``extra`` is merged
+    into the summary (device, wall time, exit code, config, ...).
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ts, poses = rec.frame_poses()
+    write_tum(out_dir / "trajectory.txt", ts, _tum_rows(poses), header="online3r trajectory: every frame, "
+              "T_world_cam")
+    kf_ids, kf_ts, kf_poses = rec.keyframe_poses()
+    write_tum(out_dir / "keyframes.txt", kf_ts, _tum_rows(kf_poses), header="online3r keyframes, T_world_cam")
+    pose_of = {int(k): kf_poses[i] for i, k in enumerate(kf_ids)}
+
+    n_points = 0
+    buf = _keyframe_data(keyframe_dir)
+    xyz_all, rgb_all = [], []
+    kdir = out_dir / "keyframes"
+    if keyframe_files:
+        kdir.mkdir(exist_ok=True)
+    n_kf_files = 0
+    if buf is not None:
+        try:
+            for slot in range(len(buf)):
+                if slot not in pose_of:
+                    continue  # appended but never announced (the tracker died in between)
+                d = buf.read(slot, "rgb", "pointmap", "conf", "timestamp", "frame_index")
+                pose = pose_of[slot]
+                pts = d["pointmap"].reshape(-1, 3)
+                conf = d["conf"].reshape(-1)
+                keep = (conf > conf_threshold) & np.isfinite(pts).all(1)
+                world = sim3.act(torch.from_numpy(pose), torch.from_numpy(pts[keep].astype(np.float64))).numpy()
+                xyz_all.append(world.astype(np.float32))
+                rgb_all.append(d["rgb"].reshape(-1, 3)[keep])
+                if keyframe_files:
+                    cv2.imwrite(str(kdir / f"{slot:06d}.png"), cv2.cvtColor(d["rgb"], cv2.COLOR_RGB2BGR))
+                    np.savez(kdir / f"{slot:06d}.npz", pointmap=d["pointmap"], conf=d["conf"], T_world_cam=pose,
+                             timestamp=d["timestamp"], frame_index=d["frame_index"])
+                    n_kf_files += 1
+        finally:
+            buf.close()
+    xyz = np.concatenate(xyz_all) if xyz_all else np.zeros((0, 3), np.float32)
+    rgb = np.concatenate(rgb_all) if rgb_all else np.zeros((0, 3), np.uint8)
+    write_ply(out_dir / "map.ply", xyz, rgb)
+    n_points = len(xyz)
+
+    prompt_file = None
+    if rec.prompt is not None:
+        from safetensors.numpy import save_file
+
+        version = rec.prompt_versions[-1]["version"] if rec.prompt_versions else 0
+        save_file({"prompt": np.ascontiguousarray(rec.prompt)}, str(out_dir / "prompt.safetensors"),
+                  metadata={"format": "online3r-prompt-1", "version": str(version), "kf_id": ""})
+        prompt_file = "prompt.safetensors"
+
+    n_frames = len(rec.frames)
+    summary: dict[str, Any] = {
+        "frames": n_frames,
+        "keyframes": len(kf_ids),
+        "fps": round(rec.fps(), 3),
+        "stage_seconds": {k: round(v, 4) for k, v in sorted(rec.stage_s.items())},
+        "stage_ms_per_frame": {k: round(1000 * v / max(n_frames, 1), 3) for k, v in sorted(rec.stage_s.items())},
+        "tuning": {"steps": len(rec.tuning_steps), "last": rec.tuning_steps[-1] if rec.tuning_steps else None,
+                   "seconds": round(sum(s["seconds"] for s in rec.tuning_steps), 3)},
+        "prompt_versions": rec.prompt_versions,
+        "prompt_file": prompt_file,
+        "failures": rec.failures,
+        "relocalisations": rec.n_relocalisations,
+        "lost_frames": rec.n_lost,
+        "backend_solves": rec.poses_version,
+        "map_points": n_points,
+        "keyframe_files": n_kf_files,
+        "workers": rec.finished,
+    }
+    if ground_truth is not None and n_frames >= 3:
+        gt_t, gt_T = ground_truth
+        res = ate(ts, poses[:, :3], np.asarray(gt_t), np.asarray(gt_T)[:, :3, 3])
+        if res is not None:
+            summary["ate_rmse"] = res.ate_rmse
+            summary["trajectory_length"] = res.trajectory_length
+            summary["ate_matched_frames"] = res.n_matched
+            summary["ate_scale"] = res.scale
+    summary.update(extra)
+    tmp = out_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
+    os.replace(tmp, out_dir / "summary.json")
+    return summary
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    return repr(obj)

@@ -1,0 +1,212 @@
+"""One ``online3r-app`` run from a validated config: checks, mode, processes, outputs, exit code."""
+
+from __future__ import annotations
+
+import logging
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from app import demo
+from app.checks import check_checkpoint, check_file
+from app.config import RunConfig
+from app.lifecycle import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERNAL,
+    EXIT_OK,
+    BadInput,
+    StopFlag,
+    load_role,
+    setup_logging,
+)
+from app.outputs import OutputError, prepare_out_dir, write_outputs
+from app.runtime import RunOutcome
+
+log = logging.getLogger("online3r.app")
+
+
+def resolve_inputs(cfg: RunConfig) -> list[str]:
+    """Resolve ``--demo`` and the default checkpoint in place; returns notes to tell the user. Raises BadInput."""
+    notes: list[str] = []
+    src, model = cfg.source, cfg.model
+    if src.demo:
+        seq = demo.demo_sequence()
+        if seq is None:
+            raise BadInput(f"the bundled demo sequence is not installed (expected at {demo.DEMO_SEQUENCE}); "
+                           "run on your own input with --video FILE or --dataset DIR")
+        src.dataset, src.demo = str(seq), False
+        if model.checkpoint is None and model.predictor == "network" and demo.demo_checkpoint() is None:
+            model.predictor = "oracle"
+            notes.append("demo: the bundled demo network is not available yet, so this demo runs the ORACLE "
+                         "predictor (ground-truth depth and poses of the demo sequence), not a network")
+    if model.predictor == "network":
+        if model.checkpoint is None:
+            ck = demo.demo_checkpoint()
+            if ck is None:
+                raise BadInput("no --checkpoint given and the bundled demo network is not installed; pass "
+                               "--checkpoint FILE (a MASt3R checkpoint) or --predictor oracle")
+            model.checkpoint = str(ck)
+        model.checkpoint = str(check_checkpoint(model.checkpoint))
+    if model.prompt is not None:
+        check_file(model.prompt, what="--prompt file")
+    if src.calib is not None:
+        check_file(src.calib, what="--calib file")
+    if src.video is not None:
+        check_file(src.video, what="video")
+    return notes
+
+
+def _device(name: str) -> str:
+    if name != "auto":
+        return name
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def choose_roles(cfg: RunConfig) -> tuple[list[str], list[str]]:
+    """Roles to run and warnings about the ones left out."""
+    overrides = cfg.runtime.worker_modules
+    roles, notes = ["ingest", "tracker"], []
+    if load_role("backend", overrides) is None:
+        notes.append("the backend (backend/worker.py) is not installed: keyframe poses are not optimised globally")
+    else:
+        roles.append("backend")
+    if cfg.tuning.mode != "off":
+        if cfg.model.predictor == "oracle":
+            notes.append("tuning is off: the oracle predictor has no network prompt to tune")
+        elif load_role("tuner", overrides) is None:
+            notes.append("the tuner (tuner/worker.py) is not installed: running without prompt tuning")
+        else:
+            roles.append("tuner")
+    if cfg.viewer.enabled:
+        if load_role("viewer", overrides) is None:
+            notes.append("the viewer (viewer/worker.py) is not installed: running headless")
+        else:
+            roles.append("viewer")
+    return roles, notes
+
+
+def run(cfg: RunConfig) -> int:
+    """Run the app; returns the exit code. User errors raise BadInput / ConfigError / OutputError / SourceError
+    before anything starts (the CLI turns them into exit code 2)."""
+    from frontend.ingest import open_run_source
+    from frontend.sources import SourceError
+    from ipc.transport import Endpoints, TransportError, make_runtime_dir
+
+    t_wall = time.perf_counter()
+    cfg.validate()
+    notes = resolve_inputs(cfg)
+    cfg.model.device = _device(cfg.model.device)
+    out_dir = prepare_out_dir(cfg.output.out)
+    log_file = out_dir / "run.log"
+    setup_logging(log_file, level=cfg.log_level)
+    for n in notes:
+        log.warning("%s", n)
+        print(f"online3r: {n}", file=sys.stderr)
+    roles, role_notes = choose_roles(cfg)
+    for n in role_notes:
+        log.warning("%s", n)
+    if cfg.runtime.single_process and "viewer" in roles:
+        pass  # the viewer runs in-process too when its module has make_node
+
+    # the source, opened here for its length and its ground truth (the ingestion worker opens its own)
+    live = cfg.source.live
+    expected = None
+    ground_truth = None
+    if cfg.source.camera is None:
+        try:
+            probe = open_run_source(cfg.to_dict())
+            expected = len(probe)
+            ground_truth = probe.ground_truth()
+            probe.close()
+        except SourceError:
+            raise
+        except TypeError:
+            expected = None
+    if cfg.model.predictor == "oracle" and cfg.source.camera is not None:
+        raise BadInput("--predictor oracle needs a source with ground truth (a dataset), not a camera")
+
+    from ipc.keyframe_buffer import default_buffer_dir
+
+    runtime_dir = make_runtime_dir()
+    keyframe_dir = default_buffer_dir()
+    plain = cfg.to_dict()
+    stop = StopFlag().install()
+    outcome: RunOutcome | None = None
+    code = EXIT_INTERNAL
+    try:
+        if cfg.runtime.single_process:
+            from app.single import run_single_process
+
+            outcome = run_single_process(plain, roles=roles, keyframe_dir=str(keyframe_dir), stop=stop,
+                                         expected_frames=expected)
+        else:
+            from app.runtime import run_multiprocess
+
+            if cfg.runtime.bus == "tcp":
+                eps = Endpoints.tcp(host=cfg.runtime.bus_host, port=cfg.runtime.bus_port, runtime_dir=runtime_dir)
+                log.info("bus on %s and %s (remote workers connect there)", eps.bus_in, eps.bus_out)
+            else:
+                eps = Endpoints.ipc(runtime_dir)
+            try:
+                outcome = run_multiprocess(plain, roles=roles, endpoints=eps, keyframe_dir=keyframe_dir,
+                                           log_file=log_file, stop=stop, expected_frames=expected, live=live)
+            except TransportError as exc:
+                raise BadInput(str(exc)) from exc
+        code = outcome.exit_code
+    finally:
+        stop.restore()
+        if outcome is not None:
+            code = _finish(cfg, outcome, out_dir=out_dir, keyframe_dir=keyframe_dir, ground_truth=ground_truth,
+                           t_wall=t_wall, roles=roles, notes=notes + role_notes)
+        shutil.rmtree(keyframe_dir, ignore_errors=True)
+        shutil.rmtree(runtime_dir, ignore_errors=True)
+    return code
+
+
+def _finish(cfg: RunConfig, outcome: RunOutcome, *, out_dir: Path, keyframe_dir: Path, ground_truth: Any,
+            t_wall: float, roles: list[str], notes: list[str]) -> int:
+    code = outcome.exit_code
+    extra = {
+        "exit_code": code,
+        "end_reason": outcome.reason,
+        "mode": "single-process" if cfg.runtime.single_process else "multiprocess",
+        "live": cfg.source.live,
+        "roles": roles,
+        "notes": notes,
+        "predictor": cfg.model.predictor,
+        "tuning": cfg.tuning.mode if "tuner" in roles else "off",
+        "device": cfg.model.device,
+        "host": platform.node(),
+        "wall_seconds": round(time.perf_counter() - t_wall, 3),
+        "worker_info": outcome.info,
+        "config": cfg.to_dict(),
+    }
+    try:
+        summary = write_outputs(out_dir, outcome.recorder, keyframe_dir=str(keyframe_dir),
+                                conf_threshold=cfg.output.conf_threshold, ground_truth=ground_truth, extra=extra,
+                                keyframe_files=cfg.output.keyframe_files)
+    except OSError as exc:
+        log.error("writing the outputs to %s failed: %s", out_dir, exc)
+        return EXIT_INTERNAL if code == EXIT_OK else code
+    msg = (f"online3r: {summary['frames']} frames, {summary['keyframes']} keyframes, {summary['fps']:.2f} frames/s; "
+           f"{outcome.reason}; outputs in {out_dir}")
+    print(msg, flush=True)
+    log.info("%s", msg)
+    if "ate_rmse" in summary:
+        line = (f"online3r: ATE RMSE {summary['ate_rmse']:.4f} m over {summary['ate_matched_frames']} frames "
+                f"(ground-truth path length {summary['trajectory_length']:.3f} m)")
+        print(line, flush=True)
+        log.info("%s", line)
+    if code == EXIT_BAD_INPUT:
+        bad = [f["message"] for f in outcome.recorder.failures if f.get("bad_input")]
+        if bad:
+            print(f"online3r: error: {bad[0]}", file=sys.stderr)
+    return code
+
+
+__all__ = ["BadInput", "OutputError", "choose_roles", "resolve_inputs", "run"]

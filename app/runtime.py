@@ -1,0 +1,301 @@
+"""Multiprocess orchestration: start the workers, handshake, monitor, stop, and collect the run's messages.
+
+Sequence of a run (``run_multiprocess``):
+
+1. bind the bus broker (a port in use is a bad-input error, exit 2) and create the keyframe-buffer directory;
+2. spawn one process per role (``app.lifecycle.ROLE_MODULES``; roles whose module does not exist are skipped with a
+   warning, except the tracker and ingestion); ingestion starts paused;
+3. readiness handshake: publish ``Hello`` until every worker answered ``Ready`` (a worker that exits first, or
+   ``startup_timeout_s``, ends the run); then ``Control(paused=False)`` lets frames flow;
+4. monitor: record bus messages, show progress, watch process sentinels and heartbeats. The tracker forwards
+   ``EndOfStream`` on the bus at the end of the input. A dead tuner or viewer is a warning (tracking goes on with the
+   last prompt); a dead tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
+   exit code 130;
+5. stop: ``Shutdown`` (``drain=True`` at the normal end, so the backend finishes its queue), wait for each worker's
+   ``Finished`` and exit (``stop_timeout_s``), then terminate whatever is left.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from app.lifecycle import (
+    ESSENTIAL_ROLES,
+    EXIT_BAD_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    StopFlag,
+    module_for,
+)
+from app.progress import Progress
+from app.recorder import RunRecorder
+from ipc.schema import (
+    Control,
+    EndOfStream,
+    Finished,
+    Heartbeat,
+    Hello,
+    Ready,
+    Shutdown,
+    TrackingState,
+    WorkerError,
+)
+from ipc.transport import Broker, BusClient, Endpoints
+from ipc.worker_link import WorkerSpec
+
+log = logging.getLogger("online3r.app")
+
+
+@dataclass
+class Worker:
+    """One spawned worker process as the app sees it."""
+
+    role: str
+    """Role name."""
+    process: Any
+    """The ``multiprocessing`` process."""
+    ready: bool = False
+    """Answered the handshake."""
+    finished: bool = False
+    """Sent Finished."""
+    last_heard: float = field(default_factory=time.monotonic)
+    """monotonic time of the last message from it."""
+    dead_reported: bool = False
+    """Its death was handled."""
+
+
+@dataclass
+class RunOutcome:
+    """How a run ended."""
+
+    exit_code: int
+    """Process exit code (see ``app.lifecycle``)."""
+    reason: str
+    """One line: why the run ended."""
+    recorder: RunRecorder
+    """Everything recorded."""
+    info: dict[str, Any] = field(default_factory=dict)
+    """Facts from the workers' Ready messages by role (viewer URL, device, ...)."""
+
+
+def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyframe_dir: Path, log_file: Path,
+                     stop: StopFlag, expected_frames: int | None, live: bool) -> RunOutcome:
+    """Run ``roles`` as processes on ``endpoints`` until the input ends, a stop is requested, or a worker fails.
+
+    ``cfg`` is the run config as plain data (given to every worker). Raises ``ipc.transport.TransportError`` when
+    the bus cannot be bound (the caller turns that into exit code 2).
+    """
+    rt = cfg["runtime"]
+    overrides = rt.get("worker_modules") or {}
+    run_id = uuid.uuid4().hex[:12]
+    broker = Broker(endpoints)
+    bus = BusClient(endpoints)
+    rec = RunRecorder()
+    workers: dict[str, Worker] = {}
+    ctx = _context([module_for(r, overrides) for r in roles])
+    info: dict[str, Any] = {}
+    try:
+        for role in roles:
+            spec = WorkerSpec(role=role, run_id=run_id, endpoints=endpoints, keyframe_dir=str(keyframe_dir),
+                              config=cfg, heartbeat_s=float(rt["heartbeat_s"]),
+                              handshake_timeout_s=float(rt["startup_timeout_s"]), log_file=str(log_file),
+                              log_level=cfg.get("log_level", "INFO"))
+            from app.lifecycle import worker_main
+
+            proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
+                               daemon=False)
+            proc.start()
+            workers[role] = Worker(role, proc)
+        outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=float(rt["startup_timeout_s"]), info=info)
+        if outcome is None:
+            bus.publish(Control(paused=False))
+            outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
+        _stop(bus, workers, rec, drain=outcome[0] == EXIT_OK, reason=outcome[1],
+              timeout_s=float(rt["stop_timeout_s"]))
+        return RunOutcome(outcome[0], outcome[1], rec, info)
+    finally:
+        for w in workers.values():
+            if w.process.is_alive():
+                w.process.kill()
+            w.process.join(timeout=5)
+        bus.close()
+        broker.close()
+
+
+def _context(modules: list[str]) -> Any:
+    """``forkserver`` processes (safe with threads and CUDA, like spawn, but each worker is forked from a server
+    that imported torch and the worker modules once, so start-up does not pay those imports per process)."""
+    try:
+        ctx = mp.get_context("forkserver")
+    except ValueError:  # platforms without fork
+        return mp.get_context("spawn")
+    ctx.set_forkserver_preload(["torch", "numpy", "cv2", "zmq", "app.lifecycle", *modules])
+    return ctx
+
+
+def _note(rec: RunRecorder, workers: dict[str, Worker], msg: Any) -> None:
+    role = getattr(msg, "role", None)
+    if role in workers:
+        workers[role].last_heard = time.monotonic()
+        if isinstance(msg, Finished):
+            workers[role].finished = True
+    if not isinstance(msg, Heartbeat):
+        rec.handle(msg)
+
+
+def _fatal_error(msg: Any) -> tuple[int, str] | None:
+    if isinstance(msg, WorkerError):
+        if msg.bad_input:
+            log.error("%s", msg.message)
+            return EXIT_BAD_INPUT, msg.message
+        if msg.fatal and msg.role in ESSENTIAL_ROLES:
+            log.error("%s", msg.message)
+            return EXIT_INTERNAL, msg.message
+        log.warning("%s: %s", msg.role, msg.message)
+    return None
+
+
+def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | None:
+    """Check process sentinels; returns an outcome when an essential worker died."""
+    for w in workers.values():
+        code = w.process.exitcode
+        if code is None or w.dead_reported:
+            continue
+        w.dead_reported = True
+        if w.finished and code == 0:
+            continue
+        if w.role == "ingest" and code == 0:
+            continue  # it sends EndOfStream on the frame pipe, then exits
+        what = f"the {w.role} process died (exit code {code})"
+        if w.role in ESSENTIAL_ROLES:
+            if code == EXIT_BAD_INPUT:
+                rec.note_failure(w.role, what, fatal=True)
+                return EXIT_BAD_INPUT, what
+            log.error("%s; stopping the run and writing the outputs so far", what)
+            rec.note_failure(w.role, what, fatal=True)
+            return EXIT_INTERNAL, what
+        if w.role == "tuner":
+            log.warning("%s; tracking goes on with the last prompt", what)
+        else:
+            log.warning("%s; the run goes on without it", what)
+        rec.note_failure(w.role, what, fatal=False)
+    return None
+
+
+def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: RunRecorder, stop: StopFlag, *,
+               timeout_s: float, info: dict[str, Any]) -> tuple[int, str] | None:
+    deadline = time.monotonic() + timeout_s
+    last_hello = 0.0
+    while not all(w.ready or w.dead_reported for w in workers.values()):
+        if stop.requested:
+            return EXIT_INTERRUPTED, f"interrupted ({stop.signal_name}) during start-up"
+        now = time.monotonic()
+        if now > deadline:
+            missing = [r for r, w in workers.items() if not w.ready]
+            return EXIT_INTERNAL, f"workers not ready after {timeout_s:.0f} s: {', '.join(missing)}"
+        if now - last_hello > 0.1:
+            bus.publish(Hello(run_id=run_id))
+            last_hello = now
+        msg = bus.recv(0.05)
+        if isinstance(msg, Ready) and msg.run_id == run_id and msg.role in workers:
+            if workers[msg.role].ready:
+                continue  # a repeated answer to a repeated Hello
+            workers[msg.role].ready = True
+            info[msg.role] = dict(msg.info)
+            log.info("%s ready (pid %d)", msg.role, msg.pid)
+            if msg.info.get("url"):
+                print(f"online3r: viewer at {msg.info['url']}", flush=True)
+        elif msg is not None:
+            _note(rec, workers, msg)
+            bad = _fatal_error(msg)
+            if bad is not None:
+                return bad
+        out = _dead(workers, rec)
+        if out is not None:
+            return out
+    return None
+
+
+def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, cfg: dict, *,
+             expected_frames: int | None, live: bool) -> tuple[int, str]:
+    timeout = float(cfg["runtime"]["worker_timeout_s"])
+    progress = Progress(total=expected_frames, live=live)
+    try:
+        last_check = 0.0
+        while True:
+            if stop.requested:
+                return EXIT_INTERRUPTED, f"interrupted ({stop.signal_name})"
+            msg = bus.recv(0.05)
+            while msg is not None:
+                _note(rec, workers, msg)
+                if isinstance(msg, TrackingState):
+                    progress.update(msg)
+                elif isinstance(msg, EndOfStream):
+                    progress.close()
+                    if msg.n_dropped:
+                        log.warning("live mode: %d frame(s) dropped because the tracker lagged", msg.n_dropped)
+                    if msg.error:
+                        log.warning("%s", msg.error)
+                    return EXIT_OK, "end of input" + (f" ({msg.error})" if msg.error else "")
+                bad = _fatal_error(msg)
+                if bad is not None:
+                    return bad
+                msg = bus.recv(0.0)
+            now = time.monotonic()
+            if now - last_check > 0.1:
+                last_check = now
+                out = _dead(workers, rec)
+                if out is not None:
+                    return out
+                for w in workers.values():
+                    if (w.process.exitcode is None and not w.finished and now - w.last_heard > timeout):
+                        what = f"the {w.role} process sent nothing for {timeout:.0f} s; considered dead"
+                        log.error("%s", what)
+                        w.process.kill()
+                        w.process.join(5)
+                        out = _dead(workers, rec)
+                        if out is not None:
+                            return out
+    finally:
+        progress.close()
+
+
+def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain: bool, reason: str,
+          timeout_s: float) -> None:
+    bus.publish(Shutdown(reason=reason, drain=drain))
+    deadline = time.monotonic() + timeout_s
+    last = 0.0
+    while time.monotonic() < deadline:
+        pending = [w for w in workers.values() if w.process.exitcode is None and not w.finished]
+        if not pending:
+            break
+        if time.monotonic() - last > 1.0:  # repeat: a worker still in its handshake may have missed it
+            bus.publish(Shutdown(reason=reason, drain=drain))
+            last = time.monotonic()
+        msg = bus.recv(0.05)
+        if msg is not None:
+            _note(rec, workers, msg)
+            if isinstance(msg, WorkerError):
+                _fatal_error(msg)
+    for m in bus.drain():
+        _note(rec, workers, m)
+    for w in workers.values():
+        w.process.join(timeout=max(0.0, min(5.0, deadline - time.monotonic())) if w.finished else 0.5)
+        if w.process.is_alive():
+            log.warning("%s did not stop within %.0f s; terminating it", w.role, timeout_s)
+            w.process.terminate()
+            w.process.join(3)
+            if w.process.is_alive():
+                w.process.kill()
+    for m in bus.drain():
+        _note(rec, workers, m)
+
+
+__all__ = ["RunOutcome", "run_multiprocess"]

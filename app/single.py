@@ -1,0 +1,129 @@
+"""``--single-process``: the same components in one process, driven deterministically (tests, benchmarks).
+
+Every role module provides ``make_node(spec) -> Node`` (``ipc.worker_link.Node``); the tracker's node also has
+``handle_frame``. Per frame: ingestion yields the frame, the tracker handles it, and each published message is
+delivered, in publication order, to the nodes subscribed to its type (the order of nodes is fixed: tracker, backend,
+tuner, viewer; a node receives its own messages, as on the bus); then every node's ``step`` runs until all of them
+return nothing (bounded by ``max_settle_steps``), so the backend's solve and the tuner's step for a new keyframe
+finish before the next frame. The result does not depend on timing, unlike the multiprocess run, which overlaps
+the same work.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Iterable
+from typing import Any
+
+from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, StopFlag, load_role
+from app.progress import Progress
+from app.recorder import RunRecorder
+from app.runtime import RunOutcome
+from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
+from ipc.transport import Endpoints
+from ipc.worker_link import WorkerSpec
+
+log = logging.getLogger("online3r.app")
+
+
+class Router:
+    """Delivers messages to subscribed nodes until no message is left; records every message."""
+
+    def __init__(self, nodes: list[Any], rec: RunRecorder, progress: Progress | None = None) -> None:
+        self.nodes = nodes
+        self.rec = rec
+        self.progress = progress
+
+    def route(self, msgs: Iterable[Message]) -> None:
+        """Deliver ``msgs`` and everything they cause."""
+        queue = deque(msgs)
+        while queue:
+            m = queue.popleft()
+            self.rec.handle(m)
+            if isinstance(m, TrackingState) and self.progress is not None:
+                self.progress.update(m)
+            for node in self.nodes:
+                if isinstance(m, (*node.SUBSCRIBE, Shutdown)):
+                    queue.extend(node.handle(m))
+
+    def settle(self, *, max_steps: int) -> int:
+        """Run ``step`` on every node until all are idle; returns the number of steps that did work."""
+        worked = 0
+        for _ in range(max_steps):
+            any_work = False
+            for node in self.nodes:
+                out = node.step()
+                if out:
+                    any_work = True
+                    worked += 1
+                    self.route(out)
+            if not any_work:
+                return worked
+        log.warning("single-process: components still busy after %d steps; continuing", max_steps)
+        return worked
+
+
+def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
+                       expected_frames: int | None, max_settle_steps: int = 10000) -> RunOutcome:
+    """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
+    from frontend.ingest import Ingestor, open_run_source
+
+    overrides = cfg["runtime"].get("worker_modules") or {}
+    rec = RunRecorder()
+    placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")
+    nodes: list[Any] = []
+    info: dict[str, Any] = {}
+    for role in ("tracker", "backend", "tuner", "viewer"):
+        if role not in roles:
+            continue
+        module = load_role(role, overrides)
+        if module is None or not hasattr(module, "make_node"):
+            log.warning("single-process mode: the %s has no make_node(); running without it", role)
+            rec.note_failure(role, f"{role} not available in single-process mode", fatal=False)
+            continue
+        spec = WorkerSpec(role=role, run_id="single", endpoints=placeholder, keyframe_dir=keyframe_dir, config=cfg,
+                          log_level=cfg.get("log_level", "INFO"))
+        node = module.make_node(spec)
+        info[role] = dict(getattr(node, "info", {}) or {})
+        nodes.append(node)
+    tracker = nodes[0]
+    progress = Progress(total=expected_frames, live=False)
+    router = Router(nodes, rec, progress)
+    source = open_run_source(cfg)
+    ing = Ingestor(source, image_size=int(cfg["model"]["image_size"]),
+                   with_ground_truth=cfg["model"]["predictor"] == "oracle")
+    code, reason = EXIT_OK, "end of input"
+    try:
+        for msg in ing.messages():
+            if stop.requested:
+                code, reason = EXIT_INTERRUPTED, f"interrupted ({stop.signal_name})"
+                break
+            router.route(tracker.handle_frame(msg))
+            router.settle(max_steps=max_settle_steps)
+            if isinstance(msg, EndOfStream):
+                if msg.error:
+                    log.warning("%s", msg.error)
+                    reason += f" ({msg.error})"
+                break
+            assert isinstance(msg, FrameMsg)
+    except KeyboardInterrupt:
+        code, reason = EXIT_INTERRUPTED, "interrupted (SIGINT)"
+    finally:
+        progress.close()
+        close = getattr(source, "close", None)
+        if close is not None:
+            close()
+    try:
+        router.route([Shutdown(reason=reason, drain=code == EXIT_OK)])
+        if code == EXIT_OK:
+            router.settle(max_steps=max_settle_steps)
+    finally:
+        for node in nodes:
+            try:
+                rec.finished[node.ROLE] = node.summary()
+            finally:
+                node.close()
+        rec.finished["ingest"] = {"sent": ing.stats.sent, "read_s": ing.stats.read_s,
+                                  "resize_s": ing.stats.resize_s, "error": ing.stats.error}
+    return RunOutcome(code, reason, rec, info)

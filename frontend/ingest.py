@@ -1,0 +1,262 @@
+"""Ingestion: read frames from a source, resize them to the network size, and feed the tracker's bounded queue.
+
+:class:`Ingestor` is the component (an iterator of ``FrameMsg`` then one ``EndOfStream``); :func:`run_worker` is the
+ingestion process loop around it. Replay mode never drops a frame (it blocks while the tracker's queue is full);
+live mode (a camera, or ``realtime`` pacing of a file) drops the frame when the queue is full and counts the drops.
+
+Resizing follows MASt3R-SLAM (``research/mast3r_slam.md`` section 2): long side to 512 (rounded), then a centred crop
+to multiples of 16 (a square image is cropped to 4:3); 224 mode resizes the short side to 224 and crops a centred
+square. Intrinsics are scaled and shifted to match; depth is resized with nearest-neighbour sampling.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from geometry.camera import Intrinsics
+from ipc.schema import Control, EndOfStream, FrameMsg, Shutdown
+
+log = logging.getLogger("online3r.ingest")
+
+
+@dataclass(frozen=True)
+class Resize:
+    """How one source size maps to the network size: resize to ``resized`` then crop ``crop`` (left, top, w, h)."""
+
+    resized: tuple[int, int]
+    """``(width, height)`` after resizing."""
+    crop: tuple[int, int, int, int]
+    """``(left, top, width, height)`` of the crop in the resized image."""
+
+
+def plan_resize(width: int, height: int, *, size: int = 512) -> Resize:
+    """The resize + crop that turns a ``width x height`` image into network input of ``size`` (512 or 224)."""
+    if width < 16 or height < 16:
+        raise ValueError(f"image {width}x{height} is too small for the network (needs at least 16x16)")
+    if size == 224:
+        scale = 224 / min(width, height)
+        w, h = max(224, round(width * scale)), max(224, round(height * scale))
+        side = 224
+        return Resize((w, h), ((w - side) // 2, (h - side) // 2, side, side))
+    if size != 512:
+        raise ValueError(f"network size must be 512 or 224, got {size}")
+    s = max(width, height)
+    w, h = round(width * size / s), round(height * size / s)
+    cx, cy = w // 2, h // 2
+    halfw, halfh = ((2 * cx) // 16) * 8, ((2 * cy) // 16) * 8
+    if w == h:
+        halfh = 3 * halfw // 4
+    return Resize((w, h), (cx - halfw, cy - halfh, 2 * halfw, 2 * halfh))
+
+
+def apply_resize(rgb: np.ndarray, plan: Resize, *, depth: np.ndarray | None = None,
+                 intrinsics: Intrinsics | None = None) -> tuple[np.ndarray, np.ndarray | None, Intrinsics | None]:
+    """Resize and crop ``rgb`` (``uint8 [H, W, 3]``), ``depth`` (``float32 [H, W]`` m) and ``intrinsics``."""
+    h0, w0 = rgb.shape[:2]
+    w, h = plan.resized
+    interp = cv2.INTER_AREA if w < w0 else cv2.INTER_CUBIC
+    out = cv2.resize(rgb, (w, h), interpolation=interp) if (w, h) != (w0, h0) else rgb
+    left, top, cw, ch = plan.crop
+    out = np.ascontiguousarray(out[top:top + ch, left:left + cw])
+    d = None
+    if depth is not None:
+        d = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST) if (w, h) != (w0, h0) else depth
+        d = np.ascontiguousarray(d[top:top + ch, left:left + cw], dtype=np.float32)
+    k = None
+    if intrinsics is not None:
+        k = intrinsics.resized(width=w, height=h).cropped(left=left, top=top, width=cw, height=ch)
+    return out, d, k
+
+
+@dataclass
+class IngestStats:
+    """Counters of one ingestion run."""
+
+    sent: int = 0
+    """Frames handed to the tracker."""
+    dropped: int = 0
+    """Frames dropped because the tracker's queue was full (live mode)."""
+    read_s: float = 0.0
+    """Seconds spent reading and decoding."""
+    resize_s: float = 0.0
+    """Seconds spent resizing."""
+    error: str = ""
+    """Why the source ended early, if it did."""
+
+
+class Ingestor:
+    """Frames of ``source`` as ``FrameMsg`` (network size), then one ``EndOfStream``.
+
+    ``with_ground_truth`` attaches depth and poses (the oracle predictor needs them; otherwise they are not sent).
+    A :class:`~frontend.sources.SourceError` or decoding failure mid-stream ends the stream with
+    ``EndOfStream.error`` set, so that the run keeps the frames read so far.
+    """
+
+    def __init__(self, source: Any, *, image_size: int = 512, with_ground_truth: bool = False) -> None:
+        self.source = source
+        self.image_size = image_size
+        self.with_ground_truth = with_ground_truth
+        self.stats = IngestStats()
+        self._plan: Resize | None = None
+
+    def expected_frames(self) -> int | None:
+        """How many frames the source announces (None for a live stream)."""
+        try:
+            return len(self.source)
+        except TypeError:
+            return None
+
+    def messages(self) -> Iterator[FrameMsg | EndOfStream]:
+        """Yield every frame, then EndOfStream (with ``error`` when the source broke or ended early)."""
+        it = iter(self.source)
+        index = 0
+        expected = self.expected_frames()
+        while True:
+            t0 = time.perf_counter()
+            try:
+                rec = next(it)
+            except StopIteration:
+                break
+            except Exception as exc:  # a reader failing mid-stream ends the stream, the run keeps what it has
+                self.stats.error = f"reading the input failed after {index} frame(s): {exc}"
+                log.warning("%s", self.stats.error)
+                break
+            t1 = time.perf_counter()
+            if self._plan is None:
+                self._plan = plan_resize(rec.width, rec.height, size=self.image_size)
+            rgb, depth, k = apply_resize(rec.rgb, self._plan, depth=rec.depth if self.with_ground_truth else None,
+                                         intrinsics=rec.intrinsics)
+            t2 = time.perf_counter()
+            self.stats.read_s += t1 - t0
+            self.stats.resize_s += t2 - t1
+            gt = rec.T_world_cam if self.with_ground_truth else None
+            yield FrameMsg(index=index, source_index=index, timestamp=float(rec.timestamp), rgb=rgb,
+                           intrinsics=None if k is None else [k.fx, k.fy, k.cx, k.cy], depth=depth,
+                           T_world_cam_gt=gt, t_read=t2)
+            index += 1
+        skipped = int(getattr(self.source, "skipped", 0) or 0)
+        if not self.stats.error and expected is not None and index + skipped < expected:
+            self.stats.error = (f"the input ended after {index} of {expected} frames (truncated or corrupt file); "
+                                f"the outputs cover the frames read")
+            log.warning("%s", self.stats.error)
+        yield EndOfStream(n_frames=index, n_dropped=self.stats.dropped, error=self.stats.error)
+
+
+def open_run_source(config: dict) -> Any:
+    """Open the frame source a run config (``RunConfig.to_dict()`` with ``source.dataset`` resolved) names."""
+    from frontend.sources import open_source
+
+    src = config["source"]
+    if src.get("camera") is not None:
+        path, kind = f"camera:{src['camera']}", "camera"
+    elif src.get("video"):
+        path, kind = src["video"], "video"
+    else:
+        path, kind = src["dataset"], src.get("dataset_format") or "auto"
+    return open_source(path, kind=kind, stride=int(src.get("stride", 1)), max_frames=src.get("max_frames"),
+                       calibration=src.get("calib"))
+
+
+def _source_fps(source: Any, default: float) -> float:
+    fps = getattr(source, "fps", None)
+    return float(fps) if fps else float(default)
+
+
+def run_worker(spec: Any) -> int:
+    """Ingestion process loop: handshake, wait for the app's go (``Control(paused=False)``), stream, exit."""
+    from frontend.sources import SourceError
+    from ipc.transport import FrameSender
+    from ipc.worker_link import WorkerLink
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cfg = spec.config
+    link = WorkerLink(spec, subscribe=[Control, Shutdown])
+    sender = FrameSender(spec.endpoints.frames, queue_size=int(cfg["runtime"]["queue_size"]))
+    live = bool(cfg["source"].get("camera") is not None or cfg["source"].get("realtime"))
+    try:
+        source = open_run_source(cfg)
+    except SourceError as exc:
+        link.error(str(exc), bad_input=True)
+        link.finish(summary={})
+        sender.close(linger_s=0)
+        return 2
+    ing = Ingestor(source, image_size=int(cfg["model"]["image_size"]),
+                   with_ground_truth=cfg["model"]["predictor"] == "oracle")
+    code = 0
+    try:
+        if not link.handshake(info={"expected_frames": ing.expected_frames()}):
+            return 0 if link.stopping else 1
+        paused = True
+        period = 1.0 / _source_fps(source, cfg["source"].get("fps", 30.0)) if cfg["source"].get("realtime") else 0.0
+        t_start: float | None = None
+        for msg in ing.messages():
+            while True:  # control: pause / resume / shutdown
+                for m in link.poll(timeout_s=0.0 if not paused else 0.02):
+                    if isinstance(m, Control) and m.paused is not None:
+                        paused = m.paused
+                link.heartbeat(busy="paused" if paused else "reading")
+                if link.stopping or not paused:
+                    break
+            if link.stopping:
+                break
+            if isinstance(msg, FrameMsg) and period > 0:
+                if t_start is None:
+                    t_start = time.perf_counter()
+                delay = t_start + msg.index * period - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            if isinstance(msg, EndOfStream):
+                msg = EndOfStream(n_frames=ing.stats.sent, n_dropped=ing.stats.dropped, error=msg.error)
+                while not sender.send(msg, timeout_s=0.2):
+                    if _stop_requested(link):
+                        break
+                break
+            if live:
+                if sender.send(_renumber(msg, ing.stats.sent), block=False):
+                    ing.stats.sent += 1
+                else:
+                    ing.stats.dropped += 1
+            else:
+                while not sender.send(_renumber(msg, ing.stats.sent), timeout_s=0.2):
+                    if _stop_requested(link):
+                        break
+                else:
+                    ing.stats.sent += 1
+            if link.stopping:
+                break
+    except Exception as exc:
+        log.exception("ingestion failed")
+        link.error(f"ingestion failed: {type(exc).__name__}: {exc}")
+        code = 1
+    finally:
+        close = getattr(source, "close", None)
+        if close is not None:
+            close()
+        sender.close(linger_s=0 if link.stopping else 5)
+        s = ing.stats
+        link.finish(summary={"sent": s.sent, "dropped": s.dropped, "read_s": s.read_s, "resize_s": s.resize_s,
+                             "error": s.error, "pid": os.getpid()})
+    return code
+
+
+def _renumber(msg: FrameMsg, index: int) -> FrameMsg:
+    if msg.index == index:
+        return msg
+    return FrameMsg(index=index, source_index=msg.source_index, timestamp=msg.timestamp, rgb=msg.rgb,
+                    intrinsics=msg.intrinsics, depth=msg.depth, T_world_cam_gt=msg.T_world_cam_gt, t_read=msg.t_read)
+
+
+def _stop_requested(link: Any) -> bool:
+    link.poll(timeout_s=0.0)
+    link.heartbeat(busy="blocked")
+    return bool(link.stopping)
+

@@ -1,0 +1,294 @@
+"""The tracker process: frames from the frame pipe in, tracking results, keyframes and relocalisation requests out.
+
+:class:`TrackerNode` is the runtime's view of the tracker: it owns the shared keyframe buffer (it creates it and is
+its only appender, see ``ipc.keyframe_buffer``), turns the frontend's per-frame results into messages, applies the
+backend's keyframe poses and the tuner's prompts between frames. The SLAM work itself (network, matching, Sim(3)
+tracking, fusion, keyframe decisions) is done by a :class:`FrameTracker`, the frontend's component.
+:func:`run_tracker_loop` is the process loop around a node; :func:`run_worker` is the process entry.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+
+from ipc.keyframe_buffer import KeyframeBuffer, default_layout
+from ipc.schema import (
+    Control,
+    EndOfStream,
+    FrameMsg,
+    KeyframeAdded,
+    KeyframeUpdated,
+    Message,
+    PosesUpdated,
+    PromptVersion,
+    RelocRequest,
+    RelocResult,
+    Shutdown,
+    TrackingState,
+)
+
+log = logging.getLogger("online3r.tracker")
+
+
+@dataclass
+class NewKeyframe:
+    """Data of a frame the tracker turned into a keyframe."""
+
+    rgb: np.ndarray
+    """``uint8 [H, W, 3]``."""
+    pointmap: np.ndarray
+    """``float32 [H, W, 3]`` canonical pointmap in the keyframe's camera frame."""
+    conf: np.ndarray
+    """``float32 [H, W]`` average confidence."""
+    T_world_cam: np.ndarray
+    """Sim(3) ``[8]`` initial pose."""
+
+
+@dataclass
+class FusedKeyframe:
+    """A keyframe whose pointmap received a new fused observation."""
+
+    kf_id: int
+    """Keyframe id."""
+    pointmap: np.ndarray
+    """``float32 [H, W, 3]`` in the keyframe's camera frame."""
+    conf: np.ndarray
+    """``float32 [H, W]`` average confidence."""
+    n_fused: int
+    """Observations fused so far."""
+
+
+@dataclass
+class TrackResult:
+    """What the frontend reports for one frame."""
+
+    state: str
+    """``init``, ``tracking``, ``lost`` or ``reloc``."""
+    T_world_cam: np.ndarray
+    """Sim(3) ``[8]`` pose of the frame."""
+    kf_id: int
+    """Reference keyframe (-1 none; for a new keyframe: its own id once appended, filled by the node)."""
+    T_kf_cam: np.ndarray
+    """Sim(3) ``[8]`` pose relative to the reference keyframe."""
+    new_keyframe: NewKeyframe | None = None
+    """Set when this frame becomes a keyframe."""
+    fused: FusedKeyframe | None = None
+    """Set when the reference keyframe's map was updated."""
+    match_fraction: float = 0.0
+    """Fraction of valid matches."""
+    timings: dict[str, float] = field(default_factory=dict)
+    """Seconds per stage."""
+
+
+class FrameTracker(Protocol):
+    """The frontend component the node drives (one call per frame, plus state pushed in between frames)."""
+
+    def process(self, frame: FrameMsg) -> TrackResult:
+        """Track one frame (network, matching, Sim(3) tracking, fusion, keyframe decision)."""
+        ...
+
+    def set_keyframe_poses(self, kf_ids: np.ndarray, poses: np.ndarray) -> None:
+        """Adopt backend-optimised poses ``[K, 8]`` of keyframes ``kf_ids [K]``."""
+        ...
+
+    def set_prompt(self, prompt: np.ndarray, version: int) -> None:
+        """Use this prompt ``[n_enc_layers, n_tokens, dim]`` from the next frame on."""
+        ...
+
+    def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> None:
+        """The backend relocalised frame ``index`` against keyframe ``kf_id``."""
+        ...
+
+
+def _identity8() -> np.ndarray:
+    return np.array([0, 0, 0, 0, 0, 0, 1, 1], np.float64)
+
+
+class TrackerNode:
+    """The runtime's tracker: a :class:`FrameTracker` plus the keyframe buffer and the message protocol."""
+
+    ROLE: ClassVar[str] = "tracker"
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (PosesUpdated, PromptVersion, RelocResult, Control)
+
+    def __init__(self, tracker: FrameTracker, *, keyframe_dir: str, send_keyframe_arrays: bool = True,
+                 initial_prompt: tuple[np.ndarray, int] | None = None) -> None:
+        self.tracker = tracker
+        self.keyframe_dir = keyframe_dir
+        self.send_keyframe_arrays = send_keyframe_arrays
+        self.buffer: KeyframeBuffer | None = None
+        self.prompt_version = 0
+        self.initial_prompt = initial_prompt
+        self.n_frames = 0
+        self.n_keyframes = 0
+        self.n_reloc_requests = 0
+        self.stage_s: dict[str, float] = {}
+        self.end: EndOfStream | None = None
+        self.paused = False
+
+    # ------------------------------------------------------------------------------------------------ frames
+
+    def handle_frame(self, msg: FrameMsg | EndOfStream) -> list[Message]:
+        """Track one frame (or forward the end of the stream); returns the messages to publish."""
+        if isinstance(msg, EndOfStream):
+            self.end = msg
+            return [msg]
+        out: list[Message] = []
+        if self.n_frames == 0 and self.initial_prompt is not None:
+            prompt, version = self.initial_prompt
+            out.append(PromptVersion(version=version, prompt=prompt))
+        t0 = time.perf_counter()
+        res = self.tracker.process(msg)
+        timings = dict(res.timings)
+        timings.setdefault("tracker_total", time.perf_counter() - t0)
+        for k, v in timings.items():
+            self.stage_s[k] = self.stage_s.get(k, 0.0) + float(v)
+        kf_id, T_kf_cam = res.kf_id, np.asarray(res.T_kf_cam, np.float64)
+        if res.new_keyframe is not None:
+            kf_id = self._append(msg, res.new_keyframe)
+            T_kf_cam = _identity8()
+            nk = res.new_keyframe
+            arrays = dict(rgb=nk.rgb, pointmap=nk.pointmap, conf=nk.conf) if self.send_keyframe_arrays else {}
+            out.append(KeyframeAdded(kf_id=kf_id, frame_index=msg.index, timestamp=msg.timestamp,
+                                     T_world_cam=np.asarray(nk.T_world_cam, np.float64),
+                                     intrinsics=msg.intrinsics, **arrays))
+        if res.fused is not None and self.buffer is not None and res.fused.kf_id < len(self.buffer):
+            f = res.fused
+            self.buffer.write(f.kf_id, pointmap=f.pointmap, conf=f.conf, n_fused=f.n_fused)
+            out.append(KeyframeUpdated(kf_id=f.kf_id, n_fused=f.n_fused))
+        if res.state == "lost":
+            self.n_reloc_requests += 1
+            out.append(RelocRequest(index=msg.index, timestamp=msg.timestamp, rgb=msg.rgb))
+        out.append(TrackingState(index=msg.index, timestamp=msg.timestamp, state=res.state,
+                                 T_world_cam=np.asarray(res.T_world_cam, np.float64), kf_id=int(kf_id),
+                                 T_kf_cam=T_kf_cam, is_keyframe=res.new_keyframe is not None,
+                                 n_keyframes=self.n_keyframes, prompt_version=self.prompt_version,
+                                 match_fraction=float(res.match_fraction), timings=timings))
+        self.n_frames += 1
+        return out
+
+    def _append(self, frame: FrameMsg, kf: NewKeyframe) -> int:
+        if self.buffer is None:
+            h, w = kf.rgb.shape[:2]
+            self.buffer = KeyframeBuffer.create(self.keyframe_dir, fields=default_layout(height=h, width=w))
+        intr = np.full(4, np.nan) if frame.intrinsics is None else np.asarray(frame.intrinsics, np.float64)
+        slot = self.buffer.append(rgb=kf.rgb, pointmap=kf.pointmap, conf=kf.conf, n_fused=1,
+                                  frame_index=frame.index, timestamp=frame.timestamp, intrinsics=intr,
+                                  T_world_cam=kf.T_world_cam)
+        self.n_keyframes = slot + 1
+        return slot
+
+    # ------------------------------------------------------------------------------------------------ bus
+
+    def handle(self, msg: Message) -> list[Message]:
+        """Apply backend poses, prompts, relocalisation results and controls."""
+        if isinstance(msg, PosesUpdated):
+            self.tracker.set_keyframe_poses(np.asarray(msg.kf_ids), np.asarray(msg.T_world_cam))
+        elif isinstance(msg, PromptVersion):
+            if msg.version > self.prompt_version:
+                self.tracker.set_prompt(np.array(msg.prompt), msg.version)
+                self.prompt_version = msg.version
+        elif isinstance(msg, RelocResult):
+            if msg.success and msg.T_world_cam is not None:
+                self.tracker.relocalised(index=msg.index, kf_id=msg.kf_id, T_world_cam=np.array(msg.T_world_cam))
+        elif isinstance(msg, Control) and msg.paused is not None:
+            self.paused = msg.paused
+        return []
+
+    def step(self) -> list[Message]:
+        """The tracker has no idle work."""
+        return []
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and per-stage seconds."""
+        s: dict[str, Any] = {"frames": self.n_frames, "keyframes": self.n_keyframes,
+                             "reloc_requests": self.n_reloc_requests, "prompt_version": self.prompt_version,
+                             "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()}}
+        if self.end is not None:
+            s.update(input_frames=self.end.n_frames, dropped=self.end.n_dropped, input_error=self.end.error)
+        return s
+
+    def close(self) -> None:
+        """Unmap the keyframe buffer (the app deletes its files at the end of the run)."""
+        if self.buffer is not None:
+            self.buffer.close()
+            self.buffer = None
+
+
+def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | None = None) -> int:
+    """Process loop: bind the frame pipe, handshake, then track frames and apply bus messages until Shutdown."""
+    from ipc.transport import FrameReceiver
+    from ipc.worker_link import WorkerLink
+
+    link = WorkerLink(spec, subscribe=[*node.SUBSCRIBE, Shutdown])
+    rx = FrameReceiver(spec.endpoints.frames, queue_size=int(spec.config["runtime"]["queue_size"]))
+    code = 0
+    try:
+        if not link.handshake(info=info):
+            return 0 if link.stopping else 1
+        while not link.stopping:
+            for m in link.poll(timeout_s=0.0):
+                if not isinstance(m, Shutdown):
+                    for out in node.handle(m):
+                        link.publish(out)
+            if link.stopping:
+                break
+            frame = rx.recv(timeout_s=0.01) if node.end is None else None
+            if frame is not None:
+                for out in node.handle_frame(frame):
+                    link.publish(out)
+            elif node.end is not None:
+                time.sleep(0.01)
+            link.heartbeat(busy="tracking" if node.end is None else "done")
+    except Exception as exc:
+        log.exception("tracker failed")
+        link.error(f"tracker failed: {type(exc).__name__}: {exc}")
+        code = 1
+    finally:
+        rx.close()
+        summary = node.summary()
+        node.close()
+        link.finish(summary=summary)
+    return code
+
+
+class TrackerUnavailable(RuntimeError):
+    """The frontend's tracking component is not available in this installation."""
+
+
+def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
+    """The frontend tracker for a run config (predictor ``network`` or ``oracle``), and facts for the log."""
+    try:
+        import frontend.tracking  # noqa: F401  (the frontend's tracker; adapted here once it exists)
+    except ModuleNotFoundError as exc:
+        raise TrackerUnavailable("the frontend tracker (frontend/tracking.py) is not in this installation yet; "
+                                 "online3r-app cannot track without it") from exc
+    raise TrackerUnavailable("frontend.tracking exists but this runtime has no adapter for it yet")
+
+
+def make_node(spec: Any) -> TrackerNode:
+    """Build the tracker node a run config asks for (predictor + frontend tracker)."""
+    tracker, info = build_frame_tracker(spec.config)
+    node = TrackerNode(tracker, keyframe_dir=spec.keyframe_dir, initial_prompt=info.pop("initial_prompt", None))
+    node.info = info  # type: ignore[attr-defined]
+    return node
+
+
+def run_worker(spec: Any) -> int:
+    """Tracker process entry: build the node (a bad checkpoint or prompt is reported as bad input), then loop."""
+    from ipc.worker_link import WorkerLink
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        node = make_node(spec)
+    except (ValueError, FileNotFoundError) as exc:  # project errors are ValueErrors: bad input
+        link = WorkerLink(spec)
+        link.error(str(exc), bad_input=True)
+        link.finish(summary={})
+        return 2
+    return run_tracker_loop(spec, node, info=getattr(node, "info", None))

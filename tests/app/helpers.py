@@ -1,0 +1,43 @@
+"""Helpers of the app tests: build a run config for the test doubles, run the CLI in a subprocess, read outputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve().parent
+DOUBLES = {"tracker": "app_doubles", "backend": "app_doubles", "tuner": "app_doubles"}
+
+
+def write_config(path: Path, *, modules: dict | None = None, **runtime) -> Path:
+    """A YAML run config selecting the test-double worker modules."""
+    rt = {"worker_modules": DOUBLES if modules is None else modules, "startup_timeout_s": 120.0,
+          "stop_timeout_s": 30.0, **runtime}
+    path.write_text(yaml.safe_dump({"runtime": rt, "model": {"image_size": 224}}))
+    return path
+
+
+def cli(args: list[str], *, env: dict | None = None, timeout: float = 240, **kw) -> subprocess.CompletedProcess:
+    """Run ``online3r-app`` (as ``python -m app.cli``) with the doubles importable."""
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), e.get("PYTHONPATH", "")])
+    e.update(env or {})
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=REPO, env=e, capture_output=True,
+                          text=True, timeout=timeout, **kw)
+
+
+def summary(out: Path) -> dict:
+    """The run's summary.json."""
+    return json.loads((out / "summary.json").read_text())
+
+
+def tum_lines(path: Path) -> list[list[float]]:
+    """Non-comment rows of a TUM file."""
+    return [[float(x) for x in line.split()] for line in path.read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
