@@ -1,0 +1,132 @@
+"""Configuration of the online prompt tuner (paper §3.2-3.3, Algorithm 1, Table 4).
+
+Defaults follow the paper where it says something (λ = 0.5, AdamW, lr 1e-4, 32 prompt tokens per encoder layer,
+zero initialisation, 32 iterations per keyframe) and state our own choice where it does not (per-pixel reduction,
+confidence masking, backlog policy, safety thresholds). ``TuningConfig.paper()`` gives the literal paper behaviour.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+TuningMode = Literal["off", "local", "global", "full"]
+"""``off``: never tune; ``local``: Eq. 4 only; ``global``: Eq. 5 only; ``full``: λ·Eq. 4 + (1-λ)·Eq. 5."""
+
+Reduction = Literal["mean", "sum"]
+"""How the per-pixel L1 distances of one pointmap pair are reduced: ``sum`` is Eq. 4/5 literally (Σ_z ‖·‖₁);
+``mean`` divides by the number of valid pixels, so the loss does not depend on the resolution."""
+
+BacklogPolicy = Literal["newest", "fifo"]
+"""``newest``: when keyframes arrive faster than tuning, train only on the newest pending keyframe and drop the
+others (the prompt follows the camera); ``fifo``: train on every pending keyframe in arrival order, dropping the
+oldest once more than ``max_backlog`` are waiting."""
+
+
+class TunerError(ValueError):
+    """Bad tuner input or configuration; the message says what is wrong and what to do."""
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    """Everything that decides what the tuner computes. Pass it down explicitly; there is no global config."""
+
+    mode: TuningMode = "full"
+    """Which consistency losses drive the prompt: off | local | global | full."""
+    lam: float = 0.5
+    """λ in L_total = λ·L_local + (1-λ)·L_global (Eq. 6). Only used in mode ``full``."""
+    lr: float = 1e-4
+    """AdamW learning rate."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW betas (the PyTorch defaults; the paper does not state them)."""
+    weight_decay: float = 0.0
+    """AdamW decoupled weight decay. 0 (as in Test3R): decay would pull the prompt back towards the zero prompt."""
+    n_tokens: int = 32
+    """Prompt tokens per encoder layer (paper: N_p = 32). Used when the tuner creates the zero prompt."""
+    iters_per_keyframe: int = 32
+    """Optimizer iterations triggered by one new keyframe (paper Table 4: 32)."""
+    resample_per_iter: bool = True
+    """Draw a fresh pair (h1, h2) of earlier keyframes for the global loss at every iteration (True), or once per
+    keyframe (False, Algorithm 1 read literally)."""
+    reduction: Reduction = "mean"
+    """Per-pixel reduction of the L1 distances: ``mean`` over valid pixels (default) or ``sum`` (the paper's Σ_z)."""
+    local_min_conf: float = 0.0
+    """Local loss (Eq. 4): pixels whose fused confidence is <= this are masked out (they hold no pseudo ground
+    truth yet). Non-finite fused points are always masked. Set it to ``-inf`` for the paper's all-pixel loss."""
+    global_conf_weighted: bool = False
+    """Global loss (Eq. 5): weight each pixel by the smaller of the two predicted confidences (normalised to mean 1,
+    detached) instead of weighting all pixels equally (False, the paper)."""
+    align_scale: bool = False
+    """Local loss: rescale the fused pointmap by the detached median ratio ‖pred‖/‖fused‖ before the L1, so that a
+    scale gap between the map and the network is not learned into the prompt. False is the paper."""
+    backlog: BacklogPolicy = "newest"
+    """What to train on when keyframes arrive faster than tuning (see ``BacklogPolicy``)."""
+    max_backlog: int = 4
+    """Bound on the pending-keyframe queue; older entries beyond it are dropped (counted in the statistics)."""
+    max_prompt_norm: float = 1e3
+    """Safety: a step that makes the prompt's Frobenius norm exceed this is discarded (last good prompt kept)."""
+    max_norm_growth: float = 10.0
+    """Safety: a step that grows the prompt norm by more than this factor plus ``max_prompt_norm / 100`` in one
+    iteration is discarded as exploding."""
+    max_grad_norm: float = math.inf
+    """Safety: a step whose prompt gradient norm exceeds this is discarded. Non-finite gradients always are."""
+    seed: int = 0
+    """Seed of the tuner's own random generator (sampling of h1, h2); runs are reproducible for a given seed."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("off", "local", "global", "full"):
+            raise TunerError(f"tuning mode must be one of off|local|global|full, got {self.mode!r}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise TunerError(f"lam must lie in [0, 1], got {self.lam}")
+        if not (self.lr > 0.0 and math.isfinite(self.lr)):
+            raise TunerError(f"lr must be a positive finite number, got {self.lr}")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise TunerError(f"betas must be two numbers in [0, 1), got {self.betas}")
+        if self.weight_decay < 0.0:
+            raise TunerError(f"weight_decay must be >= 0, got {self.weight_decay}")
+        if self.n_tokens < 1:
+            raise TunerError(f"n_tokens must be >= 1, got {self.n_tokens}")
+        if self.iters_per_keyframe < 1:
+            raise TunerError(f"iters_per_keyframe must be >= 1, got {self.iters_per_keyframe}")
+        if self.reduction not in ("mean", "sum"):
+            raise TunerError(f"reduction must be 'mean' or 'sum', got {self.reduction!r}")
+        if self.backlog not in ("newest", "fifo"):
+            raise TunerError(f"backlog must be 'newest' or 'fifo', got {self.backlog!r}")
+        if self.max_backlog < 1:
+            raise TunerError(f"max_backlog must be >= 1, got {self.max_backlog}")
+        if not self.max_prompt_norm > 0.0:
+            raise TunerError(f"max_prompt_norm must be > 0, got {self.max_prompt_norm}")
+        if not self.max_norm_growth > 1.0:
+            raise TunerError(f"max_norm_growth must be > 1, got {self.max_norm_growth}")
+        if not self.max_grad_norm > 0.0:
+            raise TunerError(f"max_grad_norm must be > 0, got {self.max_grad_norm}")
+
+    @property
+    def uses_local(self) -> bool:
+        """True when the local loss (Eq. 4) enters the objective."""
+        return self.mode in ("local", "full")
+
+    @property
+    def uses_global(self) -> bool:
+        """True when the global loss (Eq. 5) enters the objective."""
+        return self.mode in ("global", "full")
+
+    @property
+    def weights(self) -> tuple[float, float]:
+        """(w_local, w_global) of the total loss for this mode: (λ, 1-λ) in ``full``, (1, 0) / (0, 1) otherwise."""
+        if self.mode == "full":
+            return self.lam, 1.0 - self.lam
+        if self.mode == "local":
+            return 1.0, 0.0
+        if self.mode == "global":
+            return 0.0, 1.0
+        return 0.0, 0.0
+
+    @classmethod
+    def paper(cls, **overrides: object) -> TuningConfig:
+        """The paper's literal behaviour: Σ_z reduction, all pixels, no confidence weighting, no scale alignment,
+        one (h1, h2) draw per keyframe."""
+        base = cls(reduction="sum", local_min_conf=-math.inf, global_conf_weighted=False, align_scale=False,
+                   resample_per_iter=False)
+        return replace(base, **overrides)  # type: ignore[arg-type]

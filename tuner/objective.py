@@ -1,0 +1,136 @@
+"""One evaluation of the tuning objective: the forward passes of Algorithm 1 for one new keyframe, with a prompt.
+
+For a new keyframe K^l, its predecessor K^(l-1) (whose fused pointmap is now complete) and two distinct earlier
+keyframes K^h1, K^h2:
+
+* local:  view 1 of ``decode(enc(K^(l-1)), enc(K^l))`` against the fused pointmap of K^(l-1)      (Eq. 4)
+* global: view 1 of ``decode(enc(K^l), enc(K^h1))`` against view 1 of ``decode(enc(K^l), enc(K^h2))`` (Eq. 5)
+* total:  ``w_local·L_local + w_global·L_global`` with the mode's weights (``TuningConfig.weights``); a term that
+  cannot be formed (no fused pointmap yet, fewer than two earlier keyframes) is left out.
+
+Every image is encoded once per evaluation with the same prompt (the prompt conditions both views of each pair), so
+the gradient reaches the prompt through all encoders on the path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from tuner.config import TunerError, TuningConfig
+from tuner.losses import global_loss, local_loss
+from tuner.net import PromptableNet
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframeData:
+    """What the tuner keeps of one keyframe.
+
+    ``image`` ``[3, H, W]`` float in [-1, 1] (network input); ``pts`` the fused pointmap ``[H, W, 3]`` in the
+    keyframe's own camera frame (network units) or None while not fused; ``conf`` the fused confidence ``[H, W]``
+    or None.
+    """
+
+    kf_id: int
+    image: Tensor
+    pts: Tensor | None = None
+    conf: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.image.ndim != 3 or self.image.shape[0] != 3:
+            raise TunerError(f"keyframe {self.kf_id}: image must be [3, H, W] in [-1, 1], got "
+                             f"{tuple(self.image.shape)}")
+        hw = tuple(self.image.shape[1:])
+        if self.pts is not None and tuple(self.pts.shape) != (*hw, 3):
+            raise TunerError(f"keyframe {self.kf_id}: fused pointmap must be [H, W, 3] = {(*hw, 3)}, got "
+                             f"{tuple(self.pts.shape)}")
+        if self.conf is not None and tuple(self.conf.shape) != hw:
+            raise TunerError(f"keyframe {self.kf_id}: fused confidence must be [H, W] = {hw}, got "
+                             f"{tuple(self.conf.shape)}")
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """The keyframes one evaluation uses: ``cur`` = K^l; ``prev`` = K^(l-1) (None: no local term);
+    ``h1``, ``h2`` = the two earlier keyframes of the global term (both None: no global term)."""
+
+    cur: KeyframeData
+    prev: KeyframeData | None = None
+    h1: KeyframeData | None = None
+    h2: KeyframeData | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class LossTerms:
+    """Result of one evaluation: scalar tensors (attached to the prompt's graph when it requires grad)."""
+
+    total: Tensor
+    local: Tensor | None
+    global_: Tensor | None
+
+    def floats(self) -> dict[str, float | None]:
+        """Plain floats ``{"total", "local", "global"}`` (None for a term left out)."""
+        return {"total": float(self.total.detach()),
+                "local": None if self.local is None else float(self.local.detach()),
+                "global": None if self.global_ is None else float(self.global_.detach())}
+
+
+def has_local(sample: Sample) -> bool:
+    """True when the sample can form the local term (predecessor with a fused pointmap)."""
+    return sample.prev is not None and sample.prev.pts is not None
+
+
+def has_global(sample: Sample) -> bool:
+    """True when the sample can form the global term (two distinct earlier keyframes)."""
+    return sample.h1 is not None and sample.h2 is not None and sample.h1.kf_id != sample.h2.kf_id
+
+
+def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, config: TuningConfig,
+                       use_local: bool | None = None, use_global: bool | None = None) -> LossTerms:
+    """Evaluate the objective for ``sample`` with ``prompt`` ``[L, N, D]``.
+
+    ``use_local`` / ``use_global`` default to the config's mode and the sample's availability; pass True to force
+    a term (it must then be available) or False to skip it. ``total`` always uses the mode's weights, so in mode
+    ``off`` (weights 0) it is 0 while the forced terms are still measured.
+    """
+    want_local = config.uses_local if use_local is None else use_local
+    want_global = config.uses_global if use_global is None else use_global
+    do_local = want_local and has_local(sample)
+    do_global = want_global and has_global(sample)
+    if use_local and not has_local(sample):
+        raise TunerError("local loss requested but the previous keyframe has no fused pointmap")
+    if use_global and not has_global(sample):
+        raise TunerError("global loss requested but two distinct earlier keyframes were not given")
+    if not (do_local or do_global):
+        raise TunerError("nothing to evaluate: neither the local nor the global term is available for this sample")
+
+    dtype = prompt.dtype
+    feats: dict[int, object] = {}
+
+    def enc(kf: KeyframeData) -> object:
+        if kf.kf_id not in feats:
+            img = kf.image.to(device=prompt.device, dtype=dtype).unsqueeze(0)
+            feats[kf.kf_id] = net.encode(img, prompt=prompt)
+        return feats[kf.kf_id]
+
+    w_local, w_global = config.weights
+    l_local = l_global = None
+    total = torch.zeros((), dtype=dtype, device=prompt.device)
+    if do_local:
+        assert sample.prev is not None and sample.prev.pts is not None
+        v1, _ = net.decode(enc(sample.prev), enc(sample.cur))
+        fused = sample.prev.pts.to(device=prompt.device, dtype=dtype)
+        conf = None if sample.prev.conf is None else sample.prev.conf.to(device=prompt.device, dtype=dtype)
+        l_local = local_loss(v1.pts3d[0], fused, conf, min_conf=config.local_min_conf, reduction=config.reduction,
+                             align_scale=config.align_scale)
+        total = total + w_local * l_local
+    if do_global:
+        assert sample.h1 is not None and sample.h2 is not None
+        a, _ = net.decode(enc(sample.cur), enc(sample.h1))
+        b, _ = net.decode(enc(sample.cur), enc(sample.h2))
+        l_global = global_loss(a.pts3d[0], b.pts3d[0], conf_h1=a.conf[0], conf_h2=b.conf[0],
+                               conf_weighted=config.global_conf_weighted, reduction=config.reduction)
+        total = total + w_global * l_global
+    return LossTerms(total=total, local=l_local, global_=l_global)

@@ -1,0 +1,330 @@
+"""The tuning component: keyframe store, backlog, AdamW steps on the prompt, safety checks, numbered versions.
+
+It is driven by plain method calls, so the asynchronous worker (``tuner.worker``) and the single-process app share
+it: ``add_keyframe`` / ``update_pointmap`` feed it keyframes, ``step`` trains on the next pending keyframe and, when
+at least one iteration was accepted, publishes a new ``PromptVersion`` (to ``board`` if one is attached).
+
+Algorithm 1, per new keyframe K^l: ``iters_per_keyframe`` iterations of
+  forward passes (``tuner.objective``) → L_total → backward to the prompt only → safety checks → AdamW step.
+Safety (each iteration): a non-finite loss or gradient, a gradient norm above ``max_grad_norm``, or a step that
+leaves the prompt non-finite, above ``max_prompt_norm`` or grown by more than ``max_norm_growth`` is discarded: the
+prompt and the optimizer state are restored to the last good ones and a warning is issued. The network never
+receives gradients (its parameters are frozen; the digest test checks they stay bitwise unchanged).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import random
+import time
+import warnings
+from collections import deque
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import Tensor
+
+from tuner.config import TunerError, TuningConfig
+from tuner.net import PromptableNet, freeze
+from tuner.objective import KeyframeData, Sample, consistency_losses, has_global, has_local
+from tuner.swap import PromptBoard, PromptVersion, check_prompt
+
+
+class TuningWarning(UserWarning):
+    """Issued when a tuning step is discarded by a safety check."""
+
+
+@dataclass
+class StepStats:
+    """Statistics of one keyframe update (for the viewer and the run summary). Losses are floats or None when
+    the term was not formed; ``*_first`` are measured with the prompt the update started from, ``*_last`` at the
+    last accepted iteration."""
+
+    kf_id: int
+    """Keyframe K^l that triggered the update."""
+    version: int
+    """Prompt version after the update (unchanged when nothing was accepted)."""
+    published: bool
+    """True when a new version was published."""
+    iters: int = 0
+    """Iterations run."""
+    accepted: int = 0
+    """Iterations whose step was applied."""
+    discarded: int = 0
+    """Iterations discarded by a safety check."""
+    local_first: float | None = None
+    """L_local at the first iteration."""
+    global_first: float | None = None
+    """L_global at the first iteration."""
+    total_first: float | None = None
+    """L_total at the first iteration."""
+    local_last: float | None = None
+    """L_local at the last accepted iteration (before its step)."""
+    global_last: float | None = None
+    """L_global at the last accepted iteration (before its step)."""
+    total_last: float | None = None
+    """L_total at the last accepted iteration (before its step)."""
+    prompt_norm: float = 0.0
+    """Frobenius norm of the prompt after the update."""
+    step_time_s: float = 0.0
+    """Wall-clock seconds of the whole update."""
+    backlog: int = 0
+    """Keyframes still pending after this update."""
+    dropped: int = 0
+    """Pending keyframes dropped by the backlog policy while choosing this one."""
+    skipped: str = ""
+    """Why no iteration ran (e.g. 'first keyframe'), empty otherwise."""
+    warnings: list[str] = field(default_factory=list)
+    """Safety-check messages of this update."""
+
+    def as_dict(self) -> dict[str, object]:
+        """Plain-data form (msgpack / JSON friendly)."""
+        return asdict(self)
+
+
+class PromptTuner:
+    """Online prompt tuning for one run (one scene).
+
+    Args:
+        net: the frozen network (``PromptableNet``); it is switched to eval mode and its parameters to
+            ``requires_grad=False``. In the asynchronous setting this is the tuner process's own copy.
+        config: the tuning configuration.
+        initial: the starting prompt (e.g. ``prompt_io.load_prompt``); default: the zero prompt of
+            ``config.n_tokens`` tokens. Either way it becomes version 0 of this run.
+        board: optional in-process ``PromptBoard`` that receives every new version (and the initial one).
+    """
+
+    def __init__(self, net: PromptableNet, *, config: TuningConfig, initial: PromptVersion | None = None,
+                 board: PromptBoard | None = None) -> None:
+        if not isinstance(net, torch.nn.Module):
+            raise TunerError(f"the tuner needs the torch network module, got {type(net).__name__}")
+        freeze(net)
+        self.net = net
+        self.config = config
+        zero = net.new_prompt(config.n_tokens)
+        if initial is None:
+            initial = PromptVersion.snapshot(zero, version=0)
+        else:
+            check_prompt(initial.prompt, like=zero)
+        self._prompt = torch.nn.Parameter(initial.prompt.detach().clone().to(dtype=zero.dtype, device=zero.device))
+        self._opt = torch.optim.AdamW([self._prompt], lr=config.lr, betas=config.betas,
+                                      weight_decay=config.weight_decay)
+        self._rng = random.Random(config.seed)
+        self._keyframes: dict[int, KeyframeData] = {}
+        self._order: list[int] = []
+        self._pending: deque[int] = deque()
+        # Versions are numbered per run: 0 is the starting prompt (zero or loaded), each accepted update adds 1.
+        self._latest = PromptVersion.snapshot(self._prompt, version=0,
+                                              meta={"loaded_version": float(initial.version)})
+        self.board = board
+        if board is not None and board.latest() is None:
+            board.publish(self._latest)
+        self.history: list[StepStats] = []
+        """Statistics of every update, in order."""
+        self.dropped_total = 0
+        """Keyframes dropped by the backlog policy so far."""
+
+    # ----------------------------------------------------------------------------------------------- keyframes
+    def add_keyframe(self, *, kf_id: int, image: Tensor, pts: Tensor | None = None,
+                     conf: Tensor | None = None) -> None:
+        """Register keyframe ``kf_id`` (ids increase with time) with its image ``[3, H, W]`` in [-1, 1] and, if
+        already known, its fused pointmap ``[H, W, 3]`` (own camera frame) and confidence ``[H, W]``. A new id is
+        queued for tuning (Algorithm 1 is triggered by every new keyframe); a known id only updates its data."""
+        kf = KeyframeData(kf_id=int(kf_id), image=image.detach(), pts=None if pts is None else pts.detach(),
+                          conf=None if conf is None else conf.detach())
+        if self._order and kf.kf_id not in self._keyframes:
+            first = self._keyframes[self._order[0]]
+            if tuple(first.image.shape) != tuple(kf.image.shape):
+                raise TunerError(f"keyframe {kf.kf_id}: image shape {tuple(kf.image.shape)} differs from the run's "
+                                 f"{tuple(first.image.shape)}; all keyframes of a run share one resolution")
+            if kf.kf_id < self._order[-1]:
+                raise TunerError(f"keyframe id {kf.kf_id} arrives after {self._order[-1]}; ids must increase")
+        if kf.kf_id not in self._keyframes:
+            self._order.append(kf.kf_id)
+            self._enqueue(kf.kf_id)
+        self._keyframes[kf.kf_id] = kf
+
+    def update_pointmap(self, *, kf_id: int, pts: Tensor, conf: Tensor | None = None) -> None:
+        """Replace the fused pointmap ``[H, W, 3]`` and confidence ``[H, W]`` of a registered keyframe."""
+        if kf_id not in self._keyframes:
+            raise TunerError(f"update_pointmap: keyframe {kf_id} is unknown; call add_keyframe first")
+        old = self._keyframes[kf_id]
+        self._keyframes[kf_id] = KeyframeData(kf_id=kf_id, image=old.image, pts=pts.detach(),
+                                              conf=None if conf is None else conf.detach())
+
+    def keyframe(self, kf_id: int) -> KeyframeData:
+        """The stored data of keyframe ``kf_id``."""
+        if kf_id not in self._keyframes:
+            raise TunerError(f"keyframe {kf_id} is unknown")
+        return self._keyframes[kf_id]
+
+    @property
+    def keyframe_ids(self) -> list[int]:
+        """Registered keyframe ids in arrival order."""
+        return list(self._order)
+
+    @property
+    def backlog(self) -> int:
+        """Keyframes waiting for an update."""
+        return len(self._pending)
+
+    def _enqueue(self, kf_id: int) -> None:
+        self._pending.append(kf_id)
+        while len(self._pending) > self.config.max_backlog:
+            self._pending.popleft()
+            self.dropped_total += 1
+
+    # ----------------------------------------------------------------------------------------------- prompt
+    @property
+    def latest(self) -> PromptVersion:
+        """The last published (good) prompt version."""
+        return self._latest
+
+    @property
+    def version(self) -> int:
+        """Number of the last published version."""
+        return self._latest.version
+
+    def sample_for(self, kf_id: int, *, rng: random.Random | None = None) -> Sample:
+        """The sample of keyframe ``kf_id``: its predecessor and, when at least two earlier keyframes exist, two
+        distinct ones drawn uniformly (with ``rng``, default the tuner's own seeded generator)."""
+        if kf_id not in self._keyframes:
+            raise TunerError(f"keyframe {kf_id} is unknown")
+        i = self._order.index(kf_id)
+        prev = self._keyframes[self._order[i - 1]] if i >= 1 else None
+        h1 = h2 = None
+        if i >= 2:
+            a, b = (rng or self._rng).sample(range(i), 2)
+            h1, h2 = self._keyframes[self._order[a]], self._keyframes[self._order[b]]
+        return Sample(cur=self._keyframes[kf_id], prev=prev, h1=h1, h2=h2)
+
+    def _usable(self, sample: Sample) -> bool:
+        return (self.config.uses_local and has_local(sample)) or (self.config.uses_global and has_global(sample))
+
+    # ----------------------------------------------------------------------------------------------- tuning
+    def step(self) -> StepStats | None:
+        """Run the update of the next pending keyframe (backlog policy ``newest``: the newest, dropping the rest;
+        ``fifo``: the oldest). Returns its statistics, or None when nothing is pending."""
+        if not self._pending:
+            return None
+        dropped = 0
+        if self.config.backlog == "newest":
+            kf_id = self._pending.pop()
+            dropped = len(self._pending)
+            self._pending.clear()
+            self.dropped_total += dropped
+        else:
+            kf_id = self._pending.popleft()
+        stats = self.tune_keyframe(kf_id)
+        stats.dropped = dropped
+        return stats
+
+    def tune_keyframe(self, kf_id: int) -> StepStats:
+        """Synchronously run the ``iters_per_keyframe`` iterations triggered by keyframe ``kf_id`` (the inline,
+        deterministic path of Algorithm 1) and publish a new version when at least one step was accepted."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        stats = StepStats(kf_id=kf_id, version=self.version, published=False)
+        sample = self.sample_for(kf_id)
+        if cfg.mode == "off":
+            stats.skipped = "mode off"
+        elif self._order.index(kf_id) == 0:
+            stats.skipped = "first keyframe"
+        elif not self._usable(sample):
+            stats.skipped = f"no {cfg.mode} term available yet"
+        if not stats.skipped:
+            for it in range(cfg.iters_per_keyframe):
+                if it > 0 and cfg.resample_per_iter:
+                    sample = self.sample_for(kf_id)
+                self._iterate(sample, stats)
+            if stats.accepted:
+                self._latest = PromptVersion.snapshot(
+                    self._prompt, version=self._latest.version + 1, kf_id=kf_id,
+                    meta={k: v for k, v in (("local", stats.local_last), ("global", stats.global_last),
+                                            ("total", stats.total_last)) if v is not None})
+                if self.board is not None:
+                    self.board.publish(self._latest)
+                stats.published = True
+        stats.version = self.version
+        stats.prompt_norm = self._latest.norm
+        stats.step_time_s = time.perf_counter() - t0
+        stats.backlog = self.backlog
+        self.history.append(stats)
+        return stats
+
+    def _discard(self, stats: StepStats, why: str) -> None:
+        msg = f"tuning step discarded at keyframe {stats.kf_id}: {why}; keeping the last good prompt " \
+              f"(version {self.version})"
+        warnings.warn(msg, TuningWarning, stacklevel=3)
+        stats.discarded += 1
+        stats.warnings.append(msg)
+
+    def _iterate(self, sample: Sample, stats: StepStats) -> None:
+        cfg = self.config
+        stats.iters += 1
+        self._opt.zero_grad(set_to_none=True)
+        terms = consistency_losses(self.net, self._prompt, sample, config=cfg)
+        vals = terms.floats()
+        if stats.total_first is None:
+            stats.local_first, stats.global_first, stats.total_first = vals["local"], vals["global"], vals["total"]
+        if any(v is not None and not math.isfinite(v) for v in vals.values()):
+            self._discard(stats, f"non-finite loss {vals}")
+            return
+        terms.total.backward()
+        grad = self._prompt.grad
+        gnorm = float(grad.norm()) if grad is not None else 0.0
+        if grad is None or not math.isfinite(gnorm):
+            self._discard(stats, "non-finite prompt gradient")
+            return
+        if gnorm > cfg.max_grad_norm:
+            self._discard(stats, f"prompt gradient norm {gnorm:.3g} above max_grad_norm {cfg.max_grad_norm:.3g}")
+            return
+        before = self._prompt.detach().clone()
+        opt_state = copy.deepcopy(self._opt.state_dict())
+        old_norm = float(before.norm())
+        self._opt.step()
+        new_norm = float(self._prompt.detach().norm())
+        bad = None
+        if not math.isfinite(new_norm) or not bool(torch.isfinite(self._prompt).all()):
+            bad = "the step made the prompt non-finite"
+        elif new_norm > cfg.max_prompt_norm:
+            bad = f"prompt norm {new_norm:.3g} above max_prompt_norm {cfg.max_prompt_norm:.3g}"
+        elif new_norm > cfg.max_norm_growth * old_norm + cfg.max_prompt_norm / 100.0:
+            bad = f"prompt norm exploded from {old_norm:.3g} to {new_norm:.3g} in one step"
+        if bad is not None:
+            with torch.no_grad():
+                self._prompt.copy_(before)
+            self._opt.load_state_dict(opt_state)
+            self._discard(stats, bad)
+            return
+        stats.accepted += 1
+        stats.local_last, stats.global_last, stats.total_last = vals["local"], vals["global"], vals["total"]
+
+    # ----------------------------------------------------------------------------------------------- measuring
+    @torch.no_grad()
+    def measure(self, kf_id: int, *, prompt: Tensor | None = None, h_pairs: list[tuple[int, int]] | None = None,
+                ) -> dict[str, float | None]:
+        """Consistency losses of keyframe ``kf_id`` without updating anything: L_local against its predecessor's
+        fused pointmap and L_global averaged over ``h_pairs`` (keyframe-id pairs; default: every pair of distinct
+        earlier keyframes). ``prompt`` defaults to the latest version. Both terms are measured whatever the mode."""
+        p = (self._latest.prompt if prompt is None else prompt).to(self._prompt)
+        i = self._order.index(kf_id)
+        cur = self._keyframes[kf_id]
+        prev = self._keyframes[self._order[i - 1]] if i >= 1 else None
+        out: dict[str, float | None] = {"local": None, "global": None}
+        s = Sample(cur=cur, prev=prev)
+        if has_local(s):
+            out["local"] = consistency_losses(self.net, p, s, config=self.config, use_local=True,
+                                              use_global=False).floats()["local"]
+        if h_pairs is None:
+            earlier = self._order[:i]
+            h_pairs = [(a, b) for j, a in enumerate(earlier) for b in earlier[j + 1:]]
+        vals = []
+        for a, b in h_pairs:
+            s = Sample(cur=cur, h1=self._keyframes[a], h2=self._keyframes[b])
+            vals.append(consistency_losses(self.net, p, s, config=self.config, use_local=False,
+                                           use_global=True).floats()["global"])
+        if vals:
+            out["global"] = float(sum(v for v in vals if v is not None) / len(vals))
+        return out
