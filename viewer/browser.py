@@ -38,6 +38,18 @@ FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 WebGL) nor ``--host-resolver-rules`` (page loads then hang)."""
 
 
+_DISMISS_JS = """(() => {
+  let n = 0;
+  for (const el of document.querySelectorAll('[role=alert], .mantine-Notification-root')) {
+    if ((el.innerText || '').includes(NEEDLE)) {
+      const b = el.querySelector('button');
+      if (b) { b.click(); n++; }
+    }
+  }
+  return n;
+})()"""
+
+
 def find_chromium() -> str | None:
     """Path of a Chromium-like browser, or None when none is installed."""
     env = os.environ.get("ONLINE3R_CHROMIUM")
@@ -140,12 +152,19 @@ class Browser:
         """A PNG of the page as it is now."""
         return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
 
-    def screenshot(self, out: Path, *, wait_text: tuple[str, ...] = (), timeout_s: float = 60.0,
-                   interval_s: float = 0.7) -> Path:
+    def dismiss_notice(self, text: str = "Software WebGL rendering") -> int:
+        """Close the page's notifications that start with ``text`` (viser warns about software WebGL); returns how
+        many were closed."""
+        js = _DISMISS_JS.replace("NEEDLE", json.dumps(text))
+        res = self.call("Runtime.evaluate", expression=js, returnByValue=True)
+        return int(res.get("result", {}).get("value", 0) or 0)
+
+    def screenshot(self, out: Path, *, wait_text: tuple[str, ...] = (), timeout_s: float = 90.0,
+                   interval_s: float = 0.7, clean: bool = False) -> Path:
         """Save a PNG at ``out`` once every string of ``wait_text`` is on the page and the image stopped changing.
 
         Raises ``ViewerError`` when the texts do not appear within ``timeout_s``; if the image still changes at the
-        deadline (e.g. a live run), the last capture is saved.
+        deadline (e.g. a live run), the last capture is saved. ``clean`` closes viser's software-WebGL notice first.
         """
         out = Path(out)
         deadline = time.monotonic() + timeout_s
@@ -158,6 +177,8 @@ class Browser:
             if time.monotonic() > deadline:
                 raise ViewerError(f"the page never showed {missing!r} within {timeout_s:.0f} s")
             time.sleep(0.2)
+        if clean:
+            self.dismiss_notice()
         last = self.capture()
         while time.monotonic() < deadline:
             time.sleep(interval_s)
@@ -194,8 +215,8 @@ class Browser:
 
 
 def screenshot(url: str, out: Path, *, width: int = 1280, height: int = 800, wait_text: tuple[str, ...] = (),
-               timeout_s: float = 60.0, chromium: str | None = None) -> Path:
+               timeout_s: float = 90.0, chromium: str | None = None, clean: bool = False) -> Path:
     """Open ``url`` in a fresh headless Chromium and save a settled screenshot at ``out`` (see ``Browser``)."""
     with Browser(width=width, height=height, chromium=chromium) as b:
         b.open(url)
-        return b.screenshot(out, wait_text=wait_text, timeout_s=timeout_s)
+        return b.screenshot(out, wait_text=wait_text, timeout_s=timeout_s, clean=clean)

@@ -32,6 +32,7 @@ from ipc.schema import (
     KeyframeUpdated,
     Message,
     PosesUpdated,
+    Shutdown,
     TrackingState,
     TuningStats,
 )
@@ -186,6 +187,11 @@ class LiveViewer:
         """Counts of messages handled and updates drawn, and the viewer's URL."""
         return {"url": self.viewer.url, **dataclasses.asdict(self.counters)}
 
+    @property
+    def info(self) -> dict:
+        """Facts for the app's log and console (the viewer's URL and port)."""
+        return {"url": self.viewer.url, "port": self.viewer.port}
+
     def _record(self, msg: Message) -> None:
         self.counters.received += 1
         if isinstance(msg, TrackingState):
@@ -214,6 +220,8 @@ class LiveViewer:
             if msg.tuning is not None:
                 self._stats.tuning_enabled = bool(msg.tuning)
             self._stats_dirty = True
+        elif isinstance(msg, Shutdown):
+            self.draw(force=True)  # the final state, whatever the rate limit says
         elif isinstance(msg, Finished) and msg.role == "tracker":
             self._stats.status = "finished"
             self._stats_dirty = True

@@ -38,15 +38,15 @@ def viewer_config_from(run_config: dict) -> ViewerConfig:
         raise ViewerError(f"bad viewer options: {e}") from e
 
 
-def make_node(run_config: dict, *, keyframe_buffer=None) -> LiveViewer:
-    """Build the viewer component (serving already) for a run config given as plain data; for single-process runs.
+def make_node(spec: WorkerSpec) -> LiveViewer:
+    """Build the viewer component, already serving, for ``spec`` (its run config and keyframe buffer).
 
-    Raises ``ViewerError`` for bad viewer options.
+    Used by ``run_worker`` and by ``online3r-app --single-process``. Raises ``ViewerError`` for bad viewer options.
     """
     holder: list[LiveViewer] = []
-    viewer = Viewer(config=viewer_config_from(run_config),
+    viewer = Viewer(config=viewer_config_from(spec.config),
                     on_command=lambda c: holder[0].on_command(c) if holder else None)
-    node = LiveViewer(viewer, keyframe_buffer=keyframe_buffer, owns_viewer=True)
+    node = LiveViewer(viewer, keyframe_buffer=spec.keyframe_dir, owns_viewer=True)
     holder.append(node)
     return node
 
@@ -54,7 +54,7 @@ def make_node(run_config: dict, *, keyframe_buffer=None) -> LiveViewer:
 def run_worker(spec: WorkerSpec) -> int:
     """Run the viewer process until the app sends Shutdown; returns the exit code (2 for bad viewer options)."""
     try:
-        node = make_node(spec.config, keyframe_buffer=spec.keyframe_dir)
+        node = make_node(spec)
     except ViewerError as e:
         link = WorkerLink(spec, subscribe=())
         link.error(str(e), bad_input=True)
@@ -62,7 +62,7 @@ def run_worker(spec: WorkerSpec) -> int:
         return 2
     print(f"online3r viewer: {node.viewer.url}", file=sys.stderr, flush=True)
     try:
-        return run_node(spec, node, info={"url": node.viewer.url, "port": node.viewer.port})
+        return run_node(spec, node, info=node.info)
     except KeyboardInterrupt:
         node.close()
         return 130

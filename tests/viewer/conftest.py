@@ -74,3 +74,58 @@ def make_viewer():
     yield make
     for v in made:
         v.close()
+
+
+def write_oracle_run(out, data_dir, *, every: int = 25, size=(256, 192), n_keyframes: int = 10):
+    """Write a run folder in ``online3r-app``'s output layout from 7-Scenes frames, the way the oracle predictor
+    sees them: pointmap = depth back-projected in the camera frame, pose = ground truth, confidence from depth
+    validity. Frames ``0, every, 2*every, ...`` (in file order) become keyframes."""
+    import json
+
+    import cv2
+
+    from viewer.convert import pose_from_matrix
+
+    out.mkdir(parents=True, exist_ok=True)
+    kdir = out / "keyframes"
+    kdir.mkdir(exist_ok=True)
+    seq = data_dir / "seq-01"
+    colours = sorted(seq.glob("frame-*.color.jpg"))
+    K = np.loadtxt(data_dir / "camera-intrinsics.txt")
+    w, h = size
+    sx, sy = w / 640.0, h / 480.0
+    fx, fy, cx, cy = K[0, 0] * sx, K[1, 1] * sy, K[0, 2] * sx, K[1, 2] * sy
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    traj = []
+    for n, f in enumerate(colours):
+        stem = f.name[: -len(".color.jpg")]
+        M = np.loadtxt(seq / f"{stem}.pose.txt")
+        T = pose_from_matrix(M)
+        traj.append((n / 15.0, T))
+        if n % every or n // every >= n_keyframes:
+            continue
+        bgr = cv2.resize(cv2.imread(str(f)), (w, h), interpolation=cv2.INTER_AREA)
+        depth = cv2.resize(cv2.imread(str(seq / f"{stem}.depth.png"), cv2.IMREAD_UNCHANGED), (w, h),
+                           interpolation=cv2.INTER_NEAREST).astype(np.float32) / 1000.0
+        depth[depth > 10] = 0
+        pm = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], axis=-1).astype(np.float32)
+        conf = np.where(depth > 0, 1.0 + 4.0 / np.maximum(depth, 0.3), 0.0).astype(np.float32)
+        i = n // every
+        cv2.imwrite(str(kdir / f"{i:06d}.png"), bgr)
+        np.savez(kdir / f"{i:06d}.npz", pointmap=pm, conf=conf, T_world_cam=T, timestamp=np.float64(n / 15.0),
+                 frame_index=np.int64(n))
+    with open(out / "trajectory.txt", "w") as fh:
+        fh.write("# online3r trajectory: every frame, T_world_cam\n")
+        for t, T in traj:
+            fh.write(f"{t:.6f} " + " ".join(f"{x:.9f}" for x in T[:7]) + "\n")
+    summary = {"frames": len(traj), "keyframes": n_keyframes, "fps": 15.0, "relocalisations": 0,
+               "backend_solves": 12, "prompt_versions": [{"version": k} for k in range(1, 5)],
+               "tuning": {"steps": 1, "last": {"version": 4, "step": 4, "losses": {"local": 0.2}, "seconds": 0.1}}}
+    (out / "summary.json").write_text(json.dumps(summary))
+    return out
+
+
+@pytest.fixture(scope="session")
+def redkitchen_run(shared_dir, tmp_path_factory):
+    """A run folder (output layout of online3r-app) from 10 real 7-Scenes keyframes (see ``write_oracle_run``)."""
+    return write_oracle_run(tmp_path_factory.mktemp("redkitchen_run"), shared_dir / "data" / "7scenes_redkitchen")
