@@ -63,8 +63,13 @@ class InlineResult:
 
 @torch.no_grad()
 def _predict(net: PromptableNet, a: Tensor, b: Tensor, prompt: Tensor) -> tuple[Tensor, Tensor]:
-    v1, _ = net.decode(net.encode(a.unsqueeze(0), prompt=prompt), net.encode(b.unsqueeze(0), prompt=prompt))
-    return v1.pts3d[0].detach(), v1.conf[0].detach()
+    fa, fb = net.encode(a.unsqueeze(0), prompt=prompt), net.encode(b.unsqueeze(0), prompt=prompt)
+    if hasattr(net, "pointmap1"):
+        pts, conf = net.pointmap1(fa, fb)  # type: ignore[attr-defined]
+    else:
+        v1, _ = net.decode(fa, fb)
+        pts, conf = v1.pts3d, v1.conf
+    return pts[0].detach().clone(), conf[0].detach().clone()
 
 
 def run_inline(frames: Sequence[Tensor], *, tuner: PromptTuner, keyframe_every: int,

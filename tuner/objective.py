@@ -116,21 +116,29 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
         return feats[kf.kf_id]
 
     w_local, w_global = config.weights
+    def view1(f1: object, f2: object) -> tuple[Tensor, Tensor]:
+        # view 1's pointmap [1, H, W, 3] and confidence [1, H, W]; the model's pointmap1 skips head 2 and the
+        # descriptor MLP, which the losses do not use
+        if hasattr(net, "pointmap1"):
+            return net.pointmap1(f1, f2)  # type: ignore[attr-defined]
+        v, _ = net.decode(f1, f2)
+        return v.pts3d, v.conf
+
     l_local = l_global = None
     total = torch.zeros((), dtype=dtype, device=prompt.device)
     if do_local:
         assert sample.prev is not None and sample.prev.pts is not None
-        v1, _ = net.decode(enc(sample.prev), enc(sample.cur))
+        pts_prev, _ = view1(enc(sample.prev), enc(sample.cur))
         fused = sample.prev.pts.to(device=prompt.device, dtype=dtype)
         conf = None if sample.prev.conf is None else sample.prev.conf.to(device=prompt.device, dtype=dtype)
-        l_local = local_loss(v1.pts3d[0], fused, conf, min_conf=config.local_min_conf, reduction=config.reduction,
+        l_local = local_loss(pts_prev[0], fused, conf, min_conf=config.local_min_conf, reduction=config.reduction,
                              align_scale=config.align_scale)
         total = total + w_local * l_local
     if do_global:
         assert sample.h1 is not None and sample.h2 is not None
-        a, _ = net.decode(enc(sample.cur), enc(sample.h1))
-        b, _ = net.decode(enc(sample.cur), enc(sample.h2))
-        l_global = global_loss(a.pts3d[0], b.pts3d[0], conf_h1=a.conf[0], conf_h2=b.conf[0],
+        pts_a, conf_a = view1(enc(sample.cur), enc(sample.h1))
+        pts_b, conf_b = view1(enc(sample.cur), enc(sample.h2))
+        l_global = global_loss(pts_a[0], pts_b[0], conf_h1=conf_a[0], conf_h2=conf_b[0],
                                conf_weighted=config.global_conf_weighted, reduction=config.reduction)
         total = total + w_global * l_global
     return LossTerms(total=total, local=l_local, global_=l_global)

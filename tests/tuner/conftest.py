@@ -11,6 +11,15 @@ import torch
 from tuner_toynet import ToyNet
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: on the shared 2-core CPU, multi-threaded kernels stall under contention."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def load_frames(root: Path, *, kind: str, start: int, count: int, stride: int, width: int, height: int,
                 dtype: torch.dtype = torch.float32) -> list[torch.Tensor]:
     """``count`` frames ``[3, height, width]`` in [-1, 1] from a shared sequence (``7scenes`` or ``tum``)."""
