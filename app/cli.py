@@ -97,7 +97,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns (and exits with) the exit code."""
-    from app.outputs import OutputError
+    from app.outdir import OutputError
     from app.run import run
     from frontend.sources import SourceError
 

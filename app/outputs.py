@@ -21,8 +21,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -31,40 +29,12 @@ import numpy as np
 import torch
 
 from app.metrics import ate
+from app.outdir import OutputError, prepare_out_dir  # noqa: F401  (re-exported)
 from app.recorder import RunRecorder
 from evaluation.tum_io import write_tum
 from geometry import sim3
 
 log = logging.getLogger("online3r.app")
-
-
-class OutputError(ValueError):
-    """The output folder cannot be created or written."""
-
-
-def prepare_out_dir(out: str | None, *, base: str | Path = "online3r-runs") -> Path:
-    """Create (or reuse, if empty) the output folder and check it is writable; a fresh timestamped folder under
-    ``base`` when ``out`` is None. Raises :class:`OutputError` with what to do."""
-    if out is None:
-        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-        path = Path(base) / stamp
-        n = 1
-        while path.exists():
-            path = Path(base) / f"{stamp}-{n}"
-            n += 1
-    else:
-        path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise OutputError(f"--out {path} exists and is not a folder; pass a folder path")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise OutputError(f"cannot write to the output folder {path}: {exc.strerror or exc}; pass a writable "
-                          "--out") from exc
-    return path
 
 
 def _tum_rows(poses8: np.ndarray) -> np.ndarray:

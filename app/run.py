@@ -22,8 +22,7 @@ from app.lifecycle import (
     load_role,
     setup_logging,
 )
-from app.outputs import OutputError, prepare_out_dir, write_outputs
-from app.runtime import RunOutcome
+from app.outdir import OutputError, prepare_out_dir
 
 log = logging.getLogger("online3r.app")
 
@@ -42,6 +41,14 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
             model.predictor = "oracle"
             notes.append("demo: the bundled demo network is not available yet, so this demo runs the ORACLE "
                          "predictor (ground-truth depth and poses of the demo sequence), not a network")
+    if src.video is not None:
+        check_file(src.video, what="video")
+    if src.dataset is not None and not Path(src.dataset).exists():
+        raise BadInput(f"dataset {src.dataset} does not exist; pass a dataset sequence folder")
+    if src.calib is not None:
+        check_file(src.calib, what="--calib file")
+    if model.prompt is not None:
+        check_file(model.prompt, what="--prompt file")
     if model.predictor == "network":
         if model.checkpoint is None:
             ck = demo.demo_checkpoint()
@@ -50,12 +57,6 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
                                "--checkpoint FILE (a MASt3R checkpoint) or --predictor oracle")
             model.checkpoint = str(ck)
         model.checkpoint = str(check_checkpoint(model.checkpoint))
-    if model.prompt is not None:
-        check_file(model.prompt, what="--prompt file")
-    if src.calib is not None:
-        check_file(src.calib, what="--calib file")
-    if src.video is not None:
-        check_file(src.video, what="video")
     return notes
 
 
@@ -76,7 +77,7 @@ def choose_roles(cfg: RunConfig) -> tuple[list[str], list[str]]:
     else:
         roles.append("backend")
     if cfg.tuning.mode != "off":
-        if cfg.model.predictor == "oracle":
+        if cfg.model.predictor == "oracle" and "tuner" not in overrides:
             notes.append("tuning is off: the oracle predictor has no network prompt to tune")
         elif load_role("tuner", overrides) is None:
             notes.append("the tuner (tuner/worker.py) is not installed: running without prompt tuning")
@@ -100,8 +101,8 @@ def run(cfg: RunConfig) -> int:
     t_wall = time.perf_counter()
     cfg.validate()
     notes = resolve_inputs(cfg)
-    cfg.model.device = _device(cfg.model.device)
     out_dir = prepare_out_dir(cfg.output.out)
+    cfg.model.device = _device(cfg.model.device)
     log_file = out_dir / "run.log"
     setup_logging(log_file, level=cfg.log_level)
     for n in notes:
@@ -136,7 +137,7 @@ def run(cfg: RunConfig) -> int:
     keyframe_dir = default_buffer_dir()
     plain = cfg.to_dict()
     stop = StopFlag().install()
-    outcome: RunOutcome | None = None
+    outcome: Any = None
     code = EXIT_INTERNAL
     try:
         if cfg.runtime.single_process:
@@ -168,8 +169,10 @@ def run(cfg: RunConfig) -> int:
     return code
 
 
-def _finish(cfg: RunConfig, outcome: RunOutcome, *, out_dir: Path, keyframe_dir: Path, ground_truth: Any,
+def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, ground_truth: Any,
             t_wall: float, roles: list[str], notes: list[str]) -> int:
+    from app.outputs import write_outputs
+
     code = outcome.exit_code
     extra = {
         "exit_code": code,

@@ -36,13 +36,16 @@ class GroundTruthTracker:
     def process(self, frame) -> TrackResult:
         if self.delay_s:
             time.sleep(self.delay_s)
-        T = sim3.from_matrix(torch.from_numpy(np.asarray(frame.T_world_cam_gt))).numpy()
+        if frame.T_world_cam_gt is not None:
+            T = sim3.from_matrix(torch.from_numpy(np.asarray(frame.T_world_cam_gt))).numpy()
+        else:  # no ground truth (a video): a straight line
+            T = np.array([0.01 * frame.index, 0, 0, 0, 0, 0, 1, 1], np.float64)
         new = None
         if self.n % KF_EVERY == 0:
-            fx, fy, cx, cy = frame.intrinsics
-            h, w = frame.depth.shape
+            h, w = frame.rgb.shape[:2]
+            fx, fy, cx, cy = frame.intrinsics or (w, w, (w - 1) / 2, (h - 1) / 2)
             v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-            z = frame.depth
+            z = frame.depth if frame.depth is not None else np.ones((h, w), np.float32)
             pts = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1).astype(np.float32)
             conf = np.where(z > 0, 3.0, 1.0).astype(np.float32)
             new = NewKeyframe(rgb=frame.rgb.copy(), pointmap=pts, conf=conf, T_world_cam=T)

@@ -1,0 +1,175 @@
+"""Fault handling of online3r-app: dead workers, interrupts, truncated input, bad output folder, busy port, bad
+checkpoint. Every case must end with a clear message and the documented exit code, never a traceback."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+from helpers import HERE, REPO, cli, summary, tum_lines, write_config
+
+SLOW = {"ONLINE3R_TEST_SLOW": "0.12"}  # seconds per tracked frame, so that faults land mid-run
+
+
+def _popen(args, env):
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), e.get("PYTHONPATH", "")])
+    e.update(env)
+    return subprocess.Popen([sys.executable, "-m", "app.cli", *args], cwd=REPO, env=e, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_ready(out, roles, proc, timeout=150):
+    """pids of ``roles`` once all of them answered the handshake (read from run.log)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        log = (out / "run.log").read_text() if (out / "run.log").exists() else ""
+        pids = {m.group(1): int(m.group(2)) for m in re.finditer(r"(\w+) ready \(pid (\d+)\)", log)}
+        if all(r in pids for r in roles):
+            return pids
+        if proc.poll() is not None:
+            raise AssertionError(f"app exited early: {proc.communicate()}")
+        time.sleep(0.1)
+    raise AssertionError("workers never became ready")
+
+
+def _run_args(kitchen, out, cfg, n=60):
+    return ["--dataset", str(kitchen), "--max-frames", str(n), "--predictor", "oracle", "--no-viewer",
+            "--out", str(out), "--config", str(cfg)]
+
+
+def _no_traceback(text):
+    assert "Traceback" not in text, text
+
+
+@pytest.mark.slow
+def test_kill_9_tuner_run_completes_with_warning(tmp_path, kitchen):
+    out = tmp_path / "out"
+    p = _popen(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), SLOW)
+    pids = _wait_ready(out, ["tracker", "backend", "tuner", "ingest"], p)
+    time.sleep(1.5)
+    os.kill(pids["tuner"], signal.SIGKILL)
+    stdout, stderr = p.communicate(timeout=200)
+    assert p.returncode == 0, stderr
+    assert "tuner process died" in stderr and "last prompt" in stderr
+    s = summary(out)
+    assert s["frames"] == 60 and len(tum_lines(out / "trajectory.txt")) == 60
+    assert any(f["role"] == "tuner" and not f["fatal"] for f in s["failures"])
+    _no_traceback(stderr)
+
+
+@pytest.mark.slow
+def test_kill_backend_stops_with_outputs_and_exit_1(tmp_path, kitchen):
+    out = tmp_path / "out"
+    p = _popen(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), SLOW)
+    pids = _wait_ready(out, ["tracker", "backend", "ingest"], p)
+    time.sleep(1.5)
+    os.kill(pids["backend"], signal.SIGTERM)
+    stdout, stderr = p.communicate(timeout=200)
+    assert p.returncode == 1, stderr
+    assert "backend process died" in stderr
+    s = summary(out)
+    assert 0 < s["frames"] < 60 and s["exit_code"] == 1
+    assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
+    assert (out / "map.ply").exists() and s["keyframes"] >= 1
+    _no_traceback(stderr)
+
+
+@pytest.mark.slow
+def test_sigint_writes_outputs_and_exits_130(tmp_path, kitchen):
+    out = tmp_path / "out"
+    p = _popen(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), SLOW)
+    _wait_ready(out, ["tracker", "backend", "ingest"], p)
+    time.sleep(1.5)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=200)
+    assert p.returncode == 130, stderr
+    s = summary(out)
+    assert 0 < s["frames"] < 60 and s["exit_code"] == 130 and "interrupted" in s["end_reason"]
+    assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
+    _no_traceback(stderr)
+
+
+def _video(path, n=30, truncate=None):
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
+    for i in range(n):
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[:, (2 * i) % 64] = 255
+        w.write(img)
+    w.release()
+    if truncate:
+        data = path.read_bytes()
+        path.write_bytes(data[: int(len(data) * truncate)])
+    return path
+
+
+@pytest.mark.slow
+def test_truncated_video_clear_message_and_outputs(tmp_path):
+    video = _video(tmp_path / "cut.avi", truncate=0.6)
+    out = tmp_path / "out"
+    r = cli(["--video", str(video), "--predictor", "oracle", "--no-viewer", "--out", str(out), "--single-process",
+             "--config", str(write_config(tmp_path / "c.yaml"))])
+    assert r.returncode == 0, r.stderr
+    s = summary(out)
+    assert 0 < s["frames"] < 30
+    assert "truncated" in s["end_reason"] and "truncated" in r.stderr
+    assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
+    _no_traceback(r.stderr)
+
+
+def test_unwritable_out_is_exit_2(tmp_path, kitchen):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = cli(["--dataset", str(kitchen), "--predictor", "oracle", "--no-viewer", "--out", str(blocker / "sub")])
+    assert r.returncode == 2
+    assert "output folder" in r.stderr or "--out" in r.stderr
+    _no_traceback(r.stderr)
+
+
+def test_port_in_use_is_exit_2(tmp_path, kitchen):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    port = s.getsockname()[1]
+    try:
+        r = cli(["--dataset", str(kitchen), "--predictor", "oracle", "--no-viewer", "--out", str(tmp_path / "o"),
+                 "--bus", "tcp", "--bus-port", str(port), "--config", str(write_config(tmp_path / "c.yaml"))])
+    finally:
+        s.close()
+    assert r.returncode == 2, r.stderr
+    assert "already in use" in r.stderr
+    _no_traceback(r.stderr)
+
+
+@pytest.mark.parametrize("content", [None, b"", b"not a checkpoint at all, just text"])
+def test_missing_or_bad_checkpoint_is_exit_2(tmp_path, kitchen, content):
+    ck = tmp_path / "net.pth"
+    if content is not None:
+        ck.write_bytes(content)
+    r = cli(["--dataset", str(kitchen), "--checkpoint", str(ck), "--no-viewer", "--out", str(tmp_path / "o")])
+    assert r.returncode == 2
+    assert "checkpoint" in r.stderr
+    _no_traceback(r.stderr)
+
+
+@pytest.mark.parametrize("args,needle", [
+    ([], "exactly one input"),
+    (["--video", "/nonexistent.mp4"], "does not exist"),
+    (["--dataset", "/nonexistent"], "does not exist"),
+    (["--demo", "--video", "x.mp4"], "exactly one input"),
+    (["--stride", "0", "--dataset", "."], "--stride"),
+    (["--tuning", "bogus"], "invalid choice"),
+])
+def test_bad_flags_are_exit_2(args, needle):
+    r = cli(args + ["--no-viewer"])
+    assert r.returncode == 2
+    assert needle in r.stderr
+    _no_traceback(r.stderr)
