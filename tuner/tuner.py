@@ -91,7 +91,7 @@ class PromptTuner:
             ``requires_grad=False``. In the asynchronous setting this is the tuner process's own copy.
         config: the tuning configuration.
         initial: the starting prompt (e.g. ``prompt_io.load_prompt``); default: the zero prompt of
-            ``config.n_tokens`` tokens. Either way it becomes version 0 of this run.
+            ``config.n_tokens`` tokens (version 0). Each accepted update publishes the next version number.
         board: optional in-process ``PromptBoard`` that receives every new version (and the initial one).
     """
 
@@ -114,9 +114,9 @@ class PromptTuner:
         self._keyframes: dict[int, KeyframeData] = {}
         self._order: list[int] = []
         self._pending: deque[int] = deque()
-        # Versions are numbered per run: 0 is the starting prompt (zero or loaded), each accepted update adds 1.
-        self._latest = PromptVersion.snapshot(self._prompt, version=0,
-                                              meta={"loaded_version": float(initial.version)})
+        # Numbering continues from the starting version (0 for the zero prompt, the saved number for a loaded one),
+        # so versions stay monotonic for a tracker that already holds the loaded prompt under either number.
+        self._latest = PromptVersion.snapshot(self._prompt, version=initial.version)
         self.board = board
         if board is not None and board.latest() is None:
             board.publish(self._latest)
@@ -163,6 +163,17 @@ class PromptTuner:
     def keyframe_ids(self) -> list[int]:
         """Registered keyframe ids in arrival order."""
         return list(self._order)
+
+    def next_pending(self) -> int | None:
+        """The keyframe ``step`` would train on next (per the backlog policy), or None."""
+        if not self._pending:
+            return None
+        return self._pending[-1] if self.config.backlog == "newest" else self._pending[0]
+
+    def predecessor(self, kf_id: int) -> int | None:
+        """The keyframe registered just before ``kf_id`` (K^(l-1) of K^l), or None for the first."""
+        i = self._order.index(kf_id)
+        return self._order[i - 1] if i >= 1 else None
 
     @property
     def backlog(self) -> int:
