@@ -21,8 +21,11 @@ import subprocess
 import tempfile
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
+import cv2
+import numpy as np
 from websockets.sync.client import connect
 
 from viewer.errors import ViewerError
@@ -159,12 +162,14 @@ class Browser:
         res = self.call("Runtime.evaluate", expression=js, returnByValue=True)
         return int(res.get("result", {}).get("value", 0) or 0)
 
-    def screenshot(self, out: Path, *, wait_text: tuple[str, ...] = (), timeout_s: float = 90.0,
-                   interval_s: float = 0.7, clean: bool = False) -> Path:
-        """Save a PNG at ``out`` once every string of ``wait_text`` is on the page and the image stopped changing.
+    def screenshot(self, out: Path, *, wait_text: tuple[str, ...] = (), until: Callable[[bytes], bool] | None = None,
+                   timeout_s: float = 90.0, interval_s: float = 0.7, clean: bool = False) -> Path:
+        """Save a PNG at ``out`` once every string of ``wait_text`` is on the page, ``until(png)`` (if given) holds
+        for a capture, and the next capture is identical (the page settled).
 
-        Raises ``ViewerError`` when the texts do not appear within ``timeout_s``; if the image still changes at the
-        deadline (e.g. a live run), the last capture is saved. ``clean`` closes viser's software-WebGL notice first.
+        Raises ``ViewerError`` when the texts do not appear or ``until`` never holds within ``timeout_s``; if the
+        image still changes at the deadline (e.g. a live run), the last capture that satisfied ``until`` is saved.
+        ``clean`` closes viser's software-WebGL notice first.
         """
         out = Path(out)
         deadline = time.monotonic() + timeout_s
@@ -179,15 +184,24 @@ class Browser:
             time.sleep(0.2)
         if clean:
             self.dismiss_notice()
-        last = self.capture()
-        while time.monotonic() < deadline:
-            time.sleep(interval_s)
+        good: bytes | None = None
+        last = b""
+        while True:
             png = self.capture()
-            if png == last:
+            ok = until is None or until(png)
+            if ok and png == last:
+                good = png
                 break
+            if ok:
+                good = png
             last = png
+            if time.monotonic() > deadline:
+                break
+            time.sleep(interval_s)
+        if good is None:
+            raise ViewerError(f"the page never looked ready within {timeout_s:.0f} s")
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(last)
+        out.write_bytes(good)
         return out
 
     def close(self) -> None:
@@ -215,8 +229,26 @@ class Browser:
 
 
 def screenshot(url: str, out: Path, *, width: int = 1280, height: int = 800, wait_text: tuple[str, ...] = (),
-               timeout_s: float = 90.0, chromium: str | None = None, clean: bool = False) -> Path:
+               until: Callable[[bytes], bool] | None = None, timeout_s: float = 90.0, chromium: str | None = None,
+               clean: bool = False) -> Path:
     """Open ``url`` in a fresh headless Chromium and save a settled screenshot at ``out`` (see ``Browser``)."""
     with Browser(width=width, height=height, chromium=chromium) as b:
         b.open(url)
-        return b.screenshot(out, wait_text=wait_text, timeout_s=timeout_s, clean=clean)
+        return b.screenshot(out, wait_text=wait_text, until=until, timeout_s=timeout_s, clean=clean)
+
+
+def png_to_rgb(png: bytes) -> np.ndarray:
+    """Decode PNG bytes to an RGB ``uint8 [H, W, 3]`` array."""
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ViewerError("not a PNG image")
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+def map_drawn(png: bytes, *, panel_width: int = 440, fraction: float = 0.05) -> bool:
+    """True when at least ``fraction`` of the 3D view (left of the side panel) differs clearly from the white
+    background, i.e. the map has been rendered."""
+    img = png_to_rgb(png)
+    h, w = img.shape[:2]
+    view = img[h // 5:, : max(w - panel_width, w // 2)].astype(np.int16)
+    return float((np.abs(view - 255).max(axis=-1) > 30).mean()) >= fraction

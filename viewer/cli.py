@@ -92,10 +92,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"online3r-view: {len(run.keyframes)} keyframes, {viewer.scene.shown_points()} points drawn",
               file=sys.stderr)
         if args.screenshot is not None:
-            from viewer.browser import screenshot
+            from viewer.browser import map_drawn, screenshot
 
             screenshot(viewer.url, args.screenshot, width=size[0], height=size[1],
-                       wait_text=("backend iterations", "last keyframe"), clean=True)
+                       wait_text=("backend iterations", "last keyframe"), until=map_drawn, clean=True)
             print(f"online3r-view: wrote {args.screenshot}", file=sys.stderr)
             return EXIT_OK
         print(f"online3r-view: open {viewer.url} (Ctrl-C to stop)", flush=True)

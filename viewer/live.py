@@ -265,6 +265,9 @@ class LiveViewer:
                 v.add_keyframe(kf)
                 self.counters.keyframes_drawn += 1
                 self._kf_updates.pop(kf_id, None)
+        if self._new_kfs:
+            # new browsers start looking at the whole map; the first few keyframes also move the connected ones
+            v.frame_map(move_clients=len(v.scene.keyframe_ids) <= 3)
         self._new_kfs.clear()
         known = set(v.scene.keyframe_ids)
         for kf_id, upd in sorted(self._kf_updates.items()):

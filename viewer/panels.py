@@ -51,7 +51,9 @@ class Panels:
         self._lock = threading.Lock()
         gui = server.gui
         with gui.add_folder("Camera", order=1):
-            self._current_img = gui.add_image(_blank(self._side), label="current frame", format="jpeg")
+            # hidden until a frame image arrives (the runtime may send frames without images)
+            self._current_img = gui.add_image(_blank(self._side), label="current frame", format="jpeg",
+                                              visible=False)
             self._keyframe_img = gui.add_image(_blank(self._side), label="last keyframe", format="jpeg")
         with gui.add_folder("Statistics", order=2):
             self._stats_md = gui.add_markdown(stats_markdown(RunStats()))
@@ -69,6 +71,8 @@ class Panels:
         img = convert.resize_longest(rgb, self._side)
         with self._lock:
             self._current_img.image = img
+            if not self._current_img.visible:
+                self._current_img.visible = True
 
     def set_keyframe_image(self, rgb: np.ndarray) -> None:
         """Show the last keyframe's image (``uint8 [H, W, 3]``)."""

@@ -122,6 +122,17 @@ class MapScene:
                 return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
             return np.concatenate(pts), np.concatenate(cols)
 
+    def world_sample(self, n: int) -> np.ndarray:
+        """About ``n`` of the drawn points in the world frame, ``[M, 3]`` float32 (for framing the view)."""
+        with self._lock:
+            total = self.shown_points()
+            if total == 0:
+                return np.zeros((0, 3), np.float32)
+            step = max(1, total // max(n, 1))
+            parts = [convert.transform_points(k.pose, k.points[k.shown[::step]])
+                     for k in self._kfs.values() if k.shown is not None and len(k.shown)]
+            return np.concatenate(parts)
+
     # ------------------------------------------------------------------------------------------------- keyframes
 
     def set_keyframe(self, kf: KeyframeData) -> None:

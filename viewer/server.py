@@ -99,7 +99,7 @@ class Viewer:
 
     def frame_map(self, *, move_clients: bool = False) -> bool:
         """Point the initial view at the drawn map (from behind and above its cameras); False if there is none."""
-        pts, _ = self.scene.world_points()
+        pts = self.scene.world_sample(50_000)
         if len(pts) == 0:
             return False
         centres = np.stack([self.scene.keyframe_pose(i)[:3] for i in self.scene.keyframe_ids])

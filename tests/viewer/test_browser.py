@@ -5,7 +5,7 @@ import pytest
 from conftest import PALETTE, synthetic_keyframe
 from pixels import count_colour, load_rgb
 
-from viewer.browser import Browser
+from viewer.browser import Browser, png_to_rgb
 from viewer.state import FrameData, RunStats, TuningSample
 
 pytestmark = pytest.mark.browser
@@ -27,6 +27,14 @@ def _feed(v, ids):
 READY = ("backend iterations", "last keyframe")
 
 
+def shows(ids, min_pixels=1000):
+    """Screenshot condition: every keyframe in ``ids`` is drawn (its colour covers ``min_pixels`` in the 3D view)."""
+    def check(png):
+        img = png_to_rgb(png)
+        return all(count_colour(img, PALETTE[i], x1=PANEL_X) > min_pixels for i in ids)
+    return check
+
+
 def test_points_and_panels_are_drawn_and_a_late_browser_gets_the_whole_map(make_viewer, chromium, tmp_path):
     v = make_viewer(conf_percentile=0.0, point_size=0.03)
     joined = []
@@ -35,7 +43,7 @@ def test_points_and_panels_are_drawn_and_a_late_browser_gets_the_whole_map(make_
     v.frame_map()
     with Browser(width=W, height=H, chromium=chromium) as early:
         early.open(v.url)
-        first = load_rgb(early.screenshot(tmp_path / "first.png", wait_text=READY))
+        first = load_rgb(early.screenshot(tmp_path / "first.png", wait_text=READY, until=shows([0, 1], 2000)))
         for i in (0, 1):
             assert count_colour(first, PALETTE[i], x1=PANEL_X) > 2000, f"keyframe {i} not drawn in the first browser"
         assert count_colour(first, PALETTE[2], x1=PANEL_X) < 50
@@ -48,8 +56,9 @@ def test_points_and_panels_are_drawn_and_a_late_browser_gets_the_whole_map(make_
         v.frame_map(move_clients=True)
         with Browser(width=W, height=H, chromium=chromium) as late_browser:
             late_browser.open(v.url)
-            late = load_rgb(late_browser.screenshot(tmp_path / "late.png", wait_text=READY + ("Display",)))
-        again = load_rgb(early.screenshot(tmp_path / "again.png", wait_text=READY))
+            late = load_rgb(late_browser.screenshot(tmp_path / "late.png", wait_text=READY + ("Display",),
+                                                    until=shows(range(5))))
+        again = load_rgb(early.screenshot(tmp_path / "again.png", wait_text=READY, until=shows(range(5))))
     assert len(set(joined)) == 2, f"expected two distinct browser clients, saw {joined}"
     for name, img in (("late", late), ("early", again)):
         for i in range(5):

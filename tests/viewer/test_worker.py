@@ -1,0 +1,116 @@
+"""The viewer process in a real run setup: broker, spawned worker, handshake, live messages, browser, shutdown."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+
+import numpy as np
+import pytest
+from conftest import PALETTE, synthetic_keyframe
+from pixels import count_colour, load_rgb
+
+from ipc.schema import Control, Finished, Hello, KeyframeAdded, Ready, Shutdown, TrackingState, TuningStats, WorkerError
+from ipc.transport import Broker, BusClient, Endpoints, make_runtime_dir, wait_for
+from ipc.worker_link import WorkerSpec
+from viewer.errors import ViewerError
+from viewer.worker import run_worker, viewer_config_from
+
+
+def _entry(spec: WorkerSpec) -> None:
+    raise SystemExit(run_worker(spec))
+
+
+@pytest.fixture
+def viewer_process(tmp_path):
+    eps = Endpoints.ipc(make_runtime_dir(tmp_path))
+    broker = Broker(eps)
+    app = BusClient(eps, subscribe=[Ready, Control, Finished, WorkerError])
+    spec = WorkerSpec(role="viewer", run_id="v1", endpoints=eps, heartbeat_s=0.2, handshake_timeout_s=60,
+                      config={"viewer": {"enabled": True, "host": "127.0.0.1", "port": 0, "max_update_hz": 20.0,
+                                         "conf_percentile": 0.0, "point_size": 0.03}})
+    proc = mp.get_context("spawn").Process(target=_entry, args=(spec,))
+    proc.start()
+    ready = None
+    deadline = time.monotonic() + 60
+    while ready is None and time.monotonic() < deadline:
+        app.publish(Hello(run_id="v1"))
+        m = app.recv(0.1)
+        if isinstance(m, Ready) and m.role == "viewer":
+            ready = m
+    try:
+        assert ready is not None, "the viewer process never answered Hello"
+        yield app, proc, ready.info["url"]
+    finally:
+        if proc.is_alive():
+            proc.terminate()
+        proc.join(10)
+        app.close()
+        broker.close()
+
+
+def _publish_run(app, n_kf=3):
+    for i in range(n_kf):
+        kf = synthetic_keyframe(i)
+        app.publish(KeyframeAdded(kf_id=i, frame_index=5 * i, timestamp=0.2 * i, T_world_cam=kf.T_world_cam,
+                                  rgb=kf.rgb, pointmap=kf.points_cam, conf=kf.conf, intrinsics=[80, 80, 31.5, 23.5]))
+        for j in range(5):
+            T = kf.T_world_cam.copy()
+            T[0] += 0.2 * j
+            app.publish(TrackingState(index=5 * i + j, timestamp=(5 * i + j) / 30, state="tracking", T_world_cam=T,
+                                      kf_id=i, T_kf_cam=np.r_[0, 0, 0, 0, 0, 0, 1, 1.0], is_keyframe=j == 0,
+                                      n_keyframes=i + 1))
+        app.publish(TuningStats(version=i + 1, step=i + 1, losses={"local": 1.0 / (i + 1)}))
+
+
+def _shutdown(app, proc):
+    app.publish(Shutdown(reason="done"))
+    fin = wait_for(app, [Finished], timeout_s=30, predicate=lambda m: m.role == "viewer")
+    proc.join(30)
+    assert fin is not None and proc.exitcode == 0
+    return fin.summary
+
+
+def test_worker_draws_the_stream_and_finishes(viewer_process):
+    app, proc, url = viewer_process
+    assert url.startswith("http://127.0.0.1:")
+    _publish_run(app)
+    time.sleep(1.0)
+    summary = _shutdown(app, proc)
+    assert summary["keyframes_drawn"] == 3
+    assert summary["frames_seen"] == 15
+    assert 1 <= summary["frames_drawn"] <= 15  # newest-only: some frames may be skipped, never queued
+    assert summary["url"] == url
+
+
+@pytest.mark.browser
+def test_live_page_shows_the_map_and_pause_reaches_the_bus(viewer_process, chromium, tmp_path):
+    from viewer.browser import Browser, png_to_rgb
+
+    app, proc, url = viewer_process
+    _publish_run(app)
+    with Browser(width=1280, height=900, chromium=chromium) as b:
+        b.open(url)
+        def all_drawn(png):
+            img = png_to_rgb(png)
+            return all(count_colour(img, PALETTE[i], x1=840) > 300 for i in range(3))
+
+        img = load_rgb(b.screenshot(tmp_path / "live.png", wait_text=("backend iterations", "last keyframe"),
+                                    until=all_drawn))
+        for i in range(3):
+            assert count_colour(img, PALETTE[i], x1=840) > 300, f"keyframe {i} not drawn"
+        clicked = b.call("Runtime.evaluate", returnByValue=True, expression=(
+            "(() => { const b = [...document.querySelectorAll('button')].find(x => x.innerText.trim() === 'Pause');"
+            " if (!b || b.disabled) return false; b.click(); return true; })()"))
+        assert clicked["result"]["value"] is True, "no enabled Pause button on the live page"
+        ctl = wait_for(app, [Control], timeout_s=20, predicate=lambda m: m.paused is True)
+        assert ctl is not None, "clicking Pause in the browser sent no Control(paused=True)"
+    _shutdown(app, proc)
+
+
+def test_viewer_config_from_run_config():
+    cfg = viewer_config_from({"viewer": {"enabled": True, "host": "0.0.0.0", "port": 9000, "max_points": 5}})
+    assert (cfg.host, cfg.port, cfg.max_points) == ("0.0.0.0", 9000, 5)
+    assert viewer_config_from({}).host == "127.0.0.1"
+    with pytest.raises(ViewerError, match="port"):
+        viewer_config_from({"viewer": {"port": 70000}})
