@@ -146,7 +146,7 @@ class KeyframeGraph:
     def __init__(self, *, Q_conf: float = 1.5) -> None:
         self.Q_conf = float(Q_conf)
         self._edges: list[_Edge] = []
-        self._flat: Correspondences | None = None
+        self._flat: tuple[int | None, Correspondences] | None = None
         self._hw: int | None = None
 
     def __len__(self) -> int:
@@ -209,22 +209,32 @@ class KeyframeGraph:
             self._flat = None
         return n - len(self._edges)
 
-    def correspondences(self) -> Correspondences:
-        """Both directions of every edge, flattened (cached until the graph changes)."""
+    def correspondences(self, *, max_per_edge: int | None = None) -> Correspondences:
+        """Both directions of every edge, flattened (cached until the graph changes).
+
+        ``max_per_edge`` keeps at most that many correspondences per directed edge, evenly strided (None: all).
+        """
         if not self._edges:
             raise BackendError("KeyframeGraph.correspondences: the graph has no edges yet")
-        if self._flat is None:
+        if max_per_edge is not None and max_per_edge < 1:
+            raise BackendError(f"max_per_edge must be >= 1 or None, got {max_per_edge}")
+        if self._flat is None or self._flat[0] != max_per_edge:
             es = self._edges
             ii = [e.i for e in es] + [e.j for e in es]
             jj = [e.j for e in es] + [e.i for e in es]
             ks = [e.k_j for e in es] + [e.k_i for e in es]
             ms = [e.m_j for e in es] + [e.m_i for e in es]
             qs = [e.q_j for e in es] + [e.q_i for e in es]
+            if max_per_edge is not None:
+                strides = [max(1, -(-int(k.numel()) // max_per_edge)) for k in ks]
+                ks = [k[::s] for k, s in zip(ks, strides, strict=True)]
+                ms = [m[::s] for m, s in zip(ms, strides, strict=True)]
+                qs = [q[::s] for q, s in zip(qs, strides, strict=True)]
             counts = torch.tensor([0] + [int(k.numel()) for k in ks], dtype=torch.long)
-            self._flat = Correspondences(
+            self._flat = (max_per_edge, Correspondences(
                 ii=torch.tensor(ii, dtype=torch.long), jj=torch.tensor(jj, dtype=torch.long),
-                offsets=torch.cumsum(counts, 0), k=torch.cat(ks), m=torch.cat(ms), q=torch.cat(qs))
-        return self._flat
+                offsets=torch.cumsum(counts, 0), k=torch.cat(ks), m=torch.cat(ms), q=torch.cat(qs)))
+        return self._flat[1]
 
     def memory_bytes(self) -> int:
         """Bytes held by the stored correspondences (not counting the cached flattened view)."""

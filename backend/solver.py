@@ -58,68 +58,46 @@ class SolveResult:
 
 
 def ray_residuals(P: torch.Tensor, X_i: torch.Tensor, q: torch.Tensor, *, sigma_ray: float, sigma_dist: float
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Ray + distance residuals of predicted points ``P [..., 3]`` against measured points ``X_i [..., 3]``.
 
-    Both are in keyframe ``i``'s camera frame. ``q [...]`` is the match quality (0 marks padding). Returns
-    ``(e [..., 4], J [..., 4, 7], sqrt_info [..., 4])`` with ``J`` the Jacobian of ``e`` w.r.t. a left perturbation
-    ``Exp(delta)·P`` (``delta = [tau, omega, sigma]``). Zero-length points get zero information (no NaN).
+    Both are in keyframe ``i``'s camera frame; ``q [...]`` is the match quality (0 marks padding). Returns
+    ``(e [..., 4], sqrt_info [..., 4])``; zero-length points get zero information and a zero residual (no NaN).
     """
     d = P.norm(dim=-1)
     di = X_i.norm(dim=-1)
     ok = (d > 0) & (di > 0) & (q > 0)
     d_safe = torch.where(ok, d, torch.ones_like(d))
     di_safe = torch.where(ok, di, torch.ones_like(di))
-    r = P / d_safe[..., None]
-    ri = X_i / di_safe[..., None]
-    e = torch.cat([r - ri, (d - di)[..., None]], dim=-1)
+    e = torch.cat([P / d_safe[..., None] - X_i / di_safe[..., None], (d - di)[..., None]], dim=-1)
     e = torch.where(ok[..., None], e, torch.zeros_like(e))
-    rx, ry, rz = r.unbind(-1)
-    inv = 1.0 / d_safe
-    z = torch.zeros_like(d)
-    # Ray rows: [(I - r r^T)/|P| | -[r]x | 0]; distance row: [r^T | 0 | |P|].
-    J = torch.stack([
-        (1 - rx * rx) * inv, -rx * ry * inv, -rx * rz * inv, z, rz, -ry, z,
-        -ry * rx * inv, (1 - ry * ry) * inv, -ry * rz * inv, -rz, z, rx, z,
-        -rz * rx * inv, -rz * ry * inv, (1 - rz * rz) * inv, ry, -rx, z, z,
-        rx, ry, rz, z, z, z, d_safe,
-    ], dim=-1).reshape(*P.shape[:-1], 4, 7)
     sq = torch.sqrt(torch.clamp(q, min=0.0)) * ok
     sqrt_info = torch.stack([sq / sigma_ray, sq / sigma_ray, sq / sigma_ray, sq / sigma_dist], dim=-1)
-    return e, J, sqrt_info
+    return e, sqrt_info
 
 
 def calib_residuals(P: torch.Tensor, target_uv: torch.Tensor, target_z: torch.Tensor, q: torch.Tensor, *,
                     K: Intrinsics, sigma_pixel: float, sigma_depth: float, pixel_border: float, depth_eps: float
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pixel + log-depth residuals of predicted points ``P [..., 3]`` (camera frame of ``i``).
 
     ``target_uv [..., 2]`` is the matched pixel ``(u, v)`` of keyframe ``i`` and ``target_z [...]`` its depth.
-    Returns ``(e [..., 3], J [..., 3, 7], sqrt_info [..., 3])``; points with ``z <= depth_eps``, targets with
-    ``target_z <= depth_eps`` and projections beyond the border get zero information.
+    Returns ``(e [..., 3], sqrt_info [..., 3])``; points with ``z <= depth_eps``, targets with
+    ``target_z <= depth_eps`` and projections beyond the border get zero information and a zero residual.
     """
     x, y, zz = P.unbind(-1)
     ok = (zz > depth_eps) & (target_z > depth_eps) & (q > 0)
     z_safe = torch.where(ok, zz, torch.ones_like(zz))
     zt_safe = torch.where(ok, target_z, torch.ones_like(target_z))
-    xb, yb = x / z_safe, y / z_safe
-    u = K.fx * xb + K.cx
-    v = K.fy * yb + K.cy
+    u = K.fx * x / z_safe + K.cx
+    v = K.fy * y / z_safe + K.cy
     b = pixel_border
     ok = ok & (u > b) & (u < K.width - 1 - b) & (v > b) & (v < K.height - 1 - b)
     e = torch.stack([u - target_uv[..., 0], v - target_uv[..., 1], torch.log(z_safe) - torch.log(zt_safe)], dim=-1)
     e = torch.where(ok[..., None], e, torch.zeros_like(e))
-    iz = 1.0 / z_safe
-    o = torch.zeros_like(zz)
-    fx, fy = K.fx, K.fy
-    J = torch.stack([
-        fx * iz, o, -fx * xb * iz, -fx * xb * yb, fx * (1 + xb * xb), -fx * yb, o,
-        o, fy * iz, -fy * yb * iz, -fy * (1 + yb * yb), fy * xb * yb, fy * xb, o,
-        o, o, iz, yb, -xb, o, torch.ones_like(zz),
-    ], dim=-1).reshape(*P.shape[:-1], 3, 7)
     sq = torch.sqrt(torch.clamp(q, min=0.0)) * ok
     sqrt_info = torch.stack([sq / sigma_pixel, sq / sigma_pixel, sq / sigma_depth], dim=-1)
-    return e, J, sqrt_info
+    return e, sqrt_info
 
 
 def huber_weights(e: torch.Tensor, sqrt_info: torch.Tensor, *, k: float) -> torch.Tensor:
@@ -171,21 +149,24 @@ def subsample(corr: Correspondences, *, max_per_edge: int | None) -> Corresponde
     counts = corr.offsets[1:] - corr.offsets[:-1]
     if counts.numel() == 0 or int(counts.max()) <= max_per_edge:
         return corr
-    e = corr.edge_of()
-    rank = torch.arange(corr.k.numel()) - corr.offsets[:-1][e]
-    stride = torch.clamp(torch.div(counts + max_per_edge - 1, max_per_edge, rounding_mode="floor"), min=1)
-    keep = (rank % stride[e]) == 0
-    new_counts = torch.zeros_like(counts).index_add_(0, e[keep], torch.ones_like(e[keep]))
-    return Correspondences(ii=corr.ii, jj=corr.jj, offsets=torch.cat([counts.new_zeros(1), new_counts.cumsum(0)]),
-                           k=corr.k[keep], m=corr.m[keep], q=corr.q[keep])
+    sel, new_counts = [], []
+    for a, n in zip(corr.offsets[:-1].tolist(), counts.tolist(), strict=True):
+        stride = max(1, -(-n // max_per_edge))
+        idx = torch.arange(a, a + n, stride)
+        sel.append(idx)
+        new_counts.append(idx.numel())
+    keep = torch.cat(sel)
+    offsets = torch.cumsum(torch.tensor([0] + new_counts, dtype=torch.long), 0)
+    return Correspondences(ii=corr.ii, jj=corr.jj, offsets=offsets, k=corr.k[keep], m=corr.m[keep], q=corr.q[keep])
 
 
 def _chunks(corr: Correspondences, hw: int, *, chunk_pixels: int, dtype: torch.dtype, device: torch.device
             ) -> list[_Chunk]:
-    counts = (corr.offsets[1:] - corr.offsets[:-1]).tolist()
-    out: list[_Chunk] = []
-    start = 0
-    n_e = corr.n_edges
+    """Group consecutive directed edges so that ``n_edges x max_count <= chunk_pixels``; pad each group."""
+    counts_t = corr.offsets[1:] - corr.offsets[:-1]
+    counts = counts_t.tolist()
+    bounds: list[tuple[int, int, int]] = []
+    start, n_e = 0, corr.n_edges
     while start < n_e:
         stop, nmax = start, 0
         while stop < n_e:
@@ -193,21 +174,27 @@ def _chunks(corr: Correspondences, hw: int, *, chunk_pixels: int, dtype: torch.d
             if stop > start and cand * (stop - start + 1) > chunk_pixels:
                 break
             nmax, stop = cand, stop + 1
-        edges = torch.arange(start, stop)
+        bounds.append((start, stop, nmax))
+        start = stop
+    edge_of = torch.repeat_interleave(torch.arange(n_e), counts_t)
+    rank = torch.arange(corr.k.numel()) - corr.offsets[:-1][edge_of]
+    out: list[_Chunk] = []
+    for start, stop, nmax in bounds:
+        a, b = int(corr.offsets[start]), int(corr.offsets[stop])
+        row = edge_of[a:b] - start
+        col = rank[a:b]
         ec = stop - start
         k = torch.zeros(ec, nmax, dtype=torch.long)
         m = torch.zeros(ec, nmax, dtype=torch.long)
         q = torch.zeros(ec, nmax, dtype=dtype)
-        for r, e in enumerate(range(start, stop)):
-            a, b = int(corr.offsets[e]), int(corr.offsets[e + 1])
-            k[r, : b - a] = corr.k[a:b].long()
-            m[r, : b - a] = corr.m[a:b].long()
-            q[r, : b - a] = corr.q[a:b].to(dtype)
-        ii = corr.ii[edges][:, None]
-        jj = corr.jj[edges][:, None]
+        k[row, col] = corr.k[a:b].long()
+        m[row, col] = corr.m[a:b].long()
+        q[row, col] = corr.q[a:b].to(dtype)
+        edges = torch.arange(start, stop)
+        ii = corr.ii[edges].cpu()[:, None]
+        jj = corr.jj[edges].cpu()[:, None]
         out.append(_Chunk(edges=edges.to(device), flat_j=(jj * hw + k).to(device), flat_i=(ii * hw + m).to(device),
                           m=m.to(device), q=q.to(device)))
-        start = stop
     return out
 
 
@@ -225,37 +212,167 @@ class _Problem:
     uv: torch.Tensor | None  # [HW, 2] pixel grid (calib)
 
 
-def _edge_blocks(prob: _Problem, poses: torch.Tensor, cfg: SolverConfig
+@dataclass(frozen=True)
+class _Static:
+    """Per-chunk data that stays fixed during one solve (component-major, ``[Ec, c, N]``)."""
+
+    Xj: torch.Tensor  # [Ec, 3, N] predicting points
+    meas: torch.Tensor  # ray: [Ec, 3, N] unit rays of X_i; calib: [Ec, 2, N] target pixel (u, v)
+    size: torch.Tensor  # ray: [Ec, N] |X_i|; calib: [Ec, N] log z_i
+    q: torch.Tensor  # [Ec, N] quality, 0 = unused
+
+
+def _static(prob: _Problem, ch: _Chunk, cfg: SolverConfig) -> _Static:
+    Xj = prob.points[ch.flat_j]
+    Xi = prob.points[ch.flat_i]
+    q = ch.q
+    if cfg.C_conf > 0:
+        q = torch.where((prob.conf[ch.flat_i] > cfg.C_conf) & (prob.conf[ch.flat_j] > cfg.C_conf), q,
+                        torch.zeros_like(q))
+    if prob.K is None:
+        di = Xi.norm(dim=-1)
+        q = torch.where(di > 0, q, torch.zeros_like(q))
+        ri = Xi / torch.where(di > 0, di, torch.ones_like(di))[..., None]
+        return _Static(Xj=Xj.transpose(1, 2).contiguous(), meas=ri.transpose(1, 2).contiguous(), size=di, q=q)
+    zi = Xi[..., 2]
+    q = torch.where(zi > cfg.depth_eps, q, torch.zeros_like(q))
+    logz = torch.log(torch.where(zi > cfg.depth_eps, zi, torch.ones_like(zi)))
+    uv = prob.uv[ch.m]  # [Ec, N, 2]
+    return _Static(Xj=Xj.transpose(1, 2).contiguous(), meas=uv.transpose(1, 2).contiguous(), size=logz, q=q)
+
+
+def _robust_sqrt_weight(e: torch.Tensor, s: torch.Tensor | float, k: float) -> torch.Tensor:
+    """``sqrt(info · min(1, k/|sqrt(info)·e|))`` for sqrt-information ``s``."""
+    x = (e * s).abs()
+    return s * torch.sqrt(torch.clamp(k / torch.clamp(x, min=1e-30), max=1.0))
+
+
+def _gram(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(A A^T [Ec, c, c], A b [Ec, c])`` for ``A [Ec, c, L]`` and ``b [Ec, L]``."""
+    return torch.bmm(A, A.transpose(1, 2)), torch.bmm(A, b[..., None])[..., 0]
+
+
+def _ray_system(P: torch.Tensor, st: _Static, cfg: SolverConfig
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local ``H [Ec, 7, 7]``, ``g [Ec, 7]`` and cost ``[Ec]`` of the ray + distance rows for points ``P``."""
+    Ec, _, N = P.shape
+    px, py, pz = P[:, 0], P[:, 1], P[:, 2]
+    d = torch.sqrt(px * px + py * py + pz * pz)
+    ok = (d > 0) & (st.q > 0)
+    d = torch.where(ok, d, torch.ones_like(d))
+    inv = 1.0 / d
+    r = P * inv[:, None]  # [Ec, 3, N]
+    sq = torch.sqrt(st.q) * ok
+    e_ray = r - st.meas  # [Ec, 3, N]
+    e_d = d - st.size
+    w_ray = _robust_sqrt_weight(e_ray, (sq / cfg.sigma_ray)[:, None], cfg.huber)  # [Ec, 3, N]
+    w_d = _robust_sqrt_weight(e_d, sq / cfg.sigma_dist, cfg.huber)
+    rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]
+    w0, w1, w2 = w_ray[:, 0], w_ray[:, 1], w_ray[:, 2]
+    a = w_ray * inv[:, None]
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    # Ray rows [(I - r r^T)/|P| | -[r]x | 0] (columns 0-5), each times its sqrt weight.
+    A = P.new_empty(Ec, 6, 3, N)
+    ra = r[:, :, None] * (r * a)[:, None]  # [Ec, 3(col), 3(row), N] = r_col * r_row * a_row
+    A[:, 0] = -ra[:, 0]
+    A[:, 1] = -ra[:, 1]
+    A[:, 2] = -ra[:, 2]
+    A[:, 0, 0] += a0
+    A[:, 1, 1] += a1
+    A[:, 2, 2] += a2
+    # -[r]x rows: row0 = (0, rz, -ry), row1 = (-rz, 0, rx), row2 = (ry, -rx, 0).
+    A[:, 3, 0] = 0.0
+    A[:, 4, 0] = rz * w0
+    A[:, 5, 0] = -ry * w0
+    A[:, 3, 1] = -rz * w1
+    A[:, 4, 1] = 0.0
+    A[:, 5, 1] = rx * w1
+    A[:, 3, 2] = ry * w2
+    A[:, 4, 2] = -rx * w2
+    A[:, 5, 2] = 0.0
+    b_ray = (e_ray * w_ray).reshape(Ec, 3 * N)
+    H6, g6 = _gram(A.reshape(Ec, 6, 3 * N), b_ray)
+    # Distance row [r^T | 0 | |P|] on columns (0, 1, 2, 6).
+    Ad = torch.cat([r * w_d[:, None], (d * w_d)[:, None]], dim=1)  # [Ec, 4, N]
+    b_d = e_d * w_d
+    H4, g4 = _gram(Ad, b_d)
+    H = P.new_zeros(Ec, 7, 7)
+    H[:, :6, :6] = H6
+    H[:, :3, :3] += H4[:, :3, :3]
+    H[:, :3, 6] = H4[:, :3, 3]
+    H[:, 6, :3] = H4[:, 3, :3]
+    H[:, 6, 6] = H4[:, 3, 3]
+    g = P.new_zeros(Ec, 7)
+    g[:, :6] = g6
+    g[:, :3] += g4[:, :3]
+    g[:, 6] = g4[:, 3]
+    cost = 0.5 * ((b_ray * b_ray).sum(1) + (b_d * b_d).sum(1))
+    return H, g, cost
+
+
+def _calib_system(P: torch.Tensor, st: _Static, K: Intrinsics, cfg: SolverConfig
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local ``H [Ec, 7, 7]``, ``g [Ec, 7]`` and cost ``[Ec]`` of the pixel + log-depth rows for points ``P``."""
+    Ec, _, N = P.shape
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    ok = (z > cfg.depth_eps) & (st.q > 0)
+    z = torch.where(ok, z, torch.ones_like(z))
+    iz = 1.0 / z
+    xb, yb = x * iz, y * iz
+    u = K.fx * xb + K.cx
+    v = K.fy * yb + K.cy
+    bd = cfg.pixel_border
+    ok = ok & (u > bd) & (u < K.width - 1 - bd) & (v > bd) & (v < K.height - 1 - bd)
+    sq = torch.sqrt(st.q) * ok
+    e = P.new_empty(Ec, 3, N)
+    e[:, 0] = u - st.meas[:, 0]
+    e[:, 1] = v - st.meas[:, 1]
+    e[:, 2] = torch.log(z) - st.size
+    e = torch.where(ok[:, None], e, torch.zeros_like(e))
+    sw = e.new_empty(e.shape)
+    sw[:, :2] = _robust_sqrt_weight(e[:, :2], (sq / cfg.sigma_pixel)[:, None], cfg.huber)
+    sw[:, 2] = _robust_sqrt_weight(e[:, 2], sq / cfg.sigma_depth, cfg.huber)
+    w0, w1, w2 = sw.unbind(1)
+    fx, fy = K.fx, K.fy
+    A = P.new_zeros(Ec, 7, 3, N)
+    A[:, 0, 0] = fx * iz * w0
+    A[:, 2, 0] = -fx * xb * iz * w0
+    A[:, 3, 0] = -fx * xb * yb * w0
+    A[:, 4, 0] = fx * (1 + xb * xb) * w0
+    A[:, 5, 0] = -fx * yb * w0
+    A[:, 1, 1] = fy * iz * w1
+    A[:, 2, 1] = -fy * yb * iz * w1
+    A[:, 3, 1] = -fy * (1 + yb * yb) * w1
+    A[:, 4, 1] = fy * xb * yb * w1
+    A[:, 5, 1] = fy * xb * w1
+    A[:, 2, 2] = iz * w2
+    A[:, 3, 2] = yb * w2
+    A[:, 4, 2] = -xb * w2
+    A[:, 6, 2] = w2
+    b = (e * sw).reshape(Ec, 3 * N)
+    H, g = _gram(A.reshape(Ec, 7, 3 * N), b)
+    return H, g, 0.5 * (b * b).sum(1)
+
+
+def _edge_blocks(prob: _Problem, statics: list[_Static] | None, poses: torch.Tensor, cfg: SolverConfig
                  ) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Local per-directed-edge ``H [E, 7, 7]``, ``g [E, 7]`` (in float64) and the robust cost."""
     E = prob.corr.n_edges
-    T_rel = sim3.relative(poses[prob.corr.ii], poses[prob.corr.jj])  # [E, 8]
-    M = sim3.to_matrix(T_rel)
-    sR, t = M[:, :3, :3], M[:, :3, 3]
+    M = sim3.to_matrix(sim3.relative(poses[prob.corr.ii], poses[prob.corr.jj]))  # [E, 4, 4]
+    sR, t = M[:, :3, :3], M[:, :3, 3:]
     H = torch.zeros(E, 7, 7, dtype=torch.float64, device=poses.device)
     g = torch.zeros(E, 7, dtype=torch.float64, device=poses.device)
     cost = 0.0
-    for ch in prob.chunks:
-        Xj = prob.points[ch.flat_j]  # [Ec, N, 3]
-        Xi = prob.points[ch.flat_i]
-        P = torch.bmm(Xj, sR[ch.edges].transpose(1, 2)) + t[ch.edges][:, None, :]
-        q = ch.q
-        if cfg.C_conf > 0:
-            q = torch.where((prob.conf[ch.flat_i] > cfg.C_conf) & (prob.conf[ch.flat_j] > cfg.C_conf), q,
-                            torch.zeros_like(q))
+    for c, ch in enumerate(prob.chunks):
+        st = statics[c] if statics is not None else _static(prob, ch, cfg)
+        P = torch.baddbmm(t[ch.edges], sR[ch.edges], st.Xj)  # [Ec, 3, N]
         if prob.K is None:
-            e, J, si = ray_residuals(P, Xi, q, sigma_ray=cfg.sigma_ray, sigma_dist=cfg.sigma_dist)
+            He, ge, ce = _ray_system(P, st, cfg)
         else:
-            e, J, si = calib_residuals(P, prob.uv[ch.m], Xi[..., 2], q, K=prob.K, sigma_pixel=cfg.sigma_pixel,
-                                       sigma_depth=cfg.sigma_depth, pixel_border=cfg.pixel_border,
-                                       depth_eps=cfg.depth_eps)
-        w = huber_weights(e, si, k=cfg.huber)
-        sw = torch.sqrt(w)
-        A = (J * sw[..., None]).reshape(J.shape[0], -1, 7)
-        b = (e * sw).reshape(J.shape[0], -1, 1)
-        H[ch.edges] = torch.bmm(A.transpose(1, 2), A).double()
-        g[ch.edges] = torch.bmm(A.transpose(1, 2), b)[..., 0].double()
-        cost += 0.5 * float((w * e * e).sum())
+            He, ge, ce = _calib_system(P, st, prob.K, cfg)
+        H[ch.edges] = He.double()
+        g[ch.edges] = ge.double()
+        cost += float(ce.double().sum())
     return H, g, cost
 
 
@@ -322,6 +439,7 @@ def _check_inputs(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor,
 @dataclass(frozen=True)
 class _Setup:
     prob: _Problem
+    statics: list[_Static] | None
     fixed: list[int]
     free: list[int]
     var_of: torch.Tensor
@@ -352,7 +470,11 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     prob = _Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1),
                     chunks=_chunks(cs, hw, chunk_pixels=config.chunk_pixels, dtype=dtype, device=dev),
                     corr=cs, K=K, uv=uv)
-    return _Setup(prob=prob, fixed=fixed, free=free, var_of=var_of.to(dev))
+    n_pad = sum(ch.q.numel() for ch in prob.chunks)
+    statics = None
+    if n_pad * 8 * pts.element_size() <= config.cache_bytes:
+        statics = [_static(prob, ch, config) for ch in prob.chunks]
+    return _Setup(prob=prob, statics=statics, fixed=fixed, free=free, var_of=var_of.to(dev))
 
 
 @dataclass(frozen=True)
@@ -374,7 +496,7 @@ def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`)."""
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
-    H_loc, g_loc, cost = _edge_blocks(st.prob, poses, config)
+    H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, poses, config)
     H, g = _assemble(st.prob, poses, H_loc, g_loc, st.var_of, len(st.free))
     return Linearisation(H=H, g=g, cost=cost, free=st.free)
 
@@ -399,9 +521,9 @@ def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
             q = torch.where((prob.conf[ch.flat_i] > config.C_conf) & (prob.conf[ch.flat_j] > config.C_conf), q,
                             torch.zeros_like(q))
         if prob.K is None:
-            e, _, si = ray_residuals(P, Xi, q, sigma_ray=config.sigma_ray, sigma_dist=config.sigma_dist)
+            e, si = ray_residuals(P, Xi, q, sigma_ray=config.sigma_ray, sigma_dist=config.sigma_dist)
         else:
-            e, _, si = calib_residuals(P, prob.uv[ch.m], Xi[..., 2], q, K=prob.K, sigma_pixel=config.sigma_pixel,
+            e, si = calib_residuals(P, prob.uv[ch.m], Xi[..., 2], q, K=prob.K, sigma_pixel=config.sigma_pixel,
                                        sigma_depth=config.sigma_depth, pixel_border=config.pixel_border,
                                        depth_eps=config.depth_eps)
         counts = (prob.corr.offsets[1:] - prob.corr.offsets[:-1])[ch.edges.cpu()]
@@ -427,7 +549,7 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     costs: list[float] = []
     steps: list[float] = []
     for _ in range(config.max_iters):
-        H_loc, g_loc, cost = _edge_blocks(st.prob, T, config)
+        H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, T, config)
         Hm, gm = _assemble(st.prob, T, H_loc, g_loc, st.var_of, len(st.free))
         delta = _solve_linear(Hm, gm, dense_max=config.dense_solve_max)
         costs.append(cost)

@@ -91,3 +91,18 @@ def test_bad_edges_raise():
                     valid_i=torch.zeros(1, 4, dtype=torch.bool), Q_i=torch.zeros(1, 4))
     with pytest.raises(BackendError, match="no edges"):
         KeyframeGraph().correspondences()
+
+
+def test_graph_subsampling_matches_solver_subsampling():
+    from backend.solver import subsample
+
+    g = KeyframeGraph()
+    for j in range(1, 6):
+        g.add(ii=[j - 1], jj=[j], matches=_matches(1, 300, frac_i=0.3 + 0.1 * j, frac_j=0.9, seed=j))
+    full = g.correspondences()
+    a = subsample(full, max_per_edge=37)
+    b = g.correspondences(max_per_edge=37)
+    for f in ("offsets", "k", "m", "q"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    assert int((b.offsets[1:] - b.offsets[:-1]).max()) <= 37
+    assert g.correspondences().k.numel() == full.k.numel()  # the cache follows the requested setting

@@ -1,0 +1,87 @@
+"""Milliseconds per global optimisation (10 Gauss-Newton iterations) for 50/100/200 keyframes.
+
+Synthetic ray-mode graphs (``backend.synthetic.ray_graph``): every keyframe has edges to the two previous ones
+(70 % and 40 % image overlap) and every 10th keyframe a loop edge across the ring's seam, i.e. about 2 edges per
+keyframe, 10 % of matches invalid. Poses start perturbed; the solver runs exactly ``--iters`` iterations.
+
+    python bench/backend.py                       # 224x160 and 512x384, all correspondences and subsampled
+    python bench/backend.py --device cuda --sizes 512x384
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+# This file is named like the package it measures: put the repository root first, not bench/.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+from backend.config import SolverConfig  # noqa: E402
+from backend.solver import solve  # noqa: E402
+from backend.synthetic import perturb, ray_graph  # noqa: E402
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"size must look like 224x160, got {text!r}") from exc
+    return w, h
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", nargs="+", type=_size, default=[(224, 160), (512, 384)], help="WxH image sizes")
+    ap.add_argument("--keyframes", nargs="+", type=int, default=[50, 100, 200])
+    ap.add_argument("--max-pixels", nargs="+", default=["all", "4096"],
+                    help="max_pixels_per_edge settings to compare ('all' = every correspondence)")
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs per setting (the best is reported)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    args = ap.parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        print("bench/backend.py: --device cuda but CUDA is not available", file=sys.stderr)
+        return 2
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32")
+    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'ms/iter':>8}")
+    for (w, h) in args.sizes:
+        for n in args.keyframes:
+            sg = ray_graph(n_keyframes=n, width=w, height=h, overlap=0.7, extra_edges=1, loop_every=10, seed=0,
+                           dtype=torch.float32)
+            corr = sg.graph.correspondences()
+            init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(1), rot=0.02, trans=0.02,
+                           log_scale=0.02).to(dev)
+            pts, conf = sg.points.to(dev), sg.conf.to(dev)
+            for mp in args.max_pixels:
+                cap = None if mp == "all" else int(mp)
+                cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
+                best = float("inf")
+                for _ in range(args.repeats):
+                    if dev.type == "cuda":
+                        torch.cuda.synchronize()
+                    t0 = time.perf_counter()
+                    r = solve(poses=init, points=pts, conf=conf, corr=corr, config=cfg)
+                    if dev.type == "cuda":
+                        torch.cuda.synchronize()
+                    best = min(best, time.perf_counter() - t0)
+                counts = corr.offsets[1:] - corr.offsets[:-1]
+                n_corr = int(counts.clamp(max=cap).sum()) if cap else int(counts.sum())
+                print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
+                      f"{best * 1e3 / max(r.n_iters, 1):>8.1f}", flush=True)
+            del sg, pts, conf
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
