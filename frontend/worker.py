@@ -261,14 +261,147 @@ class TrackerUnavailable(RuntimeError):
     """The frontend's tracking component is not available in this installation."""
 
 
+class _TimedPredictor:
+    """Wraps a predictor and adds up the seconds spent in it (the ``network`` stage)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.seconds = 0.0
+
+    def mono(self, view):
+        t0 = time.perf_counter()
+        try:
+            return self.inner.mono(view)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+    def pair(self, view1, view2):
+        t0 = time.perf_counter()
+        try:
+            return self.inner.pair(view1, view2)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+class FrontendFrameTracker:
+    """:class:`FrameTracker` over the frontend's ``frontend.tracker.Tracker`` and a predictor.
+
+    The predictor is built on the first frame, when the working-resolution intrinsics are known: the oracle
+    (``frontend.predictor.OraclePredictor``, needs depth and ground truth from the source) or the network
+    (``make_network_predictor``).
+    """
+
+    def __init__(self, config: dict, *, make_network_predictor: Any = None) -> None:
+        self.config = config
+        self.make_network_predictor = make_network_predictor
+        self.tracker: Any = None
+        self.predictor: _TimedPredictor | None = None
+        self.H = self.W = 0
+
+    def _build(self, frame: FrameMsg) -> None:
+        from frontend.config import FrontendConfig
+        from frontend.tracker import Tracker
+        from geometry.camera import Intrinsics
+
+        h, w = frame.rgb.shape[:2]
+        self.H, self.W = h, w
+        K = None
+        if frame.intrinsics is not None:
+            fx, fy, cx, cy = frame.intrinsics
+            K = Intrinsics(fx, fy, cx, cy, w, h)
+        if self.config["model"]["predictor"] == "oracle":
+            from frontend.predictor import OraclePredictor
+
+            if K is None or frame.depth is None or frame.T_world_cam_gt is None:
+                raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
+                                 "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
+            inner = OraclePredictor(K)
+        else:
+            if self.make_network_predictor is None:
+                raise TrackerUnavailable("the network predictor adapter (frontend/network.py) is not in this "
+                                         "installation yet; use --predictor oracle")
+            inner = self.make_network_predictor(self.config, K)
+        self.predictor = _TimedPredictor(inner)
+        self.tracker = Tracker(self.predictor, config=FrontendConfig(), intrinsics=K)
+
+    def process(self, frame: FrameMsg) -> TrackResult:
+        import torch
+
+        from frontend.keyframes import Frame
+        from geometry import sim3
+
+        if self.tracker is None:
+            self._build(frame)
+        assert self.predictor is not None
+        net0 = self.predictor.seconds
+        t0 = time.perf_counter()
+        gt = None
+        if frame.T_world_cam_gt is not None:
+            gt = sim3.from_matrix(torch.from_numpy(np.array(frame.T_world_cam_gt, np.float64)))
+        f = Frame(frame_id=frame.index, timestamp=frame.timestamp, rgb=torch.from_numpy(np.array(frame.rgb)),
+                  depth=None if frame.depth is None else torch.from_numpy(np.array(frame.depth, np.float32)),
+                  T_WC_gt=gt)
+        res = self.tracker.step(f)
+        dt = time.perf_counter() - t0
+        net = self.predictor.seconds - net0
+        first = len(self.tracker.tracks) == 1
+        state = "lost" if res.lost else ("init" if first else "tracking")
+        T_kf = self.tracker.tracks[-1].T_kf_frame
+        new = None
+        if res.new_keyframe:
+            kf = self.tracker.keyframes[res.kf_index]
+            new = NewKeyframe(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(self.H, self.W, 3).numpy(),
+                              conf=kf.average_conf().reshape(self.H, self.W).float().numpy(),
+                              T_world_cam=kf.T_WC.numpy())
+        fused = None
+        if not res.lost and not first:
+            k = res.kf_index - 1 if res.new_keyframe else res.kf_index
+            kf = self.tracker.keyframes[k]
+            fused = FusedKeyframe(kf_id=k, pointmap=kf.X.reshape(self.H, self.W, 3).numpy(),
+                                  conf=kf.average_conf().reshape(self.H, self.W).float().numpy(), n_fused=kf.N)
+        return TrackResult(state=state, T_world_cam=res.T_WC.numpy(), kf_id=res.kf_index,
+                           T_kf_cam=T_kf.numpy(), new_keyframe=new, fused=fused,
+                           match_fraction=float(res.match_frac), timings={"network": net, "track": dt - net})
+
+    def set_keyframe_poses(self, kf_ids: np.ndarray, poses: np.ndarray) -> None:
+        import torch
+
+        if self.tracker is None:
+            return
+        n = len(self.tracker.keyframes)
+        keep = [i for i, k in enumerate(np.asarray(kf_ids).tolist()) if 0 <= k < n]
+        if keep:
+            self.tracker.keyframes.set_poses([int(kf_ids[i]) for i in keep], torch.from_numpy(np.asarray(poses)[keep]))
+
+    def set_prompt(self, prompt: np.ndarray, version: int) -> None:
+        setter = getattr(self.predictor.inner, "set_prompt", None) if self.predictor is not None else None
+        if setter is not None:
+            setter(prompt, version)
+
+    def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> None:
+        if self.tracker is not None:
+            self.tracker.relocalized(kf_id)
+
+
 def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
     """The frontend tracker for a run config (predictor ``network`` or ``oracle``), and facts for the log."""
     try:
-        import frontend.tracking  # noqa: F401  (the frontend's tracker; adapted here once it exists)
+        import frontend.tracker  # noqa: F401
     except ModuleNotFoundError as exc:
-        raise TrackerUnavailable("the frontend tracker (frontend/tracking.py) is not in this installation yet; "
+        raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
-    raise TrackerUnavailable("frontend.tracking exists but this runtime has no adapter for it yet")
+    make_net = None
+    if config["model"]["predictor"] == "network":
+        try:
+            from frontend.network import make_predictor as make_net  # the network adapter of the frontend
+        except ImportError as exc:
+            raise TrackerUnavailable("the network predictor adapter (frontend/network.py, make_predictor) is not "
+                                     "in this installation yet; use --predictor oracle") from exc
+    return FrontendFrameTracker(config, make_network_predictor=make_net), {
+        "predictor": config["model"]["predictor"], "device": config["model"]["device"]}
 
 
 def make_node(spec: Any) -> TrackerNode:
