@@ -43,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     sel.add_argument("--realtime", action="store_true", default=None, help="pace a video or dataset at its frame "
                      "rate and drop frames when the tracker lags (tests live mode without a camera)")
     sel.add_argument("--calib", metavar="FILE", help="calibration YAML (fx, fy, cx, cy[, distortion]) overriding "
-                     "the source's intrinsics")
+                     "the source's intrinsics (implies --calibrated)")
+    sel.add_argument("--calibrated", action="store_true", default=None, help="calibrated mode: track with the "
+                     "source's intrinsics (default: uncalibrated, as the paper)")
     mdl = p.add_argument_group("network")
     mdl.add_argument("--checkpoint", metavar="FILE", help="MASt3R checkpoint (default: the bundled demo network)")
     mdl.add_argument("--predictor", choices=("network", "oracle"), default=None,
@@ -86,6 +88,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                     "bus_port": args.bus_port},
         "output": {"out": args.out},
         "log_level": args.log_level,
+        "calibrated": True if (args.calibrated or args.calib) else None,
     }
 
     def given(d):

@@ -152,6 +152,8 @@ class RunConfig:
     """Processes and transport."""
     output: OutputConfig = field(default_factory=OutputConfig)
     """Outputs."""
+    calibrated: bool = False
+    """Calibrated mode: use the source's (or ``--calib``) intrinsics in tracking and the backend."""
     log_level: str = "INFO"
     """Logging level: DEBUG, INFO, WARNING, ERROR."""
 

@@ -325,7 +325,10 @@ class FrontendFrameTracker:
                                          "installation yet; use --predictor oracle")
             inner = self.make_network_predictor(self.config, K)
         self.predictor = _TimedPredictor(inner)
-        self.tracker = Tracker(self.predictor, config=FrontendConfig(), intrinsics=K)
+        calibrated = bool(self.config.get("calibrated", False))
+        if calibrated and K is None:
+            raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
+        self.tracker = Tracker(self.predictor, config=FrontendConfig(use_calib=calibrated), intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
         import torch
