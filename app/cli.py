@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="message bus: ipc (default; private socket folder) or tcp (remote tuner / viewer)")
     run.add_argument("--bus-host", default=None, help="tcp bus interface (default 127.0.0.1)")
     run.add_argument("--bus-port", type=int, default=None, help="first tcp bus port (default 5750; uses P and P+1)")
+    run.add_argument("--remote", nargs="+", choices=("tuner", "viewer"), default=None, metavar="ROLE",
+                     help="do not start these workers (tuner, viewer): they join from another machine with "
+                     "python -m app.remote (needs --bus tcp)")
     run.add_argument("--config", metavar="FILE", help="YAML run config (app.config.RunConfig); flags override it")
     run.add_argument("--log-level", default=None, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                      help="log level of run.log (default INFO)")
@@ -85,7 +88,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         "viewer": {"enabled": None if args.no_viewer is None else not args.no_viewer, "host": args.viewer_host,
                    "port": args.viewer_port},
         "runtime": {"single_process": args.single_process, "bus": args.bus, "bus_host": args.bus_host,
-                    "bus_port": args.bus_port},
+                    "bus_port": args.bus_port, "remote_roles": args.remote},
         "output": {"out": args.out},
         "log_level": args.log_level,
         "calibrated": True if (args.calibrated or args.calib) else None,

@@ -120,6 +120,9 @@ class RuntimeConfig:
     """How long the workers may take to become ready (loading the network included)."""
     stop_timeout_s: float = 60.0
     """How long the workers may take to finish after the end of the stream (or an interrupt)."""
+    remote_roles: list = field(default_factory=list)
+    """Roles (``tuner``, ``viewer``) not started here but joined from another machine with ``python -m app.remote``
+    (needs ``bus: tcp``); the app waits for them in the handshake."""
     worker_modules: dict = field(default_factory=dict)
     """Advanced: replace a role's module (``{"tuner": "my.module"}``; it must define ``run_worker`` / ``make_node``)."""
 
@@ -179,6 +182,14 @@ class RunConfig:
             raise ConfigError(f"--bus-port must be in 1..65534, got {r.bus_port}")
         if not 0 <= self.viewer.port < 65536:
             raise ConfigError(f"--viewer-port must be in 0..65535, got {self.viewer.port}")
+        bad = [x for x in r.remote_roles if x not in ("tuner", "viewer")]
+        if bad:
+            raise ConfigError(f"--remote accepts tuner and viewer only, got {bad}")
+        if r.remote_roles and r.single_process:
+            raise ConfigError("--remote workers cannot join a --single-process run")
+        if r.remote_roles and r.bus != "tcp":
+            raise ConfigError("remote workers need the tcp bus: add --bus tcp (and --bus-host 0.0.0.0 to accept "
+                              "other machines)")
         if r.queue_size < 1:
             raise ConfigError(f"queue_size must be >= 1, got {r.queue_size}")
         for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s"):

@@ -83,11 +83,13 @@ def choose_roles(cfg: RunConfig) -> tuple[list[str], list[str]]:
             notes.append("the tuner (tuner/worker.py) is not installed: running without prompt tuning")
         else:
             roles.append("tuner")
-    if cfg.viewer.enabled:
+    remote = set(cfg.runtime.remote_roles)
+    if cfg.viewer.enabled and "viewer" not in remote:
         if load_role("viewer", overrides) is None:
             notes.append("the viewer (viewer/worker.py) is not installed: running headless")
         else:
             roles.append("viewer")
+    roles = [r for r in roles if r not in remote]
     return roles, notes
 
 

@@ -60,7 +60,7 @@ class Worker:
     role: str
     """Role name."""
     process: Any
-    """The ``multiprocessing`` process."""
+    """The ``multiprocessing`` process (None for a remote worker)."""
     ready: bool = False
     """Answered the handshake."""
     finished: bool = False
@@ -113,7 +113,12 @@ def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyfr
                                daemon=False)
             proc.start()
             workers[role] = Worker(role, proc)
-        outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=float(rt["startup_timeout_s"]), info=info)
+        for role in rt.get("remote_roles") or []:
+            workers[role] = Worker(role, None)
+            print(f"online3r: waiting for the remote {role}: on its machine run  python -m app.remote --role {role} "
+                  f"--connect {endpoints.bus_in.replace('0.0.0.0', '<this-host>')}", flush=True)
+        outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=float(rt["startup_timeout_s"]), info=info,
+                             config=cfg if rt.get("remote_roles") else {})
         if outcome is None:
             bus.publish(Control(paused=False))
             outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
@@ -122,6 +127,8 @@ def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyfr
         return RunOutcome(outcome[0], outcome[1], rec, info)
     finally:
         for w in workers.values():
+            if w.process is None:
+                continue
             if w.process.is_alive():
                 w.process.kill()
             w.process.join(timeout=5)
@@ -165,8 +172,10 @@ def _fatal_error(msg: Any) -> tuple[int, str] | None:
 def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | None:
     """Check process sentinels; returns an outcome when an essential worker died."""
     for w in workers.values():
+        if w.process is None or w.dead_reported:
+            continue
         code = w.process.exitcode
-        if code is None or w.dead_reported:
+        if code is None:
             continue
         w.dead_reported = True
         if w.finished and code == 0:
@@ -190,7 +199,7 @@ def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | Non
 
 
 def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: RunRecorder, stop: StopFlag, *,
-               timeout_s: float, info: dict[str, Any]) -> tuple[int, str] | None:
+               timeout_s: float, info: dict[str, Any], config: dict) -> tuple[int, str] | None:
     deadline = time.monotonic() + timeout_s
     last_hello = 0.0
     while not all(w.ready or w.dead_reported for w in workers.values()):
@@ -201,7 +210,7 @@ def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: Run
             missing = [r for r, w in workers.items() if not w.ready]
             return EXIT_INTERNAL, f"workers not ready after {timeout_s:.0f} s: {', '.join(missing)}"
         if now - last_hello > 0.1:
-            bus.publish(Hello(run_id=run_id))
+            bus.publish(Hello(run_id=run_id, config=config))
             last_hello = now
         msg = bus.recv(0.05)
         if isinstance(msg, Ready) and msg.run_id == run_id and msg.role in workers:
@@ -255,14 +264,20 @@ def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop:
                 if out is not None:
                     return out
                 for w in workers.values():
-                    if (w.process.exitcode is None and not w.finished and now - w.last_heard > timeout):
-                        what = f"the {w.role} process sent nothing for {timeout:.0f} s; considered dead"
-                        log.error("%s", what)
+                    if w.dead_reported or w.finished or now - w.last_heard <= timeout:
+                        continue
+                    if w.process is not None and w.process.exitcode is None:
+                        log.error("the %s process sent nothing for %.0f s; killing it", w.role, timeout)
                         w.process.kill()
                         w.process.join(5)
                         out = _dead(workers, rec)
                         if out is not None:
                             return out
+                    elif w.process is None:  # remote: only heartbeats tell
+                        w.dead_reported = True
+                        what = f"the remote {w.role} sent nothing for {timeout:.0f} s; going on without it"
+                        log.warning("%s", what)
+                        rec.note_failure(w.role, what, fatal=False)
     finally:
         progress.close()
 
@@ -273,7 +288,8 @@ def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain
     deadline = time.monotonic() + timeout_s
     last = 0.0
     while time.monotonic() < deadline:
-        pending = [w for w in workers.values() if w.process.exitcode is None and not w.finished]
+        pending = [w for w in workers.values() if not w.finished and not w.dead_reported
+                   and (w.process is None or w.process.exitcode is None)]
         if not pending:
             break
         if time.monotonic() - last > 1.0:  # repeat: a worker still in its handshake may have missed it
@@ -287,6 +303,8 @@ def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain
     for m in bus.drain():
         _note(rec, workers, m)
     for w in workers.values():
+        if w.process is None:
+            continue
         w.process.join(timeout=max(0.0, min(5.0, deadline - time.monotonic())) if w.finished else 0.5)
         if w.process.is_alive():
             log.warning("%s did not stop within %.0f s; terminating it", w.role, timeout_s)

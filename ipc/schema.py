@@ -125,6 +125,8 @@ class Hello(Message):
 
     run_id: str
     """Identifier of this run; workers ignore Hellos of another run."""
+    config: dict = field(default_factory=dict)
+    """The run config as plain data, for remote workers that were not started by the app (``app.remote``)."""
 
 
 @message("ready")

@@ -1,0 +1,79 @@
+"""``python -m app.remote --role tuner --connect tcp://HOST:PORT``: join a running ``online3r-app`` from another
+machine as its tuner or viewer.
+
+The app must run with ``--bus tcp --bus-host 0.0.0.0 --remote tuner`` (or ``viewer``); it prints this command with
+its address. The remote worker learns the run config from the app's Hello, has no shared memory (keyframe data comes
+in the ``KeyframeAdded`` messages) and is otherwise the same worker the app would have started. Exit codes: 0 ok,
+1 internal error, 2 bad input (bad address, no app answering).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from app.lifecycle import EXIT_BAD_INPUT, load_role, setup_logging
+from ipc.schema import Hello
+from ipc.transport import BusClient, Endpoints, TransportError
+from ipc.worker_link import WorkerSpec
+
+
+def endpoints_from(connect: str) -> Endpoints:
+    """Bus endpoints of an app whose bus_in is ``tcp://HOST:PORT`` (bus_out is PORT + 1; no frame pipe)."""
+    if not connect.startswith("tcp://") or ":" not in connect[6:]:
+        raise TransportError(f"--connect must be tcp://HOST:PORT, got {connect!r}")
+    host, port_s = connect[6:].rsplit(":", 1)
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise TransportError(f"--connect port {port_s!r} is not a number") from None
+    return Endpoints(f"tcp://{host}:{port}", f"tcp://{host}:{port + 1}", "")
+
+
+def wait_for_hello(eps: Endpoints, *, timeout_s: float) -> Hello | None:
+    """The first Hello of a run that asks for remote workers (carries the config), or None after the timeout."""
+    bus = BusClient(eps, subscribe=[Hello])
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = bus.recv(0.2)
+            if isinstance(msg, Hello) and msg.config:
+                return msg
+        return None
+    finally:
+        bus.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    p = argparse.ArgumentParser(prog="python -m app.remote", description=__doc__.split("\n\n")[0])
+    p.add_argument("--role", required=True, choices=("tuner", "viewer"), help="which worker to run")
+    p.add_argument("--connect", required=True, help="the app's bus address tcp://HOST:PORT")
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the app (default 120)")
+    args = p.parse_args(argv)
+    setup_logging(None, level="INFO")
+    try:
+        eps = endpoints_from(args.connect)
+        hello = wait_for_hello(eps, timeout_s=args.timeout)
+    except TransportError as exc:
+        print(f"online3r remote: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if hello is None:
+        print(f"online3r remote: error: no online3r-app waiting for remote workers at {args.connect} within "
+              f"{args.timeout:.0f} s", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    cfg = hello.config
+    module = load_role(args.role, cfg["runtime"].get("worker_modules"))
+    if module is None:
+        print(f"online3r remote: error: the {args.role} is not installed here", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    rt = cfg["runtime"]
+    spec = WorkerSpec(role=args.role, run_id=hello.run_id, endpoints=eps, keyframe_dir=None, config=cfg,
+                      heartbeat_s=float(rt["heartbeat_s"]), handshake_timeout_s=float(rt["startup_timeout_s"]),
+                      log_level=cfg.get("log_level", "INFO"))
+    return int(module.run_worker(spec) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
