@@ -1,0 +1,107 @@
+"""Typed configs of the SLAM frontend, with MASt3R-SLAM's defaults (mast3r_slam.md Appendix A, config/base.yaml)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from frontend.errors import FrontendConfigError
+
+FilteringMode = Literal["weighted_pointmap", "weighted_spherical", "first", "recent", "best_score", "indep_conf"]
+FILTERING_MODES: tuple[str, ...] = ("weighted_pointmap", "weighted_spherical", "first", "recent", "best_score",
+                                    "indep_conf")
+
+
+@dataclass
+class MatchingConfig:
+    """Dense projective matching and descriptor refinement (mast3r_slam.md §5)."""
+
+    max_iter: int = 10
+    """Levenberg-Marquardt iterations of the projective matcher (always all of them: no early exit)."""
+    lambda_init: float = 1e-8
+    """Initial absolute LM damping added to the 2x2 normal equations."""
+    convergence_thresh: float = 1e-6
+    """Squared ray error below which a pixel's match counts as converged."""
+    dist_thresh: float = 0.1
+    """Occlusion / consistency test: max 3-D distance between the matched points (pointmap units, ~metres)."""
+    radius: int = 3
+    """Descriptor refinement half-width in dilation steps (candidates per level = (2·radius+1)^2); 0 disables it."""
+    dilation_max: int = 5
+    """Refinement runs the dilation levels dilation_max, ..., 1."""
+    refine_chunk: int = 32768
+    """Pixels per refinement chunk (bounds memory: chunk x candidates x descriptor floats)."""
+
+    def __post_init__(self) -> None:
+        if self.max_iter < 1:
+            raise FrontendConfigError(f"matching.max_iter must be >= 1, got {self.max_iter}")
+        if self.radius < 0 or self.dilation_max < 1:
+            raise FrontendConfigError("matching.radius must be >= 0 and matching.dilation_max >= 1")
+        if self.refine_chunk < 1:
+            raise FrontendConfigError(f"matching.refine_chunk must be >= 1, got {self.refine_chunk}")
+        if self.dist_thresh <= 0:
+            raise FrontendConfigError(f"matching.dist_thresh must be > 0, got {self.dist_thresh}")
+
+
+@dataclass
+class TrackingConfig:
+    """Frame-to-keyframe Sim(3) tracking, fusion and keyframe selection (mast3r_slam.md §3, §6)."""
+
+    min_match_frac: float = 0.05
+    """Tracking fails (asks for relocalisation) when fewer than this fraction of keyframe pixels are usable."""
+    max_iters: int = 50
+    """Maximum Gauss-Newton iterations."""
+    C_conf: float = 0.0
+    """Gate on the averaged point confidence C/N (C >= 1, so the default 0 is inert)."""
+    Q_conf: float = 1.5
+    """Gate on the match quality Q = sqrt(Q_frame[m]·Q_kf[n])."""
+    rel_error: float = 1e-3
+    """Stop when the relative cost change between successive linearisation points is below this."""
+    delta_norm: float = 1e-3
+    """Stop when the norm of the Gauss-Newton step is below this."""
+    huber: float = 1.345
+    """Huber threshold on whitened residuals (IRLS weights)."""
+    match_frac_thresh: float = 0.333
+    """A new keyframe is made when min(valid∧Q match fraction, unique matched-pixel fraction) drops below this."""
+    sigma_ray: float = 0.003
+    """Ray residual standard deviation (unit-ray units), uncalibrated mode."""
+    sigma_dist: float = 10.0
+    """Distance residual standard deviation (pointmap units), uncalibrated mode."""
+    sigma_pixel: float = 1.0
+    """Pixel residual standard deviation (pixels), calibrated mode."""
+    sigma_depth: float = 10.0
+    """Log-depth residual standard deviation, calibrated mode."""
+    pixel_border: float = -10.0
+    """Calibrated mode: projections up to -pixel_border pixels outside the image still count."""
+    depth_eps: float = 1e-6
+    """Points with depth at or below this are invalid in calibrated mode."""
+    filtering_mode: FilteringMode = "weighted_pointmap"
+    """How new pointmaps are fused into a keyframe's canonical map (see frontend.fusion)."""
+    filtering_score: Literal["median", "mean"] = "median"
+    """Score of a pointmap's confidence for filtering_mode='best_score'."""
+
+    def __post_init__(self) -> None:
+        if self.filtering_mode not in FILTERING_MODES:
+            raise FrontendConfigError(f"tracking.filtering_mode must be one of {', '.join(FILTERING_MODES)}, "
+                                      f"got {self.filtering_mode!r}")
+        if self.filtering_score not in ("median", "mean"):
+            raise FrontendConfigError(f"tracking.filtering_score must be 'median' or 'mean', "
+                                      f"got {self.filtering_score!r}")
+        if self.max_iters < 1:
+            raise FrontendConfigError(f"tracking.max_iters must be >= 1, got {self.max_iters}")
+        for name in ("sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber"):
+            if getattr(self, name) <= 0:
+                raise FrontendConfigError(f"tracking.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.min_match_frac <= 1.0 or not 0.0 <= self.match_frac_thresh <= 1.0:
+            raise FrontendConfigError("tracking.min_match_frac and tracking.match_frac_thresh must lie in [0, 1]")
+
+
+@dataclass
+class FrontendConfig:
+    """Everything the per-frame tracker needs."""
+
+    use_calib: bool = False
+    """Calibrated mode: pixel + log-depth residuals and ray-constrained pointmaps (needs intrinsics)."""
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    """Dense matching parameters."""
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    """Tracking, fusion and keyframe-selection parameters."""

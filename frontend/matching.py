@@ -1,0 +1,227 @@
+"""Dense matching between two pointmaps of one decode (mast3r_slam.md §5), vectorised over all pixels.
+
+Inputs come from one two-view prediction: view 1 is the *reference* image, ``X11 [B, H, W, 3]`` its own points in
+its own camera frame, ``X21 [B, H, W, 3]`` view 2's points in view 1's frame; ``D11``/``D21 [B, H, W, F]`` the
+per-pixel unit descriptors. For every view-2 pixel ``n`` we find the view-1 pixel ``p(n)`` whose ray best explains
+``X21[n]``; the result is ``idx [B, H*W]`` (linear view-1 index ``u + W·v`` per view-2 pixel) and ``valid [B, H*W]``.
+
+Steps: projective matching (§5.2, a 2-D Levenberg-Marquardt per pixel, fixed iteration count), the 3-D consistency
+/ occlusion test (§5.3, decided on the projective match), descriptor refinement over dilated windows (§5.4, chunked to
+bound memory). No per-pixel Python and no data-dependent control flow: every pixel runs every iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from frontend.config import MatchingConfig
+from frontend.errors import FrontendError
+from geometry.rays import safe_normalize
+
+__all__ = [
+    "MatchResult",
+    "match",
+    "match_quality",
+    "projective_match",
+    "ray_image",
+    "refine_matches",
+]
+
+_HALF_MIN = 6.103515625e-05
+"""Start value of the refinement's running best score (the smallest normal fp16): a match must score above it."""
+
+
+@dataclass
+class MatchResult:
+    """Matches of every view-2 pixel into view 1."""
+
+    idx: torch.Tensor
+    """``[B, H*W]`` int64: linear view-1 pixel index ``u + W·v`` matched to each view-2 pixel (after refinement)."""
+    valid: torch.Tensor
+    """``[B, H*W]`` bool: converged projective match that passed the 3-D distance test (decided before refinement)."""
+    idx_proj: torch.Tensor
+    """``[B, H*W]`` int64: the projective match before descriptor refinement (what the validity test saw)."""
+
+
+def _check_maps(X11: torch.Tensor, X21: torch.Tensor) -> None:
+    if X11.dim() != 4 or X11.shape[-1] != 3:
+        raise FrontendError(f"matching: X11 must be [B, H, W, 3], got {tuple(X11.shape)}")
+    if X21.shape != X11.shape:
+        raise FrontendError(f"matching: X21 {tuple(X21.shape)} must have the shape of X11 {tuple(X11.shape)}")
+    if X11.shape[1] < 3 or X11.shape[2] < 3:
+        raise FrontendError(f"matching: images must be at least 3x3 pixels, got {X11.shape[2]}x{X11.shape[1]}")
+
+
+def ray_image(X11: torch.Tensor) -> torch.Tensor:
+    """The 9-channel image ``[B, H, W, 9]`` = [unit ray | d/du | d/dv] of view 1's pointmap ``[B, H, W, 3]``.
+
+    Gradients: 3x3 Scharr kernel ``[[-3, 0, 3], [-10, 0, 10], [-3, 0, 3]] / 32`` (cross-correlation) and its
+    transpose, on the normalised ray image after 1-pixel reflect padding.
+    """
+    rays, _ = safe_normalize(X11)
+    img = rays.permute(0, 3, 1, 2)  # [B, 3, H, W]
+    k = torch.tensor([[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], dtype=img.dtype,
+                     device=img.device) / 32.0
+    weight = torch.stack([k, k.t()])[:, None].repeat(3, 1, 1, 1)  # [6, 1, 3, 3]: (gx, gy) per channel
+    grads = F.conv2d(F.pad(img, (1, 1, 1, 1), mode="reflect"), weight, groups=3)  # [B, 6, H, W]
+    gx, gy = grads[:, 0::2], grads[:, 1::2]
+    return torch.cat([img, gx, gy], dim=1).permute(0, 2, 3, 1).contiguous()
+
+
+def _sample(img_chw: torch.Tensor, uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """Bilinear samples ``[B, N, C]`` of ``img_chw [B, C, H, W]`` at pixel coordinates ``uv [B, N, 2]`` (in range)."""
+    scale = uv.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
+    grid = (uv * scale - 1.0)[:, None]  # [B, 1, N, 2]
+    out = F.grid_sample(img_chw, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out[:, :, 0].transpose(1, 2)
+
+
+def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.Tensor, *, max_iter: int = 10,
+                     lambda_init: float = 1e-8, convergence_thresh: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Iterative projective matching (§5.2): per target ray, the view-1 pixel whose ray is closest.
+
+    ``rays9 [B, H, W, 9]`` from :func:`ray_image`; ``targets [B, N, 3]`` unit rays; ``uv_init [B, N, 2]`` float
+    start pixels. Runs exactly ``max_iter`` LM iterations for every lane (absolute damping, x0.1 / x10 schedule,
+    accept-if-better). Returns float pixels ``[B, N, 2]`` clamped to ``[1, W-2] x [1, H-2]`` and the converged flag of
+    the last iteration ``[B, N]``.
+    """
+    B, H, W, _ = rays9.shape
+    img = rays9.permute(0, 3, 1, 2).contiguous()
+    lo = uv_init.new_tensor([1.0, 1.0])
+    hi = uv_init.new_tensor([W - 2.0, H - 2.0])
+
+    def evaluate(uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        s = _sample(img, uv, W, H)
+        r, _ = safe_normalize(s[..., :3])
+        e = r - targets
+        return s, e, (e * e).sum(-1)
+
+    uv = torch.minimum(torch.maximum(uv_init, lo), hi)
+    lam = torch.full(uv.shape[:-1], lambda_init, dtype=uv.dtype, device=uv.device)
+    s, e, cost = evaluate(uv)
+    converged = torch.zeros_like(cost, dtype=torch.bool)
+    for _ in range(max_iter):
+        gx, gy = s[..., 3:6], s[..., 6:9]
+        a00 = (gx * gx).sum(-1) + lam
+        a01 = (gx * gy).sum(-1)
+        a11 = (gy * gy).sum(-1) + lam
+        b0 = -(gx * e).sum(-1)
+        b1 = -(gy * e).sum(-1)
+        det = a00 * a11 - a01 * a01
+        ok = det > 0
+        det = torch.where(ok, det, torch.ones_like(det))
+        du = torch.where(ok, (a11 * b0 - a01 * b1) / det, torch.zeros_like(det))
+        dv = torch.where(ok, (a00 * b1 - a01 * b0) / det, torch.zeros_like(det))
+        step = torch.nan_to_num(torch.stack([du, dv], dim=-1), nan=0.0, posinf=0.0, neginf=0.0)
+        cand = torch.minimum(torch.maximum(uv + step, lo), hi)
+        s_new, e_new, cost_new = evaluate(cand)
+        accept = cost_new < cost
+        uv = torch.where(accept[..., None], cand, uv)
+        s = torch.where(accept[..., None], s_new, s)
+        e = torch.where(accept[..., None], e_new, e)
+        converged = torch.where(accept, cost_new < convergence_thresh, cost < convergence_thresh)
+        cost = torch.where(accept, cost_new, cost)
+        lam = torch.where(accept, lam * 0.1, lam * 10.0)
+    return uv, converged
+
+
+def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, radius: int = 3,
+                   dilation_max: int = 5, chunk: int = 32768) -> torch.Tensor:
+    """Descriptor refinement over dilated windows (§5.4).
+
+    ``D11 [B, H, W, F]`` view-1 descriptors, ``D21 [B, N, F]`` view-2 descriptors, ``idx [B, N]`` int64 start matches.
+    For d = dilation_max..1 the (2·radius+1)^2 candidates ``c + d·(i - radius, j - radius)`` (i along u, outer) are
+    scored by the descriptor dot product; a candidate replaces the running best only if it scores strictly higher
+    (the best score is never reset between levels; it starts at the smallest fp16 normal), and the window re-centres
+    on the best after each level. Candidates outside the image are skipped. Scores are accumulated in float32.
+    Returns refined ``idx [B, N]``. Memory: ``chunk x (2·radius+1)^2 x F`` floats at a time.
+    """
+    B, H, W, Fd = D11.shape
+    N = D21.shape[1]
+    if radius == 0:
+        return idx.clone()
+    table = D11.reshape(B * H * W, Fd)
+    if table.dtype not in (torch.float32, torch.float64):
+        table = table.float()
+    q_all = D21.to(table.dtype)
+    offs = torch.arange(-radius, radius + 1, device=idx.device)
+    off_u = offs.repeat_interleave(offs.numel())  # i (u offset) outer
+    off_v = offs.repeat(offs.numel())  # j (v offset) inner
+    out = torch.empty_like(idx)
+    for b in range(B):
+        base = b * H * W
+        for start in range(0, N, chunk):
+            sl = slice(start, min(N, start + chunk))
+            c = idx[b, sl]
+            q = q_all[b, sl]
+            cu, cv = c % W, c // W
+            best = torch.full(c.shape, _HALF_MIN, dtype=table.dtype, device=c.device)
+            bu, bv = cu, cv
+            for d in range(dilation_max, 0, -1):
+                u = bu[:, None] + off_u * d
+                v = bv[:, None] + off_v * d
+                inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+                lin = torch.where(inside, u + W * v, torch.zeros_like(u)) + base
+                cand = table.index_select(0, lin.reshape(-1)).reshape(*lin.shape, Fd)
+                score = torch.bmm(cand, q[:, :, None])[..., 0]
+                score = torch.where(inside, score, torch.full_like(score, -torch.inf))
+                lmax, larg = score.max(dim=1)
+                better = lmax > best
+                best = torch.where(better, lmax, best)
+                nu = torch.gather(u, 1, larg[:, None])[:, 0]
+                nv = torch.gather(v, 1, larg[:, None])[:, 0]
+                bu = torch.where(better, nu, bu)
+                bv = torch.where(better, nv, bv)
+            out[b, sl] = bu + W * bv
+    return out
+
+
+def match(X11: torch.Tensor, X21: torch.Tensor, D11: torch.Tensor | None, D21: torch.Tensor | None, *,
+          idx_init: torch.Tensor | None = None, config: MatchingConfig | None = None) -> MatchResult:
+    """Match every view-2 pixel into view 1 (projective match, distance test, descriptor refinement).
+
+    ``X11, X21 [B, H, W, 3]`` (both in view 1's frame), ``D11, D21 [B, H, W, F]`` or ``None`` (then no refinement),
+    ``idx_init [B, H*W]`` int64 warm start (default: identity, i.e. the same pixel).
+    """
+    cfg = config or MatchingConfig()
+    _check_maps(X11, X21)
+    B, H, W, _ = X11.shape
+    N = H * W
+    if idx_init is None:
+        idx_init = torch.arange(N, device=X11.device).expand(B, N)
+    elif idx_init.shape != (B, N):
+        raise FrontendError(f"matching: idx_init must be [B, H*W] = {(B, N)}, got {tuple(idx_init.shape)}")
+    X11 = X11.float() if X11.dtype not in (torch.float32, torch.float64) else X11
+    X21 = X21.to(X11.dtype)
+    rays9 = ray_image(X11)
+    targets, tnorm = safe_normalize(X21.reshape(B, N, 3))
+    idx_init = idx_init.to(torch.long)
+    uv0 = torch.stack([idx_init % W, idx_init // W], dim=-1).to(X11.dtype)
+    uv, converged = projective_match(rays9, targets, uv0, max_iter=cfg.max_iter, lambda_init=cfg.lambda_init,
+                                     convergence_thresh=cfg.convergence_thresh)
+    uv_i = uv.to(torch.long)  # truncation (= floor, since u, v >= 1)
+    idx_proj = uv_i[..., 0] + W * uv_i[..., 1]
+    X11f = X11.reshape(B, N, 3)
+    matched = torch.gather(X11f, 1, idx_proj[..., None].expand(B, N, 3))
+    dist = (matched - X21.reshape(B, N, 3)).norm(dim=-1)
+    valid = converged & (dist < cfg.dist_thresh) & (tnorm > 0)  # a zero point has no ray: never a valid match
+    if D11 is not None and D21 is not None and cfg.radius > 0:
+        if D11.shape[:3] != (B, H, W) or D21.shape[:3] != (B, H, W):
+            raise FrontendError(f"matching: descriptors must be [B, H, W, F] with B, H, W = {(B, H, W)}, "
+                                f"got {tuple(D11.shape)} and {tuple(D21.shape)}")
+        idx = refine_matches(D11, D21.reshape(B, N, -1), idx_proj, radius=cfg.radius,
+                             dilation_max=cfg.dilation_max, chunk=cfg.refine_chunk)
+    else:
+        idx = idx_proj
+    return MatchResult(idx=idx, valid=valid, idx_proj=idx_proj)
+
+
+def match_quality(Q11: torch.Tensor, Q21: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Match quality ``Q[n] = sqrt(Q11[idx[n]] · Q21[n])`` (§5.5); ``Q11, Q21 [B, H*W]`` (or ``[B, H, W]``)."""
+    B = idx.shape[0]
+    q11 = Q11.reshape(B, -1)
+    q21 = Q21.reshape(B, -1)
+    return torch.sqrt(torch.gather(q11, 1, idx) * q21)
