@@ -86,6 +86,7 @@ def test_tuning_run_leaves_every_network_parameter_bitwise_unchanged(small_net: 
 SEQUENCES = {
     # kind, first frame, frames, stride (in stored frames), keyframe every
     "7scenes-redkitchen": ("7scenes", 0, 24, 4, 3),
+    "7scenes-redkitchen-late": ("7scenes", 150, 24, 4, 3),
     "tum-fr3-office": ("tum", 0, 16, 1, 2),
 }
 

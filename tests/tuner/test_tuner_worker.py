@@ -113,3 +113,20 @@ def test_bad_inputs() -> None:
     assert cfg.mode == "local" and cfg.iters_per_keyframe == 8
     with pytest.raises(TunerError, match="off\\|local"):
         tuning_config_from_run({"tuning": {"mode": "sometimes"}})
+
+
+def test_build_tuner_from_a_run_config(shared_dir: Path, tmp_path: Path) -> None:
+    from tuner.prompt_io import save_prompt
+    from tuner.worker import build_tuner
+
+    ckpt = shared_dir / "fixtures" / "mast3r_tiny" / "checkpoint.pth"
+    cfg = {"model": {"checkpoint": str(ckpt), "device": "cpu", "prompt": None},
+           "tuning": {"mode": "local", "n_tokens": 8}}
+    tuner = build_tuner(cfg)
+    assert tuner.config.mode == "local" and tuple(tuner.latest.prompt.shape) == (4, 8, 64)
+    saved = save_prompt(tmp_path / "prompt.safetensors", Version.snapshot(torch.full((4, 8, 64), 0.5), version=7))
+    again = build_tuner({**cfg, "model": {**cfg["model"], "prompt": str(saved)}})
+    assert again.version == 7 and float(again.latest.prompt.mean()) == 0.5
+    wrong = save_prompt(tmp_path / "wrong.safetensors", Version.snapshot(torch.zeros(4, 32, 64), version=1))
+    with pytest.raises(TunerError, match="another model"):
+        build_tuner({**cfg, "model": {**cfg["model"], "prompt": str(wrong)}})
