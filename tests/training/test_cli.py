@@ -1,0 +1,36 @@
+import json
+import math
+
+from training.cli import main
+from training.config import TrainConfig
+from training.data import CurriculumConfig
+from training.loop import train
+
+
+def test_bad_input_exits_with_code_2(tmp_path, capsys):
+    assert main(["train", "--pool", str(tmp_path / "missing"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "not a pair pool" in err and "Traceback" not in err
+    assert main(["eval", "--weights", str(tmp_path / "none.pt"), "--pool", str(tmp_path)]) == 2
+    assert main(["pool", "--out", str(tmp_path / "p"), "--family", "nope", "--capacity", "1"]) == 2
+    assert main(["train", "--steps", "0"]) == 2
+
+
+def test_eval_and_export_of_a_trained_run(tiny_pool, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(TrainConfig(pool=str(tiny_pool), out=str(run), preset="demo-tiny", steps=1, batch=2, warmup=1,
+                      desc_samples=8, progress=False, curriculum=CurriculumConfig(start=1.0)))
+    out_json = tmp_path / "eval.json"
+    assert main(["eval", "--weights", str(run / "last.pt"), "--pool", str(tiny_pool), "--pairs", "3",
+                 "--json", str(out_json)]) == 0
+    res = json.loads(out_json.read_text())
+    assert res["pairs"] == 3
+    for key in ("view1_err", "view2_err", "rot_err_mean", "rot_identity_mean", "match_within2px"):
+        assert math.isfinite(res[key]), key
+    assert 0.5 < res["rot_identity_mean"] < 15.0  # the true rotations of the pool: 0-15 degrees
+    weights = tmp_path / "w" / "demo.safetensors"
+    assert main(["export", "--run", str(run), "--out", str(weights)]) == 0
+    meta = json.loads(weights.with_suffix(".json").read_text())
+    assert meta["training"]["step"] == 1 and meta["format"] == "online3r-mast3r"
+    assert main(["eval", "--weights", str(weights), "--pool", str(tiny_pool), "--pairs", "2", "--no-match"]) == 0
+    capsys.readouterr()

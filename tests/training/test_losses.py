@@ -1,0 +1,63 @@
+import torch
+import torch.nn.functional as F
+
+from training.losses import descriptor_loss, regression_loss
+from training.schedule import lr_at
+
+
+def _maps(b=2, h=8, w=12):
+    g = torch.Generator().manual_seed(0)
+    gt1 = torch.randn(b, h, w, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 2.0])
+    gt2 = torch.randn(b, h, w, 3, generator=g) * 0.3 + torch.tensor([0.1, 0.0, 2.2])
+    return gt1, gt2
+
+
+def test_regression_loss_is_scale_invariant_and_minimal_at_the_truth():
+    gt1, gt2 = _maps()
+    ones = torch.ones(gt1.shape[:-1])
+    l_true, m_true = regression_loss(gt1 * 3, gt2 * 3, ones, ones, gt1, gt2, scale_weight=0.0)
+    assert float(m_true["regr"]) < 1e-5
+    noisy1 = gt1 + 0.1 * torch.randn_like(gt1)
+    l_noisy, m_noisy = regression_loss(noisy1, gt2, ones, ones, gt1, gt2, scale_weight=0.0)
+    assert float(l_noisy) > float(l_true) + 1e-3 and float(m_noisy["regr"]) > 0.01
+    # the scale term penalises a non-metric prediction
+    l_scaled, m_scaled = regression_loss(gt1 * 3, gt2 * 3, ones, ones, gt1, gt2, scale_weight=1.0)
+    assert abs(float(m_scaled["scale"]) - float(torch.log(torch.tensor(3.0)))) < 1e-4
+
+
+def test_confidence_gradient_raises_confidence_where_error_is_small():
+    gt1, gt2 = _maps()
+    pred1 = gt1.clone()
+    pred1[:, :4] += 0.5  # large error in the top rows
+    logit = torch.zeros(gt1.shape[:-1], requires_grad=True)
+    conf = 1 + logit.exp()
+    loss, _ = regression_loss(pred1, gt2, conf, torch.ones_like(conf), gt1, gt2, alpha=0.2)
+    loss.backward()
+    # gradient descent lowers the logit where the error is large and raises it where it is zero
+    assert float(logit.grad[:, :4].mean()) > 0 > float(logit.grad[:, 4:].mean())
+
+
+def test_descriptor_loss_rewards_distinctive_correct_descriptors():
+    b, h, w, f = 2, 10, 12, 24
+    g = torch.Generator().manual_seed(1)
+    base = F.normalize(torch.randn(b, h, w, f, generator=g), dim=-1)
+    # view 2 is view 1 shifted right by 2 pixels: view-2 pixel (u, v) sees view-1 pixel (u - 2, v)
+    d2 = torch.roll(base, shifts=2, dims=2)
+    u = torch.arange(w).repeat(h)
+    v = torch.arange(h).repeat_interleave(w)
+    corr = torch.where(u >= 2, v * w + (u - 2), torch.full_like(u, -1)).expand(b, -1).clone()
+    q = torch.ones(b, h, w)
+    good, m_good = descriptor_loss(base, d2, q, q, corr, n_samples=32)
+    rand, m_rand = descriptor_loss(base, F.normalize(torch.randn(b, h, w, f, generator=g), dim=-1), q, q, corr,
+                                   n_samples=32)
+    assert float(m_good["acc"]) == 1.0 and float(m_rand["acc"]) < 0.5
+    assert float(m_good["nce"]) < float(m_rand["nce"])
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    kw = {"base_lr": 1e-3, "warmup": 10, "total": 110, "min_ratio": 0.1}
+    assert abs(lr_at(0, **kw) - 1e-4) < 1e-12
+    assert abs(lr_at(9, **kw) - 1e-3) < 1e-12
+    assert abs(lr_at(60, **kw) - 0.55e-3) < 1e-9
+    assert abs(lr_at(110, **kw) - 1e-4) < 1e-12 and abs(lr_at(500, **kw) - 1e-4) < 1e-12
+    assert all(lr_at(s, **kw) >= lr_at(s + 1, **kw) for s in range(10, 120))

@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from training.data import AugmentConfig, CurriculumConfig, make_batch, select_indices
+from training.pairs import PairConfig
+from training.pool import PairPool, PoolError, generate_pool
+from training.scenes import SceneConfig
+
+
+def test_pool_reads_back_and_refuses_other_settings(tiny_pool, tmp_path):
+    pool = PairPool(tiny_pool)
+    assert len(pool) == 6
+    b = pool.batch(np.array([4, 1]))
+    assert b["rgb"].shape == (2, 2, 96, 128, 3) and b["rgb"].dtype == torch.uint8
+    assert b["depth"].shape == (2, 2, 96, 128) and float(b["depth"].min()) > 0.2
+    with pytest.raises(PoolError, match="other settings"):
+        generate_pool(tiny_pool, capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=8)
+    with pytest.raises(PoolError, match="out of range"):
+        pool.batch(np.array([6]))
+    with pytest.raises(PoolError, match="not a pair pool"):
+        PairPool(tmp_path)
+
+
+def test_interrupted_pool_generation_resumes_identically(tiny_pool, tmp_path):
+    folder = tmp_path / "p"
+    generate_pool(folder, capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=7)
+    meta = json.loads((folder / "meta.json").read_text())
+    meta["count"] = 0  # as if stopped before the first chunk finished
+    (folder / "meta.json").write_text(json.dumps(meta))
+    np.load(folder / "rgb.npy", mmap_mode="r+")[:] = 0
+    generate_pool(folder, capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=7)
+    assert np.array_equal(np.load(folder / "rgb.npy"), np.load(tiny_pool / "rgb.npy"))
+
+
+def test_augmentations_keep_the_ground_truth_exact(tiny_pool):
+    pool = PairPool(tiny_pool)
+    raw = pool.batch(np.arange(6))
+    plain = make_batch(raw, pool, augment=AugmentConfig(swap=False, flip=False, jitter=0.0),
+                       gen=torch.Generator().manual_seed(0))
+    aug = make_batch(raw, pool, augment=AugmentConfig(swap=True, flip=True, jitter=0.0),
+                     gen=torch.Generator().manual_seed(0))
+    for batch in (plain, aug):
+        corr = batch["corr"]
+        ok = corr >= 0
+        assert float(ok.float().mean()) > 0.25
+        p1 = batch["pts1"].reshape(6, -1, 3)
+        p2 = batch["pts2"].reshape(6, -1, 3)
+        matched = torch.gather(p1, 1, corr.clamp(min=0)[..., None].expand(-1, -1, 3))
+        rel = ((matched - p2).norm(dim=-1) / p2[..., 2])[ok]
+        assert float(rel.median()) < 0.01
+        # images agree at corresponding pixels
+        i1 = batch["img1"].permute(0, 2, 3, 1).reshape(6, -1, 3)
+        i2 = batch["img2"].permute(0, 2, 3, 1).reshape(6, -1, 3)
+        c1 = torch.gather(i1, 1, corr.clamp(min=0)[..., None].expand(-1, -1, 3))
+        assert float((c1 - i2).abs()[ok].mean()) < 0.1
+    assert not torch.equal(plain["img1"], aug["img1"])  # something was augmented
+
+
+def test_curriculum_limits_difficulty():
+    cur = CurriculumConfig(start=0.2, full_at=0.5)
+    assert cur.limit(0, 100) == pytest.approx(0.2) and cur.limit(25, 100) == pytest.approx(0.6)
+    assert cur.limit(80, 100) == 1.0 and CurriculumConfig(start=1.0).limit(0, 10) == 1.0
+    diff = np.array([0.1, 0.5, 0.9, 0.15])
+    idx = select_indices(diff, 0.2, 50, torch.Generator().manual_seed(0))
+    assert set(idx.tolist()) <= {0, 3}
+    assert set(select_indices(diff, 0.01, 5, torch.Generator().manual_seed(0)).tolist()) <= {0, 1, 2, 3}

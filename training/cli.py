@@ -1,0 +1,200 @@
+"""``online3r-train-demo``: make pair pools, train, evaluate and export the bundled demo network.
+
+Subcommands::
+
+    online3r-train-demo pool   --out runs/pool_train --capacity 12000 [--family train] [--seed 1]
+    online3r-train-demo train  --pool runs/pool_train --out runs/demo [--eval-pool runs/pool_val] ...
+    online3r-train-demo eval   --weights runs/demo/last.pt --pool runs/pool_val [--json FILE]
+    online3r-train-demo export --run runs/demo --out model/weights/demo.safetensors
+
+Exit codes: 0 ok, 1 internal error, 2 bad input, 130 interrupted. ``train`` resumes from ``OUT/last.pt`` when it
+exists; ``--init-weights FILE`` starts from bundled weights with a fresh optimizer state.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from training.config import TrainConfig
+from training.pairs import PairConfig
+from training.scenes import SceneConfig
+
+
+@dataclass
+class PoolCommand:
+    """Render a pool of training pairs (resumable: run again to continue)."""
+
+    out: str
+    """Pool folder to create or continue."""
+    capacity: int = 12000
+    """Number of pairs."""
+    family: str = "train"
+    """Scene family: train, stripes or lowtex."""
+    seed: int = 1
+    """Base seed (use different seeds for training and held-out pools)."""
+    threads: int = 1
+    """CPU threads for torch."""
+    pairs: PairConfig = PairConfig()
+    """Image size and camera motion."""
+
+
+@dataclass
+class EvalCommand:
+    """Evaluate weights on a held-out pool (stage-1 and matching criteria)."""
+
+    weights: str
+    """A training checkpoint (``last.pt``) or an exported ``.safetensors``."""
+    pool: str
+    """Held-out pool folder."""
+    pairs: int | None = None
+    """Evaluate only the first N pairs (default: all)."""
+    match: bool = True
+    """Also run the frontend matcher (matching criterion)."""
+    json: str | None = None
+    """Also write the result to this JSON file."""
+    threads: int = 1
+    """CPU threads for torch."""
+    device: str = "cpu"
+    """Torch device."""
+
+
+@dataclass
+class ExportCommand:
+    """Export a run's network as bundled weights (float16 safetensors + JSON config)."""
+
+    run: str
+    """Run folder holding ``last.pt``."""
+    out: str = "model/weights/demo.safetensors"
+    """Output ``.safetensors`` path (the ``.json`` is written beside it)."""
+    full_precision: bool = False
+    """Store float32 instead of float16."""
+
+
+Command = (Annotated[PoolCommand, tyro.conf.subcommand("pool")]
+           | Annotated[TrainConfig, tyro.conf.subcommand("train")]
+           | Annotated[EvalCommand, tyro.conf.subcommand("eval")]
+           | Annotated[ExportCommand, tyro.conf.subcommand("export")])
+
+
+class BadInput(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def load_network(path: str):
+    """A network from a training checkpoint (``.pt``) or an Online3R ``.safetensors`` file (float32, CPU)."""
+    from model.checkpoint import load_checkpoint
+    from model.config import MASt3RConfig
+    from model.network import MASt3R
+    from training.checkpoint import load_train_checkpoint
+
+    p = Path(path)
+    if not p.is_file():
+        raise BadInput(f"weights file not found: {path}")
+    if p.suffix == ".pt":
+        state = load_train_checkpoint(p)
+        net = MASt3R(MASt3RConfig.from_dict(state["model_config"]))
+        net.load_state_dict(state["model"])
+        return net.eval(), state
+    return load_checkpoint(p), None
+
+
+def _run_pool(cmd: PoolCommand) -> int:
+    import torch
+
+    from training.pool import generate_pool
+
+    torch.set_num_threads(cmd.threads)
+    try:
+        scene = SceneConfig(family=cmd.family)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    n = generate_pool(cmd.out, capacity=cmd.capacity, scene=scene, pairs=cmd.pairs, seed=cmd.seed, progress=True)
+    print(f"pool {cmd.out}: {n} pairs")
+    return 0
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _run_train(cfg: TrainConfig) -> int:
+    import signal
+
+    from training.loop import train
+
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # a killed background run still writes its checkpoint
+    summary = train(cfg)
+    print(json.dumps(summary))
+    return 0
+
+
+def _run_eval(cmd: EvalCommand) -> int:
+    import torch
+
+    from training.evaluate import evaluate_pairs
+    from training.pool import PairPool
+
+    torch.set_num_threads(cmd.threads)
+    net, _ = load_network(cmd.weights)
+    net = net.to(cmd.device)
+    res = evaluate_pairs(net, PairPool(cmd.pool), n_pairs=cmd.pairs, match=cmd.match, device=cmd.device)
+    text = json.dumps({"weights": cmd.weights, "pool": cmd.pool, **res.as_dict()}, indent=1)
+    print(text)
+    if cmd.json:
+        Path(cmd.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(cmd.json).write_text(text + "\n")
+    return 0
+
+
+def _run_export(cmd: ExportCommand) -> int:
+    from training.checkpoint import export_weights
+
+    path = Path(cmd.run) / "last.pt"
+    net, state = load_network(str(path))
+    extra = {"step": state["step"], "pairs_seen": state["pairs_seen"], "wall_s": round(state["wall_s"], 1),
+             "train_config": state["train_config"]}
+    w, m = export_weights(net, cmd.out, half=not cmd.full_precision, extra=extra)
+    print(f"wrote {w} ({w.stat().st_size / 1e6:.1f} MB) and {m}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``online3r-train-demo``; returns the exit code."""
+    from model.errors import ModelError
+    from training.checkpoint import TrainCheckpointError
+    from training.pool import PoolError
+
+    try:
+        cmd = tyro.cli(Command, args=argv, description=__doc__.split("\n\n")[0])
+    except SystemExit as exc:  # tyro prints usage errors itself
+        return 0 if exc.code in (0, None) else 2
+    except ValueError as exc:  # a config's own validation
+        print(f"online3r-train-demo: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if isinstance(cmd, PoolCommand):
+            return _run_pool(cmd)
+        if isinstance(cmd, TrainConfig):
+            return _run_train(cmd)
+        if isinstance(cmd, EvalCommand):
+            return _run_eval(cmd)
+        return _run_export(cmd)
+    except KeyboardInterrupt:
+        print("online3r-train-demo: interrupted (checkpoint written where training ran)", file=sys.stderr)
+        return 130
+    except (BadInput, PoolError, TrainCheckpointError, ModelError, ValueError, FloatingPointError) as exc:
+        print(f"online3r-train-demo: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - last-resort handler: one line, exit code 1
+        print(f"online3r-train-demo: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

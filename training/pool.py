@@ -1,0 +1,137 @@
+"""A precomputed pool of training pairs on disk (numpy memory maps), written resumably and read at random.
+
+Layout of a pool folder::
+
+    meta.json        {"format": "online3r-pair-pool", "version": 1, "capacity": N, "count": n, "seed": s,
+                      "scene": {...SceneConfig}, "pairs": {...PairConfig}}
+    rgb.npy          [N, 2, H, W, 3] uint8
+    depth.npy        [N, 2, H, W]    float32, metres
+    pose.npy         [N, 4, 4]       float32, T_c1_c2
+    difficulty.npy   [N]             float32 in [0, 1]
+
+Only the first ``count`` entries are valid; ``count`` is rewritten after every chunk, so generation stopped at
+any point resumes where it ended (pair ``i`` always comes from the sampler seeded by ``seed + i // chunk``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training.pairs import PairConfig, PairSampler
+from training.scenes import SceneConfig
+
+FORMAT = "online3r-pair-pool"
+VERSION = 1
+CHUNK = 64
+"""Pairs generated per sampler seed (and between two updates of ``count``)."""
+
+
+class PoolError(ValueError):
+    """A pool folder is missing, incomplete or inconsistent."""
+
+
+def _meta_path(folder: Path) -> Path:
+    return folder / "meta.json"
+
+
+def read_meta(folder: str | Path) -> dict:
+    """The pool's ``meta.json`` (raises :class:`PoolError` when it is missing or not a pool)."""
+    path = _meta_path(Path(folder))
+    if not path.is_file():
+        raise PoolError(f"{folder} is not a pair pool (no meta.json); make one with `online3r-train-demo pool`")
+    meta = json.loads(path.read_text())
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise PoolError(f"{path} is not an online3r pair pool of version {VERSION}")
+    return meta
+
+
+def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pairs: PairConfig, seed: int,
+                  progress: bool = False) -> int:
+    """Fill ``folder`` up to ``capacity`` pairs, resuming an existing pool with the same settings.
+
+    Returns the number of valid pairs. Raises :class:`PoolError` if the folder holds a pool made with other
+    settings.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    h, w = pairs.height, pairs.width
+    meta = {"format": FORMAT, "version": VERSION, "capacity": int(capacity), "count": 0, "seed": int(seed),
+            "scene": asdict(scene), "pairs": asdict(pairs)}
+    if _meta_path(folder).is_file():
+        old = read_meta(folder)
+        same = all(json.dumps(old[k]) == json.dumps(meta[k]) for k in ("capacity", "seed", "scene", "pairs"))
+        if not same:
+            raise PoolError(f"{folder} holds a pool made with other settings; use a new folder")
+        meta["count"] = int(old["count"])
+        mode = "r+"
+    else:
+        mode = "w+"
+    shapes = {"rgb": ((capacity, 2, h, w, 3), np.uint8), "depth": ((capacity, 2, h, w), np.float32),
+              "pose": ((capacity, 4, 4), np.float32), "difficulty": ((capacity,), np.float32)}
+    arrays = {name: np.lib.format.open_memmap(folder / f"{name}.npy", mode=mode, dtype=dt, shape=shape)
+              for name, (shape, dt) in shapes.items()}
+    start = meta["count"] - meta["count"] % CHUNK
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=capacity, initial=start, desc="pool", unit="pair")
+    for chunk_start in range(start, capacity, CHUNK):
+        sampler = PairSampler(scene, pairs, seed=seed * 1_000_003 + chunk_start // CHUNK)
+        stop = min(chunk_start + CHUNK, capacity)
+        for i in range(chunk_start, stop):
+            p = sampler.sample()
+            arrays["rgb"][i, 0], arrays["rgb"][i, 1] = p.rgb1.numpy(), p.rgb2.numpy()
+            arrays["depth"][i, 0], arrays["depth"][i, 1] = p.depth1.numpy(), p.depth2.numpy()
+            arrays["pose"][i] = p.T_c1_c2.numpy()
+            arrays["difficulty"][i] = p.difficulty
+            if bar is not None:
+                bar.update(1)
+        for a in arrays.values():
+            a.flush()
+        meta["count"] = stop
+        tmp = folder / "meta.json.tmp"
+        tmp.write_text(json.dumps(meta, indent=1))
+        tmp.replace(_meta_path(folder))
+    if bar is not None:
+        bar.close()
+    return int(meta["count"])
+
+
+class PairPool:
+    """Random access to the valid pairs of a pool folder (memory-mapped, read-only)."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        self.meta = read_meta(self.folder)
+        self.scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in self.meta["scene"].items()})
+        self.pairs = PairConfig(**self.meta["pairs"])
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Re-read ``count`` (a pool may still be growing) and re-open the arrays."""
+        self.meta = read_meta(self.folder)
+        self.count = int(self.meta["count"])
+        if self.count <= 0:
+            raise PoolError(f"pool {self.folder} has no pairs yet")
+        self.rgb = np.load(self.folder / "rgb.npy", mmap_mode="r")
+        self.depth = np.load(self.folder / "depth.npy", mmap_mode="r")
+        self.pose = np.load(self.folder / "pose.npy", mmap_mode="r")
+        self.difficulty = np.asarray(np.load(self.folder / "difficulty.npy", mmap_mode="r")[: self.count])
+
+    def __len__(self) -> int:
+        return self.count
+
+    def batch(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        """Pairs ``idx`` as tensors: ``rgb [B, 2, H, W, 3]`` uint8, ``depth [B, 2, H, W]``, ``pose [B, 4, 4]``."""
+        idx = np.sort(np.asarray(idx, dtype=np.int64))
+        if idx.size and (idx.min() < 0 or idx.max() >= self.count):
+            raise PoolError(f"pair index out of range [0, {self.count})")
+        return {"rgb": torch.from_numpy(np.ascontiguousarray(self.rgb[idx])),
+                "depth": torch.from_numpy(np.ascontiguousarray(self.depth[idx])),
+                "pose": torch.from_numpy(np.ascontiguousarray(self.pose[idx]))}

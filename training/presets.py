@@ -1,0 +1,34 @@
+"""Network configurations trained by ``online3r-train-demo``.
+
+- ``demo``: the bundled demo network (about 9 M parameters, stored as float16 in ``model/weights/``): ViT encoder
+  192 wide x 6 blocks, two decoders 128 wide x 6 blocks, RoPE100, patch 16, a slim DPT (32/64/96/128 -> 32) and a
+  slim local-feature MLP; sized so that one pair at 128x96 costs a few tens of milliseconds on one CPU core.
+  Its prompt width (``enc_embed_dim``) is 192.
+- ``demo-tiny``: a smaller trunk for smoke tests of the training pipeline.
+
+These are plain :class:`model.MASt3RConfig` values: no demo-only architecture flags are needed, so the weights load
+with :func:`model.load_checkpoint` like any other Online3R checkpoint.
+"""
+
+from __future__ import annotations
+
+from model.config import MASt3RConfig
+
+TRAIN_PRESETS: dict[str, MASt3RConfig] = {
+    "demo": MASt3RConfig(enc_embed_dim=192, enc_depth=6, enc_num_heads=3,
+                         dec_embed_dim=128, dec_depth=6, dec_num_heads=2,
+                         dpt_layer_dims=(32, 64, 96, 128), dpt_feature_dim=32, dpt_last_dim=16,
+                         local_mlp_ratio=0.5),
+    "demo-tiny": MASt3RConfig(enc_embed_dim=32, enc_depth=2, enc_num_heads=2,
+                              dec_embed_dim=32, dec_depth=3, dec_num_heads=2,
+                              dpt_layer_dims=(8, 8, 8, 8), dpt_feature_dim=8, dpt_last_dim=8,
+                              local_mlp_ratio=0.25),
+}
+
+
+def train_preset(name: str) -> MASt3RConfig:
+    """The config of a training preset; unknown names raise ``ValueError`` listing the known ones."""
+    try:
+        return TRAIN_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown training preset {name!r}; choose one of {sorted(TRAIN_PRESETS)}") from None
