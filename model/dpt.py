@@ -80,6 +80,7 @@ class DPT(nn.Module):
     def __init__(self, *, token_dims: tuple[int, ...], layer_dims: tuple[int, ...], feature_dim: int,
                  last_dim: int, num_channels: int) -> None:
         super().__init__()
+        self.channels_last = False
         self.scratch = _Scratch(layer_dims, feature_dim)
         self.head = nn.Sequential(
             nn.Conv2d(feature_dim, feature_dim // 2, 3, padding=1),
@@ -100,6 +101,8 @@ class DPT(nn.Module):
         """Map four ``[B, N, C_k]`` token lists on a ``grid = (H/16, W/16)`` to ``[B, num_channels, H, W]``."""
         ht, wt = grid
         maps = [t.transpose(1, 2).reshape(t.shape[0], t.shape[2], ht, wt) for t in tokens]
+        if self.channels_last:
+            maps = [channels_last(m) for m in maps]
         l1, l2, l3, l4 = (post(m) for post, m in zip(self.act_postprocess, maps, strict=True))
         s = self.scratch
         l1, l2, l3, l4 = s.layer1_rn(l1), s.layer2_rn(l2), s.layer3_rn(l3), s.layer4_rn(l4)

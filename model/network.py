@@ -115,7 +115,7 @@ class MASt3R(nn.Module):
         """
         dec1, dec2 = self._decode(feat1, feat2)
         head_dtype = self.downstream_head1.dpt.head[0].weight.dtype
-        with self._grad_context(None, feat1.tokens, feat2.tokens), torch.autocast(self.device.type, enabled=False):
+        with self._grad_context(None, feat1.tokens, feat2.tokens), self._no_autocast():
             r1 = self.downstream_head1([t.to(head_dtype) for t in dec1], grid=feat1.grid)
             r2 = self.downstream_head2([t.to(head_dtype) for t in dec2], grid=feat2.grid)
         return View(**r1), View(**r2)
@@ -130,7 +130,7 @@ class MASt3R(nn.Module):
         dec1, _ = self._decode(feat1, feat2)
         head = self.downstream_head1
         head_dtype = head.dpt.head[0].weight.dtype
-        with self._grad_context(None, feat1.tokens, feat2.tokens), torch.autocast(self.device.type, enabled=False):
+        with self._grad_context(None, feat1.tokens, feat2.tokens), self._no_autocast():
             raw = head.raw_dpt([t.to(head_dtype) for t in dec1], grid=feat1.grid).permute(0, 2, 3, 1)
             return reg_dense_depth(raw[..., :3], self.config.depth_mode), reg_dense_conf(raw[..., 3],
                                                                                            self.config.conf_mode)
@@ -185,6 +185,11 @@ class MASt3R(nn.Module):
         if self.autocast_dtype is None:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+    def _no_autocast(self) -> AbstractContextManager:
+        if self.autocast_dtype is None:
+            return nullcontext()
+        return torch.autocast(self.device.type, enabled=False)
 
     def _grad_context(self, prompt: Tensor | None, *inputs: Tensor) -> AbstractContextManager:
         """Plain autograd when something needs a gradient, else ``torch.inference_mode``."""
