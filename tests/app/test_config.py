@@ -1,0 +1,77 @@
+"""Run config: defaults a new user wants, YAML round trip, strict keys, validation messages."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.cli import build_parser, config_from_args
+from app.config import ConfigError, RunConfig, config_from_dict, load_config, save_config
+
+
+def test_defaults():
+    cfg = RunConfig()
+    assert cfg.viewer.enabled and cfg.viewer.host == "127.0.0.1"
+    assert cfg.tuning.mode == "full" and cfg.output.out is None and cfg.runtime.bus == "ipc"
+    assert cfg.runtime.bus_host == "127.0.0.1"
+
+
+def test_yaml_round_trip(tmp_path):
+    cfg = RunConfig()
+    cfg.source.video = "a.mp4"
+    cfg.tuning.mode = "local"
+    cfg.runtime.queue_size = 3
+    save_config(cfg, tmp_path / "c.yaml")
+    back = load_config(tmp_path / "c.yaml")
+    assert back == cfg
+
+
+def test_unknown_and_mistyped_keys_are_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config key 'tuning.mdoe'"):
+        config_from_dict({"tuning": {"mdoe": "off"}})
+    with pytest.raises(ConfigError, match="must be int"):
+        config_from_dict({"runtime": {"queue_size": "many"}})
+    (tmp_path / "bad.yaml").write_text("source: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(tmp_path / "bad.yaml")
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "none.yaml")
+    assert config_from_dict({"runtime": {"heartbeat_s": 1}}).runtime.heartbeat_s == 1.0
+
+
+@pytest.mark.parametrize("change,needle", [
+    (lambda c: None, "exactly one input"),
+    (lambda c: (setattr(c.source, "video", "a"), setattr(c.source, "camera", 0)), "exactly one input"),
+    (lambda c: (setattr(c.source, "video", "a"), setattr(c.tuning, "mode", "x")), "--tuning"),
+    (lambda c: (setattr(c.source, "video", "a"), setattr(c.runtime, "remote_roles", ["tuner"])), "tcp bus"),
+    (lambda c: (setattr(c.source, "video", "a"), setattr(c.runtime, "remote_roles", ["backend"])), "tuner and"),
+    (lambda c: (setattr(c.source, "video", "a"), setattr(c.model, "image_size", 300)), "224 or 512"),
+])
+def test_validation(change, needle):
+    cfg = RunConfig()
+    change(cfg)
+    with pytest.raises(ConfigError, match=needle):
+        cfg.validate()
+
+
+def test_flags_override_yaml(tmp_path):
+    (tmp_path / "c.yaml").write_text("tuning: {mode: local}\nviewer: {port: 9000}\nsource: {stride: 3}\n")
+    args = build_parser().parse_args(["--video", "v.mp4", "--config", str(tmp_path / "c.yaml"), "--stride", "2",
+                                      "--no-viewer"])
+    cfg = config_from_args(args)
+    assert cfg.source.video == "v.mp4" and cfg.source.stride == 2 and cfg.tuning.mode == "local"
+    assert cfg.viewer.port == 9000 and cfg.viewer.enabled is False
+    assert cfg.calibrated is False
+    cfg2 = config_from_args(build_parser().parse_args(["--demo", "--calib", "k.yaml"]))
+    assert cfg2.source.demo and cfg2.calibrated
+
+
+def test_help_explains_every_flag(capsys):
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--video", "--dataset", "--dataset-format", "--camera", "--demo", "--checkpoint", "--calib",
+                 "--tuning", "--prompt", "--predictor", "--no-viewer", "--viewer-host", "--viewer-port", "--out",
+                 "--single-process", "--max-frames", "--stride", "--device", "--config", "--realtime",
+                 "exit codes"):
+        assert flag in text, flag
