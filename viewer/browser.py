@@ -69,8 +69,11 @@ class Browser:
     """One headless Chromium with one page. Use as a context manager, or call :meth:`close`."""
 
     def __init__(self, *, width: int = 1280, height: int = 800, chromium: str | None = None,
-                 start_timeout_s: float = 30.0) -> None:
-        """Start the browser (``width x height`` CSS pixels, device scale 1); raises ``ViewerError`` on failure."""
+                 start_timeout_s: float = 30.0, nice: int = 0) -> None:
+        """Start the browser (``width x height`` CSS pixels, device scale 1); raises ``ViewerError`` on failure.
+
+        ``nice`` > 0 runs the browser at a lower CPU priority (for benchmarks that share the machine with it).
+        """
         exe = chromium or find_chromium()
         if exe is None:
             raise ViewerError("no Chromium found; install Debian's 'chromium' package or set ONLINE3R_CHROMIUM")
@@ -78,6 +81,8 @@ class Browser:
         self._profile = tempfile.TemporaryDirectory(prefix="online3r-chromium-")
         cmd = [exe, *FLAGS, f"--user-data-dir={self._profile.name}", f"--window-size={width},{height}",
                "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1", "about:blank"]
+        if nice:
+            cmd = ["nice", "-n", str(int(nice)), *cmd]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                       start_new_session=True)
         self._ws = None

@@ -36,6 +36,9 @@ class ViewerConfig:
     """Start with the browser camera following the current camera."""
     max_update_hz: float = 10.0
     """At most this many scene refreshes per second; newer state replaces older state that was not drawn yet."""
+    nice: int = 10
+    """Niceness added to the viewer process (0..19): the OS then gives the tracker the CPU first, so the viewer
+    cannot slow it down even on a machine with few cores."""
     seed: int = 0
     """Seed of the per-keyframe random order used to thin clouds (the view is reproducible)."""
 
@@ -57,6 +60,8 @@ class ViewerConfig:
             raise ViewerError(f"colour_mode must be 'image' or 'confidence', got {self.colour_mode!r}")
         if self.thumbnail_side < 8 or self.panel_image_side < 8:
             raise ViewerError("thumbnail_side and panel_image_side must be at least 8 pixels")
+        if not 0 <= self.nice <= 19:
+            raise ViewerError(f"nice must be in 0..19, got {self.nice}")
         if self.max_update_hz <= 0:
             raise ViewerError(f"max_update_hz must be > 0, got {self.max_update_hz}")
         return self

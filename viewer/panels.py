@@ -26,7 +26,7 @@ def stats_markdown(stats: RunStats) -> str:
     tuning = "on" if stats.tuning_enabled else "off"
     rows = [
         ("state", state),
-        ("frames/s", f"{stats.fps:.1f}"),
+        ("frames/s", f"{stats.fps:.1f}" if stats.fps > 0 else "-"),
         ("frames", f"{stats.frames}"),
         ("keyframes", f"{stats.keyframes}"),
         ("backend iterations", f"{stats.backend_iterations}"),

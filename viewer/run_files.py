@@ -99,10 +99,11 @@ def _summary(path: Path, notes: list[str]) -> tuple[RunStats, list[TuningSample]
         return kind(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else kind(0)
 
     versions = [v.get("version", 0) for v in s.get("prompt_versions") or [] if isinstance(v, dict)]
+    tuning = s.get("tuning") if isinstance(s.get("tuning"), dict) else {}
+    tuned = bool(versions) or bool(tuning.get("steps")) or bool(s.get("tuning_steps"))
     stats = RunStats(fps=num("fps", float), frames=num("frames"), keyframes=num("keyframes"),
                      backend_iterations=num("backend_solves"), relocalisations=num("relocalisations"),
-                     prompt_version=int(max(versions, default=0)), tuning_enabled=False, status="finished")
-    tuning = s.get("tuning") if isinstance(s.get("tuning"), dict) else {}
+                     prompt_version=int(max(versions, default=0)), tuning_enabled=tuned, status="finished")
     steps = s.get("tuning_steps") or tuning.get("history") or ([tuning["last"]] if tuning.get("last") else [])
     samples = []
     for i, step in enumerate(steps):

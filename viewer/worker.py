@@ -9,7 +9,9 @@ error, 2 bad input (e.g. bad viewer options), 130 interrupted.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import sys
 
 from ipc.worker_link import WorkerLink, WorkerSpec, run_node
@@ -60,6 +62,9 @@ def run_worker(spec: WorkerSpec) -> int:
         link.error(str(e), bad_input=True)
         link.close()
         return 2
+    if node.viewer.config.nice:
+        with contextlib.suppress(OSError):  # lower priority: the tracker gets the CPU first
+            os.nice(node.viewer.config.nice)
     print(f"online3r viewer: {node.viewer.url}", file=sys.stderr, flush=True)
     try:
         return run_node(spec, node, info=node.info)

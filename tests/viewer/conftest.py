@@ -118,9 +118,8 @@ def write_oracle_run(out, data_dir, *, every: int = 25, size=(256, 192), n_keyfr
         fh.write("# online3r trajectory: every frame, T_world_cam\n")
         for t, T in traj:
             fh.write(f"{t:.6f} " + " ".join(f"{x:.9f}" for x in T[:7]) + "\n")
-    summary = {"frames": len(traj), "keyframes": n_keyframes, "fps": 15.0, "relocalisations": 0,
-               "backend_solves": 12, "prompt_versions": [{"version": k} for k in range(1, 5)],
-               "tuning": {"steps": 1, "last": {"version": 4, "step": 4, "losses": {"local": 0.2}, "seconds": 0.1}}}
+    # only facts of this folder: no speed, solver or tuning figures that nothing measured
+    summary = {"frames": len(traj), "keyframes": min(n_keyframes, (len(colours) + every - 1) // every)}
     (out / "summary.json").write_text(json.dumps(summary))
     return out
 
