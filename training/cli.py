@@ -40,6 +40,8 @@ class PoolCommand:
     """Base seed (use different seeds for training and held-out pools)."""
     threads: int = 1
     """CPU threads for torch."""
+    workers: int = 1
+    """Rendering processes (use the machine's cores on a GPU machine; the pool is identical either way)."""
     pairs: PairConfig = PairConfig()
     """Image size and camera motion."""
 
@@ -114,7 +116,8 @@ def _run_pool(cmd: PoolCommand) -> int:
         scene = SceneConfig(family=cmd.family)
     except ValueError as exc:
         raise BadInput(str(exc)) from None
-    n = generate_pool(cmd.out, capacity=cmd.capacity, scene=scene, pairs=cmd.pairs, seed=cmd.seed, progress=True)
+    n = generate_pool(cmd.out, capacity=cmd.capacity, scene=scene, pairs=cmd.pairs, seed=cmd.seed, progress=True,
+                      workers=cmd.workers)
     print(f"pool {cmd.out}: {n} pairs")
     return 0
 

@@ -50,13 +50,29 @@ def read_meta(folder: str | Path) -> dict:
     return meta
 
 
+def _render_chunk(args: tuple[SceneConfig, PairConfig, int, int, int]) -> dict[str, np.ndarray]:
+    """Render pairs ``[start, stop)`` of a pool (pair ``i`` from the sampler of chunk ``i // CHUNK``)."""
+    scene, pairs, seed, start, stop = args
+    sampler = PairSampler(scene, pairs, seed=seed * 1_000_003 + start // CHUNK)
+    out: dict[str, list] = {"rgb": [], "depth": [], "pose": [], "difficulty": []}
+    for _ in range(start, stop):
+        p = sampler.sample()
+        out["rgb"].append(np.stack((p.rgb1.numpy(), p.rgb2.numpy())))
+        out["depth"].append(np.stack((p.depth1.numpy(), p.depth2.numpy())))
+        out["pose"].append(p.T_c1_c2.numpy())
+        out["difficulty"].append(np.float32(p.difficulty))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
 def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pairs: PairConfig, seed: int,
-                  progress: bool = False) -> int:
+                  progress: bool = False, workers: int = 1) -> int:
     """Fill ``folder`` up to ``capacity`` pairs, resuming an existing pool with the same settings.
 
-    Returns the number of valid pairs. Raises :class:`PoolError` if the folder holds a pool made with other
-    settings.
+    ``workers > 1`` renders chunks in that many processes (the result is identical to one process). Returns the
+    number of valid pairs. Raises :class:`PoolError` if the folder holds a pool made with other settings.
     """
+    if capacity <= 0 or workers <= 0:
+        raise PoolError(f"capacity and workers must be positive, got {capacity} and {workers}")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     h, w = pairs.height, pairs.width
@@ -80,23 +96,30 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=capacity, initial=start, desc="pool", unit="pair")
-    for chunk_start in range(start, capacity, CHUNK):
-        sampler = PairSampler(scene, pairs, seed=seed * 1_000_003 + chunk_start // CHUNK)
-        stop = min(chunk_start + CHUNK, capacity)
-        for i in range(chunk_start, stop):
-            p = sampler.sample()
-            arrays["rgb"][i, 0], arrays["rgb"][i, 1] = p.rgb1.numpy(), p.rgb2.numpy()
-            arrays["depth"][i, 0], arrays["depth"][i, 1] = p.depth1.numpy(), p.depth2.numpy()
-            arrays["pose"][i] = p.T_c1_c2.numpy()
-            arrays["difficulty"][i] = p.difficulty
+    jobs = [(scene, pairs, seed, c, min(c + CHUNK, capacity)) for c in range(start, capacity, CHUNK)]
+    if workers > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        executor = ctx.Pool(workers, initializer=torch.set_num_threads, initargs=(1,))
+        results = executor.imap(_render_chunk, jobs)  # in order, so count only ever covers finished chunks
+    else:
+        executor = None
+        results = map(_render_chunk, jobs)
+    try:
+        for (_, _, _, chunk_start, stop), chunk in zip(jobs, results, strict=True):
+            for name, a in arrays.items():
+                a[chunk_start:stop] = chunk[name]
+                a.flush()
+            meta["count"] = stop
+            tmp = folder / "meta.json.tmp"
+            tmp.write_text(json.dumps(meta, indent=1))
+            tmp.replace(_meta_path(folder))
             if bar is not None:
-                bar.update(1)
-        for a in arrays.values():
-            a.flush()
-        meta["count"] = stop
-        tmp = folder / "meta.json.tmp"
-        tmp.write_text(json.dumps(meta, indent=1))
-        tmp.replace(_meta_path(folder))
+                bar.update(stop - chunk_start)
+    finally:
+        if executor is not None:
+            executor.terminate()
     if bar is not None:
         bar.close()
     return int(meta["count"])

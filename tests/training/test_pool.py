@@ -35,6 +35,12 @@ def test_interrupted_pool_generation_resumes_identically(tiny_pool, tmp_path):
     assert np.array_equal(np.load(folder / "rgb.npy"), np.load(tiny_pool / "rgb.npy"))
 
 
+def test_parallel_rendering_gives_the_same_pool(tiny_pool, tmp_path):
+    generate_pool(tmp_path / "par", capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=7, workers=2)
+    for name in ("rgb", "depth", "pose", "difficulty"):
+        assert np.array_equal(np.load(tmp_path / "par" / f"{name}.npy"), np.load(tiny_pool / f"{name}.npy")), name
+
+
 def test_augmentations_keep_the_ground_truth_exact(tiny_pool):
     pool = PairPool(tiny_pool)
     raw = pool.batch(np.arange(6))

@@ -1,0 +1,10 @@
+generator: online3r-synth
+seed: 4242
+family: apartment
+held_out_family: false
+loop: null
+noise: 0.0
+frames: 150
+fps: 30.0
+width: 128
+height: 96
