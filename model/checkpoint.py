@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -59,9 +60,11 @@ def _read_official(path: Path, head: bytes) -> tuple[MASt3RConfig, dict[str, Ten
     except Exception as exc:  # torch.load raises many types (UnpicklingError, RuntimeError, KeyError, EOFError...)
         text = str(exc).strip()
         first = text.splitlines()[0] if text else type(exc).__name__
-        if "Weights only load failed" in text:
-            raise CheckpointError(f"{path} is not a safe checkpoint: a weights-only load refused it ({first[:200]})"
-                                  ) from None
+        if "Weights only load failed" in text and "Unsupported global" in text:
+            match = re.search(r"GLOBAL (\S+) was not an allowed global", text)
+            what = match.group(1) if match else "a Python object"
+            raise CheckpointError(f"{path} is not a safe checkpoint: a weights-only load refused it because it "
+                                  f"contains {what}; only tensors and argparse.Namespace are allowed") from None
         if head.startswith(_ZIP_MAGIC):
             raise CheckpointError(f"{path} is truncated or corrupt (the zip archive cannot be read: {first[:120]}); "
                                   "download it again") from None
