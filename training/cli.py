@@ -6,6 +6,7 @@ Subcommands::
     online3r-train-demo train  --pool runs/pool_train --out runs/demo [--eval-pool runs/pool_val] ...
     online3r-train-demo eval   --weights runs/demo/last.pt --pool runs/pool_val [--json FILE]
     online3r-train-demo export --run runs/demo --out model/weights/demo.safetensors
+    online3r-train-demo card   --weights model/weights/demo.safetensors --evals train=E1.json stripes=E2.json ...
 
 Exit codes: 0 ok, 1 internal error, 2 bad input, 130 interrupted. ``train`` resumes from ``OUT/last.pt`` when it
 exists; ``--init-weights FILE`` starts from bundled weights with a fresh optimizer state.
@@ -78,10 +79,31 @@ class ExportCommand:
     """Store float32 instead of float16."""
 
 
+@dataclass
+class CardCommand:
+    """Write the model card from measured files (exported weights, evaluation JSONs, the run log)."""
+
+    weights: str = "model/weights/demo.safetensors"
+    """Exported weights (the ``.json`` beside it is read too)."""
+    evals: tuple[str, ...] = ()
+    """Evaluation results as ``NAME=FILE.json`` (the first one decides the verdicts)."""
+    log: str = "runs/demo/log.jsonl"
+    """The run's learning-curve log."""
+    hardware: str = "a shared 2-core CPU (torch 1 thread)"
+    """Where training ran, in words."""
+    notes: str | None = None
+    """A Markdown file appended to the card (what was tried, limitations)."""
+    commands: str | None = None
+    """A file with the commands that reproduce the network (shown in a code block)."""
+    out: str = "docs/MODEL_CARD.md"
+    """Output path."""
+
+
 Command = (Annotated[PoolCommand, tyro.conf.subcommand("pool")]
            | Annotated[TrainConfig, tyro.conf.subcommand("train")]
            | Annotated[EvalCommand, tyro.conf.subcommand("eval")]
-           | Annotated[ExportCommand, tyro.conf.subcommand("export")])
+           | Annotated[ExportCommand, tyro.conf.subcommand("export")]
+           | Annotated[CardCommand, tyro.conf.subcommand("card")])
 
 
 class BadInput(Exception):
@@ -167,6 +189,24 @@ def _run_export(cmd: ExportCommand) -> int:
     return 0
 
 
+def _run_card(cmd: CardCommand) -> int:
+    from training.model_card import write_model_card
+
+    evals = {}
+    for item in cmd.evals:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not Path(path).is_file():
+            raise BadInput(f"--evals entries must be NAME=FILE.json with an existing file, got {item!r}")
+        evals[name] = path
+    for path in (cmd.weights, Path(cmd.weights).with_suffix(".json"), cmd.log):
+        if not Path(path).is_file():
+            raise BadInput(f"file not found: {path}")
+    out = write_model_card(cmd.out, weights=cmd.weights, evals=evals, log=cmd.log, hardware=cmd.hardware,
+                           notes=cmd.notes, commands=cmd.commands)
+    print(f"wrote {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``online3r-train-demo``; returns the exit code."""
     from model.errors import ModelError
@@ -187,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run_train(cmd)
         if isinstance(cmd, EvalCommand):
             return _run_eval(cmd)
+        if isinstance(cmd, CardCommand):
+            return _run_card(cmd)
         return _run_export(cmd)
     except KeyboardInterrupt:
         print("online3r-train-demo: interrupted (checkpoint written where training ran)", file=sys.stderr)

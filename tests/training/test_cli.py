@@ -34,3 +34,24 @@ def test_eval_and_export_of_a_trained_run(tiny_pool, tmp_path, capsys):
     assert meta["training"]["step"] == 1 and meta["format"] == "online3r-mast3r"
     assert main(["eval", "--weights", str(weights), "--pool", str(tiny_pool), "--pairs", "2", "--no-match"]) == 0
     capsys.readouterr()
+
+
+def test_model_card_is_written_from_measured_files(tiny_pool, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(TrainConfig(pool=str(tiny_pool), out=str(run), preset="demo-tiny", steps=2, batch=2, warmup=1,
+                      desc_samples=8, log_every=1, progress=False, curriculum=CurriculumConfig(start=1.0)))
+    weights = tmp_path / "demo.safetensors"
+    assert main(["export", "--run", str(run), "--out", str(weights)]) == 0
+    ev = tmp_path / "ev.json"
+    assert main(["eval", "--weights", str(weights), "--pool", str(tiny_pool), "--pairs", "2", "--no-match",
+                 "--json", str(ev)]) == 0
+    card = tmp_path / "CARD.md"
+    assert main(["card", "--weights", str(weights), "--evals", f"train={ev}", "--log", str(run / "log.jsonl"),
+                 "--out", str(card)]) == 0
+    text = card.read_text()
+    res = json.loads(ev.read_text())
+    assert "does **not** reach stage 1" in text  # a 2-step network cannot
+    assert f"{res['rot_err_mean']:.3f}" in text and "| 2 | 4 |" in text  # measured figure, last curve row
+    assert main(["card", "--weights", str(weights), "--evals", "train=/nope.json", "--log", str(run / "log.jsonl"),
+                 "--out", str(card)]) == 2
+    capsys.readouterr()

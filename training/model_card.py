@@ -1,0 +1,144 @@
+"""The model card of the bundled demo network (``docs/MODEL_CARD.md``), written from measured files only.
+
+Inputs: the exported weights' JSON (architecture and training provenance), the evaluation JSONs written by
+``online3r-train-demo eval --json`` (one per held-out family), the run's ``log.jsonl`` (learning curves) and an
+optional free-text notes file (what was tried). The stage-1 and matching verdicts are computed here from the
+measured numbers against the issue's thresholds, never typed in by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+STAGE1_ROT_DEG = 2.0
+"""Stage 1: mean relative-rotation error at most this (degrees)."""
+STAGE1_VIEW2 = 0.10
+"""Stage 1: view-2 relative error at most this."""
+MATCH_FRACTION = 0.80
+"""Matching: at least this fraction of pixels with a ground-truth correspondence matched within 2 px."""
+
+
+def verdicts(ev: dict) -> dict[str, bool]:
+    """Which acceptance checks an evaluation result passes."""
+    conf_ok = ev["err_high_conf"] < ev["err_low_conf"]
+    return {"rotation": ev["rot_err_mean"] <= STAGE1_ROT_DEG, "view2": ev["view2_err"] <= STAGE1_VIEW2,
+            "confidence": bool(conf_ok), "stage1": ev["rot_err_mean"] <= STAGE1_ROT_DEG
+            and ev["view2_err"] <= STAGE1_VIEW2 and bool(conf_ok),
+            "matching": ev["match_within2px"] >= MATCH_FRACTION}
+
+
+def _f(x: float, digits: int = 3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def _yes(b: bool) -> str:
+    return "**yes**" if b else "no"
+
+
+def _curve(rows: list[dict], keys: tuple[str, ...], max_rows: int) -> list[str]:
+    if not rows:
+        return ["(no rows)"]
+    stride = max(1, math.ceil(len(rows) / max_rows))
+    pick = rows[::stride]
+    if pick[-1] is not rows[-1]:
+        pick.append(rows[-1])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for r in pick:
+        lines.append("| " + " | ".join(_f(r[k], 3) if isinstance(r.get(k), float) else str(r.get(k, ""))
+                                       for k in keys) + " |")
+    return lines
+
+
+def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict], log_rows: list[dict],
+                hardware: str, notes: str = "", commands: str = "") -> str:
+    """The Markdown text of the model card."""
+    cfg = weights_json["config"]
+    tr = weights_json.get("training", {})
+    tcfg = tr.get("train_config", {})
+    first = next(iter(evals.values())) if evals else None
+    v = verdicts(first) if first else {}
+    out = ["# Model card: the bundled Online3R demo network", ""]
+    if first:
+        status = "reaches stage 1" if v["stage1"] else "does **not** reach stage 1 (blocked on compute; see below)"
+        out += [f"**Status: this network {status}.** Matching criterion (>= 80 % within 2 px): "
+                f"{'met' if v['matching'] else 'not met'}. It is not a tracking-grade network: no claim of tracking "
+                "is made for it anywhere in the project unless a stage-2 figure below says otherwise.", ""]
+    out += ["## What it is", "",
+            f"- Architecture: the project's MASt3R code (`model.MASt3R`, `catmlp+dpt` head, RoPE100, patch "
+            f"{cfg['patch_size']}), encoder {cfg['enc_embed_dim']} x {cfg['enc_depth']} blocks "
+            f"({cfg['enc_num_heads']} heads), two decoders {cfg['dec_embed_dim']} x {cfg['dec_depth']} "
+            f"({cfg['dec_num_heads']} heads), DPT widths {cfg['dpt_layer_dims']} -> {cfg['dpt_feature_dim']}, "
+            f"descriptors {cfg['desc_dim']}-D. Prompt width = encoder width = {cfg['enc_embed_dim']}.",
+            f"- Files: `model/weights/demo.safetensors` (float16, {weights_mb:.1f} MB) + `demo.json` (config and "
+            "training provenance); loads with `model.load_checkpoint` (cast to float32).",
+            "- Input: 128 x 96 RGB in [-1, 1], pinhole focal about 100 px (65 degree horizontal field of view).",
+            "- Training data: procedural box rooms rendered by `training/render.py` (3-6 m rooms, 3-8 boxes, tileable "
+            "noise/stripe/checker/blob textures, Lambertian point light, pixel noise 0.01); pairs with camera 2 "
+            "moved 0-30 cm and turned 0-15 degrees; exact ground-truth pointmaps and pixel correspondences.",
+            "", "## Recipe", ""]
+    if tcfg:
+        cur = tcfg.get("curriculum", {})
+        out += [f"- Steps {tr.get('step')} x batch {tcfg.get('batch')} = {tr.get('pairs_seen')} pairs seen; wall "
+                f"time {_f(tr.get('wall_s', float('nan')) / 60, 1)} min on {hardware}.",
+                f"- AdamW lr {tcfg.get('lr')} (betas {tcfg.get('betas')}, weight decay {tcfg.get('weight_decay')}), "
+                f"{tcfg.get('warmup')} warm-up steps, cosine to {tcfg.get('min_lr_ratio')} x lr over "
+                f"{tcfg.get('steps')} steps, gradient clip {tcfg.get('clip')}, fp32.",
+                f"- Losses: DUSt3R confidence-aware regression of both pointmaps (alpha {tcfg.get('alpha')}, each side "
+                f"normalised by its mean distance) + {tcfg.get('scale_weight')} x |log scale ratio| + "
+                f"{tcfg.get('desc_weight')} x MASt3R InfoNCE over ground-truth correspondences (temperature "
+                f"{tcfg.get('temperature')}, {tcfg.get('desc_samples')} samples per pair, negatives: a 9 x 9 window "
+                "around the true match + the other samples' matches) + descriptor-confidence loss (Q -> 1/CE).",
+                f"- Baseline curriculum: difficulty limit {cur.get('start')} -> 1 over the first "
+                f"{cur.get('full_at')} of the steps. Augmentation: view swap, horizontal flip, brightness/contrast.",
+                f"- Pool: `{tcfg.get('pool')}`; seed {tcfg.get('seed')}."]
+    out += ["", "## Measured accuracy (held-out pairs)", "",
+            "Scale: one median scale per pair over both views. Rotation: Umeyama Sim(3) between the swapped pass's "
+            "view-2 map and view 2 in camera 1, on the pixel grid. Matching: `frontend.matching.match` on the "
+            "predicted pointmaps and descriptors.", ""]
+    keys = [("view1_err", "view-1 rel. error"), ("view2_err", "view-2 rel. error"),
+            ("rot_err_mean", "rotation error, mean (deg)"), ("rot_err_median", "rotation error, median (deg)"),
+            ("rot_identity_mean", "no-rotation baseline (deg)"), ("trans_dir_err_median", "translation dir. (deg)"),
+            ("err_high_conf", "error, high-confidence half"), ("err_low_conf", "error, low-confidence half"),
+            ("conf_mean", "mean confidence"), ("match_within2px", "matched within 2 px"),
+            ("match_valid_frac", "matcher-valid fraction"), ("qconf_mean", "mean descriptor confidence"),
+            ("pairs", "pairs")]
+    names = list(evals)
+    out += ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for k, label in keys:
+        out.append(f"| {label} | " + " | ".join(_f(float(evals[n][k]), 3) if k != "pairs" else str(evals[n][k])
+                                               for n in names) + " |")
+    if first:
+        out += ["", f"Acceptance ({names[0]}): rotation <= {STAGE1_ROT_DEG} deg: {_yes(v['rotation'])}; view-2 "
+                f"<= {STAGE1_VIEW2:.0%}: {_yes(v['view2'])}; confidence informative: {_yes(v['confidence'])}; "
+                f"matching >= {MATCH_FRACTION:.0%}: {_yes(v['matching'])}."]
+    out += ["", "## Learning curves", "", "Training rows (smoothed over each logging period):", ""]
+    train_rows = [r for r in log_rows if "loss" in r and not r.get("val")]
+    val_rows = [r for r in log_rows if r.get("val")]
+    out += _curve(train_rows, ("step", "pairs", "wall_s", "limit", "loss", "regr", "conf", "nce", "acc",
+                               "pairs_per_s"), 16)
+    out += ["", "Validation rows (held-out pairs):", ""]
+    out += _curve(val_rows, ("step", "pairs", "view1_err", "view2_err", "rot_err_mean", "rot_identity_mean",
+                             "err_high_conf", "err_low_conf"), 12)
+    if notes:
+        out += ["", notes.strip()]
+    if commands:
+        out += ["", "## Reproduce", "", "```sh", commands.strip(), "```"]
+    return "\n".join(out) + "\n"
+
+
+def write_model_card(out: str | Path, *, weights: str | Path, evals: dict[str, str | Path], log: str | Path,
+                     hardware: str, notes: str | Path | None = None, commands: str | Path | None = None) -> Path:
+    """Read the measured files and write the card to ``out``; returns its path."""
+    w = Path(weights)
+    meta = json.loads(w.with_suffix(".json").read_text())
+    ev = {name: json.loads(Path(p).read_text()) for name, p in evals.items()}
+    rows = [json.loads(line) for line in Path(log).read_text().splitlines() if line.strip()]
+    text = render_card(weights_json=meta, weights_mb=w.stat().st_size / 1e6, evals=ev, log_rows=rows,
+                       hardware=hardware, notes=Path(notes).read_text() if notes else "",
+                       commands=Path(commands).read_text() if commands else "")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    return out
