@@ -4,7 +4,8 @@
   file's own (seconds). Out-of-order lines are sorted (with a warning), repeated timestamps dropped.
 * Depth: ``depth.txt`` associated by nearest timestamp within ``max_diff`` (0.02 s), 16-bit PNG / 5000 = metres.
 * Ground truth: ``groundtruth.txt`` (TUM trajectory) associated by nearest timestamp within ``max_diff``.
-* Intrinsics: ``calibration.txt`` (one line ``fx fy cx cy [distortion...]``, the ETH3D variant) if present, else the
+* Intrinsics: ``calibration.yaml`` (the calibration-file format, as ``online3r-synth`` writes it) or
+  ``calibration.txt`` (one line ``fx fy cx cy [distortion...]``, the ETH3D variant) if present, else the
   standard Freiburg calibration chosen by ``freiburg1|2|3`` or ``fr1|2|3`` in the folder name (640x480, with the
   fr1/fr2 distortion), else none. A calibration YAML given to :func:`open_source` overrides all of these.
 """
@@ -20,6 +21,7 @@ import numpy as np
 from evaluation.tum_io import TrajectoryFileError, read_tum_matrices
 from frontend.sources.association import associate_nearest
 from frontend.sources.base import FrameSource, FrameUnreadable, RawFrame, SourceError, SourceOptions, sort_by_timestamp
+from frontend.sources.calibration import load_calibration
 from frontend.sources.imageio import read_depth, read_rgb
 from geometry.camera import Intrinsics
 
@@ -106,6 +108,16 @@ class TumSource(FrameSource):
         self.native_intrinsics = self._find_intrinsics()
 
     def _find_intrinsics(self) -> Intrinsics | None:
+        yaml_calib = self.path / "calibration.yaml"
+        if yaml_calib.is_file():  # as written by online3r-synth
+            c = load_calibration(yaml_calib)
+            if c.width is None:
+                try:
+                    h, w = read_rgb(self.path / self.files[0]).shape[:2]
+                except FrameUnreadable as e:
+                    raise SourceError(f"{self.path}: cannot read the first frame to size {yaml_calib}: {e}") from None
+                return c.intrinsics(width=w, height=h)
+            return c.intrinsics(width=c.width, height=c.height)
         calib = self.path / "calibration.txt"
         if calib.is_file():
             try:
