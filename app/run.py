@@ -68,6 +68,20 @@ def _device(name: str) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def _probe_ports(host: str, port: int) -> None:
+    """Fail early (before the slow imports) when a tcp bus port is taken; the broker's bind stays the real test."""
+    import socket
+
+    for p in (port, port + 1):
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, p))
+            except OSError as exc:
+                raise BadInput(f"tcp://{host}:{p} is already in use ({exc.strerror}); pick another --bus-port or "
+                               "stop the other program") from exc
+
+
 def choose_roles(cfg: RunConfig) -> tuple[list[str], list[str]]:
     """Roles to run and warnings about the ones left out."""
     overrides = cfg.runtime.worker_modules
@@ -104,6 +118,8 @@ def run(cfg: RunConfig) -> int:
     cfg.validate()
     notes = resolve_inputs(cfg)
     out_dir = prepare_out_dir(cfg.output.out)
+    if cfg.runtime.bus == "tcp" and not cfg.runtime.single_process:
+        _probe_ports(cfg.runtime.bus_host, cfg.runtime.bus_port)
     cfg.model.device = _device(cfg.model.device)
     log_file = out_dir / "run.log"
     setup_logging(log_file, level=cfg.log_level)
@@ -184,7 +200,7 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
         "roles": roles,
         "notes": notes,
         "predictor": cfg.model.predictor,
-        "tuning": cfg.tuning.mode if "tuner" in roles else "off",
+        "tuning_mode": cfg.tuning.mode if ("tuner" in roles or "tuner" in cfg.runtime.remote_roles) else "off",
         "device": cfg.model.device,
         "host": platform.node(),
         "wall_seconds": round(time.perf_counter() - t_wall, 3),

@@ -125,39 +125,47 @@ def test_truncated_video_clear_message_and_outputs(tmp_path):
     _no_traceback(r.stderr)
 
 
-def test_unwritable_out_is_exit_2(tmp_path, kitchen):
+def _main(args, capsys):
+    """online3r-app in this process (bad-input paths stop before any worker starts)."""
+    from app.cli import main
+
+    code = main(args)
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    return code, err
+
+
+def test_unwritable_out_is_exit_2(tmp_path, kitchen, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    r = cli(["--dataset", str(kitchen), "--predictor", "oracle", "--no-viewer", "--out", str(blocker / "sub")])
-    assert r.returncode == 2
-    assert "output folder" in r.stderr or "--out" in r.stderr
-    _no_traceback(r.stderr)
+    code, err = _main(["--dataset", str(kitchen), "--predictor", "oracle", "--no-viewer", "--out",
+                       str(blocker / "sub")], capsys)
+    assert code == 2 and "output folder" in err
 
 
-def test_port_in_use_is_exit_2(tmp_path, kitchen):
+def test_port_in_use_is_exit_2(tmp_path, kitchen, capsys):
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     s.listen(1)
     port = s.getsockname()[1]
     try:
-        r = cli(["--dataset", str(kitchen), "--predictor", "oracle", "--no-viewer", "--out", str(tmp_path / "o"),
-                 "--bus", "tcp", "--bus-port", str(port), "--config", str(write_config(tmp_path / "c.yaml"))])
+        code, err = _main(["--dataset", str(kitchen), "--predictor", "oracle", "--no-viewer", "--out",
+                           str(tmp_path / "o"), "--bus", "tcp", "--bus-port", str(port), "--config",
+                           str(write_config(tmp_path / "c.yaml"))], capsys)
     finally:
         s.close()
-    assert r.returncode == 2, r.stderr
-    assert "already in use" in r.stderr
-    _no_traceback(r.stderr)
+    assert code == 2 and "already in use" in err
 
 
-@pytest.mark.parametrize("content", [None, b"", b"not a checkpoint at all, just text"])
-def test_missing_or_bad_checkpoint_is_exit_2(tmp_path, kitchen, content):
+@pytest.mark.parametrize("content", [None, b"", b"not a checkpoint at all, just text", b"\x10\x00\x00\x00\x00"
+                                     b"\x00\x00\x00{broken json}"])
+def test_missing_or_bad_checkpoint_is_exit_2(tmp_path, kitchen, content, capsys):
     ck = tmp_path / "net.pth"
     if content is not None:
         ck.write_bytes(content)
-    r = cli(["--dataset", str(kitchen), "--checkpoint", str(ck), "--no-viewer", "--out", str(tmp_path / "o")])
-    assert r.returncode == 2
-    assert "checkpoint" in r.stderr
-    _no_traceback(r.stderr)
+    code, err = _main(["--dataset", str(kitchen), "--checkpoint", str(ck), "--no-viewer", "--out",
+                       str(tmp_path / "o")], capsys)
+    assert code == 2 and "checkpoint" in err
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -166,10 +174,28 @@ def test_missing_or_bad_checkpoint_is_exit_2(tmp_path, kitchen, content):
     (["--dataset", "/nonexistent"], "does not exist"),
     (["--demo", "--video", "x.mp4"], "exactly one input"),
     (["--stride", "0", "--dataset", "."], "--stride"),
-    (["--tuning", "bogus"], "invalid choice"),
+    (["--remote", "tuner", "--dataset", "."], "tcp bus"),
 ])
-def test_bad_flags_are_exit_2(args, needle):
-    r = cli(args + ["--no-viewer"])
-    assert r.returncode == 2
-    assert needle in r.stderr
+def test_bad_flags_are_exit_2(args, needle, capsys):
+    code, err = _main(args + ["--no-viewer"], capsys)
+    assert code == 2 and needle in err
+
+
+def test_argparse_errors_are_exit_2():
+    r = cli(["--tuning", "bogus"])
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+    _no_traceback(r.stderr)
+
+
+@pytest.mark.slow
+def test_realtime_live_mode_drops_and_says_how_many(tmp_path, kitchen):
+    out = tmp_path / "out"
+    r = cli(_run_args(kitchen, out, write_config(tmp_path / "c.yaml", queue_size=1), n=40) + ["--realtime"],
+            env=SLOW)
+    assert r.returncode == 0, r.stderr
+    s = summary(out)
+    dropped = s["workers"]["ingest"]["dropped"]
+    assert dropped > 0 and s["frames"] + dropped == 40
+    assert f"{dropped} frame(s) dropped" in r.stderr
+    assert s["live"] is True
     _no_traceback(r.stderr)
