@@ -2,6 +2,7 @@
 
     python bench/tuner.py                      # test-small preset, 64x48, 7-Scenes frames from ../shared
     python bench/tuner.py --preset mid --width 224 --height 160 --iters 32
+    python bench/tuner.py --consistency        # second-half consistency table, modes full/local/global vs zero
 
 Tracking is modelled by its network work, the dominant cost: per frame, encode the frame with the current prompt
 and decode it against the cached keyframe features (both heads, as the tracker needs); a keyframe every
@@ -128,6 +129,55 @@ def track(net, frames: list[torch.Tensor], *, kf_every: int, inbox: mp.Queue | N
     return (len(frames) - 1) / (time.perf_counter() - t0), state.swaps
 
 
+def consistency_table(a: argparse.Namespace) -> int:
+    """Tune on the first half of each sequence (modes full, local, global), measure the consistency losses of the
+    second half's keyframes without updating, against the zero prompt (the table in tuner/README.md)."""
+    from tuner.config import TuningConfig
+    from tuner.evaluate import consistency_on_sequence
+    from tuner.inline import run_inline
+    from tuner.tuner import PromptTuner
+
+    net = build_net(a.preset, a.seed)
+    seqs: dict[str, tuple[list[torch.Tensor], int]] = {}
+    files = sorted((a.shared / "data" / "7scenes_redkitchen" / "seq-01").glob("frame-*.color.jpg"))
+    for start in (0, 50, 150):
+        frames = load_frames(a.shared, count=24 * 4 + start, stride=1, width=a.width, height=a.height)[start::4]
+        seqs[f"7scenes {files[start].name[:12]}.. every 8th original"] = (frames, 3)
+    import cv2
+
+    tum = sorted((a.shared / "data" / "tum_fr3_long_office_household_excerpt" / "rgb").glob("*.png"))[:16]
+    seqs["tum excerpt 16 frames"] = ([torch.from_numpy(np.ascontiguousarray(cv2.cvtColor(cv2.resize(
+        cv2.imread(str(f)), (a.width, a.height), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))).permute(
+        2, 0, 1).float() / 127.5 - 1.0 for f in tum], 2)
+    try:
+        from synth import PathOptions, build_scene, camera_path, default_intrinsics, render
+
+        for fam in ("neon", "lowtex"):
+            for seed in (1, 2):
+                scene = build_scene(seed=seed, family=fam)
+                poses = camera_path(scene, seed=seed, options=PathOptions(n_frames=24))
+                out = render(scene, T_world_cam=poses, intrinsics=default_intrinsics(a.width, a.height))
+                seqs[f"synth {fam} seed {seed}"] = ([torch.from_numpy(np.ascontiguousarray(r)).permute(2, 0, 1)
+                                                     .float() / 127.5 - 1.0 for r in out.rgb], 3)
+    except Exception as exc:  # synth is another package; the table goes on without it
+        print(f"(synthetic sequences skipped: {exc})")
+    modes = ("full", "local", "global")
+    print("sequence | zero local | zero global | " + " | ".join(f"{m}: local, global" for m in modes))
+    for name, (frames, kfe) in seqs.items():
+        half = len(frames) // 2
+        ev = -(-half // kfe)
+        zero = consistency_on_sequence(net, frames, prompt=net.new_prompt(32), keyframe_every=kfe, eval_from_kf=ev)
+        row = [name, f"{zero.local:.3e}", f"{zero.global_:.3e}"]
+        for m in modes:
+            tu = PromptTuner(net, config=TuningConfig(mode=m, iters_per_keyframe=a.iters))
+            run_inline(frames[:half], tuner=tu, keyframe_every=kfe)
+            c = consistency_on_sequence(net, frames, prompt=tu.latest.prompt, keyframe_every=kfe, eval_from_kf=ev)
+            row.append(f"{c.local:.3e} ({c.local / zero.local - 1:+.0%}), {c.global_:.3e} "
+                       f"({c.global_ / zero.global_ - 1:+.0%})")
+        print(" | ".join(row), flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="test-small")
@@ -139,8 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--shared", type=Path, default=REPO.parent / "shared")
+    ap.add_argument("--consistency", action="store_true",
+                    help="print the second-half consistency table instead of timing (use --iters 4 as in the tests)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if a.consistency:
+        return consistency_table(a)
     frames = load_frames(a.shared, count=a.frames, stride=2, width=a.width, height=a.height)
     net = build_net(a.preset, a.seed)
 
