@@ -64,8 +64,8 @@ class RetrievalConfig:
 
     k: int = 3
     """Number of candidates returned by a query."""
-    min_score: float = 0.4
-    """Candidates need a cosine similarity above this."""
+    min_score: float = 0.1
+    """Candidates need a cosine similarity above this (the match-fraction test decides; this only saves work)."""
     shrinkage: float = 0.1
     """Whitening regulariser: covariance + shrinkage * mean eigenvalue * I."""
     exclude_recent: int = 0
@@ -78,8 +78,9 @@ class RelocConfig:
 
     min_match_frac: float = 0.3
     """Candidate edges need this match fraction in both directions."""
-    strict: bool = True
-    """Every candidate must pass (True) or at least one (False)."""
+    strict: bool = False
+    """Every candidate must pass (True, MASt3R-SLAM's default) or at least one (False, its ETH3D setting); the
+    frame then adopts the pose of the best-scoring candidate that passed."""
 
 
 @dataclass(frozen=True)

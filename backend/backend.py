@@ -1,0 +1,329 @@
+"""The backend component: keyframe graph, global optimisation, loop closure and relocalisation (§7-§9).
+
+Plain step methods, no threads, so that the backend process loop (``backend/worker.py``) and the single-process
+driver run the very same object:
+
+* :meth:`Backend.add_keyframe` — edges from a new keyframe to the previous ``n_consec`` keyframes (always kept) and
+  to retrieved candidates that pass the match-fraction test in both directions; correspondences are frozen;
+* :meth:`Backend.optimise` — global Gauss-Newton over every keyframe pose (first keyframe fixed); the new poses are
+  written to the keyframe store and returned;
+* :meth:`Backend.relocalise` — a lost frame is matched against retrieved keyframes (match fraction >= 0.3 in both
+  directions; for every candidate when ``reloc.strict``, else for at least one); on success it becomes a keyframe at
+  the pose of the best-scoring candidate that passed, joined by the passing edges, and the graph is re-optimised;
+  on failure nothing changes.
+
+Edge matching uses the predictor twice per pair (``pair(i, j)`` and ``pair(j, i)``, the symmetric decode) and the
+frontend's dense matcher. The keyframe store is shared with the tracker (``frontend.keyframes.KeyframeStoreLike``);
+it grows without a preallocated cap. Backend memory per keyframe: about ``12 bytes x usable pixels x 2 x
+edges-per-keyframe`` for the frozen correspondences (:mod:`backend.graph`) plus ``8·D`` bytes of retrieval
+descriptor; :meth:`Backend.memory_report` states the current figures.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+
+from backend.config import BackendConfig
+from backend.errors import BackendError
+from backend.graph import KeyframeGraph, PairMatches, accept_edges
+from backend.retrieval import RetrievalHit, RetrievalIndex
+from backend.solver import SolveResult, solve
+from frontend.config import MatchingConfig
+from frontend.fusion import MapState
+from frontend.keyframes import Frame, Keyframe, KeyframeStoreLike
+from frontend.matching import match, match_quality
+from frontend.predictor import Predictor, ViewLike
+from geometry.camera import Intrinsics
+
+
+class TokenSource(Protocol):
+    """Local features ``[P, D]`` of a view for retrieval (e.g. the frozen encoder's patch tokens)."""
+
+    def tokens(self, view: ViewLike) -> torch.Tensor:
+        """``[P, D]`` features of ``view``."""
+        ...
+
+
+class PredictionTokens:
+    """Retrieval features from the predictor's own-view descriptors, averaged over ``patch x patch`` cells.
+
+    Works with any predictor (the oracle included); descriptor confidence ``Q`` weights the average. Use
+    :class:`EncoderTokens` with the network to follow the issue's frozen-encoder descriptor.
+    """
+
+    def __init__(self, predictor: Predictor, *, patch: int = 16) -> None:
+        self.predictor = predictor
+        self.patch = int(patch)
+
+    def tokens(self, view: ViewLike) -> torch.Tensor:
+        p = self.predictor.mono(view)
+        if p.D is None:
+            raise BackendError("PredictionTokens: the predictor gives no descriptors; pass another token source")
+        H, W = view.shape
+        s = self.patch
+        h, w = H // s, W // s
+        if h < 1 or w < 1:
+            raise BackendError(f"PredictionTokens: images {W}x{H} are smaller than one {s}x{s} cell")
+        D = p.D.reshape(H, W, -1)[: h * s, : w * s].float()
+        q = p.Q.reshape(H, W)[: h * s, : w * s].float().clamp_min(0)[..., None]
+        num = (D * q).reshape(h, s, w, s, -1).sum((1, 3))
+        den = q.reshape(h, s, w, s, 1).sum((1, 3)).clamp_min(1e-6)
+        return (num / den).reshape(h * w, -1)
+
+
+class EncoderTokens:
+    """Retrieval features = the frozen MASt3R encoder's patch tokens (no prompt), one encoder pass per view."""
+
+    def __init__(self, net: torch.nn.Module) -> None:
+        self.net = net
+
+    @torch.inference_mode()
+    def tokens(self, view: ViewLike) -> torch.Tensor:
+        img = view.img
+        if img is None:
+            raise BackendError("EncoderTokens: the view has no network image")
+        dev = next(self.net.parameters()).device
+        feats = self.net.encode(img[None].to(dev))
+        return feats.tokens[0].float().cpu()
+
+
+@dataclass(frozen=True)
+class EdgeReport:
+    """What :meth:`Backend.add_keyframe` did."""
+
+    kf_id: int
+    """The new keyframe."""
+    candidates: list[int]
+    """Keyframes tried (consecutive first, then retrieved)."""
+    retrieved: list[RetrievalHit]
+    """Retrieval hits (before the match test)."""
+    added: list[int]
+    """Keyframes now joined to ``kf_id`` by an edge."""
+    match_fractions: dict[int, tuple[float, float]]
+    """``(frac_new, frac_other)`` per candidate."""
+    seconds: float
+    """Wall time (matching included)."""
+
+
+@dataclass(frozen=True)
+class RelocOutcome:
+    """What :meth:`Backend.relocalise` did."""
+
+    success: bool
+    """True when the frame was attached to the map."""
+    kf_id: int = -1
+    """The new keyframe made of the frame (-1 on failure)."""
+    anchor: int = -1
+    """The best retrieved keyframe whose pose the frame adopted first (-1 on failure)."""
+    T_world_cam: torch.Tensor | None = None
+    """``float64 [8]`` the frame's pose after the global solve (None on failure)."""
+    candidates: list[int] = field(default_factory=list)
+    """Retrieved keyframes that were tested."""
+    reason: str = ""
+    """Why it failed (empty on success)."""
+
+
+class Backend:
+    """Keyframe graph + global optimisation + loop closure + relocalisation over a shared keyframe store."""
+
+    def __init__(self, *, predictor: Predictor, keyframes: KeyframeStoreLike, config: BackendConfig | None = None,
+                 intrinsics: Intrinsics | None = None, tokens: TokenSource | None = None,
+                 matching: MatchingConfig | None = None, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32) -> None:
+        self.config = config or BackendConfig()
+        if self.config.solver.use_calib and intrinsics is None:
+            raise BackendError("calibrated backend (solver.use_calib) needs the working-resolution intrinsics")
+        self.predictor = predictor
+        self.keyframes = keyframes
+        self.K = intrinsics
+        self.tokens = tokens or PredictionTokens(predictor)
+        self.matching = matching or MatchingConfig()
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.graph = KeyframeGraph(Q_conf=self.config.solver.Q_conf)
+        self.retrieval = RetrievalIndex(config=self.config.retrieval)
+        self.n_solves = 0
+        self.n_relocs = 0
+        self.n_reloc_failures = 0
+        self.loop_edges: list[tuple[int, int]] = []
+        """Edges to non-consecutive keyframes (loop closures and other retrieved links)."""
+        self.seconds: dict[str, float] = {"edges": 0.0, "solve": 0.0, "reloc": 0.0}
+        self.last_solve: SolveResult | None = None
+        self._processed: set[int] = set()
+
+    # ------------------------------------------------------------------ edges
+    def match_pairs(self, ii: list[int], jj: list[int], *, views: dict[int, ViewLike] | None = None) -> PairMatches:
+        """Bidirectional dense matches for keyframe pairs ``(ii[b], jj[b])`` (two predictions per pair).
+
+        ``views`` may supply views not (yet) in the store, by id.
+        """
+        if len(ii) != len(jj) or not ii:
+            raise BackendError("match_pairs: need equally long, non-empty ii and jj")
+
+        def view(k: int) -> ViewLike:
+            if views is not None and k in views:
+                return views[k]
+            return self.keyframes[k]
+
+        X11, X21, D11, D21, Q11, Q21 = [], [], [], [], [], []
+        for i, j in zip(ii, jj, strict=True):
+            vi, vj = view(i), view(j)
+            if vi.shape != vj.shape:
+                raise BackendError(f"match_pairs: keyframes {i} and {j} have different sizes {vi.shape}, {vj.shape}")
+            for a, b in ((vi, vj), (vj, vi)):
+                p1, p2 = self.predictor.pair(a, b)
+                X11.append(p1.X)
+                X21.append(p2.X)
+                D11.append(p1.D)
+                D21.append(p2.D)
+                Q11.append(p1.Q)
+                Q21.append(p2.Q)
+        H, W = view(ii[0]).shape
+        B2 = len(X11)
+        X11_t = torch.stack(X11).reshape(B2, H, W, 3).float()
+        X21_t = torch.stack(X21).reshape(B2, H, W, 3).float()
+        has_d = all(d is not None for d in D11 + D21)
+        D11_t = torch.stack(D11).reshape(B2, H, W, -1) if has_d else None
+        D21_t = torch.stack(D21).reshape(B2, H, W, -1) if has_d else None
+        m = match(X11_t, X21_t, D11_t, D21_t, config=self.matching)
+        Q = match_quality(torch.stack(Q11).float(), torch.stack(Q21).float(), m.idx)
+        # Rows 0, 2, 4, ... are (i, j): for each j pixel its i pixel; rows 1, 3, ... are (j, i).
+        return PairMatches(idx_i2j=m.idx[0::2], valid_j=m.valid[0::2], Q_j=Q[0::2],
+                           idx_j2i=m.idx[1::2], valid_i=m.valid[1::2], Q_i=Q[1::2])
+
+    def add_keyframe(self, kf_id: int) -> EdgeReport:
+        """Join keyframe ``kf_id`` (already in the store) to the graph and insert it into retrieval."""
+        t0 = time.perf_counter()
+        n = len(self.keyframes)
+        if not 0 <= kf_id < n:
+            raise BackendError(f"add_keyframe: keyframe {kf_id} is not in the store (it holds {n})")
+        if kf_id in self._processed:
+            raise BackendError(f"add_keyframe: keyframe {kf_id} was already added")
+        gcfg, rcfg = self.config.graph, self.config.retrieval
+        consec = [kf_id - d for d in range(1, gcfg.n_consec + 1) if kf_id - d >= 0 and (kf_id - d) in
+                  self._processed]
+        tok = self.tokens.tokens(self.keyframes[kf_id])
+        hits: list[RetrievalHit] = []
+        if len(self.retrieval):
+            recent = {kf_id - d for d in range(0, rcfg.exclude_recent + 1)}
+            hits = self.retrieval.query(tok, exclude=recent | set(consec))
+        cands = consec + [h.kf_id for h in hits if h.kf_id not in consec and h.kf_id != kf_id]
+        added: list[int] = []
+        fracs: dict[int, tuple[float, float]] = {}
+        if cands:
+            ii = cands
+            jj = [kf_id] * len(cands)
+            pm = self.match_pairs(ii, jj)
+            fi, fj = pm.match_fractions(Q_conf=gcfg.Q_conf)
+            ok = accept_edges(ii=torch.tensor(ii), jj=torch.tensor(jj), matches=pm,
+                              min_match_frac=gcfg.min_match_frac, Q_conf=gcfg.Q_conf, n_consec=gcfg.n_consec)
+            for b, c in enumerate(cands):
+                fracs[c] = (float(fj[b]), float(fi[b]))
+            if bool(ok.any()):
+                keep = [b for b in range(len(cands)) if bool(ok[b])]
+                self.graph.add(ii=[ii[b] for b in keep], jj=[kf_id] * len(keep), matches=pm.select(ok))
+                added = [cands[b] for b in keep]
+                self.loop_edges += [(c, kf_id) for c in added if c not in consec]
+        self.retrieval.add(kf_id, tok)
+        self._processed.add(kf_id)
+        dt = time.perf_counter() - t0
+        self.seconds["edges"] += dt
+        return EdgeReport(kf_id=kf_id, candidates=cands, retrieved=hits, added=added, match_fractions=fracs,
+                          seconds=dt)
+
+    # ------------------------------------------------------------------ optimisation
+    def optimise(self) -> SolveResult | None:
+        """Global Gauss-Newton over all keyframes in the graph; writes the poses to the store.
+
+        Returns None when there is nothing to optimise (fewer than two keyframes joined by edges).
+        """
+        if len(self.graph) == 0:
+            return None
+        t0 = time.perf_counter()
+        n = len(self.keyframes)
+        kfs = [self.keyframes[i] for i in range(n)]
+        points = torch.stack([kf.X.reshape(-1, 3) for kf in kfs]).to(self.device, self.dtype)
+        conf = torch.stack([kf.average_conf().reshape(-1) for kf in kfs]).to(self.device, self.dtype)
+        poses64 = self.keyframes.poses().to(torch.float64)
+        scfg = self.config.solver
+        corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)
+        res = solve(poses=poses64.to(self.device, self.dtype), points=points, conf=conf, corr=corr, config=scfg,
+                    intrinsics=self.K)
+        if res.optimised:
+            ids = res.optimised
+            new = res.poses[ids].to("cpu", torch.float64)
+            if not bool(torch.isfinite(new).all()):
+                raise BackendError("optimise: the solve produced non-finite poses (degenerate pointmaps?)")
+            self.keyframes.set_poses(ids, new)
+        self.n_solves += 1
+        self.last_solve = res
+        self.seconds["solve"] += time.perf_counter() - t0
+        return res
+
+    def step_keyframe(self, kf_id: int) -> tuple[EdgeReport, SolveResult | None]:
+        """``add_keyframe`` then ``optimise`` (what the backend does for every new keyframe)."""
+        rep = self.add_keyframe(kf_id)
+        return rep, self.optimise()
+
+    # ------------------------------------------------------------------ relocalisation
+    def relocalise(self, frame: Frame, state: MapState) -> RelocOutcome:
+        """Try to attach a lost ``frame`` (with its mono map ``state``) to the map (see the module docstring)."""
+        t0 = time.perf_counter()
+        try:
+            return self._relocalise(frame, state)
+        finally:
+            self.seconds["reloc"] += time.perf_counter() - t0
+
+    def _relocalise(self, frame: Frame, state: MapState) -> RelocOutcome:
+        rcfg = self.config.reloc
+        if len(self.retrieval) == 0:
+            self.n_reloc_failures += 1
+            return RelocOutcome(False, reason="no keyframes to relocalise against")
+        tok = self.tokens.tokens(frame)
+        hits = self.retrieval.query(tok)
+        if not hits:
+            self.n_reloc_failures += 1
+            return RelocOutcome(False, reason="retrieval found no candidate above the score threshold")
+        cands = [h.kf_id for h in hits]
+        new_id = len(self.keyframes)
+        kf = Keyframe.from_frame(frame, T_WC=self.keyframes[cands[0]].T_WC, state=state)
+        pm = self.match_pairs([new_id] * len(cands), cands, views={new_id: kf})
+        fi, fj = pm.match_fractions(Q_conf=self.config.graph.Q_conf)
+        ok = torch.minimum(fi, fj) >= rcfg.min_match_frac
+        if (rcfg.strict and not bool(ok.all())) or not bool(ok.any()):
+            self.n_reloc_failures += 1
+            worst = float(torch.minimum(fi, fj).min())
+            return RelocOutcome(False, candidates=cands,
+                                reason=f"match fraction {worst:.2f} below {rcfg.min_match_frac} for a candidate")
+        anchor = cands[int(torch.nonzero(ok)[0])]  # hits are sorted by score
+        kf.T_WC = self.keyframes[anchor].T_WC.clone()
+        idx = self.keyframes.append(kf)
+        if idx != new_id:
+            raise BackendError(f"relocalise: the store appended at {idx}, expected {new_id}")
+        keep = [b for b in range(len(cands)) if bool(ok[b])]
+        self.graph.add(ii=[new_id] * len(keep), jj=[cands[b] for b in keep], matches=pm.select(ok))
+        self.retrieval.add(new_id, tok)
+        self._processed.add(new_id)
+        self.optimise()
+        self.n_relocs += 1
+        return RelocOutcome(True, kf_id=new_id, anchor=anchor, T_world_cam=self.keyframes[new_id].T_WC.clone(),
+                            candidates=cands)
+
+    # ------------------------------------------------------------------ reporting
+    def memory_report(self) -> dict[str, float]:
+        """Backend-owned memory: graph correspondences and retrieval, in total and per keyframe (bytes)."""
+        n = max(len(self._processed), 1)
+        g, r = self.graph.memory_bytes(), self.retrieval.memory_bytes()
+        return {"graph_bytes": g, "retrieval_bytes": r, "keyframes": len(self._processed),
+                "edges": len(self.graph), "bytes_per_keyframe": (g + r) / n}
+
+    def summary(self) -> dict[str, object]:
+        """Counts and seconds for ``summary.json``."""
+        return {"keyframes": len(self._processed), "edges": len(self.graph), "loop_edges": len(self.loop_edges),
+                "solves": self.n_solves, "relocalisations": self.n_relocs,
+                "reloc_failures": self.n_reloc_failures,
+                "seconds": {k: round(v, 4) for k, v in self.seconds.items()}, **self.memory_report()}
