@@ -83,8 +83,9 @@ class Browser:
                "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1", "about:blank"]
         if nice:
             cmd = ["nice", "-n", str(int(nice)), *cmd]
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                      start_new_session=True)
+        # its own process group (so close() can stop all of it) but the same session: a new session would put it
+        # in its own scheduler autogroup, where ``nice`` no longer yields to our other processes
+        self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, process_group=0)
         self._ws = None
         self._id = 0
         try:
@@ -96,6 +97,11 @@ class Browser:
         except Exception:
             self.close()
             raise
+
+    @property
+    def pid(self) -> int:
+        """Process id of the browser, which is also the id of its process group (all its helper processes)."""
+        return int(self._proc.pid)
 
     # ------------------------------------------------------------------------------------------- protocol
 

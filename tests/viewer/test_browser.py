@@ -5,6 +5,7 @@ import pytest
 from conftest import PALETTE, synthetic_keyframe
 from pixels import count_colour, load_rgb
 
+from viewer import convert
 from viewer.browser import Browser, png_to_rgb
 from viewer.state import FrameData, RunStats, TuningSample
 
@@ -59,6 +60,20 @@ def test_points_and_panels_are_drawn_and_a_late_browser_gets_the_whole_map(make_
             late = load_rgb(late_browser.screenshot(tmp_path / "late.png", wait_text=READY + ("Display",),
                                                     until=shows(range(5))))
         again = load_rgb(early.screenshot(tmp_path / "again.png", wait_text=READY, until=shows(range(5))))
+
+        # clicking a frustum flies that browser's camera to the keyframe; follow mode tracks the current camera
+        (client,) = v.server.get_clients().values()
+        v.scene.fly_to(client, 3)
+        np.testing.assert_allclose(client.camera.position, v.scene.keyframe_pose(3)[:3], atol=1e-6)
+        assert np.allclose(client.camera.wxyz, convert.node_pose(v.scene.keyframe_pose(3)).wxyz, atol=1e-6) or \
+            np.allclose(client.camera.wxyz, -convert.node_pose(v.scene.keyframe_pose(3)).wxyz, atol=1e-6)
+        v.scene.set_follow(True)
+        T = v.scene.keyframe_pose(1)
+        v.set_frame(FrameData(index=100, T_world_cam=T))
+        look = client.camera.look_at - client.camera.position
+        forward = convert.rotation_matrix(convert.node_pose(T).wxyz)[:, 2]
+        assert float(look @ forward) / np.linalg.norm(look) > 0.8  # looking along the current camera
+        assert np.linalg.norm(client.camera.position - T[:3]) < 1.0  # just behind it
     assert len(set(joined)) == 2, f"expected two distinct browser clients, saw {joined}"
     for name, img in (("late", late), ("early", again)):
         for i in range(5):
