@@ -6,6 +6,7 @@ Subcommands::
     online3r-train-demo train  --pool runs/pool_train --out runs/demo [--eval-pool runs/pool_val] ...
     online3r-train-demo eval   --weights runs/demo/last.pt --pool runs/pool_val [--json FILE]
     online3r-train-demo export --run runs/demo --out model/weights/demo.safetensors
+    online3r-train-demo track  --weights model/weights/demo.safetensors --sequence app/demo_sequence
     online3r-train-demo card   --weights model/weights/demo.safetensors --evals train=E1.json stripes=E2.json ...
 
 Exit codes: 0 ok, 1 internal error, 2 bad input, 130 interrupted. ``train`` resumes from ``OUT/last.pt`` when it
@@ -80,6 +81,24 @@ class ExportCommand:
 
 
 @dataclass
+class TrackCommand:
+    """Stage-2 check: track a TUM-layout sequence with the frontend (no backend) and report the ATE."""
+
+    sequence: str = "app/demo_sequence"
+    """Sequence folder (TUM layout with groundtruth.txt, e.g. written by online3r-synth)."""
+    weights: str | None = None
+    """Network weights (``last.pt`` or ``.safetensors``); None with ``--oracle``."""
+    oracle: bool = False
+    """Use the frontend's oracle predictor (ground-truth depth and poses) instead of a network."""
+    max_frames: int | None = None
+    """Track at most this many frames."""
+    json: str | None = None
+    """Also write the result to this JSON file."""
+    threads: int = 1
+    """CPU threads for torch."""
+
+
+@dataclass
 class CardCommand:
     """Write the model card from measured files (exported weights, evaluation JSONs, the run log)."""
 
@@ -103,6 +122,7 @@ Command = (Annotated[PoolCommand, tyro.conf.subcommand("pool")]
            | Annotated[TrainConfig, tyro.conf.subcommand("train")]
            | Annotated[EvalCommand, tyro.conf.subcommand("eval")]
            | Annotated[ExportCommand, tyro.conf.subcommand("export")]
+           | Annotated[TrackCommand, tyro.conf.subcommand("track")]
            | Annotated[CardCommand, tyro.conf.subcommand("card")])
 
 
@@ -189,6 +209,31 @@ def _run_export(cmd: ExportCommand) -> int:
     return 0
 
 
+def _run_track(cmd: TrackCommand) -> int:
+    import torch
+
+    from training.track_eval import NetworkPredictor, oracle_predictor, track_sequence
+
+    torch.set_num_threads(cmd.threads)
+    if not (Path(cmd.sequence) / "groundtruth.txt").is_file():
+        raise BadInput(f"{cmd.sequence} is not a sequence with ground truth (no groundtruth.txt)")
+    if cmd.oracle == (cmd.weights is not None):
+        raise BadInput("give exactly one of --weights FILE or --oracle")
+    if cmd.oracle:
+        predictor = oracle_predictor(cmd.sequence)
+    else:
+        net, _ = load_network(cmd.weights)
+        predictor = NetworkPredictor(net)
+    res = track_sequence(predictor, cmd.sequence, max_frames=cmd.max_frames)
+    text = json.dumps({"sequence": cmd.sequence, "weights": cmd.weights, "oracle": cmd.oracle, **res.as_dict()},
+                      indent=1)
+    print(text)
+    if cmd.json:
+        Path(cmd.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(cmd.json).write_text(text + "\n")
+    return 0
+
+
 def _run_card(cmd: CardCommand) -> int:
     from training.model_card import write_model_card
 
@@ -227,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run_train(cmd)
         if isinstance(cmd, EvalCommand):
             return _run_eval(cmd)
+        if isinstance(cmd, TrackCommand):
+            return _run_track(cmd)
         if isinstance(cmd, CardCommand):
             return _run_card(cmd)
         return _run_export(cmd)

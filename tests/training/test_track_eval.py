@@ -1,0 +1,32 @@
+import json
+import math
+
+import torch
+
+from model.network import MASt3R
+from training.cli import main
+from training.presets import train_preset
+from training.track_eval import NetworkPredictor, track_sequence
+
+
+def test_oracle_tracks_the_bundled_demo_sequence(capsys, tmp_path):
+    out = tmp_path / "t.json"
+    assert main(["track", "--oracle", "--max-frames", "5", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["tracked"] == 5 and res["length"] > 0.01
+    assert res["ate_rmse"] < 0.01  # the pipeline itself is sound: exact pointmaps track to millimetres
+    capsys.readouterr()
+
+
+def test_network_predictor_follows_the_frontend_protocol():
+    torch.manual_seed(0)
+    net = MASt3R(train_preset("demo-tiny"))
+    res = track_sequence(NetworkPredictor(net), "app/demo_sequence", max_frames=2)
+    assert res.frames >= 1 and res.tracked >= 1 and res.keyframes >= 1
+    assert math.isnan(res.ate_rmse) or res.ate_rmse >= 0
+
+
+def test_track_command_rejects_bad_input(tmp_path, capsys):
+    assert main(["track", "--sequence", str(tmp_path)]) == 2
+    assert main(["track", "--oracle", "--weights", "x.pt"]) == 2
+    capsys.readouterr()

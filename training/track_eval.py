@@ -1,0 +1,144 @@
+"""Stage-2 check: does a network track? Run the frontend tracker (no backend) over a sequence and measure ATE.
+
+:class:`NetworkPredictor` adapts a :class:`model.MASt3R` to the frontend's predictor protocol (encoder features
+cached per frame, one asymmetric decode per pair, the mono prediction = the image decoded against itself). The
+trajectory error is evaluated with :mod:`evaluation.trajectory` (Sim(3) alignment) on the tracked frames and
+reported as a percentage of the ground-truth trajectory length. Frames after a tracking failure are not tracked
+(there is no relocalisation without the backend) and are counted as lost.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from frontend.keyframes import Frame
+from frontend.predictor import OraclePredictor, Prediction
+from frontend.tracker import Tracker
+from geometry import sim3
+from geometry.camera import Intrinsics
+
+
+class NetworkPredictor:
+    """The frontend predictor protocol on a :class:`model.MASt3R` (features cached for the last few frames)."""
+
+    def __init__(self, net, *, cache: int = 8) -> None:
+        self.net = net.eval()
+        self._feats: OrderedDict[int, object] = OrderedDict()
+        self._cache = cache
+
+    def _feat(self, view):
+        fid = int(view.frame_id)
+        if fid not in self._feats:
+            with torch.inference_mode():
+                self._feats[fid] = self.net.encode(view.img[None].to(self.net.device))
+            while len(self._feats) > self._cache:
+                self._feats.popitem(last=False)
+        else:
+            self._feats.move_to_end(fid)
+        return self._feats[fid]
+
+    @staticmethod
+    def _flat(v, b: int = 0) -> Prediction:
+        return Prediction(X=v.pts3d[b].reshape(-1, 3).float().cpu(), C=v.conf[b].reshape(-1).float().cpu(),
+                          D=v.desc[b].reshape(-1, v.desc.shape[-1]).float().cpu(),
+                          Q=v.desc_conf[b].reshape(-1).float().cpu())
+
+    def mono(self, view) -> Prediction:
+        """The view decoded against itself: its own points in its own frame."""
+        f = self._feat(view)
+        with torch.inference_mode():
+            v1, _ = self.net.decode(f, f)
+        return self._flat(v1)
+
+    def pair(self, view1, view2) -> tuple[Prediction, Prediction]:
+        """One asymmetric decode: view 1 in its frame, view 2 in view 1's frame."""
+        f1, f2 = self._feat(view1), self._feat(view2)
+        with torch.inference_mode():
+            v1, v2 = self.net.decode(f1, f2)
+        return self._flat(v1), self._flat(v2)
+
+
+@dataclass
+class TrackResult:
+    """Outcome of tracking one sequence."""
+
+    frames: int
+    """Frames fed to the tracker."""
+    tracked: int
+    """Frames with a pose (before the first failure)."""
+    keyframes: int
+    """Keyframes created."""
+    ate_rmse: float
+    """ATE RMSE of the tracked frames after Sim(3) alignment, metres (NaN if fewer than 3 tracked)."""
+    length: float
+    """Ground-truth trajectory length over the tracked frames, metres."""
+    ate_pct: float
+    """``100 * ate_rmse / length``."""
+    seconds: float
+    """Wall time of the tracking loop."""
+
+    def as_dict(self) -> dict:
+        """A JSON-ready dict."""
+        return asdict(self)
+
+
+def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None,
+                   intrinsics: Intrinsics | None = None) -> TrackResult:
+    """Track the TUM-layout sequence at ``path`` (frames used at their stored resolution)."""
+    import time
+
+    from evaluation.trajectory import evaluate_arrays
+    from frontend.sources import open_source
+
+    src = open_source(path)
+    tracker = Tracker(predictor, intrinsics=intrinsics)
+    gt_t, gt_T = [], []
+    n = 0
+    t0 = time.monotonic()
+    for rec in src:
+        if max_frames is not None and n >= max_frames:
+            break
+        T_gt = torch.as_tensor(rec.T_world_cam, dtype=torch.float64) if rec.T_world_cam is not None else None
+        frame = Frame(frame_id=n, timestamp=float(rec.timestamp), rgb=torch.as_tensor(rec.rgb),
+                      depth=torch.as_tensor(rec.depth) if rec.depth is not None else None,
+                      T_WC_gt=sim3.from_matrix(T_gt) if T_gt is not None else None)
+        res = tracker.step(frame)
+        if T_gt is not None:
+            gt_t.append(float(rec.timestamp))
+            gt_T.append(T_gt.numpy())
+        n += 1
+        if res.lost:
+            break
+    seconds = time.monotonic() - t0
+    ids, ts, T = tracker.trajectory()
+    est = sim3.to_matrix(T).numpy() if len(ids) else np.zeros((0, 4, 4))
+    if len(ids) and not np.allclose(est[:, 3, :3], 0):
+        raise AssertionError("unexpected pose layout")
+    # drop the Sim(3) scale of each pose (keep centre and rotation), as the trajectory files do
+    if len(ids):
+        R = est[:, :3, :3]
+        s = np.cbrt(np.linalg.det(R))
+        est[:, :3, :3] = R / s[:, None, None]
+    gt_t_arr, gt_T_arr = np.asarray(gt_t), np.asarray(gt_T)
+    tracked_gt = gt_T_arr[: len(ids)]
+    length = float(np.linalg.norm(np.diff(tracked_gt[:, :3, 3], axis=0), axis=1).sum()) if len(ids) > 1 else 0.0
+    ate = float("nan")
+    if len(ids) >= 3 and length > 0:
+        ate = evaluate_arrays(gt_t_arr, gt_T_arr, np.asarray(ts), est, align="sim3").ate_rmse
+    return TrackResult(frames=n, tracked=len(ids), keyframes=len(tracker.keyframes), ate_rmse=ate, length=length,
+                       ate_pct=100 * ate / length if length > 0 else float("nan"), seconds=seconds)
+
+
+def oracle_predictor(path: str | Path) -> OraclePredictor:
+    """The frontend's oracle predictor for a sequence (intrinsics from its ``calibration.yaml``)."""
+    import yaml
+
+    cal = yaml.safe_load((Path(path) / "calibration.yaml").read_text())
+    K = Intrinsics(float(cal["fx"]), float(cal["fy"]), float(cal["cx"]), float(cal["cy"]), int(cal["width"]),
+                   int(cal["height"]))
+    return OraclePredictor(K)
