@@ -9,7 +9,8 @@ keyframes K^h1, K^h2:
   cannot be formed (no fused pointmap yet, fewer than two earlier keyframes) is left out.
 
 Every image is encoded once per evaluation with the same prompt (the prompt conditions both views of each pair), so
-the gradient reaches the prompt through all encoders on the path.
+the gradient reaches the prompt through all encoders on the path. With the model package's network, the (up to
+four) images are encoded as one batch and the (up to three) pairs decoded as one batch.
 """
 
 from __future__ import annotations
@@ -107,38 +108,62 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
         raise TunerError("nothing to evaluate: neither the local nor the global term is available for this sample")
 
     dtype = prompt.dtype
-    feats: dict[int, object] = {}
-
-    def enc(kf: KeyframeData) -> object:
-        if kf.kf_id not in feats:
-            img = kf.image.to(device=prompt.device, dtype=dtype).unsqueeze(0)
-            feats[kf.kf_id] = net.encode(img, prompt=prompt)
-        return feats[kf.kf_id]
-
-    w_local, w_global = config.weights
-    def view1(f1: object, f2: object) -> tuple[Tensor, Tensor]:
-        # view 1's pointmap [1, H, W, 3] and confidence [1, H, W]; the model's pointmap1 skips head 2 and the
-        # descriptor MLP, which the losses do not use
-        if hasattr(net, "pointmap1"):
-            return net.pointmap1(f1, f2)  # type: ignore[attr-defined]
-        v, _ = net.decode(f1, f2)
-        return v.pts3d, v.conf
-
-    l_local = l_global = None
-    total = torch.zeros((), dtype=dtype, device=prompt.device)
+    pairs: list[tuple[KeyframeData, KeyframeData]] = []  # (view 1, view 2); view 1's pointmap enters the loss
     if do_local:
-        assert sample.prev is not None and sample.prev.pts is not None
-        pts_prev, _ = view1(enc(sample.prev), enc(sample.cur))
-        fused = sample.prev.pts.to(device=prompt.device, dtype=dtype)
-        conf = None if sample.prev.conf is None else sample.prev.conf.to(device=prompt.device, dtype=dtype)
-        l_local = local_loss(pts_prev[0], fused, conf, min_conf=config.local_min_conf, reduction=config.reduction,
-                             align_scale=config.align_scale)
-        total = total + w_local * l_local
+        assert sample.prev is not None
+        pairs.append((sample.prev, sample.cur))
     if do_global:
         assert sample.h1 is not None and sample.h2 is not None
-        pts_a, conf_a = view1(enc(sample.cur), enc(sample.h1))
-        pts_b, conf_b = view1(enc(sample.cur), enc(sample.h2))
-        l_global = global_loss(pts_a[0], pts_b[0], conf_h1=conf_a[0], conf_h2=conf_b[0],
+        pairs += [(sample.cur, sample.h1), (sample.cur, sample.h2)]
+    pts, confs = _view1_of_pairs(net, prompt, pairs)
+
+    w_local, w_global = config.weights
+    l_local = l_global = None
+    total = torch.zeros((), dtype=dtype, device=prompt.device)
+    k = 0
+    if do_local:
+        assert sample.prev is not None and sample.prev.pts is not None
+        fused = sample.prev.pts.to(device=prompt.device, dtype=dtype)
+        conf = None if sample.prev.conf is None else sample.prev.conf.to(device=prompt.device, dtype=dtype)
+        l_local = local_loss(pts[0], fused, conf, min_conf=config.local_min_conf, reduction=config.reduction,
+                             align_scale=config.align_scale)
+        total = total + w_local * l_local
+        k = 1
+    if do_global:
+        l_global = global_loss(pts[k], pts[k + 1], conf_h1=confs[k], conf_h2=confs[k + 1],
                                conf_weighted=config.global_conf_weighted, reduction=config.reduction)
         total = total + w_global * l_global
     return LossTerms(total=total, local=l_local, global_=l_global)
+
+
+def _view1_of_pairs(net: PromptableNet, prompt: Tensor,
+                    pairs: list[tuple[KeyframeData, KeyframeData]]) -> tuple[list[Tensor], list[Tensor]]:
+    """View 1's pointmap ``[H, W, 3]`` and confidence ``[H, W]`` for each pair, with every distinct image encoded
+    once. With the model's ``Features`` (``select`` / ``stack``) all images go through the encoder as one batch and
+    all pairs through the decoder as one batch; ``pointmap1`` skips head 2 and the descriptor MLP, which the losses
+    do not use. Other networks take the plain ``encode`` / ``decode`` path."""
+    order: dict[int, KeyframeData] = {}
+    for a, b in pairs:
+        order.setdefault(a.kf_id, a)
+        order.setdefault(b.kf_id, b)
+    ids = list(order)
+    imgs = torch.stack([order[i].image for i in ids]).to(device=prompt.device, dtype=prompt.dtype)
+    batched = net.encode(imgs, prompt=prompt)
+    if hasattr(batched, "select") and hasattr(type(batched), "stack"):
+        feats = {i: batched.select(j) for j, i in enumerate(ids)}
+        f1 = type(batched).stack([feats[a.kf_id] for a, _ in pairs])
+        f2 = type(batched).stack([feats[b.kf_id] for _, b in pairs])
+        if hasattr(net, "pointmap1"):
+            pts, conf = net.pointmap1(f1, f2)  # type: ignore[attr-defined]
+        else:
+            v, _ = net.decode(f1, f2)
+            pts, conf = v.pts3d, v.conf
+        return list(pts.unbind(0)), list(conf.unbind(0))
+    single = {i: net.encode(order[i].image.to(device=prompt.device, dtype=prompt.dtype).unsqueeze(0),
+                            prompt=prompt) for i in ids}
+    out_p, out_c = [], []
+    for a, b in pairs:
+        v, _ = net.decode(single[a.kf_id], single[b.kf_id])
+        out_p.append(v.pts3d[0])
+        out_c.append(v.conf[0])
+    return out_p, out_c

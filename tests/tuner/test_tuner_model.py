@@ -131,3 +131,24 @@ def test_saved_prompt_lowers_the_tuning_loss_of_a_second_pass(small_net: model.M
     print(f"\nsecond pass, tuning loss at the first keyframes: zero {losses['zero']} saved {losses['saved']}")
     assert sum(losses["saved"]) < sum(losses["zero"])
     assert all(s < z for s, z in zip(losses["saved"], losses["zero"], strict=True))
+
+
+def test_batched_forward_equals_the_plain_pairs(shared_dir: Path) -> None:
+    """The batched encode/decode of one evaluation gives the same losses as running each pair with ``net.pair``."""
+    from tuner.losses import global_loss, local_loss
+
+    torch.manual_seed(0)
+    net = model.MASt3R(model.get_preset("test-small")).to(torch.float64).eval()
+    frames = load_frames(shared_dir, kind="tum", start=0, count=4, stride=3, width=W, height=H, dtype=torch.float64)
+    tuner = PromptTuner(net, config=TuningConfig(n_tokens=4))
+    for i, f in enumerate(frames):
+        tuner.add_keyframe(kf_id=i, image=f, pts=torch.full((H, W, 3), 0.5, dtype=torch.float64))
+    sample = Sample(cur=tuner.keyframe(3), prev=tuner.keyframe(2), h1=tuner.keyframe(1), h2=tuner.keyframe(0))
+    p = 0.1 * torch.randn(net.new_prompt(4).shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        terms = consistency_losses(net, p, sample, config=tuner.config)
+        prev_cur = net.pair(frames[2][None], frames[3][None], prompt=p)[0].pts3d[0]
+        cur_h1 = net.pair(frames[3][None], frames[1][None], prompt=p)[0].pts3d[0]
+        cur_h2 = net.pair(frames[3][None], frames[0][None], prompt=p)[0].pts3d[0]
+    assert float(terms.local) == pytest.approx(float(local_loss(prev_cur, sample.prev.pts)), rel=1e-10)
+    assert float(terms.global_) == pytest.approx(float(global_loss(cur_h1, cur_h2)), rel=1e-10)
