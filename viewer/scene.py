@@ -31,6 +31,8 @@ CURRENT_COLOUR = (220, 30, 60)
 """Frustum colour of the current camera (red)."""
 TRAJECTORY_COLOUR = (40, 170, 70)
 """Colour of the trajectory polyline (green)."""
+MAX_TRAJECTORY_VERTICES = 2000
+"""Most positions drawn on the trajectory polyline."""
 
 
 @dataclass
@@ -293,8 +295,15 @@ class MapScene:
     # -------------------------------------------------------------------------------------- trajectory, camera
 
     def set_trajectory(self, positions: np.ndarray) -> None:
-        """Draw the camera path through world positions ``[N, 3]`` (camera centres, in order)."""
-        seg = convert.polyline_segments(positions)
+        """Draw the camera path through world positions ``[N, 3]`` (camera centres, in order).
+
+        Long paths are drawn through at most ``MAX_TRAJECTORY_VERTICES`` evenly spaced positions (first and last
+        kept), so that a long run does not resend megabytes per update.
+        """
+        pos = np.asarray(positions, np.float64).reshape(-1, 3)
+        if len(pos) > MAX_TRAJECTORY_VERTICES:
+            pos = pos[np.unique(np.linspace(0, len(pos) - 1, MAX_TRAJECTORY_VERTICES).round().astype(int))]
+        seg = convert.polyline_segments(pos)
         with self._lock:
             if len(seg) == 0:
                 if self._trajectory is not None:

@@ -141,3 +141,15 @@ def test_fov_is_estimated_from_the_pointmap_when_no_focal_is_given(make_viewer):
     v.add_keyframe(kf)
     fr = v.server.scene.get_handle_by_name("/keyframes/0/frustum")
     assert fr.fov == pytest.approx(convert.vertical_fov(fy=80.0, height=48), rel=1e-3)
+
+
+def test_long_trajectories_are_decimated(make_viewer):
+    from viewer.scene import MAX_TRAJECTORY_VERTICES
+
+    v = make_viewer()
+    path = np.stack([np.linspace(0, 10, 50_000), np.zeros(50_000), np.zeros(50_000)], axis=1)
+    v.set_trajectory(path)
+    seg = v.server.scene.get_handle_by_name("/trajectory").points
+    assert len(seg) == MAX_TRAJECTORY_VERTICES - 1
+    np.testing.assert_allclose(seg[0, 0], path[0], atol=1e-5)
+    np.testing.assert_allclose(seg[-1, 1], path[-1], atol=1e-4)
