@@ -124,7 +124,7 @@ def pair_geometry(depth1: Tensor, depth2: Tensor, T_c1_c2: Tensor, cam: PinholeC
         ``pts1``, ``pts2`` (view 2 in camera 1), ``pts2_own`` (view 2 in camera 2), each ``[..., H, W, 3]``,
         and ``corr [..., H*W]`` (see :func:`correspondences`).
     """
-    rays = cam.rays().to(depth1.dtype)
+    rays = cam.rays().to(depth1)  # dtype and device of the depths
     pts1 = depth1[..., None] * rays
     pts2_own = depth2[..., None] * rays
     R = T_c1_c2[..., None, None, :3, :3]

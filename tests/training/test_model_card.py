@@ -1,0 +1,27 @@
+from training.model_card import render_card, verdicts
+
+GOOD = {"view1_err": 0.05, "view2_err": 0.08, "view1_inlier10": 0.9, "view2_inlier10": 0.8, "rot_err_mean": 1.5,
+        "rot_err_median": 1.2, "rot_identity_mean": 8.7, "trans_dir_err_median": 10.0, "err_high_conf": 0.04,
+        "err_low_conf": 0.1, "conf_mean": 3.0, "match_within2px": 0.85, "match_valid_within2px": 0.9,
+        "match_valid_frac": 0.7, "qconf_mean": 4.0, "pairs": 128}
+
+
+def test_verdicts_follow_the_issue_thresholds():
+    assert verdicts(GOOD) == {"rotation": True, "view2": True, "confidence": True, "stage1": True,
+                              "matching": True}
+    assert not verdicts({**GOOD, "rot_err_mean": 2.5})["stage1"]
+    assert not verdicts({**GOOD, "view2_err": 0.11})["stage1"]
+    assert not verdicts({**GOOD, "err_high_conf": 0.2})["stage1"]  # confidence not informative
+    assert not verdicts({**GOOD, "match_within2px": 0.79})["matching"]
+
+
+def test_card_states_the_measured_status():
+    meta = {"config": {"patch_size": 16, "enc_embed_dim": 192, "enc_depth": 6, "enc_num_heads": 3,
+                       "dec_embed_dim": 128, "dec_depth": 6, "dec_num_heads": 2, "dpt_layer_dims": [32, 64, 96, 128],
+                       "dpt_feature_dim": 32, "desc_dim": 24}}
+    good = render_card(weights_json=meta, weights_mb=18.0, evals={"train": GOOD, "stripes": {**GOOD, "view1_err": 0.2}},
+                       log_rows=[], hardware="cpu")
+    assert "this network reaches stage 1" in good and "| view-1 rel. error | 0.050 | 0.200 |" in good
+    bad = render_card(weights_json=meta, weights_mb=18.0, evals={"train": {**GOOD, "rot_err_mean": 9.0}},
+                      log_rows=[], hardware="cpu")
+    assert "does **not** reach stage 1" in bad
