@@ -39,10 +39,15 @@ class BadInput(ValueError):
     """A user error found by the app (exit 2)."""
 
 
-def setup_logging(log_file: Path | None, *, level: str = "INFO", console: bool = True) -> None:
-    """Log to ``log_file`` (appending; every process of the run shares it) and, with ``console``, to stderr."""
+def setup_logging(log_file: Path | None, *, level: str = "INFO", console: bool = True):
+    """Log to ``log_file`` (appending; every process of the run shares it) and, with ``console``, to stderr.
+
+    Returns a function that closes these handlers and puts the previous logging set-up back (a run inside a
+    longer-lived process, such as online3r-bench or a test, leaves logging as it found it).
+    """
     root = logging.getLogger()
-    for h in list(root.handlers):
+    old_handlers, old_level = list(root.handlers), root.level
+    for h in old_handlers:
         root.removeHandler(h)
     root.setLevel(level.upper())
     fmt = logging.Formatter("%(asctime)s %(processName)s %(name)s %(levelname)s: %(message)s")
@@ -57,6 +62,17 @@ def setup_logging(log_file: Path | None, *, level: str = "INFO", console: bool =
         root.addHandler(sh)
     for noisy in ("matplotlib", "PIL", "websockets", "asyncio"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    mine = list(root.handlers)
+
+    def restore() -> None:
+        for h in mine:
+            root.removeHandler(h)
+            h.close()
+        for h in old_handlers:
+            root.addHandler(h)
+        root.setLevel(old_level)
+
+    return restore
 
 
 def module_for(role: str, overrides: dict[str, str] | None = None) -> str:

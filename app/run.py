@@ -110,9 +110,6 @@ def choose_roles(cfg: RunConfig) -> tuple[list[str], list[str]]:
 def run(cfg: RunConfig) -> int:
     """Run the app; returns the exit code. User errors raise BadInput / ConfigError / OutputError / SourceError
     before anything starts (the CLI turns them into exit code 2)."""
-    from frontend.ingest import open_run_source
-    from frontend.sources import SourceError
-    from ipc.transport import Endpoints, TransportError, make_runtime_dir
 
     t_wall = time.perf_counter()
     cfg.validate()
@@ -122,15 +119,24 @@ def run(cfg: RunConfig) -> int:
         _probe_ports(cfg.runtime.bus_host, cfg.runtime.bus_port)
     cfg.model.device = _device(cfg.model.device)
     log_file = out_dir / "run.log"
-    setup_logging(log_file, level=cfg.log_level)
+    restore_logging = setup_logging(log_file, level=cfg.log_level)
+    try:
+        return _run_logged(cfg, notes, out_dir, log_file, t_wall)
+    finally:
+        restore_logging()
+
+
+def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path, t_wall: float) -> int:
+    from frontend.ingest import open_run_source
+    from frontend.sources import SourceError
+    from ipc.transport import Endpoints, TransportError, make_runtime_dir
+
     for n in notes:
         log.warning("%s", n)
         print(f"online3r: {n}", file=sys.stderr)
     roles, role_notes = choose_roles(cfg)
     for n in role_notes:
         log.warning("%s", n)
-    if cfg.runtime.single_process and "viewer" in roles:
-        pass  # the viewer runs in-process too when its module has make_node
 
     # the source, opened here for its length and its ground truth (the ingestion worker opens its own)
     live = cfg.source.live

@@ -86,6 +86,8 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
                           log_level=cfg.get("log_level", "INFO"))
         node = module.make_node(spec)
         info[role] = dict(getattr(node, "info", {}) or {})
+        if info[role].get("url"):
+            print(f"online3r: viewer at {info[role]['url']}", flush=True)
         nodes.append(node)
     tracker = nodes[0]
     progress = Progress(total=expected_frames, live=False)

@@ -32,6 +32,47 @@ def cli(args: list[str], *, env: dict | None = None, timeout: float = 240, **kw)
                           text=True, timeout=timeout, **kw)
 
 
+def run_app(args: list[str], *, env: dict | None = None, during=None) -> int:
+    """``online3r-app`` in this process (workers are forked from this process's fork server, which has torch
+    imported already, so start-up is quick). ``during(out_dir)`` runs in a thread alongside (fault injection)."""
+    import threading
+
+    from app.cli import main
+
+    old = {k: os.environ.get(k) for k in (env or {})}
+    os.environ.update(env or {})
+    th = None
+    try:
+        if during is not None:
+            out = Path(args[args.index("--out") + 1])
+            th = threading.Thread(target=during, args=(out,), daemon=True)
+            th.start()
+        return main(args)
+    finally:
+        if th is not None:
+            th.join(60)
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def wait_ready(out: Path, roles: list[str], timeout: float = 150) -> dict[str, int]:
+    """pids of ``roles`` once all of them answered the handshake (read from ``out/run.log``)."""
+    import re
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        log = (out / "run.log").read_text() if (out / "run.log").exists() else ""
+        pids = {m.group(1): int(m.group(2)) for m in re.finditer(r"(\w+) ready \(pid (\d+)\)", log)}
+        if all(r in pids for r in roles):
+            return pids
+        time.sleep(0.05)
+    raise AssertionError(f"workers {roles} never became ready")
+
+
 def summary(out: Path) -> dict:
     """The run's summary.json."""
     return json.loads((out / "summary.json").read_text())

@@ -4,7 +4,6 @@ checkpoint. Every case must end with a clear message and the documented exit cod
 from __future__ import annotations
 
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -14,31 +13,9 @@ import time
 import cv2
 import numpy as np
 import pytest
-from helpers import HERE, REPO, cli, summary, tum_lines, write_config
+from helpers import HERE, REPO, cli, run_app, summary, tum_lines, wait_ready, write_config
 
 SLOW = {"ONLINE3R_TEST_SLOW": "0.12"}  # seconds per tracked frame, so that faults land mid-run
-
-
-def _popen(args, env):
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), e.get("PYTHONPATH", "")])
-    e.update(env)
-    return subprocess.Popen([sys.executable, "-m", "app.cli", *args], cwd=REPO, env=e, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _wait_ready(out, roles, proc, timeout=150):
-    """pids of ``roles`` once all of them answered the handshake (read from run.log)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        log = (out / "run.log").read_text() if (out / "run.log").exists() else ""
-        pids = {m.group(1): int(m.group(2)) for m in re.finditer(r"(\w+) ready \(pid (\d+)\)", log)}
-        if all(r in pids for r in roles):
-            return pids
-        if proc.poll() is not None:
-            raise AssertionError(f"app exited early: {proc.communicate()}")
-        time.sleep(0.1)
-    raise AssertionError("workers never became ready")
 
 
 def _run_args(kitchen, out, cfg, n=60):
@@ -50,47 +27,60 @@ def _no_traceback(text):
     assert "Traceback" not in text, text
 
 
+def _kill(role, sig, roles=("tracker", "backend", "ingest")):
+    def act(out):
+        pids = wait_ready(out, [*roles, role])
+        time.sleep(1.5)
+        os.kill(pids[role], sig)
+    return act
+
+
 @pytest.mark.slow
-def test_kill_9_tuner_run_completes_with_warning(tmp_path, kitchen):
+def test_kill_9_tuner_run_completes_with_warning(tmp_path, kitchen, capfd):
     out = tmp_path / "out"
-    p = _popen(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), SLOW)
-    pids = _wait_ready(out, ["tracker", "backend", "tuner", "ingest"], p)
-    time.sleep(1.5)
-    os.kill(pids["tuner"], signal.SIGKILL)
-    stdout, stderr = p.communicate(timeout=200)
-    assert p.returncode == 0, stderr
-    assert "tuner process died" in stderr and "last prompt" in stderr
+    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), env=SLOW,
+                   during=_kill("tuner", signal.SIGKILL))
+    err = capfd.readouterr().err
+    assert code == 0, err
+    assert "tuner process died" in err and "last prompt" in err
     s = summary(out)
     assert s["frames"] == 60 and len(tum_lines(out / "trajectory.txt")) == 60
     assert any(f["role"] == "tuner" and not f["fatal"] for f in s["failures"])
-    _no_traceback(stderr)
+    _no_traceback(err)
 
 
 @pytest.mark.slow
-def test_kill_backend_stops_with_outputs_and_exit_1(tmp_path, kitchen):
+@pytest.mark.parametrize("victim,sig", [("backend", signal.SIGTERM), ("tracker", signal.SIGKILL)])
+def test_kill_backend_or_tracker_stops_with_outputs_and_exit_1(tmp_path, kitchen, victim, sig, capfd):
     out = tmp_path / "out"
-    p = _popen(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), SLOW)
-    pids = _wait_ready(out, ["tracker", "backend", "ingest"], p)
-    time.sleep(1.5)
-    os.kill(pids["backend"], signal.SIGTERM)
-    stdout, stderr = p.communicate(timeout=200)
-    assert p.returncode == 1, stderr
-    assert "backend process died" in stderr
+    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), env=SLOW, during=_kill(victim, sig))
+    err = capfd.readouterr().err
+    assert code == 1, err
+    assert f"{victim} process died" in err
     s = summary(out)
     assert 0 < s["frames"] < 60 and s["exit_code"] == 1
     assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
     assert (out / "map.ply").exists() and s["keyframes"] >= 1
-    _no_traceback(stderr)
+    _no_traceback(err)
 
 
 @pytest.mark.slow
 def test_sigint_writes_outputs_and_exits_130(tmp_path, kitchen):
+    """Through the real console entry in its own process: SIGINT to the app only, as a terminal would send."""
     out = tmp_path / "out"
-    p = _popen(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), SLOW)
-    _wait_ready(out, ["tracker", "backend", "ingest"], p)
-    time.sleep(1.5)
-    p.send_signal(signal.SIGINT)
-    stdout, stderr = p.communicate(timeout=200)
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), e.get("PYTHONPATH", "")])
+    e.update(SLOW)
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", *_run_args(kitchen, out, write_config(tmp_path / "c.yaml"))],
+                         cwd=REPO, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_ready(out, ["tracker", "backend", "ingest"])
+        time.sleep(1.5)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=200)
+    finally:
+        if p.poll() is None:
+            p.kill()
     assert p.returncode == 130, stderr
     s = summary(out)
     assert 0 < s["frames"] < 60 and s["exit_code"] == 130 and "interrupted" in s["end_reason"]
@@ -112,17 +102,18 @@ def _video(path, n=30, truncate=None):
 
 
 @pytest.mark.slow
-def test_truncated_video_clear_message_and_outputs(tmp_path):
+def test_truncated_video_clear_message_and_outputs(tmp_path, capfd):
     video = _video(tmp_path / "cut.avi", truncate=0.6)
     out = tmp_path / "out"
-    r = cli(["--video", str(video), "--predictor", "oracle", "--no-viewer", "--out", str(out), "--single-process",
-             "--config", str(write_config(tmp_path / "c.yaml"))])
-    assert r.returncode == 0, r.stderr
+    code = run_app(["--video", str(video), "--predictor", "oracle", "--no-viewer", "--out", str(out),
+                    "--config", str(write_config(tmp_path / "c.yaml"))])
+    err = capfd.readouterr().err
+    assert code == 0, err
     s = summary(out)
     assert 0 < s["frames"] < 30
-    assert "truncated" in s["end_reason"] and "truncated" in r.stderr
+    assert "truncated" in s["end_reason"] and "truncated" in err
     assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
-    _no_traceback(r.stderr)
+    _no_traceback(err)
 
 
 def _main(args, capsys):
@@ -188,14 +179,15 @@ def test_argparse_errors_are_exit_2():
 
 
 @pytest.mark.slow
-def test_realtime_live_mode_drops_and_says_how_many(tmp_path, kitchen):
+def test_realtime_live_mode_drops_and_says_how_many(tmp_path, kitchen, capfd):
     out = tmp_path / "out"
-    r = cli(_run_args(kitchen, out, write_config(tmp_path / "c.yaml", queue_size=1), n=40) + ["--realtime"],
-            env=SLOW)
-    assert r.returncode == 0, r.stderr
+    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml", queue_size=1), n=40) + ["--realtime"],
+                   env=SLOW)
+    err = capfd.readouterr().err
+    assert code == 0, err
     s = summary(out)
     dropped = s["workers"]["ingest"]["dropped"]
     assert dropped > 0 and s["frames"] + dropped == 40
-    assert f"{dropped} frame(s) dropped" in r.stderr
+    assert f"{dropped} frame(s) dropped" in err
     assert s["live"] is True
-    _no_traceback(r.stderr)
+    _no_traceback(err)

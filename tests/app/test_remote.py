@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 import pytest
-from helpers import HERE, REPO, cli, summary, write_config
+from helpers import HERE, REPO, run_app, summary, write_config
 
 from app.remote import endpoints_from
 from ipc.transport import TransportError
@@ -36,7 +36,7 @@ def test_endpoints_from_address():
 
 
 @pytest.mark.slow
-def test_remote_tuner_over_tcp_loopback(tmp_path, kitchen):
+def test_remote_tuner_over_tcp_loopback(tmp_path, kitchen, capfd):
     port = _free_pair()
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")])
@@ -45,11 +45,12 @@ def test_remote_tuner_over_tcp_loopback(tmp_path, kitchen):
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         out = tmp_path / "out"
-        r = cli(["--dataset", str(kitchen), "--max-frames", "12", "--predictor", "oracle", "--no-viewer",
-                 "--out", str(out), "--bus", "tcp", "--bus-port", str(port), "--remote", "tuner",
-                 "--config", str(write_config(tmp_path / "c.yaml"))])
-        assert r.returncode == 0, r.stderr
-        assert "python -m app.remote --role tuner" in r.stdout
+        code = run_app(["--dataset", str(kitchen), "--max-frames", "12", "--predictor", "oracle", "--no-viewer",
+                        "--out", str(out), "--bus", "tcp", "--bus-port", str(port), "--remote", "tuner",
+                        "--config", str(write_config(tmp_path / "c.yaml"))])
+        captured = capfd.readouterr()
+        assert code == 0, captured.err
+        assert "python -m app.remote --role tuner" in captured.out
         s = summary(out)
         assert s["frames"] == 12 and s["failures"] == []
         assert len(s["prompt_versions"]) == s["keyframes"] >= 2  # the remote tuner answered every keyframe

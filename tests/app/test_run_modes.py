@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from helpers import cli, summary, tum_lines, write_config
+from helpers import run_app, summary, tum_lines, write_config
 
 from app.outputs import read_ply
 
@@ -25,16 +25,17 @@ def _check_outputs(out, n_frames):
     return s
 
 
-def test_single_and_multi_process_agree(tmp_path, kitchen):
+def test_single_and_multi_process_agree(tmp_path, kitchen, capfd):
     cfg = write_config(tmp_path / "cfg.yaml")
     outs = {}
     for mode in ("single", "multi"):
         out = tmp_path / mode
         args = ["--dataset", str(kitchen), "--max-frames", "12", "--predictor", "oracle", "--no-viewer",
                 "--out", str(out), "--config", str(cfg)] + (["--single-process"] if mode == "single" else [])
-        r = cli(args)
-        assert r.returncode == 0, r.stderr
-        assert "ATE RMSE" in r.stdout
+        code = run_app(args)
+        captured = capfd.readouterr()
+        assert code == 0, captured.err
+        assert "ATE RMSE" in captured.out
         outs[mode] = _check_outputs(out, 12)
     a = np.array(tum_lines(tmp_path / "single" / "trajectory.txt"))
     b = np.array(tum_lines(tmp_path / "multi" / "trajectory.txt"))
