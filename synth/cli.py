@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--loop", dest="loop", action="store_const", const=True, default=None,
                       help="close a loop back to the start")
     loop.add_argument("--no-loop", dest="loop", action="store_const", const=False, help="an open path")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads for rendering (default 1)")
     p.add_argument("--no-video", action="store_true", help="do not write video.mp4")
     p.add_argument("--no-cloud", action="store_true", help="do not write gt.ply")
     p.add_argument("--list-families", action="store_true", help="list the scene families and exit")
@@ -57,7 +58,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     cfg = SynthConfig(out=Path(args.out), seed=args.seed, frames=args.frames, family=args.family, width=args.width,
                       height=args.height, fps=args.fps, loop=args.loop, hfov_deg=args.hfov_deg, noise=args.noise,
-                      video=not args.no_video, point_cloud=not args.no_cloud)
+                      video=not args.no_video, point_cloud=not args.no_cloud, threads=args.threads)
     try:
         cfg.validate()
         if Path(args.out).exists() and not Path(args.out).is_dir():

@@ -61,17 +61,16 @@ def _other_axes(device: torch.device) -> torch.Tensor:
 
 def cast_room(origins: torch.Tensor, dirs: torch.Tensor, room: torch.Tensor) -> Hits:
     """Exit point of rays (starting inside the room) through its walls, floor or ceiling."""
-    inv = _safe_inv(dirs)
     pos_side = dirs > 0
-    wall = torch.where(pos_side, room.expand_as(dirs), torch.zeros((), dtype=dirs.dtype))
-    t_axes = (wall - origins) * inv
+    # distance to the wall ahead on each axis: (L - o) / d for d > 0, (0 - o) / d otherwise (always >= 0 inside)
+    t_axes = torch.where(pos_side, room - origins, -origins).div_(dirs)
     t_axes = torch.where(t_axes > 0, t_axes, torch.full((), float("inf"), dtype=dirs.dtype))
     t, axis = t_axes.min(dim=-1)
-    face = 2 * axis + torch.gather(pos_side, -1, axis[..., None])[..., 0].long()
-    p = origins + t[..., None] * dirs
+    face = 2 * axis + torch.gather(pos_side, -1, axis[..., None])[..., 0]
+    p = torch.addcmul(origins, t[..., None], dirs)
     other = _other_axes(dirs.device)[axis]
     uv = torch.gather(p, -1, other)
-    uv_face = uv / torch.gather(room.expand_as(p), -1, other)
+    uv_face = uv / room[other]
     return Hits(t=t, face=face, uv=uv, uv_face=uv_face)
 
 

@@ -45,6 +45,9 @@ class SynthConfig:
     """Also write gt.ply."""
     batch: int = 8
     """Frames rendered per ray-casting batch."""
+    threads: int = 1
+    """torch intra-op threads for rendering (1 is fastest on a busy 2-core machine; frame files are encoded on a
+    second thread)."""
 
     def validate(self) -> None:
         """Raise ``ValueError`` with a clear message for bad values."""
@@ -57,6 +60,8 @@ class SynthConfig:
             raise ValueError(f"--fps must be > 0, got {self.fps}")
         if not 10 <= self.hfov_deg <= 150:
             raise ValueError(f"--hfov-deg must be within 10..150, got {self.hfov_deg}")
+        if self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
         if self.noise < 0:
             raise ValueError(f"--noise must be >= 0, got {self.noise}")
 
@@ -78,6 +83,17 @@ class SynthResult:
 def generate_sequence(config: SynthConfig) -> SynthResult:
     """Render and write one sequence (TUM layout + mp4 + gt.ply, see :mod:`synth.writer`)."""
     config.validate()
+    import torch
+
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _generate(config)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _generate(config: SynthConfig) -> SynthResult:
     t0 = time.perf_counter()
     scene = build_scene(seed=config.seed, family=config.family)
     poses = camera_path(scene, seed=config.seed, options=PathOptions(n_frames=config.frames, fps=config.fps,

@@ -15,6 +15,7 @@ The layout is read back by :class:`frontend.sources.tum.TumSource` (depth, poses
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,6 +73,9 @@ class SequenceWriter:
         self._poses: list[np.ndarray] = []
         self._clouds: list[tuple[np.ndarray, np.ndarray]] = []
         self._video = None
+        # image encoding runs on one background thread (OpenCV releases the GIL), in frame order
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="synth-writer")
+        self._pending: list[Future] = []
         if self.options.video:
             self._video = cv2.VideoWriter(str(self.out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
                                           (intrinsics.width, intrinsics.height))
@@ -89,13 +93,17 @@ class SequenceWriter:
         t = i / self.fps
         name = f"{t:.6f}.png"
         bgr = np.ascontiguousarray(rgb[:, :, ::-1])
-        if not cv2.imwrite(str(self.out / "rgb" / name), bgr):
-            raise OSError(f"cannot write {self.out / 'rgb' / name}")
         d16 = np.clip(np.round(depth * TUM_DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        if not cv2.imwrite(str(self.out / "depth" / name), d16):
-            raise OSError(f"cannot write {self.out / 'depth' / name}")
-        if self._video is not None:
-            self._video.write(bgr)
+        still = []
+        for f in self._pending:
+            if f.done():
+                f.result()  # re-raise a write error as soon as it is known
+            else:
+                still.append(f)
+        while len(still) > 64:  # bound the memory held by queued frames
+            still.pop(0).result()
+        self._pending = still
+        self._pending.append(self._pool.submit(self._write_frame, name, bgr, d16))
         self._ts.append(t)
         self._poses.append(np.asarray(T_world_cam, dtype=np.float64))
         if self.options.point_cloud:
@@ -108,8 +116,20 @@ class SequenceWriter:
             if len(self._clouds) >= 32:  # keep memory bounded: filter as we go
                 self._clouds = [self._filtered_cloud()]
 
+    def _write_frame(self, name: str, bgr: np.ndarray, d16: np.ndarray) -> None:
+        if not cv2.imwrite(str(self.out / "rgb" / name), bgr):
+            raise OSError(f"cannot write {self.out / 'rgb' / name}")
+        if not cv2.imwrite(str(self.out / "depth" / name), d16):
+            raise OSError(f"cannot write {self.out / 'depth' / name}")
+        if self._video is not None:
+            self._video.write(bgr)
+
     def close(self) -> None:
-        """Write the text files, the point cloud and finish the video."""
+        """Wait for the frame files, write the text files and the point cloud, and finish the video."""
+        self._pool.shutdown(wait=True)
+        for f in self._pending:
+            f.result()  # re-raise a write error here
+        self._pending = []
         if self._video is not None:
             self._video.release()
             self._video = None
