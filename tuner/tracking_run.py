@@ -1,0 +1,233 @@
+"""Tracking with online prompt tuning in one process, and its evaluation (trajectory error, map Accuracy).
+
+This is the harness of the domain-shift experiment (tuning ``full`` against ``off``, with the ``local`` and
+``global`` ablations): the frontend tracker (``frontend.tracker.Tracker``, no backend) runs on a prompt-aware
+network predictor; every new keyframe K^l hands the now complete fused pointmap of K^(l-1) and K^l's image to a
+``PromptTuner`` whose update runs synchronously (Algorithm 1, inline); the new prompt version is swapped in before
+the next frame, and the predictor drops its cached encoder features (they depend on the prompt).
+
+Evaluation: ATE RMSE of the tracked frames after Sim(3) alignment to the ground truth (``evaluation.trajectory``),
+and Accuracy (``evaluation.reconstruction``) of the keyframe map (canonical points with average confidence >=
+``conf_threshold``, moved to the world by the keyframe poses, then by the trajectory alignment) against the
+ground-truth cloud back-projected from the sequence's depth maps and poses. The run stops at the first lost frame
+(no relocalisation without the backend), like the training package's tracking check.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from tuner.config import TunerError, TuningConfig
+from tuner.swap import PromptVersion, TrackerPrompt
+from tuner.tuner import PromptTuner
+
+
+class PromptedPredictor:
+    """The frontend predictor protocol (``mono``, ``pair``) on a ``model.MASt3R`` with a swappable prompt.
+
+    Encoder features are cached per frame id for the current prompt version only; ``set_prompt`` clears them."""
+
+    def __init__(self, net: torch.nn.Module, *, prompt: PromptVersion, cache: int = 8) -> None:
+        self.net = net
+        self.prompt = prompt
+        self._feats: OrderedDict[int, object] = OrderedDict()
+        self._cache = cache
+
+    def set_prompt(self, v: PromptVersion) -> None:
+        """Use version ``v`` from now on (call between frames); cached features are dropped."""
+        self.prompt = v
+        self._feats.clear()
+
+    def _feat(self, view) -> object:  # noqa: ANN001
+        fid = int(view.frame_id)
+        if fid not in self._feats:
+            with torch.inference_mode():
+                p = self.prompt.prompt.to(self.net.device)
+                self._feats[fid] = self.net.encode(view.img[None].to(self.net.device), prompt=p,
+                                                   prompt_version=self.prompt.version)
+            while len(self._feats) > self._cache:
+                self._feats.popitem(last=False)
+        else:
+            self._feats.move_to_end(fid)
+        return self._feats[fid]
+
+    @staticmethod
+    def _flat(v, b: int = 0):  # noqa: ANN001, ANN205
+        from frontend.predictor import Prediction
+
+        return Prediction(X=v.pts3d[b].reshape(-1, 3).float().cpu(), C=v.conf[b].reshape(-1).float().cpu(),
+                          D=v.desc[b].reshape(-1, v.desc.shape[-1]).float().cpu(),
+                          Q=v.desc_conf[b].reshape(-1).float().cpu())
+
+    def mono(self, view):  # noqa: ANN001, ANN201
+        """The view decoded against itself."""
+        f = self._feat(view)
+        with torch.inference_mode():
+            v1, _ = self.net.decode(f, f)
+        return self._flat(v1)
+
+    def pair(self, view1, view2):  # noqa: ANN001, ANN201
+        """One asymmetric decode: view 1 in its frame, view 2 in view 1's frame."""
+        f1, f2 = self._feat(view1), self._feat(view2)
+        with torch.inference_mode():
+            v1, v2 = self.net.decode(f1, f2)
+        return self._flat(v1), self._flat(v2)
+
+
+@dataclass
+class TunedTrackingResult:
+    """Outcome of ``track_with_tuning`` (metres where the ground truth is metric)."""
+
+    mode: str
+    frames: int
+    """Frames fed to the tracker."""
+    tracked: int
+    """Frames with a pose (up to the first lost one)."""
+    keyframes: int
+    ate_rmse: float
+    """ATE RMSE after Sim(3) alignment (NaN with fewer than 3 tracked frames)."""
+    accuracy: float
+    """Map Accuracy against the ground-truth cloud (NaN without depth / intrinsics or with no map points)."""
+    prompt_version: int
+    """Last prompt version in use."""
+    tracking_s: float
+    """Wall time of the tracker steps."""
+    tuning_s: float
+    """Wall time of the tuner updates (inline, so it adds to the run time)."""
+    tuning: list[dict] = field(default_factory=list)
+    """Per-keyframe tuner statistics."""
+
+    def as_dict(self) -> dict:
+        """JSON-ready dict."""
+        return asdict(self)
+
+
+def _gt_cloud(frames: Sequence, intrinsics, *, every: int, max_points: int, seed: int) -> np.ndarray:  # noqa: ANN001
+    from geometry import sim3
+    from geometry.camera import depth_to_points
+
+    pts = []
+    for f in frames[::every]:
+        if f.depth is None or f.T_WC_gt is None:
+            continue
+        P = depth_to_points(f.depth.float(), intrinsics).reshape(-1, 3)
+        P = P[f.depth.reshape(-1) > 0].double()
+        pts.append(sim3.act(f.T_WC_gt.double(), P).numpy())
+    if not pts:
+        return np.zeros((0, 3))
+    cloud = np.concatenate(pts)
+    if len(cloud) > max_points:
+        cloud = cloud[np.random.default_rng(seed).choice(len(cloud), max_points, replace=False)]
+    return cloud
+
+
+def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningConfig, intrinsics=None,  # noqa: ANN001
+                      frontend_config=None, initial: PromptVersion | None = None,  # noqa: ANN001
+                      conf_threshold: float = 1.5, accuracy_threshold: float = 0.5,
+                      max_map_points: int = 200_000, seed: int = 0) -> TunedTrackingResult:
+    """Track ``frames`` (``frontend.keyframes.Frame``, ground-truth ``T_WC_gt`` and ``depth`` for the metrics) with
+    prompt tuning in ``config.mode`` (``off`` = the untuned baseline); see the module docstring."""
+    from evaluation.reconstruction import reconstruction_metrics
+    from evaluation.trajectory import evaluate_arrays
+    from frontend.tracker import Tracker
+    from geometry import sim3
+
+    if len(frames) < 2:
+        raise TunerError("track_with_tuning needs at least two frames")
+    tuner = PromptTuner(net, config=config, initial=initial)
+    predictor = PromptedPredictor(net, prompt=tuner.latest)
+    tracker = Tracker(predictor, config=frontend_config, intrinsics=intrinsics)
+    state = TrackerPrompt(tuner.latest)
+    t_track = t_tune = 0.0
+    n = 0
+    for frame in frames:
+        state.begin_frame()
+        t0 = time.perf_counter()
+        res = tracker.step(frame)
+        t_track += time.perf_counter() - t0
+        state.end_frame()
+        n += 1
+        if res.lost:
+            break
+        if res.new_keyframe:
+            t0 = time.perf_counter()
+            store = tracker.keyframes
+            k = res.kf_index
+            h, w = store[k].shape
+            if k >= 1:  # K^(k-1) is complete now
+                prev = store[k - 1]
+                tuner.update_pointmap(kf_id=k - 1, pts=prev.X.reshape(h, w, 3), conf=prev.C.reshape(h, w))
+            kf = store[k]
+            tuner.add_keyframe(kf_id=k, image=kf.img, pts=kf.X.reshape(h, w, 3), conf=kf.C.reshape(h, w))
+            tuner.step()
+            state.offer(tuner.latest)
+            if (new := state.swap()) is not None:
+                predictor.set_prompt(new)
+            t_tune += time.perf_counter() - t0
+
+    ids, ts, T = tracker.trajectory()
+    ate = acc = float("nan")
+    gt = [(float(f.timestamp), sim3.to_matrix(f.T_WC_gt.double()).numpy()) for f in frames[:n]
+          if f.T_WC_gt is not None]
+    if len(ids) >= 3 and len(gt) >= 3:
+        est = sim3.to_matrix(T.double()).numpy()
+        R = est[:, :3, :3]
+        est[:, :3, :3] = R / np.cbrt(np.linalg.det(R))[:, None, None]  # rotation + centre; scale is aligned
+        m = evaluate_arrays(np.array([g[0] for g in gt]), np.stack([g[1] for g in gt]), np.asarray(ts), est,
+                            align="sim3")
+        ate = m.ate_rmse
+        if intrinsics is not None:
+            cloud = _gt_cloud(frames[:n], intrinsics, every=max(1, n // 20), max_points=max_map_points, seed=seed)
+            pts = []
+            for i in range(len(tracker.keyframes)):
+                kf = tracker.keyframes[i]
+                keep = kf.average_conf() >= conf_threshold
+                if bool(keep.any()):
+                    pts.append(sim3.act(kf.T_WC.double(), kf.X[keep].double()).numpy())
+            if pts and len(cloud):
+                world = m.scale * np.concatenate(pts) @ np.asarray(m.rotation).T + np.asarray(m.translation)
+                acc = reconstruction_metrics(world, cloud, threshold=accuracy_threshold).accuracy
+    return TunedTrackingResult(mode=config.mode, frames=n, tracked=len(ids), keyframes=len(tracker.keyframes),
+                               ate_rmse=float(ate), accuracy=float(acc), prompt_version=state.current.version,
+                               tracking_s=t_track, tuning_s=t_tune, tuning=[s.as_dict() for s in tuner.history])
+
+
+def load_sequence(path, *, size: int | tuple[int, int], stride: int = 1,  # noqa: ANN001, ANN201
+                  max_frames: int | None = None):
+    """Frames of a dataset folder (``frontend.sources.open_source``) at network size, with depth and intrinsics
+    resized and cropped the same way as the image: ``size`` 512 or 224 uses ``model.preprocess_image``; a
+    ``(width, height)`` pair (multiples of 16) resizes directly, without cropping (small test resolutions).
+    Returns ``(frames, intrinsics)`` (intrinsics None when the source has none)."""
+    import cv2
+
+    from frontend.keyframes import Frame
+    from frontend.sources import open_source
+    from geometry import sim3
+    from model import normalize_rgb, preprocess_image
+
+    frames, K = [], None
+    for rec in open_source(path, stride=stride, max_frames=max_frames):
+        if isinstance(size, tuple):
+            w, h = size
+            rgb = cv2.resize(rec.rgb, (w, h), interpolation=cv2.INTER_AREA)
+            img, rh, rw, left, top = normalize_rgb(rgb)[0], h, w, 0, 0
+            k = None if rec.intrinsics is None else rec.intrinsics.resized(width=w, height=h)
+        else:
+            pre = preprocess_image(rec.rgb, size=size, intrinsics=rec.intrinsics)
+            rgb, img, k = pre.rgb, pre.img[0], pre.intrinsics
+            (rh, rw), (left, top), (h, w) = pre.resized_shape, pre.crop_offset, pre.true_shape
+        depth = None
+        if rec.depth is not None:
+            d = cv2.resize(rec.depth.astype(np.float32), (rw, rh), interpolation=cv2.INTER_NEAREST)
+            depth = torch.from_numpy(np.ascontiguousarray(d[top:top + h, left:left + w]))
+        T = None if rec.T_world_cam is None else sim3.from_matrix(torch.as_tensor(rec.T_world_cam, dtype=torch.float64))
+        frames.append(Frame(frame_id=len(frames), timestamp=float(rec.timestamp),
+                            rgb=torch.from_numpy(np.ascontiguousarray(rgb)), img=img, depth=depth, T_WC_gt=T))
+        K = k if k is not None else K
+    return frames, K
