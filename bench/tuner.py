@@ -3,6 +3,8 @@
     python bench/tuner.py                      # test-small preset, 64x48, 7-Scenes frames from ../shared
     python bench/tuner.py --preset mid --width 224 --height 160 --iters 32
     python bench/tuner.py --consistency        # second-half consistency table, modes full/local/global vs zero
+    python bench/tuner.py --track NET.safetensors --sequence DIR [DIR ...] --size 224
+                                               # domain-shift table: ATE and Accuracy, off vs full/local/global
 
 Tracking is modelled by its network work, the dominant cost: per frame, encode the frame with the current prompt
 and decode it against the cached keyframe features (both heads, as the tracker needs); a keyframe every
@@ -178,6 +180,43 @@ def consistency_table(a: argparse.Namespace) -> int:
     return 0
 
 
+def track_table(a: argparse.Namespace) -> int:
+    """Tracking with tuning off / full / local / global on each sequence (same frames, same seeds): ATE RMSE and
+    map Accuracy, and their change against ``off``; the mean change over the sequences."""
+    import math
+
+    import model
+    from tuner.config import TuningConfig
+    from tuner.tracking_run import load_sequence, track_with_tuning
+
+    net = model.load_checkpoint(a.track)
+    size: int | tuple[int, int] = a.size if a.size in (224, 512) else (a.width, a.height)
+    modes = ("off", "full", "local", "global")
+    changes: dict[str, dict[str, list[float]]] = {m: {"ate": [], "acc": []} for m in modes[1:]}
+    print("sequence | " + " | ".join(f"{m}: ATE, Acc (tracked/frames)" for m in modes))
+    for seq in a.sequence:
+        frames, K = load_sequence(seq, size=size, stride=a.stride, max_frames=a.frames)
+        res = {m: track_with_tuning(net, frames, config=TuningConfig(mode=m, iters_per_keyframe=a.iters,
+                                                                     seed=a.seed), intrinsics=K) for m in modes}
+        row = [Path(seq).name]
+        for m in modes:
+            r = res[m]
+            cell = f"{r.ate_rmse:.4f}, {r.accuracy:.4f} ({r.tracked}/{r.frames})"
+            if m != "off":
+                for key, val, base in (("ate", r.ate_rmse, res["off"].ate_rmse),
+                                       ("acc", r.accuracy, res["off"].accuracy)):
+                    if math.isfinite(val) and math.isfinite(base) and base > 0:
+                        changes[m][key].append(val / base - 1)
+                cell += f" [{r.ate_rmse / res['off'].ate_rmse - 1:+.0%}, {r.accuracy / res['off'].accuracy - 1:+.0%}]"
+            row.append(cell)
+        print(" | ".join(row), flush=True)
+    for m, ch in changes.items():
+        mean = {k: (sum(v) / len(v) if v else float("nan")) for k, v in ch.items()}
+        print(f"mean change {m} vs off over {len(ch['ate'])} sequences: ATE {mean['ate']:+.1%}, "
+              f"Accuracy {mean['acc']:+.1%} (goal for full: <= -10% both)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="test-small")
@@ -191,10 +230,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", type=Path, default=REPO.parent / "shared")
     ap.add_argument("--consistency", action="store_true",
                     help="print the second-half consistency table instead of timing (use --iters 4 as in the tests)")
+    ap.add_argument("--track", type=Path, metavar="CHECKPOINT",
+                    help="print the tracking table (ATE, Accuracy; off/full/local/global) with this network")
+    ap.add_argument("--sequence", nargs="+", default=[], help="dataset folders for --track")
+    ap.add_argument("--size", type=int, default=0, help="--track: network size 512 or 224 (else --width/--height)")
+    ap.add_argument("--stride", type=int, default=1, help="--track: frame stride")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     if a.consistency:
         return consistency_table(a)
+    if a.track is not None:
+        if not a.sequence:
+            print("error: --track needs --sequence DIR [DIR ...]", file=sys.stderr)
+            return 2
+        return track_table(a)
     frames = load_frames(a.shared, count=a.frames, stride=2, width=a.width, height=a.height)
     net = build_net(a.preset, a.seed)
 
