@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import torch
 
@@ -109,6 +109,7 @@ class Keyframe:
         return self.map_state().average_conf()
 
 
+@runtime_checkable
 class KeyframeStoreLike(Protocol):
     """What the tracker and backend need from a keyframe store (in-process or shared memory)."""
 

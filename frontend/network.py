@@ -1,0 +1,81 @@
+"""The MASt3R network as a frontend :class:`~frontend.predictor.Predictor` (through the model's public API).
+
+Encoder features are cached per frame id (a keyframe reuses the features computed when it was tracked as a frame)
+and tied to the prompt version: :meth:`NetworkPredictor.set_prompt` drops the cache, because features made with an
+older prompt must not be decoded against new ones. Every call runs under ``torch.inference_mode``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import torch
+
+from frontend.errors import FrontendError
+from frontend.predictor import Prediction, ViewLike
+
+__all__ = ["NetworkPredictor", "view_to_prediction"]
+
+
+def view_to_prediction(view: object, b: int = 0) -> Prediction:
+    """Flatten batch element ``b`` of a ``model.View`` (pts3d, conf, desc, desc_conf) into a :class:`Prediction`."""
+    pts3d, conf = view.pts3d[b], view.conf[b]  # type: ignore[attr-defined]
+    desc, desc_conf = view.desc[b], view.desc_conf[b]  # type: ignore[attr-defined]
+    H, W = conf.shape
+    return Prediction(X=pts3d.reshape(H * W, 3).float(), C=conf.reshape(H * W).float(),
+                      D=desc.reshape(H * W, -1).float(), Q=desc_conf.reshape(H * W).float())
+
+
+class NetworkPredictor:
+    """Adapter from ``model.MASt3R`` (``encode`` / ``decode``) to the frontend's predictor protocol."""
+
+    def __init__(self, net: torch.nn.Module, *, prompt: torch.Tensor | None = None, prompt_version: int | None = None,
+                 cache_size: int = 64) -> None:
+        if cache_size < 2:
+            raise FrontendError(f"NetworkPredictor: cache_size must be >= 2 (a frame and its keyframe), "
+                                f"got {cache_size}")
+        self.net = net
+        self.prompt = prompt
+        self.prompt_version = prompt_version
+        self.cache_size = cache_size
+        self._cache: OrderedDict[int, object] = OrderedDict()
+        self.encodes = 0
+        """Number of encoder passes run (for tests and benchmarks)."""
+
+    def set_prompt(self, prompt: torch.Tensor | None, version: int | None) -> None:
+        """Use a new visual prompt from now on; cached features of the old one are dropped."""
+        self.prompt, self.prompt_version = prompt, version
+        self._cache.clear()
+
+    def features(self, view: ViewLike) -> object:
+        """Encoder features of ``view`` (cached by frame id for the current prompt version)."""
+        key = int(view.frame_id)
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        if view.img is None:
+            raise FrontendError(f"frame {view.frame_id} has no network input image")
+        device = next(self.net.parameters()).device
+        with torch.inference_mode():
+            feat = self.net.encode(view.img[None].to(device), prompt=self.prompt,  # type: ignore[operator]
+                                   prompt_version=self.prompt_version)
+        self.encodes += 1
+        self._cache[key] = feat
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return feat
+
+    def mono(self, view: ViewLike) -> Prediction:
+        """Decode the view against itself; its own points in its own frame."""
+        f = self.features(view)
+        with torch.inference_mode():
+            v1, _ = self.net.decode(f, f)  # type: ignore[operator]
+        return view_to_prediction(v1)
+
+    def pair(self, view1: ViewLike, view2: ViewLike) -> tuple[Prediction, Prediction]:
+        """One asymmetric decode: ``(view 1 in frame 1, view 2 in frame 1)``."""
+        f1, f2 = self.features(view1), self.features(view2)
+        with torch.inference_mode():
+            v1, v2 = self.net.decode(f1, f2)  # type: ignore[operator]
+        return view_to_prediction(v1), view_to_prediction(v2)

@@ -1,0 +1,62 @@
+"""The network adapter (model API -> Predictor protocol), on the tiny official-format fixture checkpoint."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from frontend.errors import FrontendError
+from frontend.keyframes import Frame
+from frontend.network import NetworkPredictor
+from frontend.predictor import Predictor
+from frontend.tracker import Tracker
+
+model = pytest.importorskip("model")
+
+
+@pytest.fixture(scope="module")
+def net(shared_dir):
+    return model.load_checkpoint(shared_dir / "fixtures" / "mast3r_tiny" / "checkpoint.pth")
+
+
+def _frame(i: int, seed: int) -> Frame:
+    g = torch.Generator().manual_seed(seed)
+    rgb = (torch.rand(48, 64, 3, generator=g) * 255).to(torch.uint8)
+    return Frame(frame_id=i, timestamp=float(i), rgb=rgb)
+
+
+def test_pair_and_mono_shapes_and_cache(net):
+    p = NetworkPredictor(net)
+    assert isinstance(p, Predictor)
+    a, b = _frame(0, 0), _frame(1, 1)
+    p1, p2 = p.pair(a, b)
+    n = 48 * 64
+    assert p1.X.shape == (n, 3) and p2.C.shape == (n,) and p1.D.shape == (n, 24) and p2.Q.shape == (n,)
+    assert (p1.C >= 1).all() and (p2.Q >= 0).all()
+    torch.testing.assert_close(p1.D.norm(dim=-1), torch.ones(n), atol=1e-4, rtol=0)
+    assert p.encodes == 2
+    m = p.mono(a)
+    assert p.encodes == 2  # cached features reused
+    # Same as decoding the image against itself through the model API.
+    f = net.encode(a.img[None])
+    v1, _ = net.decode(f, f)
+    torch.testing.assert_close(m.X, v1.pts3d[0].reshape(n, 3))
+    # The pair's view 1 equals the model's own pair() output.
+    w1, w2 = net.pair(a.img[None], b.img[None])
+    torch.testing.assert_close(p2.X, w2.pts3d[0].reshape(n, 3), atol=1e-5, rtol=1e-5)
+    p.set_prompt(net.new_prompt(4), 1)
+    p.mono(a)
+    assert p.encodes == 3  # a new prompt invalidates the cache
+
+
+def test_tracker_runs_on_the_network(net):
+    tr = Tracker(NetworkPredictor(net))
+    out = [tr.step(_frame(i, 7)) for i in range(3)]
+    assert out[0].new_keyframe
+    # Random weights: tracking may succeed or ask for relocalisation, but it must never raise.
+    assert all(r.X.shape == (48 * 64, 3) for r in out)
+
+
+def test_bad_cache_size():
+    with pytest.raises(FrontendError, match="cache_size"):
+        NetworkPredictor(torch.nn.Linear(1, 1), cache_size=1)
