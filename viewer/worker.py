@@ -1,8 +1,9 @@
 """The viewer process: the standard worker loop (``ipc.worker_link.run_node``) around ``LiveViewer``.
 
-``run_worker(spec)`` is started by ``online3r-app`` in its own process (``spec.role == "viewer"``). It serves the
-page, prints its URL on stderr, answers the readiness handshake, then loops: hand every waiting message to the
-component, let it draw the newest state (rate-limited) and publish the browsers' ``Control`` requests, heartbeat.
+``run_worker(spec)`` is started by ``online3r-app`` in its own process (``spec.role == "viewer"``), at a lower CPU
+priority (``ViewerConfig.nice``). It serves the page, answers the readiness handshake with its URL in the Ready
+message (the app prints it), then loops: hand every waiting message to the component, let it draw the newest state
+(rate-limited) and publish the browsers' ``Control`` requests, heartbeat.
 ``--single-process`` runs use ``make_node`` and drive the same component themselves. Exit codes: 0 ok, 1 internal
 error, 2 bad input (e.g. bad viewer options), 130 interrupted.
 """
@@ -11,14 +12,16 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import os
-import sys
 
 from ipc.worker_link import WorkerLink, WorkerSpec, run_node
 from viewer.config import ViewerConfig
 from viewer.errors import ViewerError
 from viewer.live import LiveViewer
 from viewer.server import Viewer
+
+log = logging.getLogger("online3r.viewer")
 
 
 def viewer_config_from(run_config: dict) -> ViewerConfig:
@@ -65,7 +68,7 @@ def run_worker(spec: WorkerSpec) -> int:
     if node.viewer.config.nice:
         with contextlib.suppress(OSError):  # lower priority: the tracker gets the CPU first
             os.nice(node.viewer.config.nice)
-    print(f"online3r viewer: {node.viewer.url}", file=sys.stderr, flush=True)
+    log.info("viewer serving at %s", node.viewer.url)  # the app prints the URL from our Ready message
     try:
         return run_node(spec, node, info=node.info)
     except KeyboardInterrupt:
