@@ -34,7 +34,7 @@ def circle_poses(n: int, *, radius: float = 1.6, turns: float = 1.0) -> torch.Te
     return torch.stack(out)
 
 
-def make_frames(poses: torch.Tensor, *, width: int = 64, height: int = 48, cut: range | None = None) -> list[Frame]:
+def make_frames(poses: torch.Tensor, *, width: int = 48, height: int = 36, cut: range | None = None) -> list[Frame]:
     """Frames with rendered depth and ground truth; frames in ``cut`` have black images and no depth."""
     K = default_intrinsics(width, height)
     frames = []

@@ -1,0 +1,113 @@
+"""The backend component end to end: frontend tracker + oracle predictor + backend on synthetic sequences."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from backend.backend import Backend, PredictionTokens
+from backend.config import BackendConfig, RetrievalConfig
+from backend.errors import BackendError
+from frontend.fusion import init_map
+from frontend.keyframes import KeyframeStore
+from frontend.predictor import OracleConfig, OraclePredictor
+from frontend.synthetic import default_intrinsics
+from frontend.tracker import Tracker
+from geometry.align import alignment_residuals, umeyama
+from tests.backend.scenario import OracleTokens, ate, circle_poses, make_frames, run
+
+
+def _tracked(n_frames: int = 20):
+    frames = make_frames(circle_poses(48, turns=0.8))[:n_frames]
+    K = default_intrinsics(48, 36)
+    pred = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
+    store = KeyframeStore()
+    tr = Tracker(pred, keyframes=store, intrinsics=K)
+    kfs = []
+    for f in frames:
+        r = tr.step(f)
+        if r.new_keyframe:
+            kfs.append(r.kf_index)
+    return frames, pred, store, K, kfs
+
+
+def test_edges_consecutive_always_and_unrelated_rejected():
+    frames, pred, store, K, kfs = _tracked()
+    assert len(kfs) >= 3
+    be = Backend(predictor=pred, keyframes=store, tokens=OracleTokens(K),
+                 config=BackendConfig(retrieval=RetrievalConfig(min_score=-1.0)))
+    reports = [be.add_keyframe(k) for k in kfs]
+    assert reports[0].added == [] and reports[0].candidates == []
+    for k, rep in zip(kfs[1:], reports[1:], strict=True):
+        assert k - 1 in rep.added  # the sequential edge is always kept
+        for c, (fa, fb) in rep.match_fractions.items():
+            if c != k - 1:  # retrieved candidates pass only with enough matches both ways
+                assert (c in rep.added) == (min(fa, fb) >= 0.1)
+    assert len(be.graph) >= len(kfs) - 1
+    with pytest.raises(BackendError, match="already"):
+        be.add_keyframe(kfs[0])
+    with pytest.raises(BackendError, match="not in the store"):
+        be.add_keyframe(len(store))
+    before = store.poses().clone()
+    res = be.optimise()
+    assert res is not None and res.fixed == [0] and torch.equal(store.poses()[0], before[0])
+    assert res.costs[-1] <= res.costs[0]
+    rep = be.memory_report()
+    assert rep["bytes_per_keyframe"] > 0 and rep["edges"] == len(be.graph)
+
+
+def test_relocalisation_failure_changes_nothing():
+    frames, pred, store, K, kfs = _tracked()
+    be = Backend(predictor=pred, keyframes=store, tokens=OracleTokens(K))
+    for k in kfs:
+        be.step_keyframe(k)
+    n, edges, poses = len(store), len(be.graph), store.poses().clone()
+    black = make_frames(circle_poses(48, turns=0.8), cut=range(0, 48))[5]
+    p = pred.mono(black)
+    out = be.relocalise(black, init_map(p.X, p.C))
+    assert not out.success and out.reason
+    assert len(store) == n and len(be.graph) == edges and torch.equal(store.poses(), poses)
+    assert be.n_reloc_failures == 1
+
+
+def test_prediction_tokens_pool_descriptors():
+    frames, pred, store, K, kfs = _tracked(3)
+    t = PredictionTokens(pred).tokens(store[0])
+    assert t.shape == (6, 24) and torch.isfinite(t).all()
+
+
+@pytest.mark.slow
+def test_loop_closure_with_scale_drift_halves_ate():
+    """Oracle with injected scale drift (1 %/frame) and 1 degree pair-pose noise around a closed circle."""
+    frames = make_frames(circle_poses(60, turns=1.15))
+    oracle = OracleConfig(depth_noise=0.01, rot_noise_deg=1.0, seed=0)
+    off = run(frames, backend_on=False, oracle=oracle, drift=0.01)
+    on = run(frames, backend_on=True, oracle=oracle, drift=0.01)
+    print(f"ATE backend off {off.ate:.4f} m, on {on.ate:.4f} m; loop edges {on.backend.loop_edges}")
+    assert on.backend.loop_edges, "no loop edge was found"
+    assert any(j - i > 5 for i, j in on.backend.loop_edges)  # a real loop, not a neighbour
+    assert on.ate <= 0.5 * off.ate
+    assert on.n_lost == 0 and len(on.frame_ids) == len(frames)
+
+
+@pytest.mark.slow
+def test_cut_recovers_by_relocalisation_consistently():
+    """Frames 20-23 are black (no depth): tracking is lost, relocalisation fails on them, then succeeds."""
+    cut = range(20, 24)
+    frames = make_frames(circle_poses(48, turns=0.8), cut=cut, width=64, height=48)
+    r = run(frames, backend_on=True, oracle=OracleConfig(depth_noise=0.01, seed=0))
+    be = r.backend
+    assert be.n_relocs == 1 and be.n_reloc_failures == len(cut)
+    ids = r.frame_ids
+    assert max(ids) == len(frames) - 1  # tracking continued to the end
+    assert not set(cut) & set(ids)
+    gt = torch.stack([frames[i].T_WC_gt for i in ids])
+    pre = [k for k, i in enumerate(ids) if i < cut.start]
+    post = [k for k, i in enumerate(ids) if i >= cut.stop]
+    # Align on the frames before the cut only, then measure the frames after it in that same frame.
+    R, t, s = umeyama(r.poses[pre, :3], gt[pre, :3])
+    err_post = float(alignment_residuals(r.poses[post, :3], gt[post, :3], R, t, s).pow(2).mean().sqrt())
+    print(f"ATE all {r.ate:.4f} m, after the cut (aligned on before) {err_post:.4f} m")
+    assert r.ate < 0.05
+    assert err_post < 0.08
+    assert ate(r.poses[post], gt[post]) < 0.05
