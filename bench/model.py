@@ -66,12 +66,13 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed(fn: Callable[[], object], *, device: torch.device, reps: int) -> tuple[float, float]:
-    """Median wall time and median process CPU time of ``fn``, in ms, after one warm-up call.
+def timed(fn: Callable[[], object], *, device: torch.device, reps: int, warmup: int) -> tuple[float, float]:
+    """Median wall time and median process CPU time of ``fn``, in ms, after ``warmup`` untimed calls.
 
     On a shared CPU the CPU time (all threads of this process) is the steadier measure of work done.
     """
-    fn()
+    for _ in range(warmup):
+        fn()
     sync(device)
     wall, cpu = [], []
     for _ in range(reps):
@@ -95,13 +96,14 @@ def pair_gflop(cfg: model.MASt3RConfig, w: int, h: int) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def bench_net(net: model.MASt3R, name: str, w: int, h: int, *, reps: int, n_prompt: int, ttt: bool) -> Row:
+def bench_net(net: model.MASt3R, name: str, w: int, h: int, *, reps: int, warmup: int, n_prompt: int,
+              ttt: bool) -> Row:
     device = net.device
     gen = torch.Generator(device="cpu").manual_seed(0)
     imgs = [(torch.rand(1, 3, h, w, generator=gen) * 2 - 1).to(device) for _ in range(3)]
     prompt = net.new_prompt(n_prompt)
-    fwd, fwd_cpu = timed(lambda: net.pair(imgs[0], imgs[1]), device=device, reps=reps)
-    fwd_p, _ = timed(lambda: net.pair(imgs[0], imgs[1], prompt=prompt), device=device, reps=reps)
+    fwd, fwd_cpu = timed(lambda: net.pair(imgs[0], imgs[1]), device=device, reps=reps, warmup=warmup)
+    fwd_p, _ = timed(lambda: net.pair(imgs[0], imgs[1], prompt=prompt), device=device, reps=reps, warmup=warmup)
     ttt_ms = None
     if ttt:
         p = prompt.clone().requires_grad_(True)
@@ -113,7 +115,7 @@ def bench_net(net: model.MASt3R, name: str, w: int, h: int, *, reps: int, n_prom
             (a - b).abs().mean().backward()
             p.grad = None
 
-        ttt_ms, _ = timed(step, device=device, reps=reps)
+        ttt_ms, _ = timed(step, device=device, reps=reps, warmup=warmup)
     params = sum(t.numel() for t in net.parameters()) / 1e6
     return Row(name, f"{w}x{h}", params, fwd, fwd_cpu, fwd_p, ttt_ms, pair_gflop(net.config, w, h))
 
@@ -166,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--presets", nargs="+", help="presets to run (default: test-small mid official)")
     parser.add_argument("--sizes", nargs="+", help="WxH sizes (default 512x384; --quick: 224x160)")
     parser.add_argument("--reps", type=int, default=None, help="timed repetitions (default 3, --quick 1)")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed calls before timing (default 1)")
     parser.add_argument("--prompt-tokens", type=int, default=32, help="prompt tokens per encoder layer")
     parser.add_argument("--no-ttt", action="store_true", help="skip the prompt-tuning (forward+backward) column")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -183,9 +186,9 @@ def main(argv: list[str] | None = None) -> int:
             torch.backends.cuda.matmul.allow_tf32 = True  # as the official code does
             torch.backends.cudnn.allow_tf32 = True
         sizes = [parse_size(s) for s in (args.sizes or (["224x160"] if args.quick else ["512x384"]))]
-        reps = args.reps or (1 if args.quick else 3)
-        if reps <= 0:
-            raise ModelError("--reps must be positive")
+        reps = args.reps if args.reps is not None else (1 if args.quick else 3)
+        if reps <= 0 or args.warmup < 0:
+            raise ModelError("--reps must be positive and --warmup non-negative")
         nets: list[tuple[str, Callable[[], model.MASt3R]]] = []
         if args.checkpoint is not None:
             net0 = model.load_checkpoint(args.checkpoint, device=device)
@@ -207,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.compile:
                 net.compile_stages()
             for w, h in sizes:
-                rows.append(bench_net(net, name, w, h, reps=reps, n_prompt=args.prompt_tokens, ttt=not args.no_ttt))
+                rows.append(bench_net(net, name, w, h, reps=reps, warmup=args.warmup, n_prompt=args.prompt_tokens,
+                                      ttt=not args.no_ttt))
             del net
         print_table(rows, device=device, n_prompt=args.prompt_tokens)
         return 0

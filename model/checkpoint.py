@@ -68,7 +68,10 @@ def _read_official(path: Path, head: bytes) -> tuple[MASt3RConfig, dict[str, Ten
         if head.startswith(_ZIP_MAGIC):
             raise CheckpointError(f"{path} is truncated or corrupt (the zip archive cannot be read: {first[:120]}); "
                                   "download it again") from None
-        raise CheckpointError(f"{path} is not a PyTorch checkpoint ({type(exc).__name__}: {first[:120]})") from None
+        detail = f"{type(exc).__name__}: {first[:120]}"
+        if "Weights only load failed" in text:
+            detail = "unreadable pickle data"
+        raise CheckpointError(f"{path} is not a PyTorch checkpoint ({detail})") from None
     if not isinstance(ckpt, Mapping) or "model" not in ckpt or "args" not in ckpt:
         keys = list(ckpt)[:8] if isinstance(ckpt, Mapping) else type(ckpt).__name__
         raise CheckpointError(f"{path} is not an official MASt3R checkpoint: expected a dict with 'model' and "
@@ -187,7 +190,7 @@ def build_network(cfg: MASt3RConfig, state: Mapping[str, object], *, device: tor
     sd = normalise_state_dict(net, state)
     sd = {k: v.to(dtype=dtype).contiguous() for k, v in sd.items()}
     net.load_state_dict(sd, strict=True, assign=True)
-    net = net.to(device=device)
+    net = net.to(device=device).optimise_layout()
     net.requires_grad_(False)
     return net.eval()
 

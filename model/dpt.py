@@ -80,7 +80,8 @@ class DPT(nn.Module):
     def __init__(self, *, token_dims: tuple[int, ...], layer_dims: tuple[int, ...], feature_dim: int,
                  last_dim: int, num_channels: int) -> None:
         super().__init__()
-        self.channels_last = False
+        self.channels_last = True
+        """Run the convolutions in channels-last memory format (faster on CPU and GPU; same values)."""
         self.scratch = _Scratch(layer_dims, feature_dim)
         self.head = nn.Sequential(
             nn.Conv2d(feature_dim, feature_dim // 2, 3, padding=1),
@@ -101,7 +102,7 @@ class DPT(nn.Module):
         """Map four ``[B, N, C_k]`` token lists on a ``grid = (H/16, W/16)`` to ``[B, num_channels, H, W]``."""
         ht, wt = grid
         maps = [t.transpose(1, 2).reshape(t.shape[0], t.shape[2], ht, wt) for t in tokens]
-        if self.channels_last:
+        if self.channels_last and maps[0].dtype != torch.float64:  # oneDNN/cuDNN convs prefer NHWC
             maps = [channels_last(m) for m in maps]
         l1, l2, l3, l4 = (post(m) for post, m in zip(self.act_postprocess, maps, strict=True))
         s = self.scratch

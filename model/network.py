@@ -54,6 +54,13 @@ class MASt3R(nn.Module):
         self.autocast_dtype: torch.dtype | None = None
         self.requires_grad_(False)
         self.eval()
+        self.optimise_layout()
+
+    def optimise_layout(self) -> MASt3R:
+        """Store the DPT conv weights channels-last (call again after replacing parameters). Returns self."""
+        for head in (self.downstream_head1, self.downstream_head2):
+            head.dpt.to(memory_format=torch.channels_last)
+        return self
 
     # ------------------------------------------------------------------ properties and settings
     @property
@@ -75,11 +82,15 @@ class MASt3R(nn.Module):
         return self
 
     def compile_stages(self, **compile_kwargs: object) -> MASt3R:
-        """Wrap the encoder, decoder and head stages in ``torch.compile`` (first calls are slow). Returns self."""
-        self._encode_tokens = torch.compile(self._encode_tokens, **compile_kwargs)  # type: ignore[method-assign]
-        self._decode_tokens = torch.compile(self._decode_tokens, **compile_kwargs)  # type: ignore[method-assign]
-        self.downstream_head1.forward = torch.compile(self.downstream_head1.forward, **compile_kwargs)
-        self.downstream_head2.forward = torch.compile(self.downstream_head2.forward, **compile_kwargs)
+        """Wrap the encoder, decoder and head stages in ``torch.compile`` (Inductor with weight freezing for
+        inference graphs, which prepacks the convolution weights). The first call per input shape compiles
+        (tens of seconds). ``compile_kwargs`` go to ``torch.compile``. Returns self."""
+        kwargs: dict = {"options": {"freezing": True}, **compile_kwargs}
+        self._encode_tokens = torch.compile(self._encode_tokens, **kwargs)  # type: ignore[method-assign]
+        self._decode_tokens = torch.compile(self._decode_tokens, **kwargs)  # type: ignore[method-assign]
+        for head in (self.downstream_head1, self.downstream_head2):
+            head.forward = torch.compile(head.forward, **kwargs)  # type: ignore[method-assign]
+            head.raw_dpt = torch.compile(head.raw_dpt, **kwargs)  # type: ignore[method-assign]
         return self
 
     def new_prompt(self, n_tokens: int = 32) -> Tensor:
