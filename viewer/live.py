@@ -37,6 +37,7 @@ from ipc.schema import (
     TuningStats,
 )
 from viewer.controls import Command
+from viewer.errors import ViewerError
 from viewer.server import Viewer
 from viewer.state import FrameData, KeyframeData, RunStats, TuningSample
 
@@ -63,6 +64,8 @@ class LiveCounters:
     """Backend pose updates applied."""
     draws: int = 0
     """Calls of ``step`` that drew something."""
+    rejected: int = 0
+    """Updates not drawn because their data was malformed (logged as warnings)."""
 
 
 class _KeyframeSource:
@@ -199,7 +202,6 @@ class LiveViewer:
         elif isinstance(msg, KeyframeAdded):
             self._new_kfs[msg.kf_id] = _copy_arrays(msg)
             self._intrinsics[msg.kf_id] = msg.intrinsics
-            self._poses.pop(msg.kf_id, None)
         elif isinstance(msg, KeyframeUpdated):
             self._kf_updates[msg.kf_id] = _copy_arrays(msg)
         elif isinstance(msg, PosesUpdated):
@@ -243,7 +245,9 @@ class LiveViewer:
             (t0, i0), (t1, i1) = self._rate[0], self._rate[-1]
             s.fps = (i1 - i0) / (t1 - t0)
         self._stats_dirty = True
-        self._positions[int(msg.index)] = np.asarray(msg.T_world_cam, np.float64).reshape(8)[:3].copy()
+        centre = np.asarray(msg.T_world_cam, np.float64).reshape(8)[:3]
+        if msg.state != "lost" and np.all(np.isfinite(centre)):
+            self._positions[int(msg.index)] = centre.copy()
 
     # ------------------------------------------------------------------------------------------ drawing
 
@@ -261,8 +265,7 @@ class LiveViewer:
         v = self.viewer
         for kf_id in sorted(self._new_kfs):
             kf = self._keyframe_data(self._new_kfs[kf_id])
-            if kf is not None:
-                v.add_keyframe(kf)
+            if kf is not None and self._guard(f"keyframe {kf_id}", v.add_keyframe, kf):
                 self.counters.keyframes_drawn += 1
                 self._kf_updates.pop(kf_id, None)
         if self._new_kfs:
@@ -272,22 +275,23 @@ class LiveViewer:
         known = set(v.scene.keyframe_ids)
         for kf_id, upd in sorted(self._kf_updates.items()):
             if kf_id in known:
-                self._refresh_keyframe(kf_id, upd)
+                self._guard(f"update of keyframe {kf_id}", self._refresh_keyframe, kf_id, upd)
         self._kf_updates = {k: u for k, u in self._kf_updates.items() if k not in known}
         if self._poses:
-            v.set_poses(self._poses)
-            self.counters.pose_updates_drawn += 1
+            if self._guard("backend poses", v.set_poses, self._poses):
+                self.counters.pose_updates_drawn += 1
             self._poses = {k: p for k, p in self._poses.items() if k not in known}
         if self._frame is not None:
             f = self._frame
-            v.scene.set_current(FrameData(index=f.index, T_world_cam=None if f.state == "lost" else f.T_world_cam,
-                                          rgb=None, timestamp=f.timestamp))
+            self._guard(f"frame {f.index}", v.scene.set_current,
+                        FrameData(index=f.index, T_world_cam=None if f.state == "lost" else f.T_world_cam,
+                                  rgb=None, timestamp=f.timestamp))
             if self._frame_rgb is not None:
-                v.panels.set_current_image(self._frame_rgb)
+                self._guard(f"image of frame {f.index}", v.panels.set_current_image, self._frame_rgb)
             self.counters.frames_drawn += 1
             self._frame = None
         if self._trajectory_dirty and self._positions:
-            v.set_trajectory(np.stack([self._positions[i] for i in sorted(self._positions)]))
+            self._guard("trajectory", v.set_trajectory, np.stack([self._positions[i] for i in sorted(self._positions)]))
             self._trajectory_dirty = False
         for t in self._tuning:
             v.add_tuning(TuningSample(keyframe=max(self._stats.keyframes, len(known)),
@@ -301,6 +305,16 @@ class LiveViewer:
             self._stats_dirty = False
         self.counters.draws += 1
         return True
+
+    def _guard(self, what: str, fn, *args) -> bool:
+        """Run one drawing call; a malformed message is logged and skipped instead of stopping the viewer."""
+        try:
+            fn(*args)
+            return True
+        except ViewerError as e:
+            self.counters.rejected += 1
+            log.warning("viewer: %s not drawn: %s", what, e)
+            return False
 
     def _keyframe_data(self, msg: KeyframeAdded) -> KeyframeData | None:
         pm, conf, rgb = msg.pointmap, msg.conf, msg.rgb

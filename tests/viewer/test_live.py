@@ -165,3 +165,35 @@ def test_keyframes_without_arrays_are_read_from_the_shared_buffer(make_viewer, t
     assert v.scene.shown_points() == 3 * 48 * 64 - 10 * 64
     live.close()
     buf.unlink()
+
+
+def test_malformed_messages_are_skipped_not_fatal(make_viewer):
+    clock = Clock()
+    live = LiveViewer(make_viewer(conf_percentile=0.0), clock=clock)
+    kf = synthetic_keyframe(0)
+    live.handle(_wire(KeyframeAdded(kf_id=0, frame_index=0, timestamp=0.0, T_world_cam=kf.T_world_cam,
+                                    rgb=kf.rgb[:10], pointmap=kf.points_cam, conf=kf.conf)))  # image of another size
+    live.handle(_kf_msg(1)[1])
+    live.handle(_track(3, np.zeros(8)))  # a zero quaternion
+    live.handle(_wire(PosesUpdated(version=1, kf_ids=np.array([1]), T_world_cam=np.full((1, 8), np.nan))))
+    clock.t += 1
+    live.step()
+    assert live.viewer.scene.keyframe_ids == [1]
+    assert live.counters.rejected == 3
+    live.handle(_track(4, synthetic_keyframe(1).T_world_cam))  # and it keeps drawing afterwards
+    clock.t += 1
+    live.step()
+    assert live.viewer.server.scene.get_handle_by_name("/current").visible
+
+
+def test_backend_pose_received_before_the_keyframe_wins(make_viewer):
+    clock = Clock()
+    live = LiveViewer(make_viewer(), clock=clock)
+    kf, msg = _kf_msg(0)
+    T = kf.T_world_cam.copy()
+    T[2] += 1.0
+    live.handle(_wire(PosesUpdated(version=1, kf_ids=np.array([0]), T_world_cam=T[None])))
+    live.handle(msg)
+    clock.t += 1
+    live.step()
+    np.testing.assert_allclose(live.viewer.scene.keyframe_pose(0), T)
