@@ -7,6 +7,8 @@ depth and pose, from which pointmaps and correspondences follow. Intrinsics are 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +29,21 @@ class RenderOutput:
     """Depth along the camera z axis, ``float32 [B, H, W]`` metres (every pixel is valid: rooms are closed)."""
     face: np.ndarray
     """Index of the face seen at each pixel, ``int16 [B, H, W]`` (numbering in :mod:`synth.raycast`)."""
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run a block with ``n`` torch intra-op threads, then restore the previous count.
+
+    Rendering is made of many small tensor operations; on a busy 2-core machine one thread is several times faster
+    than two. The thread count is process-wide: do not use this while other threads run torch work.
+    """
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def default_intrinsics(width: int = 224, height: int = 160, *, hfov_deg: float = 65.0) -> Intrinsics:

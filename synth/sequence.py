@@ -10,7 +10,7 @@ import numpy as np
 
 from synth.families import get_family
 from synth.paths import PathOptions, camera_path
-from synth.render import default_intrinsics, render
+from synth.render import default_intrinsics, render, torch_threads
 from synth.scene import build_scene
 from synth.writer import SequenceWriter, WriteOptions
 
@@ -83,14 +83,8 @@ class SynthResult:
 def generate_sequence(config: SynthConfig) -> SynthResult:
     """Render and write one sequence (TUM layout + mp4 + gt.ply, see :mod:`synth.writer`)."""
     config.validate()
-    import torch
-
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+    with torch_threads(config.threads):
         return _generate(config)
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def _generate(config: SynthConfig) -> SynthResult:
@@ -100,7 +94,8 @@ def _generate(config: SynthConfig) -> SynthResult:
                                                                      loop=config.loop))
     K = default_intrinsics(config.width, config.height, hfov_deg=config.hfov_deg)
     meta = {"generator": "online3r-synth", "seed": config.seed, "family": config.family,
-            "held_out_family": get_family(config.family).held_out, "loop": config.loop, "noise": config.noise}
+            "held_out_family": get_family(config.family).held_out, "loop_closed": poses_close_loop(poses),
+            "noise": config.noise}
     t_render = 0.0
     with SequenceWriter(config.out, intrinsics=K, fps=config.fps, meta=meta,
                         options=WriteOptions(video=config.video, point_cloud=config.point_cloud)) as w:

@@ -8,10 +8,17 @@ import numpy as np
 import torch
 
 from geometry.camera import camera_rays, depth_to_points, points_to_pixels
-from synth import PathOptions, build_scene, camera_path, default_intrinsics, render
+from synth import PathOptions, build_scene, camera_path, default_intrinsics
+from synth import render as _render
 from synth.raycast import cast, cast_frames
+from synth.render import torch_threads
 
 K = default_intrinsics(96, 64)
+
+
+def render(*args, **kwargs):
+    with torch_threads(1):
+        return _render(*args, **kwargs)
 
 
 @cache
@@ -37,10 +44,11 @@ def test_fast_image_path_equals_general_ray_cast():
     T = scene.tensors()
     Tb = torch.as_tensor(poses[[0, 17, 33]], dtype=torch.float32)
     rays = camera_rays(K)
-    fast = cast_frames(Tb, rays, T, fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy)
-    dirs = torch.einsum("bij,hwj->bhwi", Tb[:, :3, :3], rays).reshape(-1, 3)
-    origins = Tb[:, None, None, :3, 3].expand(3, K.height, K.width, 3).reshape(-1, 3)
-    ref = cast(origins, dirs, T)
+    with torch_threads(1):
+        fast = cast_frames(Tb, rays, T, fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy)
+        dirs = torch.einsum("bij,hwj->bhwi", Tb[:, :3, :3], rays).reshape(-1, 3)
+        origins = Tb[:, None, None, :3, 3].expand(3, K.height, K.width, 3).reshape(-1, 3)
+        ref = cast(origins, dirs, T)
     torch.testing.assert_close(fast.t.reshape(-1), ref.t, atol=1e-5, rtol=1e-5)
     assert float((fast.face.reshape(-1) == ref.face).float().mean()) > 0.999
 
