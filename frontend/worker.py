@@ -51,6 +51,22 @@ class NewKeyframe:
 
 
 @dataclass
+class RelocKeyframe:
+    """A relocalised frame that the tracker turned into a keyframe."""
+
+    keyframe: NewKeyframe
+    """Its data."""
+    kf_id: int
+    """Its keyframe id in the tracker's store."""
+    index: int
+    """Its frame index."""
+    timestamp: float
+    """Its timestamp, seconds."""
+    intrinsics: list[float] | None = None
+    """``[fx, fy, cx, cy]`` when calibrated."""
+
+
+@dataclass
 class FusedKeyframe:
     """A keyframe whose pointmap received a new fused observation."""
 
@@ -101,8 +117,9 @@ class FrameTracker(Protocol):
         """Use this prompt ``[n_enc_layers, n_tokens, dim]`` from the next frame on."""
         ...
 
-    def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> None:
-        """The backend relocalised frame ``index`` against keyframe ``kf_id``."""
+    def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> RelocKeyframe | None:
+        """The backend relocalised the lost frame ``index`` (matched to keyframe ``kf_id``) at ``T_world_cam``: the
+        tracker makes that frame a keyframe and resumes tracking; returns it (None when it was stale)."""
         ...
 
 
@@ -127,6 +144,8 @@ class TrackerNode:
         self.n_frames = 0
         self.n_keyframes = 0
         self.n_reloc_requests = 0
+        self.n_lost = 0
+        self.n_relocalised = 0
         self.stage_s: dict[str, float] = {}
         self.end: EndOfStream | None = None
         self.paused = False
@@ -150,13 +169,9 @@ class TrackerNode:
             self.stage_s[k] = self.stage_s.get(k, 0.0) + float(v)
         kf_id, T_kf_cam = res.kf_id, np.asarray(res.T_kf_cam, np.float64)
         if res.new_keyframe is not None:
-            kf_id = self._append(msg, res.new_keyframe)
+            kf_id = self._append(msg.index, msg.timestamp, msg.intrinsics, res.new_keyframe)
             T_kf_cam = _identity8()
-            nk = res.new_keyframe
-            arrays = dict(rgb=nk.rgb, pointmap=nk.pointmap, conf=nk.conf) if self.send_keyframe_arrays else {}
-            out.append(KeyframeAdded(kf_id=kf_id, frame_index=msg.index, timestamp=msg.timestamp,
-                                     T_world_cam=np.asarray(nk.T_world_cam, np.float64),
-                                     intrinsics=msg.intrinsics, **arrays))
+            out.append(self._keyframe_added(kf_id, msg.index, msg.timestamp, msg.intrinsics, res.new_keyframe))
         if res.fused is not None and self.buffer is not None and res.fused.kf_id < len(self.buffer):
             f = res.fused
             self.buffer.write(f.kf_id, pointmap=f.pointmap, conf=f.conf, n_fused=f.n_fused)
@@ -164,6 +179,7 @@ class TrackerNode:
         if res.state == "lost":
             self.n_reloc_requests += 1
             out.append(RelocRequest(index=msg.index, timestamp=msg.timestamp, rgb=msg.rgb))
+        self.n_lost += res.state == "lost"
         out.append(TrackingState(index=msg.index, timestamp=msg.timestamp, state=res.state,
                                  T_world_cam=np.asarray(res.T_world_cam, np.float64), kf_id=int(kf_id),
                                  T_kf_cam=T_kf_cam, is_keyframe=res.new_keyframe is not None,
@@ -172,16 +188,22 @@ class TrackerNode:
         self.n_frames += 1
         return out
 
-    def _append(self, frame: FrameMsg, kf: NewKeyframe) -> int:
+    def _append(self, index: int, timestamp: float, intrinsics: list[float] | None, kf: NewKeyframe) -> int:
         if self.buffer is None:
             h, w = kf.rgb.shape[:2]
             self.buffer = KeyframeBuffer.create(self.keyframe_dir, fields=default_layout(height=h, width=w))
-        intr = np.full(4, np.nan) if frame.intrinsics is None else np.asarray(frame.intrinsics, np.float64)
+        intr = np.full(4, np.nan) if intrinsics is None else np.asarray(intrinsics, np.float64)
         slot = self.buffer.append(rgb=kf.rgb, pointmap=kf.pointmap, conf=kf.conf, n_fused=1,
-                                  frame_index=frame.index, timestamp=frame.timestamp, intrinsics=intr,
+                                  frame_index=index, timestamp=timestamp, intrinsics=intr,
                                   T_world_cam=kf.T_world_cam)
         self.n_keyframes = slot + 1
         return slot
+
+    def _keyframe_added(self, kf_id: int, index: int, timestamp: float, intrinsics: list[float] | None,
+                        nk: NewKeyframe) -> KeyframeAdded:
+        arrays = dict(rgb=nk.rgb, pointmap=nk.pointmap, conf=nk.conf) if self.send_keyframe_arrays else {}
+        return KeyframeAdded(kf_id=kf_id, frame_index=index, timestamp=timestamp,
+                             T_world_cam=np.asarray(nk.T_world_cam, np.float64), intrinsics=intrinsics, **arrays)
 
     # ------------------------------------------------------------------------------------------------ bus
 
@@ -195,7 +217,13 @@ class TrackerNode:
                 self.prompt_version = msg.version
         elif isinstance(msg, RelocResult):
             if msg.success and msg.T_world_cam is not None:
-                self.tracker.relocalised(index=msg.index, kf_id=msg.kf_id, T_world_cam=np.array(msg.T_world_cam))
+                r = self.tracker.relocalised(index=msg.index, kf_id=msg.kf_id, T_world_cam=np.array(msg.T_world_cam))
+                if r is not None:
+                    slot = self._append(r.index, r.timestamp, r.intrinsics, r.keyframe)
+                    if slot != r.kf_id:
+                        log.warning("keyframe ids diverged: buffer slot %d, tracker keyframe %d", slot, r.kf_id)
+                    self.n_relocalised += 1
+                    return [self._keyframe_added(slot, r.index, r.timestamp, r.intrinsics, r.keyframe)]
         elif isinstance(msg, Control) and msg.paused is not None:
             self.paused = msg.paused
         return []
@@ -207,7 +235,8 @@ class TrackerNode:
     def summary(self) -> dict[str, Any]:
         """Counts and per-stage seconds."""
         s: dict[str, Any] = {"frames": self.n_frames, "keyframes": self.n_keyframes,
-                             "reloc_requests": self.n_reloc_requests, "prompt_version": self.prompt_version,
+                             "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
+                             "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
                              "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()}}
         if self.end is not None:
             s.update(input_frames=self.end.n_frames, dropped=self.end.n_dropped, input_error=self.end.error)
@@ -384,9 +413,23 @@ class FrontendFrameTracker:
         if setter is not None:
             setter(prompt, version)
 
-    def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> None:
-        if self.tracker is not None:
-            self.tracker.relocalized(kf_id)
+    def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> RelocKeyframe | None:
+        import torch
+
+        from frontend.keyframes import Keyframe
+
+        cand = None if self.tracker is None else self.tracker.reloc_candidate()
+        if cand is None or cand[0].frame_id != index:
+            return None  # tracking resumed meanwhile, or a later frame is the current candidate
+        frame, state = cand
+        kf = Keyframe.from_frame(frame, T_WC=torch.from_numpy(np.asarray(T_world_cam, np.float64)), state=state)
+        idx = self.tracker.keyframes.append(kf)
+        self.tracker.relocalized(idx)
+        nk = NewKeyframe(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(self.H, self.W, 3).numpy(),
+                         conf=kf.average_conf().reshape(self.H, self.W).float().numpy(), T_world_cam=kf.T_WC.numpy())
+        K = self.tracker.K
+        return RelocKeyframe(keyframe=nk, kf_id=idx, index=frame.frame_id, timestamp=frame.timestamp,
+                             intrinsics=None if K is None else [K.fx, K.fy, K.cx, K.cy])
 
 
 def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:

@@ -64,8 +64,8 @@ class GroundTruthTracker:
     def set_prompt(self, prompt, version) -> None:
         self.prompt_version = version
 
-    def relocalised(self, *, index, kf_id, T_world_cam) -> None:
-        pass
+    def relocalised(self, *, index, kf_id, T_world_cam):
+        return None  # the double never loses track
 
 
 def make_node(spec) -> Any:
