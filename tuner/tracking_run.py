@@ -8,8 +8,9 @@ the next frame, and the predictor drops its cached encoder features (they depend
 
 Evaluation: ATE RMSE of the tracked frames after Sim(3) alignment to the ground truth (``evaluation.trajectory``),
 and Accuracy (``evaluation.reconstruction``) of the keyframe map (canonical points with average confidence >=
-``conf_threshold``, moved to the world by the keyframe poses, then by the trajectory alignment) against the
-ground-truth cloud back-projected from the sequence's depth maps and poses. The run stops at the first lost frame
+``conf_threshold``, moved to the world by the keyframe poses, then Sim(3)-aligned to the ground truth by Umeyama
+on the keyframes' pixel correspondences) against the ground-truth cloud back-projected from the sequence's depth
+maps and poses. The run stops at the first lost frame
 (no relocalisation without the backend), like the training package's tracking check.
 """
 
@@ -127,13 +128,54 @@ def _gt_cloud(frames: Sequence, intrinsics, *, every: int, max_points: int, seed
     return cloud
 
 
+def _map_accuracy(tracker, frames: Sequence, intrinsics, *, conf_threshold: float, threshold: float,  # noqa: ANN001
+                  max_points: int, seed: int) -> float:
+    """Accuracy of the keyframe map after a Sim(3) alignment (Umeyama) of its points to the ground truth.
+
+    The alignment uses the dense pixel correspondences of the keyframes (estimated world point of pixel z against
+    its depth back-projected with the ground-truth pose): camera centres alone leave the rotation about a nearly
+    straight path undetermined. NaN when the keyframes have no depth or ground-truth pose."""
+    from evaluation.reconstruction import reconstruction_metrics
+    from geometry import sim3
+    from geometry.align import umeyama
+    from geometry.camera import depth_to_points
+
+    est, ref = [], []
+    for i in range(len(tracker.keyframes)):
+        kf = tracker.keyframes[i]
+        if kf.depth is None or kf.T_WC_gt is None:
+            continue
+        keep = kf.average_conf() >= conf_threshold
+        est.append(sim3.act(kf.T_WC.double(), kf.X.double())[keep])
+        gt = sim3.act(kf.T_WC_gt.double(), depth_to_points(kf.depth.double(), intrinsics).reshape(-1, 3))
+        ref.append(torch.where((kf.depth.reshape(-1) > 0)[:, None], gt, torch.nan)[keep])
+    if not est:
+        return float("nan")
+    est_all, ref_all = torch.cat(est), torch.cat(ref)
+    ok = torch.isfinite(ref_all).all(-1) & torch.isfinite(est_all).all(-1)
+    if int(ok.sum()) < 3:
+        return float("nan")
+    try:
+        R, t, s = umeyama(est_all[ok], ref_all[ok])
+    except ValueError:
+        return float("nan")
+    world = (s * est_all @ R.T + t).numpy()
+    cloud = _gt_cloud(frames, intrinsics, every=max(1, len(frames) // 20), max_points=max_points, seed=seed)
+    if len(cloud) == 0:
+        return float("nan")
+    return float(reconstruction_metrics(world, cloud, threshold=threshold).accuracy)
+
+
 def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningConfig, intrinsics=None,  # noqa: ANN001
                       frontend_config=None, initial: PromptVersion | None = None,  # noqa: ANN001
                       conf_threshold: float = 1.5, accuracy_threshold: float = 0.5,
-                      max_map_points: int = 200_000, seed: int = 0) -> TunedTrackingResult:
+                      max_map_points: int = 200_000, seed: int = 0,
+                      predictor=None) -> TunedTrackingResult:  # noqa: ANN001
     """Track ``frames`` (``frontend.keyframes.Frame``, ground-truth ``T_WC_gt`` and ``depth`` for the metrics) with
-    prompt tuning in ``config.mode`` (``off`` = the untuned baseline); see the module docstring."""
-    from evaluation.reconstruction import reconstruction_metrics
+    prompt tuning in ``config.mode`` (``off`` = the untuned baseline); see the module docstring.
+
+    ``predictor`` replaces the ``PromptedPredictor`` on ``net`` (it must have ``mono``, ``pair`` and
+    ``set_prompt``); the tuner always uses ``net``. Meant for diagnostics and tests."""
     from evaluation.trajectory import evaluate_arrays
     from frontend.tracker import Tracker
     from geometry import sim3
@@ -141,7 +183,8 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
     if len(frames) < 2:
         raise TunerError("track_with_tuning needs at least two frames")
     tuner = PromptTuner(net, config=config, initial=initial)
-    predictor = PromptedPredictor(net, prompt=tuner.latest)
+    if predictor is None:
+        predictor = PromptedPredictor(net, prompt=tuner.latest)
     tracker = Tracker(predictor, config=frontend_config, intrinsics=intrinsics)
     state = TrackerPrompt(tuner.latest)
     t_track = t_tune = 0.0
@@ -183,16 +226,8 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
                             align="sim3")
         ate = m.ate_rmse
         if intrinsics is not None:
-            cloud = _gt_cloud(frames[:n], intrinsics, every=max(1, n // 20), max_points=max_map_points, seed=seed)
-            pts = []
-            for i in range(len(tracker.keyframes)):
-                kf = tracker.keyframes[i]
-                keep = kf.average_conf() >= conf_threshold
-                if bool(keep.any()):
-                    pts.append(sim3.act(kf.T_WC.double(), kf.X[keep].double()).numpy())
-            if pts and len(cloud):
-                world = m.scale * np.concatenate(pts) @ np.asarray(m.rotation).T + np.asarray(m.translation)
-                acc = reconstruction_metrics(world, cloud, threshold=accuracy_threshold).accuracy
+            acc = _map_accuracy(tracker, frames[:n], intrinsics, conf_threshold=conf_threshold,
+                                threshold=accuracy_threshold, max_points=max_map_points, seed=seed)
     return TunedTrackingResult(mode=config.mode, frames=n, tracked=len(ids), keyframes=len(tracker.keyframes),
                                ate_rmse=float(ate), accuracy=float(acc), prompt_version=state.current.version,
                                tracking_s=t_track, tuning_s=t_tune, tuning=[s.as_dict() for s in tuner.history])

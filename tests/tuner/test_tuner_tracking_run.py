@@ -57,3 +57,46 @@ def test_tracking_run_reports_a_lost_untrained_network_without_failing(net: mode
     if res.tracked < 3:  # random weights rarely track; the metrics are then undefined, not made up
         assert math.isnan(res.ate_rmse) and math.isnan(res.accuracy)
     assert res.tuning and res.tuning[0]["skipped"] == "first keyframe"
+
+
+class _OracleWithPrompt:
+    """The frontend's oracle geometry, recording which prompt version each frame was predicted with."""
+
+    def __init__(self, K) -> None:  # noqa: ANN001
+        from frontend.predictor import OraclePredictor
+
+        self.oracle = OraclePredictor(K)
+        self.version = 0
+        self.calls: list[tuple[int, int]] = []  # (frame id, prompt version)
+
+    def set_prompt(self, v: PromptVersion) -> None:
+        self.version = v.version
+
+    def mono(self, view):  # noqa: ANN001, ANN201
+        self.calls.append((int(view.frame_id), self.version))
+        return self.oracle.mono(view)
+
+    def pair(self, view1, view2):  # noqa: ANN001, ANN201
+        self.calls.append((int(view1.frame_id), self.version))
+        return self.oracle.pair(view1, view2)
+
+
+def test_keyframes_drive_the_tuner_and_versions_change_only_between_frames(net: model.MASt3R,
+                                                                           shared_dir: Path) -> None:
+    from frontend.config import FrontendConfig, TrackingConfig
+
+    frames, K = load_sequence(shared_dir / "data" / "7scenes_redkitchen", size=(64, 48), stride=6, max_frames=8)
+    pred = _OracleWithPrompt(K)
+    fc = FrontendConfig(tracking=TrackingConfig(match_frac_thresh=0.9))  # frequent keyframes
+    res = track_with_tuning(net, frames, config=TuningConfig(iters_per_keyframe=1), intrinsics=K,
+                            frontend_config=fc, predictor=pred)
+    assert res.tracked == res.frames == 8 and res.keyframes >= 3
+    published = [s["version"] for s in res.tuning if s["published"]]
+    assert published == list(range(1, res.keyframes))  # one version per keyframe after the first
+    assert res.prompt_version == published[-1]
+    versions_by_frame: dict[int, set[int]] = {}
+    for fid, v in pred.calls:
+        versions_by_frame.setdefault(fid, set()).add(v)
+    assert all(len(v) == 1 for v in versions_by_frame.values())  # one version per frame
+    assert math.isfinite(res.ate_rmse) and res.ate_rmse < 0.05  # oracle geometry: the metrics are computed
+    assert math.isfinite(res.accuracy) and res.accuracy < 0.05
