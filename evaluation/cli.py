@@ -1,7 +1,7 @@
 """``online3r-eval``: trajectory (``ate``) and reconstruction (``recon``) metrics from files.
 
     online3r-eval ate --gt GT.txt --est EST.txt [--align sim3|se3|none] [--max-diff 0.01] [--json] [--plot DIR]
-    online3r-eval recon --gt GT.ply --est EST.ply [--threshold 0.5] [--json]
+    online3r-eval recon --gt GT.ply --est EST.ply [--threshold 0.5] [--est-traj EST.txt --gt-traj GT.txt] [--json]
 
 Exit codes: 0 ok, 1 internal error, 2 bad input, 130 interrupted.
 """
@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gt", required=True, help="ground-truth point cloud (PLY)")
     r.add_argument("--est", required=True, help="estimated point cloud (PLY), same frame as the ground truth")
     r.add_argument("--threshold", type=float, default=0.5, help="outlier distance, metres (default 0.5)")
+    r.add_argument("--est-traj", help="estimated TUM trajectory in the cloud's frame: with --gt-traj, the cloud is "
+                   "first moved by the Sim(3) that aligns this trajectory to the ground truth")
+    r.add_argument("--gt-traj", help="ground-truth TUM trajectory (see --est-traj)")
     r.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     return p
 
@@ -55,7 +58,14 @@ def _run(args: argparse.Namespace) -> dict:
         return out
     gt, _ = read_ply(args.gt)
     est, _ = read_ply(args.est)
-    return reconstruction_metrics(est, gt, threshold=args.threshold).summary()
+    if (args.est_traj is None) != (args.gt_traj is None):
+        raise TrajectoryEvalError("--est-traj and --gt-traj go together")
+    extra = {}
+    if args.est_traj is not None:
+        res = evaluate_files(args.gt_traj, args.est_traj, align="sim3")
+        est = res.scale * est @ res.rotation.T + res.translation
+        extra = {"alignment_scale": res.scale, "ate_rmse": res.ate_rmse}
+    return {**reconstruction_metrics(est, gt, threshold=args.threshold).summary(), **extra}
 
 
 def _print(out: dict, as_json: bool) -> None:

@@ -16,6 +16,7 @@ with the trajectory's Sim(3)) if it lives in another frame.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -84,3 +85,10 @@ def reconstruction_metrics(est: np.ndarray, gt: np.ndarray, *, threshold: float 
     comp, comp_in = _inlier_mean(nearest_distances(g, e, workers=workers), threshold)
     return ReconstructionMetrics(accuracy=acc, completion=comp, chamfer=0.5 * (acc + comp), accuracy_inliers=acc_in,
                                  completion_inliers=comp_in, threshold=float(threshold), n_est=len(e), n_gt=len(g))
+
+
+def score_run(*, run_dir: str | Path, sequence: str | Path, threshold: float = 0.5) -> dict:
+    """See :func:`evaluation.run_score.score_run` (kept here for the benchmark runner's import)."""
+    from evaluation.run_score import score_run as _score_run
+
+    return _score_run(run_dir=run_dir, sequence=sequence, threshold=threshold)
