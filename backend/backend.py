@@ -195,8 +195,13 @@ class Backend:
         return PairMatches(idx_i2j=m.idx[0::2], valid_j=m.valid[0::2], Q_j=Q[0::2],
                            idx_j2i=m.idx[1::2], valid_i=m.valid[1::2], Q_i=Q[1::2])
 
-    def add_keyframe(self, kf_id: int) -> EdgeReport:
-        """Join keyframe ``kf_id`` (already in the store) to the graph and insert it into retrieval."""
+    def add_keyframe(self, kf_id: int, *, reloc_candidates: list[int] | None = None) -> EdgeReport:
+        """Join keyframe ``kf_id`` (already in the store) to the graph and insert it into retrieval.
+
+        ``reloc_candidates``: the keyframe is a relocalised frame (made a keyframe by the tracker after
+        :meth:`verify_reloc`); it is joined to these keyframes only, with the relocalisation match test and no
+        consecutive edge.
+        """
         t0 = time.perf_counter()
         n = len(self.keyframes)
         if not 0 <= kf_id < n:
@@ -204,11 +209,15 @@ class Backend:
         if kf_id in self._processed:
             raise BackendError(f"add_keyframe: keyframe {kf_id} was already added")
         gcfg, rcfg = self.config.graph, self.config.retrieval
+        min_frac, n_consec = gcfg.min_match_frac, gcfg.n_consec
         consec = [kf_id - d for d in range(1, gcfg.n_consec + 1) if kf_id - d >= 0 and (kf_id - d) in
                   self._processed]
         tok = self.tokens.tokens(self.keyframes[kf_id])
         hits: list[RetrievalHit] = []
-        if len(self.retrieval):
+        if reloc_candidates is not None:
+            consec, n_consec, min_frac = [], 0, self.config.reloc.min_match_frac
+            hits = [RetrievalHit(c, float("nan")) for c in reloc_candidates if c in self._processed and c != kf_id]
+        elif len(self.retrieval):
             recent = {kf_id - d for d in range(0, rcfg.exclude_recent + 1)}
             hits = self.retrieval.query(tok, exclude=recent | set(consec))
         cands = consec + [h.kf_id for h in hits if h.kf_id not in consec and h.kf_id != kf_id]
@@ -220,7 +229,7 @@ class Backend:
             pm = self.match_pairs(ii, jj)
             fi, fj = pm.match_fractions(Q_conf=gcfg.Q_conf)
             ok = accept_edges(ii=torch.tensor(ii), jj=torch.tensor(jj), matches=pm,
-                              min_match_frac=gcfg.min_match_frac, Q_conf=gcfg.Q_conf, n_consec=gcfg.n_consec)
+                              min_match_frac=min_frac, Q_conf=gcfg.Q_conf, n_consec=n_consec)
             for b, c in enumerate(cands):
                 fracs[c] = (float(fj[b]), float(fi[b]))
             if bool(ok.any()):
@@ -278,16 +287,20 @@ class Backend:
         finally:
             self.seconds["reloc"] += time.perf_counter() - t0
 
-    def _relocalise(self, frame: Frame, state: MapState) -> RelocOutcome:
+    def verify_reloc(self, frame: Frame, state: MapState) -> tuple[RelocOutcome, Keyframe | None, PairMatches | None,
+                                                                   torch.Tensor | None]:
+        """Retrieval + match-fraction test for a lost frame, changing nothing.
+
+        Returns the outcome (on success ``anchor`` = the best-scoring passing candidate, ``T_world_cam`` = its
+        pose, ``candidates`` = the passing candidates), the frame as a keyframe, the matches and the pass mask.
+        """
         rcfg = self.config.reloc
         if len(self.retrieval) == 0:
-            self.n_reloc_failures += 1
-            return RelocOutcome(False, reason="no keyframes to relocalise against")
-        tok = self.tokens.tokens(frame)
-        hits = self.retrieval.query(tok)
+            return RelocOutcome(False, reason="no keyframes to relocalise against"), None, None, None
+        hits = self.retrieval.query(self.tokens.tokens(frame))
         if not hits:
-            self.n_reloc_failures += 1
-            return RelocOutcome(False, reason="retrieval found no candidate above the score threshold")
+            none = RelocOutcome(False, reason="retrieval found no candidate above the score threshold")
+            return none, None, None, None
         cands = [h.kf_id for h in hits]
         new_id = len(self.keyframes)
         kf = Keyframe.from_frame(frame, T_WC=self.keyframes[cands[0]].T_WC, state=state)
@@ -295,23 +308,32 @@ class Backend:
         fi, fj = pm.match_fractions(Q_conf=self.config.graph.Q_conf)
         ok = torch.minimum(fi, fj) >= rcfg.min_match_frac
         if (rcfg.strict and not bool(ok.all())) or not bool(ok.any()):
-            self.n_reloc_failures += 1
             worst = float(torch.minimum(fi, fj).min())
-            return RelocOutcome(False, candidates=cands,
-                                reason=f"match fraction {worst:.2f} below {rcfg.min_match_frac} for a candidate")
+            return (RelocOutcome(False, candidates=cands,
+                                 reason=f"match fraction {worst:.2f} below {rcfg.min_match_frac} for a candidate"),
+                    None, None, None)
         anchor = cands[int(torch.nonzero(ok)[0])]  # hits are sorted by score
         kf.T_WC = self.keyframes[anchor].T_WC.clone()
+        passed = [c for b, c in enumerate(cands) if bool(ok[b])]
+        return RelocOutcome(True, anchor=anchor, T_world_cam=kf.T_WC.clone(), candidates=passed), kf, pm, ok
+
+    def _relocalise(self, frame: Frame, state: MapState) -> RelocOutcome:
+        out, kf, pm, ok = self.verify_reloc(frame, state)
+        if not out.success:
+            self.n_reloc_failures += 1
+            return out
+        assert kf is not None and pm is not None and ok is not None
+        new_id = len(self.keyframes)
         idx = self.keyframes.append(kf)
         if idx != new_id:
             raise BackendError(f"relocalise: the store appended at {idx}, expected {new_id}")
-        keep = [b for b in range(len(cands)) if bool(ok[b])]
-        self.graph.add(ii=[new_id] * len(keep), jj=[cands[b] for b in keep], matches=pm.select(ok))
-        self.retrieval.add(new_id, tok)
+        self.graph.add(ii=[new_id] * len(out.candidates), jj=out.candidates, matches=pm.select(ok))
+        self.retrieval.add(new_id, self.tokens.tokens(kf))
         self._processed.add(new_id)
         self.optimise()
         self.n_relocs += 1
-        return RelocOutcome(True, kf_id=new_id, anchor=anchor, T_world_cam=self.keyframes[new_id].T_WC.clone(),
-                            candidates=cands)
+        return RelocOutcome(True, kf_id=new_id, anchor=out.anchor, T_world_cam=self.keyframes[new_id].T_WC.clone(),
+                            candidates=out.candidates)
 
     # ------------------------------------------------------------------ reporting
     def memory_report(self) -> dict[str, float]:

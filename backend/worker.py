@@ -1,0 +1,255 @@
+"""The backend process: keyframes and relocalisation requests in, optimised poses and relocalisation results out.
+
+:class:`BackendNode` is a thin ``ipc.worker_link.Node`` around :class:`backend.backend.Backend`:
+
+* ``KeyframeAdded`` → the keyframe joins the node's keyframe store (arrays from the message, else from the shared
+  keyframe buffer) and is queued; ``step`` then builds its edges, runs the global solve, writes the poses into the
+  buffer's ``T_world_cam`` field and publishes ``PosesUpdated`` (all keyframe poses, the graph's edges);
+* ``KeyframeUpdated`` → the keyframe's fused pointmap is re-read (the backend always optimises on current maps);
+* ``RelocRequest`` → only the newest request is kept; ``step`` verifies it (retrieval + match fraction) and
+  publishes ``RelocResult``. On success the tracker turns the frame into a keyframe (it is the only appender) and
+  announces it with ``KeyframeAdded``; the node recognises the frame index and joins that keyframe to the verified
+  candidates instead of to the previous keyframe.
+
+Relocalisation is answered before queued keyframes (the tracker is waiting for it); one unit of work per ``step``.
+The predictor is the network (``frontend.network.make_predictor``); the oracle needs depth and ground truth, which
+keyframe messages do not carry, so with ``--predictor oracle`` the node keeps poses as tracked and says so.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from backend.backend import Backend, TokenSource
+from backend.config import BackendConfig
+from frontend.fusion import MapState, init_map
+from frontend.keyframes import Frame, Keyframe, rgb_to_input
+from frontend.predictor import Predictor
+from geometry.camera import Intrinsics
+from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
+
+log = logging.getLogger("online3r.backend")
+
+
+class NodeKeyframeStore:
+    """The backend's keyframe store (``frontend.keyframes.KeyframeStoreLike``), filled from messages; grows freely.
+
+    Poses set by the backend are mirrored into the shared keyframe buffer when one is attached.
+    """
+
+    def __init__(self, buffer: Any = None) -> None:
+        self.keyframes: list[Keyframe] = []
+        self.buffer = buffer
+
+    def __len__(self) -> int:
+        return len(self.keyframes)
+
+    def __getitem__(self, i: int) -> Keyframe:
+        return self.keyframes[i]
+
+    def append(self, kf: Keyframe) -> int:
+        kf.index = len(self.keyframes)
+        self.keyframes.append(kf)
+        return kf.index
+
+    def update_map(self, i: int, state: MapState) -> None:
+        kf = self.keyframes[i]
+        kf.X, kf.C, kf.N, kf.N_updates = state.X.float(), state.C.float(), state.N, state.N_updates
+
+    def set_poses(self, indices: Sequence[int], T_WC: torch.Tensor) -> None:
+        for i, T in zip(indices, T_WC, strict=True):
+            self.keyframes[int(i)].T_WC = T.to(torch.float64).clone()
+        if self.buffer is not None:
+            self.buffer.write_poses(list(indices), T_WC.to(torch.float64))
+
+    def poses(self) -> torch.Tensor:
+        return torch.stack([kf.T_WC for kf in self.keyframes])
+
+    def pop_last(self) -> Keyframe:
+        return self.keyframes.pop()
+
+
+class BackendNode:
+    """The runtime's backend (see the module docstring)."""
+
+    ROLE: ClassVar[str] = "backend"
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest)
+
+    def __init__(self, *, make_predictor: Any, config: BackendConfig | None = None, keyframe_dir: str | None = None,
+                 tokens: Any = None, device: str = "cpu") -> None:
+        self.make_predictor = make_predictor
+        """``(intrinsics or None) -> Predictor or None``, called on the first keyframe."""
+        self.config = config or BackendConfig()
+        self.keyframe_dir = keyframe_dir
+        self.make_tokens = tokens
+        """Optional ``(predictor) -> TokenSource``."""
+        self.device = device
+        self.store = NodeKeyframeStore()
+        self.backend: Backend | None = None
+        self.predictor: Predictor | None = None
+        self.disabled_reason = ""
+        self.queue: deque[int] = deque()
+        self.pending_reloc: RelocRequest | None = None
+        self.reloc_candidates: dict[int, list[int]] = {}
+        self.version = 0
+        self.info: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ setup
+    def _buffer(self) -> Any:
+        if self.store.buffer is None and self.keyframe_dir is not None:
+            from ipc.keyframe_buffer import KeyframeBuffer
+
+            self.store.buffer = KeyframeBuffer.attach(self.keyframe_dir, role="backend", timeout_s=5.0)
+        return self.store.buffer
+
+    def _build(self, msg: KeyframeAdded, hw: tuple[int, int]) -> None:
+        K = None
+        if msg.intrinsics is not None and all(np.isfinite(msg.intrinsics)):
+            fx, fy, cx, cy = (float(v) for v in msg.intrinsics)
+            K = Intrinsics(fx, fy, cx, cy, hw[1], hw[0])
+        try:
+            self.predictor = self.make_predictor(K)
+        except Exception as exc:  # a missing adapter must not kill the run: poses stay as tracked
+            self.predictor, self.disabled_reason = None, f"no predictor for the backend ({exc})"
+        if self.predictor is None:
+            self.disabled_reason = self.disabled_reason or "no predictor for the backend"
+            log.warning("backend disabled: %s; keyframe poses are not optimised globally", self.disabled_reason)
+            return
+        cfg = self.config
+        if cfg.solver.use_calib and K is None:
+            from dataclasses import replace
+
+            cfg = replace(cfg, solver=replace(cfg.solver, use_calib=False))
+        tokens: TokenSource | None = self.make_tokens(self.predictor) if self.make_tokens is not None else None
+        self.backend = Backend(predictor=self.predictor, keyframes=self.store, config=cfg, intrinsics=K,
+                               tokens=tokens, device=self.device)
+
+    def _arrays(self, kf_id: int, msg: KeyframeAdded | KeyframeUpdated) -> dict[str, np.ndarray]:
+        names = ("rgb", "pointmap", "conf") if isinstance(msg, KeyframeAdded) else ("pointmap", "conf")
+        have = {n: getattr(msg, n) for n in names if getattr(msg, n, None) is not None}
+        missing = [n for n in names if n not in have]
+        if missing:
+            buf = self._buffer()
+            if buf is None:
+                raise ValueError(f"keyframe {kf_id}: message lacks {missing} and no keyframe buffer is attached")
+            have.update(buf.read(kf_id, *missing))
+        return {n: np.array(v) for n, v in have.items()}
+
+    # ------------------------------------------------------------------ messages
+    def handle(self, msg: Message) -> list[Message]:
+        """Queue keyframes and relocalisation requests; refresh fused maps."""
+        if isinstance(msg, KeyframeAdded):
+            a = self._arrays(msg.kf_id, msg)
+            rgb = torch.from_numpy(a["rgb"])
+            H, W = rgb.shape[:2]
+            if msg.kf_id != len(self.store):
+                log.warning("backend: keyframe %d arrived, expected %d; ignoring it", msg.kf_id, len(self.store))
+                return []
+            state = init_map(torch.from_numpy(a["pointmap"]).reshape(-1, 3).float(),
+                             torch.from_numpy(a["conf"]).reshape(-1).float())
+            self.store.append(Keyframe(frame_id=msg.frame_index, timestamp=msg.timestamp, rgb=rgb,
+                                       img=rgb_to_input(rgb), T_WC=torch.from_numpy(np.array(msg.T_world_cam)),
+                                       X=state.X, C=state.C))
+            if self.backend is None and not self.disabled_reason:
+                self._build(msg, (H, W))
+            self.queue.append(msg.kf_id)
+        elif isinstance(msg, KeyframeUpdated):
+            if 0 <= msg.kf_id < len(self.store):
+                a = self._arrays(msg.kf_id, msg)
+                self.store.update_map(msg.kf_id, init_map(torch.from_numpy(a["pointmap"]).reshape(-1, 3).float(),
+                                                          torch.from_numpy(a["conf"]).reshape(-1).float()))
+        elif isinstance(msg, RelocRequest):
+            self.pending_reloc = msg
+        return []
+
+    def step(self) -> list[Message]:
+        """One unit of work: answer the pending relocalisation, else join and optimise one queued keyframe."""
+        if self.pending_reloc is not None:
+            req, self.pending_reloc = self.pending_reloc, None
+            return self._reloc(req)
+        if not self.queue:
+            return []
+        kf_id = self.queue.popleft()
+        if self.backend is None:
+            return []
+        frame_index = self.store[kf_id].frame_id
+        self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
+        if self.backend.optimise() is None:
+            return []  # nothing to optimise yet (the first keyframe)
+        return [self._poses()]
+
+    def _poses(self) -> PosesUpdated:
+        assert self.backend is not None
+        self.version += 1
+        T = self.store.poses().numpy()
+        edges = np.array(self.backend.graph.edges, np.int64).reshape(-1, 2)
+        return PosesUpdated(version=self.version, kf_ids=np.arange(len(self.store), dtype=np.int64),
+                            T_world_cam=T, edges=edges, n_relocalisations=self.backend.n_relocs)
+
+    def _reloc(self, req: RelocRequest) -> list[Message]:
+        if self.backend is None or self.predictor is None:
+            return [RelocResult(index=req.index, success=False)]
+        rgb = torch.from_numpy(np.array(req.rgb))
+        frame = Frame(frame_id=req.index, timestamp=req.timestamp, rgb=rgb)
+        try:
+            p = self.predictor.mono(frame)
+        except Exception as exc:
+            log.warning("backend: cannot predict the lost frame %d (%s)", req.index, exc)
+            return [RelocResult(index=req.index, success=False)]
+        out, _, _, _ = self.backend.verify_reloc(frame, init_map(p.X, p.C))
+        if not out.success:
+            self.backend.n_reloc_failures += 1
+            return [RelocResult(index=req.index, success=False)]
+        self.backend.n_relocs += 1
+        self.reloc_candidates[req.index] = out.candidates
+        assert out.T_world_cam is not None
+        return [RelocResult(index=req.index, success=True, kf_id=out.anchor, T_world_cam=out.T_world_cam.numpy())]
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and seconds (``summary.json``)."""
+        s: dict[str, Any] = {"poses_versions": self.version, "keyframes_received": len(self.store)}
+        if self.backend is not None:
+            s.update(self.backend.summary())
+        if self.disabled_reason:
+            s["disabled"] = self.disabled_reason
+        return s
+
+    def close(self) -> None:
+        """Unmap the keyframe buffer."""
+        if self.store.buffer is not None:
+            self.store.buffer.close()
+            self.store.buffer = None
+
+
+def _network_predictor(config: dict) -> Any:
+    def make(K: Intrinsics | None) -> Predictor | None:
+        if config.get("model", {}).get("predictor", "network") != "network":
+            raise ValueError("the oracle predictor needs depth and ground truth, which keyframe messages do not carry")
+        from frontend.network import make_predictor  # the frontend's network adapter
+
+        return make_predictor(config, K)
+
+    return make
+
+
+def make_node(spec: Any) -> BackendNode:
+    """The backend node for a worker spec (single-process mode uses it directly)."""
+    cfg = spec.config or {}
+    device = cfg.get("model", {}).get("device", "cpu")
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return BackendNode(make_predictor=_network_predictor(cfg), keyframe_dir=spec.keyframe_dir, device=device)
+
+
+def run_worker(spec: Any) -> int:
+    """Process entry: the standard node loop (``ipc.worker_link.run_node``)."""
+    from ipc.worker_link import run_node
+
+    torch.set_grad_enabled(False)
+    return run_node(spec, make_node(spec))
