@@ -75,7 +75,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - last resort: one line, exit 1
         print(f"online3r-synth: internal error: {e.__class__.__name__}: {e}", file=sys.stderr)
         return 1
-    print(f"wrote {res.frames} frames to {res.out} in {res.seconds:.1f} s "
+    print(f"wrote {res.frames} frames to {res.out} in {res.seconds:.1f} s wall, {res.cpu_seconds:.1f} s CPU "
           f"({res.frames / max(res.seconds, 1e-9):.1f} frames/s overall, "
           f"{res.frames / max(res.render_seconds, 1e-9):.1f} frames/s rendering)")
     return 0

@@ -78,6 +78,8 @@ class SynthResult:
     """Wall time of the whole generation."""
     render_seconds: float
     """Of which ray casting and shading."""
+    cpu_seconds: float
+    """Process CPU time of the generation (all threads); below ``seconds`` when the machine is busy."""
 
 
 def generate_sequence(config: SynthConfig) -> SynthResult:
@@ -89,6 +91,7 @@ def generate_sequence(config: SynthConfig) -> SynthResult:
 
 def _generate(config: SynthConfig) -> SynthResult:
     t0 = time.perf_counter()
+    c0 = time.process_time()
     scene = build_scene(seed=config.seed, family=config.family)
     poses = camera_path(scene, seed=config.seed, options=PathOptions(n_frames=config.frames, fps=config.fps,
                                                                      loop=config.loop))
@@ -107,7 +110,7 @@ def _generate(config: SynthConfig) -> SynthResult:
             for k in range(len(out.rgb)):
                 w.add(out.rgb[k], out.depth[k], poses[b0 + k])
     return SynthResult(out=Path(config.out), frames=int(len(poses)), seconds=time.perf_counter() - t0,
-                       render_seconds=t_render)
+                       render_seconds=t_render, cpu_seconds=time.process_time() - c0)
 
 
 def poses_close_loop(poses: np.ndarray, *, tol_m: float = 0.2) -> bool:
