@@ -16,7 +16,7 @@ from collections import deque
 from collections.abc import Iterable
 from typing import Any
 
-from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, StopFlag, load_role
+from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_role
 from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
@@ -84,7 +84,14 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
             continue
         spec = WorkerSpec(role=role, run_id="single", endpoints=placeholder, keyframe_dir=keyframe_dir, config=cfg,
                           log_level=cfg.get("log_level", "INFO"))
-        node = module.make_node(spec)
+        try:
+            node = module.make_node(spec)
+        except ValueError as exc:  # project errors for bad input are ValueErrors
+            raise BadInput(f"{role}: {exc}") from exc
+        except Exception as exc:
+            if type(exc).__name__ == "CheckpointError":  # model.errors.CheckpointError: a bad checkpoint file
+                raise BadInput(str(exc)) from exc
+            raise
         info[role] = dict(getattr(node, "info", {}) or {})
         if info[role].get("url"):
             print(f"online3r: viewer at {info[role]['url']}", flush=True)

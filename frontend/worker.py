@@ -409,9 +409,17 @@ class FrontendFrameTracker:
             self.tracker.keyframes.set_poses([int(kf_ids[i]) for i in keep], torch.from_numpy(np.asarray(poses)[keep]))
 
     def set_prompt(self, prompt: np.ndarray, version: int) -> None:
-        setter = getattr(self.predictor.inner, "set_prompt", None) if self.predictor is not None else None
-        if setter is not None:
-            setter(prompt, version)
+        import torch
+
+        inner = self.predictor.inner if self.predictor is not None else None
+        setter = getattr(inner, "set_prompt", None)
+        if setter is None:
+            return
+        net = getattr(inner, "net", None)
+        t = torch.from_numpy(np.array(prompt, np.float32))
+        if net is not None:
+            t = t.to(device=net.device, dtype=net.dtype)
+        setter(t, version)
 
     def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> RelocKeyframe | None:
         import torch
@@ -439,15 +447,41 @@ def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
     except ModuleNotFoundError as exc:
         raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
+    info: dict[str, Any] = {"predictor": config["model"]["predictor"], "device": config["model"]["device"]}
     make_net = None
     if config["model"]["predictor"] == "network":
-        try:
-            from frontend.network import make_predictor as make_net  # the network adapter of the frontend
-        except ImportError as exc:
-            raise TrackerUnavailable("the network predictor adapter (frontend/network.py, make_predictor) is not "
-                                     "in this installation yet; use --predictor oracle") from exc
-    return FrontendFrameTracker(config, make_network_predictor=make_net), {
-        "predictor": config["model"]["predictor"], "device": config["model"]["device"]}
+        net, prompt, version = load_network(config)
+        info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
+        info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
+
+        def make_net(cfg: dict, K: Any) -> Any:
+            from frontend.network import NetworkPredictor
+
+            return NetworkPredictor(net, prompt=prompt, prompt_version=version)
+
+    return FrontendFrameTracker(config, make_network_predictor=make_net), info
+
+
+def load_network(config: dict) -> tuple[Any, Any, int]:
+    """The network of a run config (``model.checkpoint`` on ``model.device``) and its initial prompt: the
+    ``--prompt`` file when given (with its saved version), else the network's zero prompt (version 0)."""
+    import torch
+
+    import model
+
+    m = config["model"]
+    device = m.get("device") or "cpu"
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    net = model.load_checkpoint(m["checkpoint"], device=device, dtype=torch.float32)
+    net.eval()
+    zero = net.new_prompt()
+    if m.get("prompt"):
+        from tuner.prompt_io import load_prompt
+
+        pv = load_prompt(m["prompt"], like=zero)
+        return net, pv.prompt, int(pv.version)
+    return net, zero, 0
 
 
 def make_node(spec: Any) -> TrackerNode:
@@ -463,9 +497,11 @@ def run_worker(spec: Any) -> int:
     from ipc.worker_link import WorkerLink
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from model.errors import CheckpointError
+
     try:
         node = make_node(spec)
-    except (ValueError, FileNotFoundError) as exc:  # project errors are ValueErrors: bad input
+    except (ValueError, FileNotFoundError, CheckpointError) as exc:  # user input at fault
         link = WorkerLink(spec)
         link.error(str(exc), bad_input=True)
         link.finish(summary={})

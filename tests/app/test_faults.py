@@ -191,3 +191,19 @@ def test_realtime_live_mode_drops_and_says_how_many(tmp_path, kitchen, capfd):
     assert f"{dropped} frame(s) dropped" in err
     assert s["live"] is True
     _no_traceback(err)
+
+
+@pytest.mark.parametrize("single", [True, False])
+def test_checkpoint_that_is_not_mast3r_is_exit_2(tmp_path, kitchen, capfd, single):
+    """A real torch file that is no MASt3R checkpoint passes the quick check; the tracker's load refuses it."""
+    import torch
+
+    ck = tmp_path / "other.pth"
+    torch.save({"weights": torch.zeros(3)}, ck)
+    args = ["--dataset", str(kitchen), "--max-frames", "3", "--checkpoint", str(ck), "--no-viewer", "--tuning",
+            "off", "--out", str(tmp_path / "o"), "--config", str(write_config(tmp_path / "c.yaml", modules={}))]
+    code = run_app(args + (["--single-process"] if single else []))
+    err = capfd.readouterr().err
+    assert code == 2, err
+    assert "checkpoint" in err.lower()
+    _no_traceback(err)
