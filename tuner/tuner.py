@@ -143,6 +143,9 @@ class PromptTuner:
         if kf.kf_id not in self._keyframes:
             self._order.append(kf.kf_id)
             self._enqueue(kf.kf_id)
+        elif kf.pts is None:  # a re-sent keyframe without a pointmap keeps the fused one it had
+            old = self._keyframes[kf.kf_id]
+            kf = KeyframeData(kf_id=kf.kf_id, image=kf.image, pts=old.pts, conf=old.conf)
         self._keyframes[kf.kf_id] = kf
 
     def update_pointmap(self, *, kf_id: int, pts: Tensor, conf: Tensor | None = None) -> None:
@@ -172,6 +175,8 @@ class PromptTuner:
 
     def predecessor(self, kf_id: int) -> int | None:
         """The keyframe registered just before ``kf_id`` (K^(l-1) of K^l), or None for the first."""
+        if kf_id not in self._keyframes:
+            raise TunerError(f"keyframe {kf_id} is unknown")
         i = self._order.index(kf_id)
         return self._order[i - 1] if i >= 1 else None
 
@@ -320,6 +325,8 @@ class PromptTuner:
         fused pointmap and L_global averaged over ``h_pairs`` (keyframe-id pairs; default: every pair of distinct
         earlier keyframes). ``prompt`` defaults to the latest version. Both terms are measured whatever the mode."""
         p = (self._latest.prompt if prompt is None else prompt).to(self._prompt)
+        if kf_id not in self._keyframes:
+            raise TunerError(f"measure: keyframe {kf_id} is unknown")
         i = self._order.index(kf_id)
         cur = self._keyframes[kf_id]
         prev = self._keyframes[self._order[i - 1]] if i >= 1 else None

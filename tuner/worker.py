@@ -77,6 +77,11 @@ class TunerNode:
     def handle(self, msg: Message) -> list[Message]:
         """Register keyframes and pointmap updates; apply controls. Publishes nothing."""
         if isinstance(msg, KeyframeAdded):
+            ids = self.tuner.keyframe_ids
+            if ids and msg.kf_id < ids[-1]:
+                # e.g. a keyframe slot re-used after a failed relocalisation: tuning goes on with the keyframes it has
+                log.warning("tuner: keyframe %d arrived after %d; ignored", msg.kf_id, ids[-1])
+                return []
             rgb = msg.rgb
             if rgb is None:
                 buf = self._buf()

@@ -130,3 +130,15 @@ def test_build_tuner_from_a_run_config(shared_dir: Path, tmp_path: Path) -> None
     wrong = save_prompt(tmp_path / "wrong.safetensors", Version.snapshot(torch.zeros(4, 32, 64), version=1))
     with pytest.raises(TunerError, match="another model"):
         build_tuner({**cfg, "model": {**cfg["model"], "prompt": str(wrong)}})
+
+
+def test_out_of_order_keyframes_are_ignored_not_fatal(caplog: pytest.LogCaptureFixture) -> None:
+    node = _node()
+    node.handle(_kf(0))
+    node.handle(_kf(2))
+    with caplog.at_level("WARNING", logger="online3r.tuner"):
+        assert node.handle(_kf(1)) == []
+    assert node.tuner.keyframe_ids == [0, 2] and "ignored" in caplog.text
+    again = KeyframeAdded(kf_id=2, frame_index=6, timestamp=0.2, T_world_cam=np.eye(1, 8)[0], rgb=_rgb(7))
+    node.handle(again)  # re-sent without a pointmap: keeps the one it had
+    assert node.tuner.keyframe(2).pts is not None and node.tuner.backlog == 2
