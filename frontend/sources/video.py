@@ -38,9 +38,9 @@ class VideoSource(FrameSource):
         self.fps = fps
         """Frames per second (timestamps are frame_number / fps)."""
         self.frame_count = n
-        """Number of frames the container announces (decoding may end earlier)."""
+        """Number of frames the container announces (decoding may end earlier); 0 when it does not say."""
         if n <= 0:
-            raise SourceError(f"{self.path}: the video has no frames (empty or unreadable file)")
+            log.warning("%s: the container does not give a frame count; reading until the stream ends", self.path)
         self._cap: cv2.VideoCapture | None = None
         self._next = 0
 
@@ -51,8 +51,8 @@ class VideoSource(FrameSource):
             raise SourceError(f"{self.path}: OpenCV cannot open this video (corrupt file or unsupported codec)")
         return cap
 
-    def _entries(self) -> int:
-        return self.frame_count
+    def _entries(self) -> int | None:
+        return self.frame_count if self.frame_count > 0 else None  # None: read in order until the end
 
     def _read(self, i: int) -> RawFrame | None:
         if self._cap is None or i < self._next:
@@ -70,7 +70,7 @@ class VideoSource(FrameSource):
         return RawFrame(timestamp=i / self.fps, rgb=to_rgb_uint8(img), name=f"{self.path.name}#{i}")
 
     def _ended(self, i: int) -> None:
-        if i < self.frame_count:
+        if self.frame_count > 0 and i < self.frame_count:
             log.warning("%s: decoding stopped at frame %d of the %d announced", self.path, i, self.frame_count)
         return None
 
@@ -85,7 +85,7 @@ class VideoSource(FrameSource):
             for rec in super().__iter__():
                 got_any = True
                 yield rec
-            if not got_any and len(self) > 0:
+            if not got_any and (self.frame_count <= 0 or len(self) > 0):
                 raise SourceError(f"{self.path}: no frame could be decoded (corrupt file or unsupported codec)")
         finally:
             self.close()

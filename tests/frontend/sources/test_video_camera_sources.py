@@ -39,6 +39,31 @@ def test_video_timestamps_and_selection(tmp_path):
     assert len(list(src)) == 12  # iteration restarts
 
 
+def test_video_without_frame_count(tmp_path, monkeypatch):
+    path = tmp_path / "clip.avi"
+    _write_video(path, n=7)
+    real = cv2.VideoCapture
+
+    class NoCount:
+        """Wraps OpenCV's capture but hides the frame count (as some containers do)."""
+
+        def __init__(self, *args):
+            self._cap = real(*args)
+
+        def get(self, prop):
+            return 0.0 if prop == cv2.CAP_PROP_FRAME_COUNT else self._cap.get(prop)
+
+        def __getattr__(self, name):
+            return getattr(self._cap, name)
+
+    monkeypatch.setattr(cv2, "VideoCapture", NoCount)
+    src = open_source(path, stride=2)
+    assert src.frame_count == 0
+    assert [r.timestamp for r in src] == pytest.approx([0.0, 0.2, 0.4, 0.6])
+    with pytest.raises(TypeError):
+        len(src)
+
+
 def test_video_bad_files(tmp_path):
     with pytest.raises(SourceError, match="does not exist"):
         open_source(tmp_path / "missing.mp4")
