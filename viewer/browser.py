@@ -156,6 +156,17 @@ class Browser:
         if res.get("errorText"):
             raise ViewerError(f"chromium cannot open {url}: {res['errorText']}")
 
+    def allow_downloads(self, folder: Path) -> None:
+        """Save files the page downloads (e.g. "Export PLY") into ``folder``."""
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        self.call("Page.setDownloadBehavior", behavior="allow", downloadPath=str(Path(folder).resolve()))
+
+    def click_button(self, label: str) -> bool:
+        """Click the first enabled button whose text is ``label``; False when there is none."""
+        js = ("(() => { const b = [...document.querySelectorAll('button')].find(x => x.innerText.trim() === "
+              + json.dumps(label) + "); if (!b || b.disabled) return false; b.click(); return true; })()")
+        return bool(self.call("Runtime.evaluate", expression=js, returnByValue=True).get("result", {}).get("value"))
+
     def text(self) -> str:
         """The page's visible text."""
         res = self.call("Runtime.evaluate", expression="document.body ? document.body.innerText : ''",

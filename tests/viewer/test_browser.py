@@ -1,5 +1,7 @@
 """The page as a browser shows it: headless Chromium screenshots (needs Debian's chromium; see conftest)."""
 
+import time
+
 import numpy as np
 import pytest
 from conftest import PALETTE, synthetic_keyframe
@@ -7,6 +9,7 @@ from pixels import count_colour, load_rgb
 
 from viewer import convert
 from viewer.browser import Browser, png_to_rgb
+from viewer.ply import read_ply
 from viewer.state import FrameData, RunStats, TuningSample
 
 pytestmark = pytest.mark.browser
@@ -74,6 +77,16 @@ def test_points_and_panels_are_drawn_and_a_late_browser_gets_the_whole_map(make_
         forward = convert.rotation_matrix(convert.node_pose(T).wxyz)[:, 2]
         assert float(look @ forward) / np.linalg.norm(look) > 0.8  # looking along the current camera
         assert np.linalg.norm(client.camera.position - T[:3]) < 1.0  # just behind it
+
+        # "Export PLY" in the browser downloads the drawn map
+        early.allow_downloads(tmp_path / "downloads")
+        assert early.click_button("Export PLY")
+        got = tmp_path / "downloads" / "online3r_map.ply"
+        deadline = time.monotonic() + 30
+        while not got.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        pts, cols = read_ply(got)
+        assert len(pts) == v.scene.shown_points() == 5 * 48 * 64
     assert len(set(joined)) == 2, f"expected two distinct browser clients, saw {joined}"
     for name, img in (("late", late), ("early", again)):
         for i in range(5):

@@ -99,10 +99,7 @@ def test_live_page_shows_the_map_and_pause_reaches_the_bus(viewer_process, chrom
                                     until=all_drawn))
         for i in range(3):
             assert count_colour(img, PALETTE[i], x1=840) > 300, f"keyframe {i} not drawn"
-        clicked = b.call("Runtime.evaluate", returnByValue=True, expression=(
-            "(() => { const b = [...document.querySelectorAll('button')].find(x => x.innerText.trim() === 'Pause');"
-            " if (!b || b.disabled) return false; b.click(); return true; })()"))
-        assert clicked["result"]["value"] is True, "no enabled Pause button on the live page"
+        assert b.click_button("Pause"), "no enabled Pause button on the live page"
         ctl = wait_for(app, [Control], timeout_s=20, predicate=lambda m: m.paused is True)
         assert ctl is not None, "clicking Pause in the browser sent no Control(paused=True)"
     _shutdown(app, proc)
