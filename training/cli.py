@@ -27,6 +27,12 @@ from training.config import TrainConfig
 from training.pairs import PairConfig
 from training.scenes import SceneConfig
 
+REPO = Path(__file__).resolve().parents[1]
+DEMO_SEQUENCE = REPO / "app" / "demo_sequence"
+"""The bundled held-out demo sequence (TUM layout, written by ``online3r-synth``)."""
+DEMO_WEIGHTS = REPO / "model" / "weights" / "demo.safetensors"
+"""The bundled demo network."""
+
 
 @dataclass
 class PoolCommand:
@@ -84,7 +90,7 @@ class ExportCommand:
 class TrackCommand:
     """Stage-2 check: track a TUM-layout sequence with the frontend (no backend) and report the ATE."""
 
-    sequence: str = "app/demo_sequence"
+    sequence: str = str(DEMO_SEQUENCE)
     """Sequence folder (TUM layout with groundtruth.txt, e.g. written by online3r-synth)."""
     weights: str | None = None
     """Network weights (``last.pt`` or ``.safetensors``); None with ``--oracle``."""
@@ -102,7 +108,7 @@ class TrackCommand:
 class CardCommand:
     """Write the model card from measured files (exported weights, evaluation JSONs, the run log)."""
 
-    weights: str = "model/weights/demo.safetensors"
+    weights: str = str(DEMO_WEIGHTS)
     """Exported weights (the ``.json`` beside it is read too)."""
     evals: tuple[str, ...] = ()
     """Evaluation results as ``NAME=FILE.json`` (the first one decides the verdicts)."""

@@ -64,6 +64,10 @@ class EvalResult:
     """Fraction of pixels with a ground-truth correspondence that the matcher flags valid."""
     qconf_mean: float
     """Mean descriptor confidence."""
+    plane_view1_err: float = math.nan
+    """Baseline without learning: view 1 as a constant-depth plane, same alignment and metric."""
+    plane_view2_err: float = math.nan
+    """Baseline: view 2 as the same plane with the identity pose."""
 
     def as_dict(self) -> dict[str, float]:
         """A JSON-ready dict."""
@@ -119,6 +123,10 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
         e2 = (s * p2 - g2).norm(dim=-1) / g2.norm(dim=-1)
         put("view1_err", e1.median(dim=1).values)
         put("view2_err", e2.median(dim=1).values)
+        plane = pool.pairs.camera().rays().to(device).reshape(1, -1, 3).double().expand(b, -1, -1)
+        sp = _median_scale(torch.cat((plane, plane), 1), torch.cat((g1, g2), 1))[:, None, None]
+        put("plane_view1_err", ((sp * plane - g1).norm(dim=-1) / g1.norm(dim=-1)).median(dim=1).values)
+        put("plane_view2_err", ((sp * plane - g2).norm(dim=-1) / g2.norm(dim=-1)).median(dim=1).values)
         put("view1_inlier10", (e1 < 0.1).double().mean(1))
         put("view2_inlier10", (e2 < 0.1).double().mean(1))
         R, t, _ = pose_from_pointmaps(s1.pts3d, v2.pts3d)
@@ -161,4 +169,5 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
                       err_high_conf=mean("err_high_conf"), err_low_conf=mean("err_low_conf"),
                       conf_mean=mean("conf_mean"), match_within2px=mean("match_within2px"),
                       match_valid_within2px=mean("match_valid_within2px"), match_valid_frac=mean("match_valid_frac"),
-                      qconf_mean=mean("qconf_mean"))
+                      qconf_mean=mean("qconf_mean"), plane_view1_err=mean("plane_view1_err"),
+                      plane_view2_err=mean("plane_view2_err"))

@@ -97,7 +97,8 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
             "Scale: one median scale per pair over both views. Rotation: Umeyama Sim(3) between the swapped pass's "
             "view-2 map and view 2 in camera 1, on the pixel grid. Matching: `frontend.matching.match` on the "
             "predicted pointmaps and descriptors.", ""]
-    keys = [("view1_err", "view-1 rel. error"), ("view2_err", "view-2 rel. error"),
+    keys = [("view1_err", "view-1 rel. error"), ("plane_view1_err", "  constant-depth plane baseline"),
+            ("view2_err", "view-2 rel. error"), ("plane_view2_err", "  plane + identity-pose baseline"),
             ("rot_err_mean", "rotation error, mean (deg)"), ("rot_err_median", "rotation error, median (deg)"),
             ("rot_identity_mean", "no-rotation baseline (deg)"), ("trans_dir_err_median", "translation dir. (deg)"),
             ("err_high_conf", "error, high-confidence half"), ("err_low_conf", "error, low-confidence half"),
@@ -107,8 +108,8 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
     names = list(evals)
     out += ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for k, label in keys:
-        out.append(f"| {label} | " + " | ".join(_f(float(evals[n][k]), 3) if k != "pairs" else str(evals[n][k])
-                                               for n in names) + " |")
+        out.append(f"| {label} | " + " | ".join(_f(float(evals[n].get(k, math.nan)), 3) if k != "pairs"
+                                               else str(evals[n][k]) for n in names) + " |")
     if first:
         out += ["", f"Acceptance ({names[0]}): rotation <= {STAGE1_ROT_DEG} deg: {_yes(v['rotation'])}; view-2 "
                 f"<= {STAGE1_VIEW2:.0%}: {_yes(v['view2'])}; confidence informative: {_yes(v['confidence'])}; "

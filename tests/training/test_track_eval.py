@@ -4,7 +4,7 @@ import math
 import torch
 
 from model.network import MASt3R
-from training.cli import main
+from training.cli import DEMO_SEQUENCE, main
 from training.presets import train_preset
 from training.track_eval import NetworkPredictor, track_sequence
 
@@ -21,7 +21,7 @@ def test_oracle_tracks_the_bundled_demo_sequence(capsys, tmp_path):
 def test_network_predictor_follows_the_frontend_protocol():
     torch.manual_seed(0)
     net = MASt3R(train_preset("demo-tiny"))
-    res = track_sequence(NetworkPredictor(net), "app/demo_sequence", max_frames=2)
+    res = track_sequence(NetworkPredictor(net), DEMO_SEQUENCE, max_frames=2)
     assert res.frames >= 1 and res.tracked >= 1 and res.keyframes >= 1
     assert math.isnan(res.ate_rmse) or res.ate_rmse >= 0
 
