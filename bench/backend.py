@@ -2,7 +2,9 @@
 
 Synthetic ray-mode graphs (``backend.synthetic.ray_graph``): every keyframe has edges to the two previous ones
 (70 % and 40 % image overlap) and every 10th keyframe a loop edge across the ring's seam, i.e. about 2 edges per
-keyframe, 10 % of matches invalid. Poses start perturbed; the solver runs exactly ``--iters`` iterations.
+keyframe, 10 % of matches invalid, 1 % multiplicative noise on the pointmaps. Poses start perturbed; the solver runs
+exactly ``--iters`` iterations. ``dev_vs_all`` is the largest pose difference (``|log(T_all^-1 T_capped)|``, max
+over components) between a capped solve and the all-correspondence solve; ``err_gt`` the same against the truth.
 
     python bench/backend.py                       # 224x160 and 512x384, all correspondences and subsampled
     python bench/backend.py --device cuda --sizes 512x384
@@ -25,6 +27,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 from backend.config import SolverConfig  # noqa: E402
 from backend.solver import solve  # noqa: E402
 from backend.synthetic import perturb, ray_graph  # noqa: E402
+from geometry import sim3  # noqa: E402
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -54,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32")
-    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'ms/iter':>8}")
+    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'ms/iter':>8} "
+          f"{'err_gt':>8} {'dev_vs_all':>10}")
     for (w, h) in args.sizes:
         for n in args.keyframes:
             sg = ray_graph(n_keyframes=n, width=w, height=h, overlap=0.7, extra_edges=1, loop_every=10, seed=0,
@@ -62,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
             corr = sg.graph.correspondences()
             init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(1), rot=0.02, trans=0.02,
                            log_scale=0.02).to(dev)
-            pts, conf = sg.points.to(dev), sg.conf.to(dev)
+            noise = 1.0 + 0.01 * torch.randn(sg.points.shape[:2], generator=torch.Generator().manual_seed(2))
+            pts, conf = (sg.points * noise[..., None]).to(dev), sg.conf.to(dev)
+            ref = None
             for mp in args.max_pixels:
                 cap = None if mp == "all" else int(mp)
                 cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
@@ -77,8 +83,15 @@ def main(argv: list[str] | None = None) -> int:
                     best = min(best, time.perf_counter() - t0)
                 counts = corr.offsets[1:] - corr.offsets[:-1]
                 n_corr = int(counts.clamp(max=cap).sum()) if cap else int(counts.sum())
+                T = r.poses.double().cpu()
+                err = float(sim3.log(sim3.relative(T, sg.poses_gt.double())).abs().max())
+                if cap is None:
+                    ref = T
+                dev_all = "-"
+                if ref is not None and cap is not None:
+                    dev_all = f"{float(sim3.log(sim3.relative(ref, T)).abs().max()):.2e}"
                 print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
-                      f"{best * 1e3 / max(r.n_iters, 1):>8.1f}", flush=True)
+                      f"{best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}", flush=True)
             del sg, pts, conf
     return 0
 
