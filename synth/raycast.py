@@ -159,6 +159,8 @@ def cast_frames(T_world_cam: torch.Tensor, rays: torch.Tensor, T: dict, *, fx: f
     v0s = v.min(-1).values.floor().clamp(0, H).long().tolist()
     v1s = (v.max(-1).values.ceil() + 1).clamp(0, H).long().tolist()
     o_ls = torch.einsum("bnj,njk->bnk", o[:, None, :] - c[None], R_b)  # ray origins in each box's frame
+    t_best = hits.t.clone()  # nearest hit so far (room exit, then boxes)
+    k_best = torch.full((B, H, W), -1, dtype=torch.long)  # box hit at each pixel, -1 = the room
     for b in range(B):
         for kb in range(n):
             if all_behind[b][kb]:
@@ -169,20 +171,27 @@ def cast_frames(T_world_cam: torch.Tensor, rays: torch.Tensor, T: dict, *, fx: f
                 u0, u1, v0, v1 = u0s[b][kb], u1s[b][kb], v0s[b][kb], v1s[b][kb]
                 if u0 >= u1 or v0 >= v1:
                     continue
-            d = dirs[b, v0:v1, u0:u1]
-            o_l = o_ls[b, kb]
-            d_l = d @ R_b[kb]
-            tnear, tfar, axis = _slab(o_l, d_l, h[kb])
-            t_cur = hits.t[b, v0:v1, u0:u1]
+            d_l = dirs[b, v0:v1, u0:u1] @ R_b[kb]
+            tnear, tfar, _ = _slab(o_ls[b, kb], d_l, h[kb])
+            t_cur = t_best[b, v0:v1, u0:u1]
             hit = (tnear <= tfar) & (tnear > _EPS) & (tnear < t_cur)
-            if not bool(hit.any()):
-                continue
-            kk = torch.full_like(axis, kb)
-            face, uv, uv_face = _box_face_coords(o_l.expand_as(d_l), d_l, tnear, axis, h[kb], kk)
-            hits.t[b, v0:v1, u0:u1] = torch.where(hit, tnear, t_cur)
-            hits.face[b, v0:v1, u0:u1] = torch.where(hit, face, hits.face[b, v0:v1, u0:u1])
-            hits.uv[b, v0:v1, u0:u1] = torch.where(hit[..., None], uv, hits.uv[b, v0:v1, u0:u1])
-            hits.uv_face[b, v0:v1, u0:u1] = torch.where(hit[..., None], uv_face, hits.uv_face[b, v0:v1, u0:u1])
+            t_best[b, v0:v1, u0:u1] = torch.where(hit, tnear, t_cur)
+            k_best[b, v0:v1, u0:u1] = torch.where(hit, kb, k_best[b, v0:v1, u0:u1])
+    # face and surface coordinates of all box hits in one vectorised pass
+    sel = (k_best >= 0).reshape(-1).nonzero()[:, 0]
+    if len(sel):
+        k = k_best.reshape(-1)[sel]
+        fb = sel // (H * W)
+        d_l = torch.einsum("rj,rjk->rk", dirs.reshape(-1, 3)[sel], R_b[k])
+        o_l = o_ls[fb, k]
+        tnear, _, axis = _slab(o_l, d_l, h[k])
+        face, uv, uv_face = _box_face_coords(o_l, d_l, tnear, axis, h[k], k)
+        hits.t = hits.t.reshape(-1)
+        hits.t[sel] = tnear
+        hits.t = hits.t.reshape(B, H, W)
+        hits.face.reshape(-1)[sel] = face
+        hits.uv.reshape(-1, 2)[sel] = uv
+        hits.uv_face.reshape(-1, 2)[sel] = uv_face
     return hits
 
 
