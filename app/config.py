@@ -114,8 +114,9 @@ class RuntimeConfig:
     """Frames queued between ingestion and the tracker."""
     heartbeat_s: float = 0.5
     """Seconds between worker heartbeats."""
-    worker_timeout_s: float = 60.0
-    """A worker silent for this long is considered dead."""
+    worker_timeout_s: float = 300.0
+    """A live worker process silent for this long is considered hung and killed (a dead process is noticed at once
+    through its sentinel; workers beat between steps, and one network step on a CPU can take a minute)."""
     startup_timeout_s: float = 180.0
     """How long the workers may take to become ready (loading the network included)."""
     stop_timeout_s: float = 60.0

@@ -201,7 +201,9 @@ class TrackerNode:
 
     def _keyframe_added(self, kf_id: int, index: int, timestamp: float, intrinsics: list[float] | None,
                         nk: NewKeyframe) -> KeyframeAdded:
-        arrays = dict(rgb=nk.rgb, pointmap=nk.pointmap, conf=nk.conf) if self.send_keyframe_arrays else {}
+        # copies: the message is sent zero-copy after this returns, while the frontend may fuse into its maps
+        arrays = (dict(rgb=np.array(nk.rgb), pointmap=np.array(nk.pointmap), conf=np.array(nk.conf))
+                  if self.send_keyframe_arrays else {})
         return KeyframeAdded(kf_id=kf_id, frame_index=index, timestamp=timestamp,
                              T_world_cam=np.asarray(nk.T_world_cam, np.float64), intrinsics=intrinsics, **arrays)
 

@@ -207,3 +207,16 @@ def test_checkpoint_that_is_not_mast3r_is_exit_2(tmp_path, kitchen, capfd, singl
     assert code == 2, err
     assert "checkpoint" in err.lower()
     _no_traceback(err)
+
+
+@pytest.mark.slow
+def test_hung_tuner_is_noticed_by_heartbeats_and_killed(tmp_path, kitchen, capfd):
+    """SIGSTOP: the process is alive but silent; after worker_timeout_s the app kills it and goes on."""
+    out = tmp_path / "out"
+    cfg = write_config(tmp_path / "c.yaml", worker_timeout_s=5.0)
+    code = run_app(_run_args(kitchen, out, cfg, n=80), env=SLOW, during=_kill("tuner", signal.SIGSTOP))
+    err = capfd.readouterr().err
+    assert code == 0, err
+    assert "tuner process sent nothing for 5 s" in err and "tuner process died" in err
+    assert summary(out)["frames"] == 80
+    _no_traceback(err)
