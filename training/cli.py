@@ -43,7 +43,12 @@ class PoolCommand:
     capacity: int = 12000
     """Number of pairs."""
     family: str = "train"
-    """Scene family: train, stripes or lowtex."""
+    """Scene family: train, stripes or lowtex (box rooms); with ``--source synth`` a synth family (apartment,
+    office, workshop; held out: neon, lowtex)."""
+    source: str = "boxes"
+    """Where pairs come from: ``boxes`` (training/render.py) or ``synth`` (frame pairs of synth camera paths)."""
+    max_gap: int = 20
+    """With ``--source synth``: largest frame gap of a pair (30 frames/s paths)."""
     seed: int = 1
     """Base seed (use different seeds for training and held-out pools)."""
     threads: int = 1
@@ -158,14 +163,26 @@ def _run_pool(cmd: PoolCommand) -> int:
     import torch
 
     from training.pool import generate_pool
+    from training.synth_pairs import SynthSource, synth_pair_config
 
     torch.set_num_threads(cmd.threads)
+    if cmd.source not in ("boxes", "synth"):
+        raise BadInput(f"--source must be boxes or synth, got {cmd.source!r}")
+    synth = None
+    pairs = cmd.pairs
     try:
-        scene = SceneConfig(family=cmd.family)
-    except ValueError as exc:
+        if cmd.source == "synth":
+            synth = SynthSource(family=cmd.family, max_gap=cmd.max_gap)
+            synth.check()
+            pairs = synth_pair_config(cmd.pairs.width, cmd.pairs.height, noise=cmd.pairs.noise,
+                                      min_overlap=cmd.pairs.min_overlap)
+            scene = SceneConfig()
+        else:
+            scene = SceneConfig(family=cmd.family)
+    except (ValueError, KeyError) as exc:
         raise BadInput(str(exc)) from None
-    n = generate_pool(cmd.out, capacity=cmd.capacity, scene=scene, pairs=cmd.pairs, seed=cmd.seed, progress=True,
-                      workers=cmd.workers)
+    n = generate_pool(cmd.out, capacity=cmd.capacity, scene=scene, pairs=pairs, seed=cmd.seed, progress=True,
+                      workers=cmd.workers, synth=synth)
     print(f"pool {cmd.out}: {n} pairs")
     return 0
 

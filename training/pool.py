@@ -3,7 +3,7 @@
 Layout of a pool folder::
 
     meta.json        {"format": "online3r-pair-pool", "version": 1, "capacity": N, "count": n, "seed": s,
-                      "scene": {...SceneConfig}, "pairs": {...PairConfig}}
+                      "scene": {...SceneConfig}, "pairs": {...PairConfig}, "synth": null | {...SynthSource}}
     rgb.npy          [N, 2, H, W, 3] uint8
     depth.npy        [N, 2, H, W]    float32, metres
     pose.npy         [N, 4, 4]       float32, T_c1_c2
@@ -24,6 +24,7 @@ import torch
 
 from training.pairs import PairConfig, PairSampler
 from training.scenes import SceneConfig
+from training.synth_pairs import SynthSource, render_synth_chunk
 
 FORMAT = "online3r-pair-pool"
 VERSION = 1
@@ -50,9 +51,11 @@ def read_meta(folder: str | Path) -> dict:
     return meta
 
 
-def _render_chunk(args: tuple[SceneConfig, PairConfig, int, int, int]) -> dict[str, np.ndarray]:
+def _render_chunk(args: tuple[SceneConfig, PairConfig, int, int, int, SynthSource | None]) -> dict[str, np.ndarray]:
     """Render pairs ``[start, stop)`` of a pool (pair ``i`` from the sampler of chunk ``i // CHUNK``)."""
-    scene, pairs, seed, start, stop = args
+    scene, pairs, seed, start, stop, synth = args
+    if synth is not None:
+        return render_synth_chunk(synth, pairs, seed=seed * 1_000_003 + start // CHUNK, n=stop - start)
     sampler = PairSampler(scene, pairs, seed=seed * 1_000_003 + start // CHUNK)
     out: dict[str, list] = {"rgb": [], "depth": [], "pose": [], "difficulty": []}
     for _ in range(start, stop):
@@ -65,8 +68,10 @@ def _render_chunk(args: tuple[SceneConfig, PairConfig, int, int, int]) -> dict[s
 
 
 def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pairs: PairConfig, seed: int,
-                  progress: bool = False, workers: int = 1) -> int:
+                  progress: bool = False, workers: int = 1, synth: SynthSource | None = None) -> int:
     """Fill ``folder`` up to ``capacity`` pairs, resuming an existing pool with the same settings.
+
+    Pairs come from the box-room renderer (``scene``) or, with ``synth``, from ``synth`` camera paths.
 
     ``workers > 1`` renders chunks in that many processes (the result is identical to one process). Returns the
     number of valid pairs. Raises :class:`PoolError` if the folder holds a pool made with other settings.
@@ -77,10 +82,11 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
     folder.mkdir(parents=True, exist_ok=True)
     h, w = pairs.height, pairs.width
     meta = {"format": FORMAT, "version": VERSION, "capacity": int(capacity), "count": 0, "seed": int(seed),
-            "scene": asdict(scene), "pairs": asdict(pairs)}
+            "scene": asdict(scene), "pairs": asdict(pairs), "synth": asdict(synth) if synth else None}
     if _meta_path(folder).is_file():
         old = read_meta(folder)
-        same = all(json.dumps(old[k]) == json.dumps(meta[k]) for k in ("capacity", "seed", "scene", "pairs"))
+        same = all(json.dumps(old.get(k)) == json.dumps(meta[k])
+                   for k in ("capacity", "seed", "scene", "pairs", "synth"))
         if not same:
             raise PoolError(f"{folder} holds a pool made with other settings; use a new folder")
         meta["count"] = int(old["count"])
@@ -96,7 +102,7 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=capacity, initial=start, desc="pool", unit="pair")
-    jobs = [(scene, pairs, seed, c, min(c + CHUNK, capacity)) for c in range(start, capacity, CHUNK)]
+    jobs = [(scene, pairs, seed, c, min(c + CHUNK, capacity), synth) for c in range(start, capacity, CHUNK)]
     if workers > 1:
         import multiprocessing as mp
 
@@ -107,7 +113,7 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
         executor = None
         results = map(_render_chunk, jobs)
     try:
-        for (_, _, _, chunk_start, stop), chunk in zip(jobs, results, strict=True):
+        for (_, _, _, chunk_start, stop, _), chunk in zip(jobs, results, strict=True):
             for name, a in arrays.items():
                 a[chunk_start:stop] = chunk[name]
                 a.flush()

@@ -73,3 +73,24 @@ def test_curriculum_limits_difficulty():
     idx = select_indices(diff, 0.2, 50, torch.Generator().manual_seed(0))
     assert set(idx.tolist()) <= {0, 3}
     assert set(select_indices(diff, 0.01, 5, torch.Generator().manual_seed(0)).tolist()) <= {0, 1, 2, 3}
+
+
+def test_synth_pool_pairs_have_consistent_ground_truth(tmp_path):
+    from training.synth_pairs import SynthSource, synth_pair_config
+
+    folder = tmp_path / "synth"
+    generate_pool(folder, capacity=3, scene=SceneConfig(), pairs=synth_pair_config(), seed=5,
+                  synth=SynthSource(family="apartment", max_gap=10))
+    pool = PairPool(folder)
+    assert pool.meta["synth"]["family"] == "apartment" and len(pool) == 3
+    assert abs(pool.pairs.focal - 100.46) < 0.01  # synth's 65-degree camera at 128 px
+    b = make_batch(pool.batch(np.arange(3)), pool, augment=AugmentConfig(swap=False, flip=False, jitter=0.0),
+                   gen=torch.Generator().manual_seed(0))
+    corr = b["corr"]
+    ok = corr >= 0
+    assert float(ok.float().mean()) >= 0.3
+    i1 = b["img1"].permute(0, 2, 3, 1).reshape(3, -1, 3)
+    i2 = b["img2"].permute(0, 2, 3, 1).reshape(3, -1, 3)
+    c1 = torch.gather(i1, 1, corr.clamp(min=0)[..., None].expand(-1, -1, 3))
+    assert float((c1 - i2).abs()[ok].mean()) < 0.3 * float((i1 - i2.roll(1, 0)).abs().mean())
+    assert ((pool.difficulty > 0) & (pool.difficulty <= 1)).all()
