@@ -175,3 +175,16 @@ def test_inline_run_is_deterministic(toy: ToyNet, kitchen_small: list[torch.Tens
             run_inline(kitchen_small[:7], tuner=tuner, keyframe_every=2)
         outs.append(tuner.latest.prompt)
     assert torch.equal(outs[0], outs[1])
+
+
+def test_paper_configuration_runs(toy: ToyNet, kitchen_small: list[torch.Tensor]) -> None:
+    tuner = PromptTuner(toy, config=TuningConfig.paper(n_tokens=4, iters_per_keyframe=2, lr=1e-2))
+    res = run_inline(kitchen_small[:7], tuner=tuner, keyframe_every=2)
+    assert tuner.version == 3 and all(s.discarded == 0 for s in res.stats)
+    # Σ_z reduction: the loss scales with the number of pixels (32 x 32 here)
+    mean_cfg = TuningConfig(n_tokens=4)
+    s = tuner.sample_for(3)
+    with torch.no_grad():
+        paper = consistency_losses(toy, tuner.latest.prompt, s, config=tuner.config)
+        mean = consistency_losses(toy, tuner.latest.prompt, s, config=mean_cfg)
+    assert float(paper.global_) == pytest.approx(32 * 32 * float(mean.global_), rel=1e-5)
