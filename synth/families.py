@@ -57,6 +57,8 @@ class Family:
     """Saturation range of the light colours (0 = white)."""
     shadows: bool
     """Whether boxes cast shadows from the point lights."""
+    tables: float = 0.0
+    """Probability that an object is a table (a thin top on four legs) instead of a block."""
 
 
 FAMILIES: dict[str, Family] = {f.name: f for f in [
@@ -67,7 +69,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in [
         contrast=(0.5, 1.0), grain=0.03, tile_size=(0.6, 1.4),
         room_size=(3.5, 5.0), room_height=(2.4, 2.8), n_boxes=(4, 8), box_footprint=(0.4, 1.2),
         box_height=(0.4, 1.1), floating=0.15, ambient=(0.25, 0.4), light_intensity=(0.8, 1.1), n_lights=(1, 1),
-        light_hues=((0.06, 0.12),), light_saturation=(0.05, 0.25), shadows=True),
+        light_hues=((0.06, 0.12),), light_saturation=(0.05, 0.25), shadows=True, tables=0.3),
     Family(
         name="office", held_out=False, description="cool offices: checkers, stripes and noise, many small desks",
         palette=Palette(hues=((0.48, 0.66),), saturation=(0.05, 0.5), value=(0.4, 0.95)),
@@ -75,7 +77,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in [
         contrast=(0.4, 0.9), grain=0.02, tile_size=(0.4, 1.0),
         room_size=(4.5, 7.0), room_height=(2.6, 3.2), n_boxes=(7, 12), box_footprint=(0.3, 0.9),
         box_height=(0.5, 0.9), floating=0.05, ambient=(0.4, 0.55), light_intensity=(0.5, 0.8), n_lights=(2, 2),
-        light_hues=((0.5, 0.65),), light_saturation=(0.0, 0.1), shadows=False),
+        light_hues=((0.5, 0.65),), light_saturation=(0.0, 0.1), shadows=False, tables=0.4),
     Family(
         name="workshop", held_out=False, description="earthy workshops: rough noise, tall crates, one hard light",
         palette=Palette(hues=((0.04, 0.13),), saturation=(0.1, 0.6), value=(0.25, 0.8)),

@@ -2,7 +2,8 @@
 
 Every surface point belongs to a *face*: room faces ``0..5`` (x-, x+, y-, y+, floor, ceiling), then six faces
 per box ``6 + 6k + 2*axis + (positive side)`` in the box's own axes. Faces map to albedo textures (room face ``f``
--> texture ``f``; box ``k`` sides -> ``6 + 2k``, top/bottom -> ``6 + 2k + 1``) that tile every ``tile_size``
+-> texture ``f``; box ``k`` sides -> ``box_texture[k]``, top/bottom -> ``box_texture[k] + 1``; the parts of one
+object share their textures) that tile every ``tile_size``
 metres, and to a per-face *light map* baked once per scene (ambient + point lights with distance falloff and box
 shadows; Lambertian, hence view-independent: a surface point has the same colour in every frame).
 
@@ -41,12 +42,13 @@ class Hits:
     """Normalised face coordinates in ``[0, 1]^2`` ``[R, 2]`` (for the light map)."""
 
 
-def face_texture_table(n_boxes: int, device: torch.device | str = "cpu") -> torch.Tensor:
-    """Texture index of every face ``[6 + 6N]`` int64."""
+def face_texture_table(box_texture: torch.Tensor, device: torch.device | str = "cpu") -> torch.Tensor:
+    """Texture index of every face ``[6 + 6N]`` int64, from each box's first texture index ``[N]``."""
+    n_boxes = int(box_texture.shape[0])
     room = torch.arange(6)
-    k = torch.arange(n_boxes).repeat_interleave(6)
+    first = torch.as_tensor(box_texture, dtype=torch.long).repeat_interleave(6)
     axis = torch.arange(6).repeat(n_boxes) // 2
-    boxes = 6 + 2 * k + (axis == 2).long()
+    boxes = first + (axis == 2).long()
     return torch.cat([room, boxes]).to(device)
 
 

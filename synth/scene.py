@@ -58,11 +58,13 @@ class Scene:
     """Box half extents ``[N, 3]`` in the box's own axes."""
     box_yaw: np.ndarray
     """Box rotation about the world z axis ``[N]``, radians."""
+    box_texture: np.ndarray
+    """Index of box ``k``'s side texture ``[N]`` int (its top/bottom texture is the next one)."""
     textures: np.ndarray
-    """Albedo textures ``float32 [6 + 2N, T, T, 3]``: room faces (x-, x+, y-, y+, floor, ceiling), then per box its
-    sides and its top/bottom (see :mod:`synth.raycast` for the face numbering)."""
+    """Albedo textures ``float32 [6 + 2M, T, T, 3]``: room faces (x-, x+, y-, y+, floor, ceiling), then per object
+    (a block, or all parts of a table) its sides and its top/bottom (see :mod:`synth.raycast`)."""
     tile_size: np.ndarray
-    """Metres per texture tile ``[6 + 2N]``."""
+    """Metres per texture tile ``[6 + 2M]``."""
     light_pos: np.ndarray
     """Point-light positions ``[L, 3]``, world."""
     light_rgb: np.ndarray
@@ -98,7 +100,7 @@ class Scene:
                 "room": f(self.room), "box_centre": f(self.box_centre), "box_half": f(self.box_half),
                 "box_R": f(self.box_rotation()), "textures": f(self.textures), "tile_size": f(self.tile_size),
                 "light_pos": f(self.light_pos), "light_rgb": f(self.light_rgb), "ambient": f(self.ambient),
-                "face_texture": face_texture_table(self.n_boxes, device),
+                "face_texture": face_texture_table(torch.as_tensor(self.box_texture), device),
             }
             with torch.no_grad():
                 T["lightmaps"] = bake_lightmaps(T, shadows=self.shadows)
@@ -154,12 +156,16 @@ def build_scene(*, seed: int, family: str = "apartment") -> Scene:
                    height=float(min(rng.uniform(1.1, 1.6), L[2] - 0.5)))
     walk_pts = walk.points(256)
     n_target = int(rng.integers(fam.n_boxes[0], fam.n_boxes[1] + 1))
-    centres, halves, yaws = [], [], []
+    centres, halves, yaws, groups = [], [], [], []
+    n_groups = 0
     tries = 0
-    while len(centres) < n_target and tries < 400:
+    while n_groups < n_target and tries < 400:
         tries += 1
+        table = rng.random() < fam.tables
         half = np.array([rng.uniform(*fam.box_footprint), rng.uniform(*fam.box_footprint),
                          rng.uniform(*fam.box_height)]) / 2
+        if table:
+            half = np.array([max(half[0] * 1.2, 0.3), max(half[1] * 1.2, 0.3), rng.uniform(0.34, 0.39)])
         yaw = float(rng.uniform(0, np.pi)) if rng.random() < 0.7 else 0.0
         r = float(np.hypot(half[0], half[1]))
         if rng.random() < 0.5:  # against a wall
@@ -171,19 +177,39 @@ def build_scene(*, seed: int, family: str = "apartment") -> Scene:
         else:
             pos = [rng.uniform(r, L[0] - r), rng.uniform(r, L[1] - r)]
         z = half[2]
-        if rng.random() < fam.floating:
+        if not table and rng.random() < fam.floating:
             z = rng.uniform(half[2] + 0.3, max(half[2] + 0.31, L[2] - half[2] - 0.2))
         centre = np.array([pos[0], pos[1], z])
         if np.any(centre[:2] - r < 0) or np.any(centre[:2] + r > L[:2]) or centre[2] + half[2] > L[2]:
             continue
         if not _box_clear_of(walk_pts, centre, half, yaw, WALKWAY_CLEARANCE):
             continue
-        centres.append(centre)
-        halves.append(half)
-        yaws.append(yaw)
+        if table:  # a 4 cm top on four 5 cm legs, all turned by the same yaw
+            top_h, leg = 0.02, 0.025
+            height = 2 * half[2]
+            parts = [(np.array([0.0, 0.0, height - top_h]), np.array([half[0], half[1], top_h]))]
+            leg_half = np.array([leg, leg, (height - 2 * top_h) / 2])
+            for sx in (-1, 1):
+                for sy in (-1, 1):
+                    parts.append((np.array([sx * (half[0] - 2 * leg), sy * (half[1] - 2 * leg), leg_half[2]]),
+                                  leg_half))
+            c, s_ = np.cos(yaw), np.sin(yaw)
+            for off_local, h in parts:
+                off_world = np.array([c * off_local[0] - s_ * off_local[1], s_ * off_local[0] + c * off_local[1],
+                                      off_local[2]])
+                centres.append(np.array([pos[0], pos[1], 0.0]) + off_world)
+                halves.append(h)
+                yaws.append(yaw)
+                groups.append(n_groups)
+        else:
+            centres.append(centre)
+            halves.append(half)
+            yaws.append(yaw)
+            groups.append(n_groups)
+        n_groups += 1
     n = len(centres)
     tex, tiles = [], []
-    for _ in range(6 + 2 * n):
+    for _ in range(6 + 2 * n_groups):
         tex.append(make_texture(rng, kind=_pick_kind(rng, fam), palette=fam.palette, size=TEXTURE_SIZE,
                                 contrast=float(rng.uniform(*fam.contrast)), grain=fam.grain))
         tiles.append(rng.uniform(*fam.tile_size))
@@ -198,5 +224,6 @@ def build_scene(*, seed: int, family: str = "apartment") -> Scene:
     amb = np.full(3, rng.uniform(*fam.ambient))
     return Scene(seed=int(seed), family=family, room=L, box_centre=np.asarray(centres).reshape(n, 3),
                  box_half=np.asarray(halves).reshape(n, 3), box_yaw=np.asarray(yaws, dtype=np.float64).reshape(n),
+                 box_texture=6 + 2 * np.asarray(groups, dtype=np.int64).reshape(n),
                  textures=np.stack(tex).astype(np.float32), tile_size=np.asarray(tiles), light_pos=light_pos,
                  light_rgb=np.asarray(lights), ambient=amb, shadows=fam.shadows, walkway=walk)

@@ -92,3 +92,17 @@ def test_textures_tile_and_bad_kind():
         assert border < 3 * inner + 1e-3
     with pytest.raises(ValueError, match="unknown texture kind"):
         make_texture(rng, kind="marble", palette=pal)
+
+
+def test_tables_are_tops_on_legs_sharing_textures():
+    s = build_scene(seed=2, family="office")
+    tops = np.nonzero(np.isclose(s.box_half[:, 2], 0.02))[0]
+    assert len(tops) >= 1
+    k = int(tops[0])
+    legs = list(range(k + 1, k + 5))
+    assert np.all(s.box_half[legs, 0] < 0.03)  # thin legs
+    np.testing.assert_allclose(s.box_centre[legs, 2] - s.box_half[legs, 2], 0.0, atol=1e-9)  # on the floor
+    top_bottom = s.box_centre[k, 2] - s.box_half[k, 2]
+    np.testing.assert_allclose(s.box_centre[legs, 2] + s.box_half[legs, 2], top_bottom, atol=1e-9)  # carry the top
+    assert len(set(s.box_texture[[k, *legs]].tolist())) == 1
+    assert s.textures.shape[0] == 6 + 2 * len(set(s.box_texture.tolist()))
