@@ -97,6 +97,7 @@ class BackendNode:
         self.queue: deque[int] = deque()
         self.pending_reloc: RelocRequest | None = None
         self.reloc_candidates: dict[int, list[int]] = {}
+        self.dirty: set[int] = set()
         self.version = 0
         self.info: dict[str, Any] = {}
 
@@ -161,15 +162,38 @@ class BackendNode:
             self.queue.append(msg.kf_id)
         elif isinstance(msg, KeyframeUpdated):
             if 0 <= msg.kf_id < len(self.store):
-                a = self._arrays(msg.kf_id, msg)
-                self.store.update_map(msg.kf_id, init_map(torch.from_numpy(a["pointmap"]).reshape(-1, 3).float(),
-                                                          torch.from_numpy(a["conf"]).reshape(-1).float()))
+                if msg.pointmap is not None and msg.conf is not None:
+                    self._set_map(msg.kf_id, msg.pointmap, msg.conf)
+                    self.dirty.discard(msg.kf_id)
+                else:
+                    self.dirty.add(msg.kf_id)  # read from the buffer before the next solve
         elif isinstance(msg, RelocRequest):
             self.pending_reloc = msg
         return []
 
+    def _set_map(self, kf_id: int, pointmap: np.ndarray, conf: np.ndarray) -> None:
+        self.store.update_map(kf_id, init_map(torch.from_numpy(np.array(pointmap)).reshape(-1, 3).float(),
+                                              torch.from_numpy(np.array(conf)).reshape(-1).float()))
+
+    def _refresh(self) -> None:
+        """Re-read the fused maps the tracker changed (shared keyframe buffer); skipped without a buffer."""
+        if not self.dirty:
+            return
+        try:
+            buf = self._buffer()
+        except Exception as exc:  # no buffer (remote backend without map updates): keep the maps we have
+            log.debug("backend: keyframe buffer unavailable (%s); using the maps from KeyframeAdded", exc)
+            buf = None
+        if buf is not None:
+            for k in sorted(self.dirty):
+                a = buf.read(k, "pointmap", "conf")
+                self._set_map(k, a["pointmap"], a["conf"])
+        self.dirty.clear()
+
     def step(self) -> list[Message]:
         """One unit of work: answer the pending relocalisation, else join and optimise one queued keyframe."""
+        if self.pending_reloc is not None or self.queue:
+            self._refresh()
         if self.pending_reloc is not None:
             req, self.pending_reloc = self.pending_reloc, None
             return self._reloc(req)

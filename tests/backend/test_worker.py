@@ -110,3 +110,37 @@ def test_node_without_predictor_keeps_tracked_poses():
     (res,) = (node.handle(RelocRequest(index=3, timestamp=0.1, rgb=rgb)) or node.step())
     assert isinstance(res, RelocResult) and not res.success
     assert torch.is_tensor(node.store.poses())
+
+
+def test_node_reads_maps_from_and_writes_poses_to_the_shared_buffer(tmp_path):
+    from ipc.keyframe_buffer import KeyframeBuffer, default_layout
+
+    frames = make_frames(circle_poses(48, turns=0.8))[:16]
+    K = default_intrinsics(48, 36)
+    oracle = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
+    store = KeyframeStore()
+    tr = Tracker(oracle, keyframes=store, intrinsics=K)
+    for f in frames:
+        tr.step(f)
+    (tmp_path / "kf").mkdir(mode=0o700)
+    buf = KeyframeBuffer.create(tmp_path / "kf", fields=default_layout(height=36, width=48))
+    by_id = _ByFrameId(oracle, frames)
+    node = BackendNode(make_predictor=lambda _K: by_id, keyframe_dir=str(tmp_path / "kf"),
+                       tokens=lambda _p: _TokensByFrameId(OracleTokens(K), by_id.frames))
+    out = []
+    for i in range(len(store)):
+        kf = store[i]
+        buf.append(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(36, 48, 3).numpy() * 2.0,
+                   conf=kf.average_conf().reshape(36, 48).numpy(), n_fused=1, frame_index=kf.frame_id,
+                   timestamp=kf.timestamp, intrinsics=np.full(4, np.nan), T_world_cam=kf.T_WC.numpy())
+        node.handle(KeyframeAdded(kf_id=i, frame_index=kf.frame_id, timestamp=kf.timestamp,
+                                  T_world_cam=kf.T_WC.numpy()))
+        # The tracker fused a new map into the buffer (here: the true scale back); the message has no arrays.
+        buf.write(i, pointmap=kf.X.reshape(36, 48, 3).numpy())
+        node.handle(KeyframeUpdated(kf_id=i, n_fused=2))
+        out += node.step()
+    assert torch.allclose(node.store[0].X, store[0].X)  # the update was read before solving
+    last = [m for m in out if isinstance(m, PosesUpdated)][-1]
+    np.testing.assert_allclose(buf.poses(), last.T_world_cam)
+    node.close()
+    buf.close()
