@@ -12,8 +12,9 @@
   candidates instead of to the previous keyframe.
 
 Relocalisation is answered before queued keyframes (the tracker is waiting for it); one unit of work per ``step``.
-The predictor is the network (``frontend.network.make_predictor``); the oracle needs depth and ground truth, which
-keyframe messages do not carry, so with ``--predictor oracle`` the node keeps poses as tracked and says so.
+The predictor is the network (``frontend.network.make_predictor``) or the oracle; the oracle needs each keyframe's
+depth and ground-truth pose, read from optional ``depth`` / ``T_world_cam_gt`` message fields; when the messages do
+not carry them the node keeps the poses as tracked and says so in its summary (it never stops the run).
 """
 
 from __future__ import annotations
@@ -98,6 +99,8 @@ class BackendNode:
         self.pending_reloc: RelocRequest | None = None
         self.reloc_candidates: dict[int, list[int]] = {}
         self.dirty: set[int] = set()
+        self.oracle = False
+        """True for ``--predictor oracle`` runs (keyframes then need depth and ground truth)."""
         self.version = 0
         self.info: dict[str, Any] = {}
 
@@ -154,11 +157,16 @@ class BackendNode:
                 return []
             state = init_map(torch.from_numpy(a["pointmap"]).reshape(-1, 3).float(),
                              torch.from_numpy(a["conf"]).reshape(-1).float())
+            depth, gt = _oracle_inputs(msg)
             self.store.append(Keyframe(frame_id=msg.frame_index, timestamp=msg.timestamp, rgb=rgb,
                                        img=rgb_to_input(rgb), T_WC=torch.from_numpy(np.array(msg.T_world_cam)),
-                                       X=state.X, C=state.C))
+                                       X=state.X, C=state.C, depth=depth, T_WC_gt=gt))
             if self.backend is None and not self.disabled_reason:
                 self._build(msg, (H, W))
+            if self.oracle and (depth is None or gt is None) and self.backend is not None:
+                self.backend, self.disabled_reason = None, "the oracle predictor needs depth and ground truth, " \
+                    "which these keyframe messages do not carry"
+                log.warning("backend disabled: %s", self.disabled_reason)
             self.queue.append(msg.kf_id)
         elif isinstance(msg, KeyframeUpdated):
             if 0 <= msg.kf_id < len(self.store):
@@ -220,7 +228,8 @@ class BackendNode:
         if self.backend is None or self.predictor is None:
             return [RelocResult(index=req.index, success=False)]
         rgb = torch.from_numpy(np.array(req.rgb))
-        frame = Frame(frame_id=req.index, timestamp=req.timestamp, rgb=rgb)
+        depth, gt = _oracle_inputs(req)
+        frame = Frame(frame_id=req.index, timestamp=req.timestamp, rgb=rgb, depth=depth, T_WC_gt=gt)
         try:
             p = self.predictor.mono(frame)
         except Exception as exc:
@@ -251,15 +260,48 @@ class BackendNode:
             self.store.buffer = None
 
 
-def _network_predictor(config: dict) -> Any:
+def _oracle_inputs(msg: Message) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Optional ``depth [H, W]`` and ``T_world_cam_gt`` (Sim(3) ``[8]`` or ``[4, 4]``) of a message, for oracle
+    runs (read only if the schema carries them)."""
+    depth = getattr(msg, "depth", None)
+    gt = getattr(msg, "T_world_cam_gt", None)
+    d = None if depth is None else torch.from_numpy(np.array(depth, np.float32))
+    g = None
+    if gt is not None:
+        from geometry import sim3
+
+        g = torch.from_numpy(np.array(gt, np.float64))
+        g = sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
+    return d, g
+
+
+def _predictor_factory(config: dict) -> Any:
+    """``(intrinsics) -> Predictor``: the network adapter, or the oracle (needs intrinsics)."""
+    kind = config.get("model", {}).get("predictor", "network")
+
     def make(K: Intrinsics | None) -> Predictor | None:
-        if config.get("model", {}).get("predictor", "network") != "network":
-            raise ValueError("the oracle predictor needs depth and ground truth, which keyframe messages do not carry")
+        if kind == "oracle":
+            if K is None:
+                raise ValueError("the oracle predictor needs the working-resolution intrinsics")
+            from frontend.predictor import OraclePredictor
+
+            return OraclePredictor(K)
         from frontend.network import make_predictor  # the frontend's network adapter
 
         return make_predictor(config, K)
 
     return make
+
+
+def _tokens_for(predictor: Any) -> TokenSource:
+    """Frozen encoder tokens when the predictor exposes its network (``net`` or ``model``), else pooled
+    descriptors of the predictor's own-view prediction."""
+    from backend.backend import EncoderTokens, PredictionTokens
+
+    net = getattr(predictor, "net", None) or getattr(predictor, "model", None)
+    if net is not None and hasattr(net, "encode"):
+        return EncoderTokens(net)
+    return PredictionTokens(predictor)
 
 
 def make_node(spec: Any) -> BackendNode:
@@ -268,7 +310,10 @@ def make_node(spec: Any) -> BackendNode:
     device = cfg.get("model", {}).get("device", "cpu")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    return BackendNode(make_predictor=_network_predictor(cfg), keyframe_dir=spec.keyframe_dir, device=device)
+    node = BackendNode(make_predictor=_predictor_factory(cfg), keyframe_dir=spec.keyframe_dir, device=device,
+                       tokens=_tokens_for)
+    node.oracle = cfg.get("model", {}).get("predictor", "network") == "oracle"
+    return node
 
 
 def run_worker(spec: Any) -> int:

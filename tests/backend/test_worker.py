@@ -104,9 +104,10 @@ def test_node_without_predictor_keeps_tracked_poses():
     node = make_node(spec)
     rgb = np.zeros((32, 48, 3), np.uint8)
     msg = KeyframeAdded(kf_id=0, frame_index=0, timestamp=0.0, T_world_cam=np.array([0, 0, 0, 0, 0, 0, 1, 1.0]),
-                        rgb=rgb, pointmap=np.ones((32, 48, 3), np.float32), conf=np.ones((32, 48), np.float32))
+                        rgb=rgb, pointmap=np.ones((32, 48, 3), np.float32), conf=np.ones((32, 48), np.float32),
+                        intrinsics=[40.0, 40.0, 23.5, 15.5])
     assert node.handle(msg) == [] and node.step() == []
-    assert "oracle" in node.summary()["disabled"]
+    assert "depth and ground truth" in node.summary()["disabled"]
     (res,) = (node.handle(RelocRequest(index=3, timestamp=0.1, rgb=rgb)) or node.step())
     assert isinstance(res, RelocResult) and not res.success
     assert torch.is_tensor(node.store.poses())
