@@ -119,6 +119,8 @@ class CardCommand:
     """Evaluation results as ``NAME=FILE.json`` (the first one decides the verdicts)."""
     log: str = "runs/demo/log.jsonl"
     """The run's learning-curve log."""
+    tracks: tuple[str, ...] = ()
+    """Stage-2 results of ``online3r-train-demo track --json`` as ``NAME=FILE.json``."""
     hardware: str = "a shared 2-core CPU (torch 1 thread)"
     """Where training ran, in words."""
     notes: str | None = None
@@ -260,17 +262,22 @@ def _run_track(cmd: TrackCommand) -> int:
 def _run_card(cmd: CardCommand) -> int:
     from training.model_card import write_model_card
 
-    evals = {}
-    for item in cmd.evals:
-        name, sep, path = item.partition("=")
-        if not sep or not name or not Path(path).is_file():
-            raise BadInput(f"--evals entries must be NAME=FILE.json with an existing file, got {item!r}")
-        evals[name] = path
+    def named(items: tuple[str, ...], flag: str) -> dict[str, str]:
+        found = {}
+        for item in items:
+            name, sep, path = item.partition("=")
+            if not sep or not name or not Path(path).is_file():
+                raise BadInput(f"{flag} entries must be NAME=FILE.json with an existing file, got {item!r}")
+            found[name] = path
+        return found
+
+    evals = named(cmd.evals, "--evals")
+    tracks = named(cmd.tracks, "--tracks")
     for path in (cmd.weights, Path(cmd.weights).with_suffix(".json"), cmd.log):
         if not Path(path).is_file():
             raise BadInput(f"file not found: {path}")
     out = write_model_card(cmd.out, weights=cmd.weights, evals=evals, log=cmd.log, hardware=cmd.hardware,
-                           notes=cmd.notes, commands=cmd.commands)
+                           notes=cmd.notes, commands=cmd.commands, tracks=tracks)
     print(f"wrote {out}")
     return 0
 

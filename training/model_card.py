@@ -51,8 +51,33 @@ def _curve(rows: list[dict], keys: tuple[str, ...], max_rows: int) -> list[str]:
     return lines
 
 
+def _stage2(tracks: dict[str, dict]) -> list[str]:
+    out = ["## Stage 2: tracking (frontend tracker, no backend)", "",
+           "ATE RMSE after Sim(3) alignment over the frames tracked before the first failure, as a percentage of the "
+           "ground-truth length of those frames (`online3r-train-demo track`). Target: <= 5 % on held-out sequences.",
+           "", "| run | frames fed | tracked | keyframes | ATE (m) | length (m) | ATE % |",
+           "|---|---|---|---|---|---|---|"]
+    for name, t in tracks.items():
+        out.append(f"| {name} | {t['frames']} | {t['tracked']} | {t['keyframes']} | {_f(t['ate_rmse'], 4)} | "
+                   f"{_f(t['length'], 3)} | {_f(t['ate_pct'], 2)} |")
+    return out
+
+
+def _held_out(evals: dict[str, dict]) -> list[str]:
+    rows = []
+    for name, ev in evals.items():
+        p1 = ev.get("plane_view1_err", math.nan)
+        gain = 1 - ev["view1_err"] / p1 if p1 and not math.isnan(p1) else math.nan
+        rows.append(f"{name}: view-1 error {_f(ev['view1_err'])} vs plane {_f(p1)} (improvement over the plane "
+                    f"{_f(100 * gain, 1)} %), rotation error {_f(ev['rot_err_mean'], 2)} deg")
+    return ["## Held-out family (for test-time prompt tuning)", "",
+            "Frozen network, same metrics, in-domain family first: " + "; ".join(rows) + ".",
+            "A split is only meaningful for prompt tuning once the in-domain figures clearly beat the plane "
+            "baselines; the numbers above state where this network stands."]
+
+
 def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict], log_rows: list[dict],
-                hardware: str, notes: str = "", commands: str = "") -> str:
+                hardware: str, notes: str = "", commands: str = "", tracks: dict[str, dict] | None = None) -> str:
     """The Markdown text of the model card."""
     cfg = weights_json["config"]
     tr = weights_json.get("training", {})
@@ -114,6 +139,10 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
         out += ["", f"Acceptance ({names[0]}): rotation <= {STAGE1_ROT_DEG} deg: {_yes(v['rotation'])}; view-2 "
                 f"<= {STAGE1_VIEW2:.0%}: {_yes(v['view2'])}; confidence informative: {_yes(v['confidence'])}; "
                 f"matching >= {MATCH_FRACTION:.0%}: {_yes(v['matching'])}."]
+    if tracks:
+        out += [""] + _stage2(tracks)
+    if len(evals) > 1:
+        out += [""] + _held_out(evals)
     out += ["", "## Learning curves", "", "Training rows (smoothed over each logging period):", ""]
     train_rows = [r for r in log_rows if "loss" in r and not r.get("val")]
     val_rows = [r for r in log_rows if r.get("val")]
@@ -130,7 +159,8 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
 
 
 def write_model_card(out: str | Path, *, weights: str | Path, evals: dict[str, str | Path], log: str | Path,
-                     hardware: str, notes: str | Path | None = None, commands: str | Path | None = None) -> Path:
+                     hardware: str, notes: str | Path | None = None, commands: str | Path | None = None,
+                     tracks: dict[str, str | Path] | None = None) -> Path:
     """Read the measured files and write the card to ``out``; returns its path."""
     w = Path(weights)
     meta = json.loads(w.with_suffix(".json").read_text())
@@ -138,7 +168,8 @@ def write_model_card(out: str | Path, *, weights: str | Path, evals: dict[str, s
     rows = [json.loads(line) for line in Path(log).read_text().splitlines() if line.strip()]
     text = render_card(weights_json=meta, weights_mb=w.stat().st_size / 1e6, evals=ev, log_rows=rows,
                        hardware=hardware, notes=Path(notes).read_text() if notes else "",
-                       commands=Path(commands).read_text() if commands else "")
+                       commands=Path(commands).read_text() if commands else "",
+                       tracks={n: json.loads(Path(p).read_text()) for n, p in (tracks or {}).items()})
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)

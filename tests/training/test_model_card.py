@@ -19,8 +19,11 @@ def test_card_states_the_measured_status():
     meta = {"config": {"patch_size": 16, "enc_embed_dim": 192, "enc_depth": 6, "enc_num_heads": 3,
                        "dec_embed_dim": 128, "dec_depth": 6, "dec_num_heads": 2, "dpt_layer_dims": [32, 64, 96, 128],
                        "dpt_feature_dim": 32, "desc_dim": 24}}
+    track = {"frames": 150, "tracked": 150, "keyframes": 9, "ate_rmse": 0.05, "length": 3.0, "ate_pct": 1.667}
     good = render_card(weights_json=meta, weights_mb=18.0, evals={"train": GOOD, "stripes": {**GOOD, "view1_err": 0.2}},
-                       log_rows=[], hardware="cpu")
+                       log_rows=[], hardware="cpu", tracks={"demo": track})
+    assert "| demo | 150 | 150 | 9 | 0.0500 | 3.000 | 1.67 |" in good
+    assert "stripes: view-1 error 0.200" in good
     assert "this network reaches stage 1" in good and "| view-1 rel. error | 0.050 | 0.200 |" in good
     bad = render_card(weights_json=meta, weights_mb=18.0, evals={"train": {**GOOD, "rot_err_mean": 9.0}},
                       log_rows=[], hardware="cpu")
