@@ -24,7 +24,7 @@ from model.config import MASt3RConfig
 from model.decoder import decode_tokens
 from model.encoder import PatchEmbed, encode_tokens
 from model.errors import ModelInputError
-from model.heads import CatMLPDPTHead
+from model.heads import CatMLPDPTHead, reg_dense_conf, reg_dense_depth
 from model.prompts import check_prompt, prompt_tag, zeros_prompt
 from model.views import Features, View
 
@@ -136,8 +136,6 @@ class MASt3R(nn.Module):
 
         Skips head 2 and the descriptor MLP (the test-time-tuning loss needs nothing else).
         """
-        from model.heads import reg_dense_conf, reg_dense_depth
-
         dec1, _ = self._decode(feat1, feat2)
         head = self.downstream_head1
         head_dtype = head.dpt.head[0].weight.dtype

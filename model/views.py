@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from model.errors import ModelInputError
+from model.rope import grid_positions
 
 
 @dataclass(frozen=True)
@@ -54,8 +55,6 @@ class Features:
     @property
     def pos(self) -> Tensor:
         """``[B, N, 2]`` int64 patch positions ``(y, x)``, row-major from ``(0, 0)`` (unshifted)."""
-        from model.rope import grid_positions
-
         pos = grid_positions(*self.grid, device=self.tokens.device)
         return pos.unsqueeze(0).expand(self.tokens.shape[0], -1, -1)
 

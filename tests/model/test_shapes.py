@@ -95,3 +95,18 @@ def test_cpu_bf16_autocast_keeps_heads_fp32():
     assert v1.pts3d.dtype == torch.float32 and torch.isfinite(v1.pts3d).all()
     ref1, _ = net.set_autocast(None).pair(_img(1, 32, 48), _img(1, 32, 48, seed=1))
     assert (v1.pts3d - ref1.pts3d).abs().max() <= 0.1 * ref1.pts3d.abs().max()
+
+
+def test_channels_last_dpt_same_values(small_net):
+    a, b = _img(1, 48, 64), _img(1, 48, 64, seed=1)
+    v_cl, _ = small_net.pair(a, b)
+    heads = (small_net.downstream_head1, small_net.downstream_head2)
+    try:
+        for h in heads:
+            h.dpt.channels_last = False
+        v_nchw, _ = small_net.pair(a, b)
+    finally:
+        for h in heads:
+            h.dpt.channels_last = True
+    torch.testing.assert_close(v_cl.pts3d, v_nchw.pts3d, rtol=1e-5, atol=1e-5 * float(v_nchw.pts3d.abs().max()))
+    assert small_net.downstream_head1.dpt.head[2].weight.is_contiguous(memory_format=torch.channels_last)
