@@ -216,18 +216,19 @@ def _bilinear(quad: torch.Tensor, base: torch.Tensor, x: torch.Tensor, n: int, *
     if wrap:
         x0 = torch.floor(x)
         f = x - x0
-        i0 = x0.long() % n
+        i0 = x0.to(torch.int64)
+        i0 = i0 & (n - 1) if n & (n - 1) == 0 else i0 % n  # power-of-two sizes wrap with a mask
     else:
         x = x.clamp(0, n - 1)
         x0 = torch.floor(x)
         f = x - x0
-        i0 = x0.long()
+        i0 = x0.to(torch.int64)
     c = quad.shape[1] // 4
     q = quad.index_select(0, base + i0[:, 1] * n + i0[:, 0])
     fu, fv = f[:, 0:1], f[:, 1:2]
-    top = q[:, :c] + fu * (q[:, c:2 * c] - q[:, :c])
-    bottom = q[:, 2 * c:3 * c] + fu * (q[:, 3 * c:] - q[:, 2 * c:3 * c])
-    return top + fv * (bottom - top)
+    top = torch.lerp(q[:, :c], q[:, c:2 * c], fu)
+    bottom = torch.lerp(q[:, 2 * c:3 * c], q[:, 3 * c:], fu)
+    return torch.lerp(top, bottom, fv)
 
 
 def shade(hits: Hits, T: dict) -> torch.Tensor:
@@ -238,7 +239,7 @@ def shade(hits: Hits, T: dict) -> torch.Tensor:
     albedo = _bilinear(T["textures_quad"], T["face_texture_base"].index_select(0, face), x, n, wrap=True)
     m = T["lightmap_size"]
     light = _bilinear(T["lightmaps_quad"], face * (m * m), hits.uv_face.reshape(-1, 2) * m - 0.5, m, wrap=False)
-    return albedo * light
+    return albedo.mul_(light)
 
 
 def face_points(T: dict, m: int = LIGHTMAP_SIZE) -> tuple[torch.Tensor, torch.Tensor]:
