@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from backend.backend import Backend, TokenSource
-from backend.config import BackendConfig
+from backend.config import BackendConfig, SolverConfig
 from frontend.fusion import MapState, init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
 from frontend.predictor import Predictor
@@ -36,6 +36,9 @@ from geometry.camera import Intrinsics
 from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
 
 log = logging.getLogger("online3r.backend")
+
+CPU_PIXELS_PER_EDGE = 2048
+"""Correspondences per directed edge the solve uses when the backend runs on a CPU."""
 
 
 class NodeKeyframeStore:
@@ -310,8 +313,12 @@ def make_node(spec: Any) -> BackendNode:
     device = cfg.get("model", {}).get("device", "cpu")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    node = BackendNode(make_predictor=_predictor_factory(cfg), keyframe_dir=spec.keyframe_dir, device=device,
-                       tokens=_tokens_for)
+    # On a CPU the solve uses at most CPU_PIXELS_PER_EDGE correspondences per directed edge (bench/backend.py);
+    # on a GPU every correspondence, as MASt3R-SLAM.
+    cap = None if str(device).startswith("cuda") else CPU_PIXELS_PER_EDGE
+    bcfg = BackendConfig(solver=SolverConfig(max_pixels_per_edge=cap))
+    node = BackendNode(make_predictor=_predictor_factory(cfg), config=bcfg, keyframe_dir=spec.keyframe_dir,
+                       device=device, tokens=_tokens_for)
     node.oracle = cfg.get("model", {}).get("predictor", "network") == "oracle"
     return node
 
