@@ -111,3 +111,15 @@ def test_cut_recovers_by_relocalisation_consistently():
     assert r.ate < 0.05
     assert err_post < 0.08
     assert ate(r.poses[post], gt[post]) < 0.05
+
+
+def test_encoder_tokens_with_the_real_network_class():
+    import model
+    from backend.backend import EncoderTokens
+    from frontend.keyframes import Frame
+
+    torch.manual_seed(0)
+    net = model.MASt3R(model.get_preset("test-small")).eval()
+    rgb = (torch.rand(32, 48, 3) * 255).to(torch.uint8)
+    t = EncoderTokens(net).tokens(Frame(frame_id=0, timestamp=0.0, rgb=rgb))
+    assert t.shape == (6, 64) and torch.isfinite(t).all()
