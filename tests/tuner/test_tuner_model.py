@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import load_frames
+from tuner_frames import load_frames
 
 import model
 from tuner.config import TuningConfig
