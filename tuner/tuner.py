@@ -131,8 +131,10 @@ class PromptTuner:
         """Register keyframe ``kf_id`` (ids increase with time) with its image ``[3, H, W]`` in [-1, 1] and, if
         already known, its fused pointmap ``[H, W, 3]`` (own camera frame) and confidence ``[H, W]``. A new id is
         queued for tuning (Algorithm 1 is triggered by every new keyframe); a known id only updates its data."""
-        kf = KeyframeData(kf_id=int(kf_id), image=image.detach(), pts=None if pts is None else pts.detach(),
-                          conf=None if conf is None else conf.detach())
+        dev = self._prompt.device  # stored where the network runs: no host-to-device copy per iteration
+        kf = KeyframeData(kf_id=int(kf_id), image=image.detach().to(dev),
+                          pts=None if pts is None else pts.detach().to(dev),
+                          conf=None if conf is None else conf.detach().to(dev))
         if self._order and kf.kf_id not in self._keyframes:
             first = self._keyframes[self._order[0]]
             if tuple(first.image.shape) != tuple(kf.image.shape):
@@ -153,8 +155,9 @@ class PromptTuner:
         if kf_id not in self._keyframes:
             raise TunerError(f"update_pointmap: keyframe {kf_id} is unknown; call add_keyframe first")
         old = self._keyframes[kf_id]
-        self._keyframes[kf_id] = KeyframeData(kf_id=kf_id, image=old.image, pts=pts.detach(),
-                                              conf=None if conf is None else conf.detach())
+        dev = self._prompt.device
+        self._keyframes[kf_id] = KeyframeData(kf_id=kf_id, image=old.image, pts=pts.detach().to(dev),
+                                              conf=None if conf is None else conf.detach().to(dev))
 
     def keyframe(self, kf_id: int) -> KeyframeData:
         """The stored data of keyframe ``kf_id``."""
