@@ -3,7 +3,9 @@
 The camera walks along the scene's walkway ellipse (perturbed by a few smooth periodic terms), looking either
 towards the middle of the room or out towards the walls, with small periodic "hand shake" in position and angle.
 A *loop* path covers the whole ellipse and returns to its start pose (every term is periodic in the phase), so
-the last frame is one step before the first; an open path covers only part of it. The walking speed is bounded
+the last frame is one step before the first; an open path covers only part of it. A loop too long for the
+sequence at walking speed is walked on a smaller ellipse (down to 35 % of the walkway), or, when that is not
+enough or would come close to an object, replaced by an open path. The walking speed is bounded
 (``speed`` m/s at ``fps``) so consecutive frames overlap like a real hand-held video.
 """
 
@@ -76,19 +78,19 @@ def camera_path(scene: Scene, *, seed: int, options: PathOptions | None = None) 
     rx, ry = w.radii
     circumference = np.pi * (3 * (rx + ry) - np.sqrt((3 * rx + ry) * (rx + 3 * ry)))
     travel = o.speed * o.n_frames / o.fps
-    if loop:
-        span = 2 * np.pi
-        shrink = min(1.0, travel / circumference)  # a short loop: smaller ellipse, never faster than `speed`
-    else:
-        span = min(2 * np.pi * 0.85, 2 * np.pi * travel / circumference)
-        shrink = 1.0
     direction = 1.0 if rng.random() < 0.5 else -1.0
     phi0 = rng.uniform(0, 2 * np.pi)
-    steps = np.arange(o.n_frames) / (o.n_frames if loop else max(o.n_frames - 1, 1))
-    phi = phi0 + direction * span * steps
+    open_span = min(2 * np.pi * 0.85, 2 * np.pi * travel / circumference)
+    shrink = min(1.0, travel / circumference)
+    # candidates in order: a loop at walking speed (on a smaller ellipse when the sequence is short), else an open
+    # arc of the full ellipse; a shrunk loop is only used when it stays clear of every object
+    candidates = [(True, shrink)] if loop and shrink >= 0.35 else []
+    candidates.append((False, 1.0))
     cx, cy = w.centre
-    pos = None
-    for s in (max(shrink, 0.25), 1.0):  # a shrunk loop must stay clear of objects, else walk the full ellipse
+    for is_loop, s in candidates:
+        span = 2 * np.pi if is_loop else open_span
+        steps = np.arange(o.n_frames) / (o.n_frames if is_loop else max(o.n_frames - 1, 1))
+        phi = phi0 + direction * span * steps
         prng = scene_rng(seed, scene.family, "path-shape")
         a = 0.12 * s
         x = cx + s * rx * np.cos(phi) + _periodic(prng, phi, range(2, 4), a)
@@ -96,7 +98,7 @@ def camera_path(scene: Scene, *, seed: int, options: PathOptions | None = None) 
         z = w.height + _periodic(prng, phi, range(1, 3), 0.1)
         sh = 0.004 * o.shake
         pos = np.stack([x, y, z], 1) + np.stack([_periodic(prng, phi, range(17, 23), sh) for _ in range(3)], 1)
-        if not scene.inside_object(pos, margin=0.3).any():
+        if not (is_loop and s < 1.0) or not scene.inside_object(pos, margin=0.3).any():
             break
     if look == "inward":
         tgt = np.stack([cx + _periodic(rng, phi, range(1, 3), 0.4), cy + _periodic(rng, phi, range(1, 3), 0.4),

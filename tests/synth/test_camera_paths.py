@@ -67,3 +67,14 @@ def test_deterministic_and_seed_dependent():
         camera_path(s, seed=2, options=PathOptions(n_frames=0))
     with pytest.raises(ValueError, match="look"):
         camera_path(s, seed=2, options=PathOptions(n_frames=5, look="up"))
+
+
+def test_short_sequences_keep_walking_speed():
+    for family in ("office", "lowtex"):
+        for seed in range(4):
+            s = build_scene(seed=seed, family=family)
+            for n in (30, 1000):
+                P = camera_path(s, seed=seed, options=PathOptions(n_frames=n))
+                dt, _ = _step_stats(P)
+                assert dt.max() < 0.05, (family, seed, n)  # < 1.5 m/s at 30 fps
+                assert not s.inside_object(P[:, :3, 3], margin=0.15).any()
