@@ -8,7 +8,8 @@ For each preset (random weights) or a given checkpoint, and each resolution, pri
 - GFLOP of one pair forward (matmul/conv work counted by ``torch.utils.flop_counter`` on the meta device) and,
   on CUDA, the achieved TFLOP/s and its share of the card's dense bf16 peak.
 
-Times are medians over ``--reps`` runs after a warm-up. Ratios between rows are meaningful only within one run.
+Times are medians over ``--reps`` runs after ``--warmup`` calls, as wall time and (on CPU) as process CPU time,
+which is the steadier figure on a shared machine. Compare rows only within one run.
 
     python bench/model.py --quick                # small presets, a few seconds (used by `make demo`)
     python bench/model.py                        # adds the official ViT-L preset at 512x384 (minutes on CPU)
@@ -43,11 +44,13 @@ class Row:
     name: str
     size: str
     params_m: float
-    fwd_ms: float
-    fwd_cpu_ms: float
-    fwd_prompt_ms: float
-    ttt_ms: float | None
     gflop: float
+    fwd: tuple[float, float]
+    """(wall ms, process CPU ms) of one pair forward without a prompt."""
+    fwd_prompt: tuple[float, float]
+    """The same with a prompt."""
+    ttt: tuple[float, float] | None
+    """The same for one prompt-tuning step, or None when skipped."""
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -102,8 +105,8 @@ def bench_net(net: model.MASt3R, name: str, w: int, h: int, *, reps: int, warmup
     gen = torch.Generator(device="cpu").manual_seed(0)
     imgs = [(torch.rand(1, 3, h, w, generator=gen) * 2 - 1).to(device) for _ in range(3)]
     prompt = net.new_prompt(n_prompt)
-    fwd, fwd_cpu = timed(lambda: net.pair(imgs[0], imgs[1]), device=device, reps=reps, warmup=warmup)
-    fwd_p, _ = timed(lambda: net.pair(imgs[0], imgs[1], prompt=prompt), device=device, reps=reps, warmup=warmup)
+    fwd = timed(lambda: net.pair(imgs[0], imgs[1]), device=device, reps=reps, warmup=warmup)
+    fwd_p = timed(lambda: net.pair(imgs[0], imgs[1], prompt=prompt), device=device, reps=reps, warmup=warmup)
     ttt_ms = None
     if ttt:
         p = prompt.clone().requires_grad_(True)
@@ -115,9 +118,9 @@ def bench_net(net: model.MASt3R, name: str, w: int, h: int, *, reps: int, warmup
             (a - b).abs().mean().backward()
             p.grad = None
 
-        ttt_ms, _ = timed(step, device=device, reps=reps, warmup=warmup)
+        ttt_ms = timed(step, device=device, reps=reps, warmup=warmup)
     params = sum(t.numel() for t in net.parameters()) / 1e6
-    return Row(name, f"{w}x{h}", params, fwd, fwd_cpu, fwd_p, ttt_ms, pair_gflop(net.config, w, h))
+    return Row(name, f"{w}x{h}", params, pair_gflop(net.config, w, h), fwd, fwd_p, ttt_ms)
 
 
 def random_network(cfg: model.MASt3RConfig, *, device: torch.device, dtype: torch.dtype) -> model.MASt3R:
@@ -139,24 +142,33 @@ def random_network(cfg: model.MASt3RConfig, *, device: torch.device, dtype: torc
 
 
 def print_table(rows: list[Row], *, device: torch.device, n_prompt: int) -> None:
+    """One line per row. On CPU the ratios use process CPU time (steadier on a shared machine), on CUDA wall time."""
+    cuda = device.type == "cuda"
     peak = None
-    if device.type == "cuda":
+    if cuda:
         dev_name = torch.cuda.get_device_name(device)
         peak = next((v for k, v in BF16_PEAK_TFLOPS.items() if k in dev_name), None)
-    head = (f"{'network':<14}{'size':>9}{'params(M)':>11}{'GFLOP':>9}{'fwd ms':>10}{'fwd cpu ms':>12}"
-            f"{f'fwd+P{n_prompt} ms':>13}"
-            f"{'fwd+P/fwd':>10}{'ttt ms':>10}{'ttt/fwd':>9}")
-    if device.type == "cuda":
+    pick = 0 if cuda else 1
+    head = f"{'network':<14}{'size':>9}{'params(M)':>11}{'GFLOP':>9}{'fwd ms':>10}{f'fwd+P{n_prompt}':>10}"
+    head += f"{'ttt ms':>10}"
+    if not cuda:
+        head += f"{'fwd cpu':>10}{f'+P{n_prompt} cpu':>10}{'ttt cpu':>10}"
+    head += f"{'P/fwd':>7}{'ttt/fwd':>8}"
+    if cuda:
         head += f"{'TFLOP/s':>9}{'% peak':>8}"
     print(head)
     print("-" * len(head))
     for r in rows:
-        ttt = f"{r.ttt_ms:10.1f}{r.ttt_ms / r.fwd_ms:9.2f}" if r.ttt_ms is not None else f"{'-':>10}{'-':>9}"
-        line = (f"{r.name:<14}{r.size:>9}{r.params_m:11.2f}{r.gflop:9.1f}{r.fwd_ms:10.1f}{r.fwd_cpu_ms:12.1f}"
-                f"{r.fwd_prompt_ms:13.1f}"
-                f"{r.fwd_prompt_ms / r.fwd_ms:10.2f}{ttt}")
-        if device.type == "cuda":
-            tflops = r.gflop / r.fwd_ms  # GFLOP / ms = TFLOP/s
+        ttt_wall = f"{r.ttt[0]:10.1f}" if r.ttt else f"{'-':>10}"
+        line = f"{r.name:<14}{r.size:>9}{r.params_m:11.2f}{r.gflop:9.1f}{r.fwd[0]:10.1f}{r.fwd_prompt[0]:10.1f}"
+        line += ttt_wall
+        if not cuda:
+            ttt_cpu = f"{r.ttt[1]:10.1f}" if r.ttt else f"{'-':>10}"
+            line += f"{r.fwd[1]:10.1f}{r.fwd_prompt[1]:10.1f}{ttt_cpu}"
+        ratio_ttt = f"{r.ttt[pick] / r.fwd[pick]:8.2f}" if r.ttt else f"{'-':>8}"
+        line += f"{r.fwd_prompt[pick] / r.fwd[pick]:7.2f}{ratio_ttt}"
+        if cuda:
+            tflops = r.gflop / r.fwd[0]  # GFLOP / ms = TFLOP/s
             line += f"{tflops:9.1f}" + (f"{100 * tflops / peak:7.1f}%" if peak else f"{'n/a':>8}")
         print(line)
 
