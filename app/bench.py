@@ -79,7 +79,7 @@ def find_sequences(suite: Suite, root: Path, only: list[str] | None = None) -> t
     return present, missing
 
 
-def _geometry(out: Path, seq_path: Path) -> dict[str, float] | None:
+def _geometry(out: Path, seq_path: Path) -> dict[str, Any] | None:
     """Acc / Comp / Chamfer of ``out/map.ply`` against the sequence's ground truth, when the evaluation package
     provides a reconstruction scorer for it (``evaluation.reconstruction.score_run``); None otherwise."""
     try:
@@ -88,8 +88,9 @@ def _geometry(out: Path, seq_path: Path) -> dict[str, float] | None:
         return None
     try:
         res = score_run(run_dir=out, sequence=seq_path)
-    except (ValueError, OSError):
-        return None
+    except Exception as exc:  # a scorer failure must not lose the other sequences' results
+        print(f"online3r-bench: {seq_path.name}: geometry not scored: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return {"geometry_error": f"{type(exc).__name__}: {exc}"}
     return {k: float(res[k]) for k in ("accuracy", "completion", "chamfer") if k in res}
 
 
