@@ -220,3 +220,28 @@ def test_hung_tuner_is_noticed_by_heartbeats_and_killed(tmp_path, kitchen, capfd
     assert "tuner process sent nothing for 5 s" in err and "tuner process died" in err
     assert summary(out)["frames"] == 80
     _no_traceback(err)
+
+
+@pytest.mark.slow
+def test_single_process_sigint_writes_outputs_and_exits_130(tmp_path, kitchen, capfd):
+    previous = signal.signal(signal.SIGINT, lambda *a: None)  # a late signal must not reach pytest
+    try:
+        out = tmp_path / "out"
+
+        def interrupt(out_dir):
+            deadline = time.monotonic() + 120
+            while not (out_dir / "run.log").exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(2.0)
+            os.kill(os.getpid(), signal.SIGINT)
+
+        code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")) + ["--single-process"], env=SLOW,
+                       during=interrupt)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    err = capfd.readouterr().err
+    assert code == 130, err
+    s = summary(out)
+    assert 0 < s["frames"] < 60 and s["exit_code"] == 130
+    assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
+    _no_traceback(err)
