@@ -245,7 +245,7 @@ class Tracker:
         T_kf_f = gn.T
         T_WC = sim3.compose(kf.T_WC, T_kf_f)
         # Fuse the pair's keyframe points, moved into the keyframe frame by the estimate.
-        X_kk = sim3.act(T_kf_f.to(pk.X.dtype), pk.X)
+        X_kk = sim3.act(T_kf_f.to(device=pk.X.device, dtype=pk.X.dtype), pk.X)
         self.keyframes.update_map(k, fuse(kf.map_state(), X_kk, pk.C, mode=tcfg.filtering_mode,
                                           score=tcfg.filtering_score))
         new_kf = min(match_frac, unique_frac) < tcfg.match_frac_thresh

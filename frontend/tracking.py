@@ -86,7 +86,7 @@ def ray_dist_residuals(T: torch.Tensor, Xf: torch.Tensor, Xk: torch.Tensor) -> t
     ``Xf [N, 3]`` frame points, ``Xk [N, 3]`` keyframe points (the measurements). ``r = z - h(T·Xf)`` so
     ``J = -∂h/∂ξ`` with ray rows ``[(I - r̂r̂ᵀ)/|P| | -[r̂]x | 0]`` and distance row ``[r̂ᵀ | 0 | |P|]``.
     """
-    P = sim3.act(T.to(Xf.dtype), Xf)
+    P = sim3.act(T.to(device=Xf.device, dtype=Xf.dtype), Xf)
     rp, dp = safe_normalize(P)
     rk, dk = safe_normalize(Xk)
     r = torch.cat([(rk - rp).T, (dk - dp)[None]], dim=0)
@@ -114,7 +114,7 @@ def pixel_logdepth_residuals(T: torch.Tensor, Xf: torch.Tensor, meas: torch.Tens
     -fy(1+ȳ²), fy x̄ȳ, fy x̄, 0]``, log z: ``[0, 0, 1/z, ȳ, -x̄, 0, 1]``. Invalid projections (z <= eps, or more than
     ``-pixel_border`` pixels outside the image) get zero residual and Jacobian.
     """
-    P = sim3.act(T.to(Xf.dtype), Xf)
+    P = sim3.act(T.to(device=Xf.device, dtype=Xf.dtype), Xf)
     uv, zvalid = project(P, K, depth_eps=depth_eps)
     b = pixel_border
     valid = (zvalid & (uv[:, 0] > b) & (uv[:, 0] < K.width - 1 - b) & (uv[:, 1] > b)
@@ -149,7 +149,7 @@ def _gn_step(r: torch.Tensor, J: torch.Tensor, sqrt_info: torch.Tensor, huber: f
     L, info = torch.linalg.cholesky_ex(H.double())
     if int(info) != 0 or not math.isfinite(cost):
         return None, cost
-    tau = torch.cholesky_solve(g.double()[:, None], L)[:, 0]
+    tau = torch.cholesky_solve(g.double()[:, None], L)[:, 0].cpu()  # poses live on the CPU in float64
     if not bool(torch.isfinite(tau).all()):
         return None, cost
     return tau, cost
