@@ -33,6 +33,7 @@ from app.outdir import OutputError, prepare_out_dir  # noqa: F401  (re-exported)
 from app.recorder import RunRecorder
 from evaluation.tum_io import write_tum
 from geometry import sim3
+from ipc.keyframe_buffer import KeyframeBufferError
 
 log = logging.getLogger("online3r.app")
 
@@ -109,7 +110,12 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
             for slot in range(len(buf)):
                 if slot not in pose_of:
                     continue  # appended but never announced (the tracker died in between)
-                d = buf.read(slot, "rgb", "pointmap", "conf", "timestamp", "frame_index")
+                names = ("rgb", "pointmap", "conf", "timestamp", "frame_index")
+                try:
+                    d = buf.read(slot, *names)
+                except KeyframeBufferError:  # its writer died mid-write: take the bytes as they are
+                    log.warning("keyframe %d was being written when its writer stopped; exporting it as is", slot)
+                    d = {n: np.array(buf.view(slot, n)) for n in names}
                 pose = pose_of[slot]
                 pts = d["pointmap"].reshape(-1, 3)
                 conf = d["conf"].reshape(-1)

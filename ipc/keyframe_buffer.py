@@ -320,7 +320,7 @@ class KeyframeBuffer:
         """Zero-copy view of one field of a slot (no consistency guarantee; writes only by the owner)."""
         self._check_fields([name])
         chunk, i = self._locate(slot)
-        arr = chunk.arrays[name][i]
+        arr = chunk.arrays[name][i, ...]  # a view, 0-d for scalar fields
         if self.fields[name].owner != self.role:
             arr = arr.view()
             arr.flags.writeable = False

@@ -109,3 +109,23 @@ def test_ate_matches_a_known_similarity():
     ie, ig = associate(np.array([0.0, 5.0, 10.0]), np.array([0.004, 9.995]), max_diff=0.01)
     assert ie.tolist() == [0, 2] and ig.tolist() == [0, 1]
     assert ate(np.arange(2.0), est[:2], np.arange(2.0), gt[:2]) is None
+
+
+def test_outputs_survive_a_slot_left_locked_by_a_dead_writer(tmp_path):
+    H, W = 3, 4
+    kdir = tmp_path / "kf"
+    kdir.mkdir()
+    buf = KeyframeBuffer.create(kdir, fields=default_layout(height=H, width=W))
+    buf.append(rgb=np.zeros((H, W, 3), np.uint8), pointmap=np.ones((H, W, 3), np.float32),
+               conf=np.full((H, W), 9.0, np.float32), n_fused=1, frame_index=0, timestamp=0.0,
+               intrinsics=np.zeros(4), T_world_cam=_pose(0.0))
+    buf._chunk(0).arrays["seq:tracker"][0] += 1  # as if the tracker died inside a write
+    rec = RunRecorder()
+    rec.handle(KeyframeAdded(kf_id=0, frame_index=0, timestamp=0.0, T_world_cam=_pose(0.0)))
+    rec.handle(_state(0, 0, _pose(0.0)))
+    import app.outputs as outputs_mod
+
+    s = outputs_mod.write_outputs(tmp_path / "out", rec, keyframe_dir=str(kdir), conf_threshold=1.5,
+                                  ground_truth=None, extra={})
+    assert s["map_points"] == H * W
+    buf.unlink()
