@@ -77,7 +77,7 @@ def _read_official(path: Path, head: bytes) -> tuple[MASt3RConfig, dict[str, Ten
         raise CheckpointError(f"{path} is not an official MASt3R checkpoint: expected a dict with 'model' and "
                               f"'args', got {keys}")
     args = ckpt["args"]
-    model_string = getattr(args, "model", None)
+    model_string = args.get("model") if isinstance(args, Mapping) else getattr(args, "model", None)
     if model_string is None:
         raise CheckpointError(f"{path}: checkpoint 'args' has no 'model' constructor string")
     cfg = config_from_official(parse_model_string(model_string))

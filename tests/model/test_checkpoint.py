@@ -62,6 +62,15 @@ def test_extra_top_level_keys_ignored_and_aliases_optional(tmp_path, tiny_state,
                        tiny_net.downstream_head1.dpt.scratch.layer2_rn.weight)
 
 
+def test_args_as_dict_and_missing_model_string(tmp_path, tiny_state):
+    p = tmp_path / "dict_args.pth"
+    torch.save({"model": tiny_state, "args": {"model": TINY_ARGS}}, p)
+    assert model.load_checkpoint(p).config == model.get_preset("fixture-tiny")
+    torch.save({"model": tiny_state, "args": argparse.Namespace(lr=1.0)}, p)
+    with pytest.raises(model.CheckpointError, match="no 'model' constructor string"):
+        model.load_checkpoint(p)
+
+
 def test_dec_blocks2_copied_when_absent(tmp_path, tiny_state):
     state = {k: v for k, v in tiny_state.items() if not k.startswith("dec_blocks2.")}
     net = model.load_checkpoint(_save_official(tmp_path / "d.pth", state))
