@@ -171,7 +171,8 @@ class TrackerNode:
         if res.new_keyframe is not None:
             kf_id = self._append(msg.index, msg.timestamp, msg.intrinsics, res.new_keyframe)
             T_kf_cam = _identity8()
-            out.append(self._keyframe_added(kf_id, msg.index, msg.timestamp, msg.intrinsics, res.new_keyframe))
+            out.append(self._keyframe_added(kf_id, msg.index, msg.timestamp, msg.intrinsics, res.new_keyframe,
+                                            frame=msg))
         if res.fused is not None and self.buffer is not None and res.fused.kf_id < len(self.buffer):
             f = res.fused
             self.buffer.write(f.kf_id, pointmap=f.pointmap, conf=f.conf, n_fused=f.n_fused)
@@ -200,10 +201,14 @@ class TrackerNode:
         return slot
 
     def _keyframe_added(self, kf_id: int, index: int, timestamp: float, intrinsics: list[float] | None,
-                        nk: NewKeyframe) -> KeyframeAdded:
+                        nk: NewKeyframe, frame: FrameMsg | None = None) -> KeyframeAdded:
         # copies: the message is sent zero-copy after this returns, while the frontend may fuse into its maps
         arrays = (dict(rgb=np.array(nk.rgb), pointmap=np.array(nk.pointmap), conf=np.array(nk.conf))
                   if self.send_keyframe_arrays else {})
+        if frame is not None and frame.depth is not None:  # oracle runs: the backend's oracle needs them too
+            arrays["depth"] = np.array(frame.depth)
+        if frame is not None and frame.T_world_cam_gt is not None:
+            arrays["T_world_cam_gt"] = np.array(frame.T_world_cam_gt)
         return KeyframeAdded(kf_id=kf_id, frame_index=index, timestamp=timestamp,
                              T_world_cam=np.asarray(nk.T_world_cam, np.float64), intrinsics=intrinsics, **arrays)
 

@@ -280,7 +280,7 @@ class TrackingState(Message):
     """Per-stage seconds for this frame (e.g. ``{"network": .., "match": .., "track": ..}``)."""
 
 
-@message("keyframe_added", arrays=("rgb", "pointmap", "conf", "T_world_cam"))
+@message("keyframe_added", arrays=("rgb", "pointmap", "conf", "T_world_cam", "depth", "T_world_cam_gt"))
 @dataclass(frozen=True, kw_only=True)
 class KeyframeAdded(Message):
     """A new keyframe. Local processes may read the same data from the shared keyframe buffer at ``slot``."""
@@ -300,7 +300,11 @@ class KeyframeAdded(Message):
     conf: np.ndarray | None = None
     """``float32 [H, W]`` average confidence (>= 1)."""
     intrinsics: list[float] | None = None
-    """``[fx, fy, cx, cy]`` when calibrated."""
+    """``[fx, fy, cx, cy]`` of the network-size image, when the source gives them."""
+    depth: np.ndarray | None = None
+    """``float32 [H, W]`` sensor depth (m, 0 invalid) of the keyframe; only with the oracle predictor."""
+    T_world_cam_gt: np.ndarray | None = None
+    """``float64 [4, 4]`` ground-truth pose of the keyframe; only with the oracle predictor."""
 
 
 @message("keyframe_updated", arrays=("pointmap", "conf"))

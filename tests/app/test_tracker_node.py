@@ -99,3 +99,12 @@ def test_real_frontend_tracker_with_oracle(tmp_path, kitchen, capfd):
     assert s["ate_rmse"] < 0.01  # oracle depth noise only; the frontend issue's bound is looser
     assert len(tum_lines(out / "trajectory.txt")) == 3 and s["map_points"] > 1000
     assert {"network", "track"} <= set(s["stage_seconds"])
+
+
+def test_keyframe_added_carries_oracle_inputs_when_the_frame_has_them(tmp_path):
+    node = TrackerNode(Scripted(), keyframe_dir=str(tmp_path))
+    f = FrameMsg(index=0, source_index=0, timestamp=0.0, rgb=np.zeros((H, W, 3), np.uint8),
+                 depth=np.ones((H, W), np.float32), T_world_cam_gt=np.eye(4))
+    kf = [m for m in node.handle_frame(f) if isinstance(m, KeyframeAdded)][0]
+    assert kf.depth.shape == (H, W) and kf.T_world_cam_gt.shape == (4, 4)
+    node.close()
