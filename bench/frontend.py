@@ -54,7 +54,8 @@ def _time(fn: Callable[[], object], repeats: int, device: torch.device) -> float
     return statistics.median(out)
 
 
-def bench_size(W: int, H: int, *, repeats: int, device: torch.device) -> dict[str, float]:
+def bench_size(W: int, H: int, *, repeats: int, device: torch.device, compile_backend: str | None = None
+               ) -> dict[str, float]:
     """Median milliseconds of each stage at ``W x H``."""
     K = default_intrinsics(W, H)
     T1 = sim3.identity(dtype=torch.float64)
@@ -68,12 +69,13 @@ def bench_size(W: int, H: int, *, repeats: int, device: torch.device) -> dict[st
     X21f = X21.float().reshape(1, H, W, 3).to(device)
     D11 = D1.reshape(1, H, W, -1).to(device)
     D21 = D2.reshape(1, H * W, -1).to(device)
-    mcfg = MatchingConfig()
+    mcfg = MatchingConfig(refine_compile=compile_backend)
     no_refine = MatchingConfig(radius=0)
     res = match(X11, X21f, None, None, config=no_refine)
     t_match = _time(lambda: match(X11, X21f, None, None, config=no_refine), repeats, device)
     t_refine = _time(lambda: refine_matches(D11, D21, res.idx_proj, radius=mcfg.radius,
-                                            dilation_max=mcfg.dilation_max, chunk=mcfg.refine_chunk),
+                                            dilation_max=mcfg.dilation_max, chunk=mcfg.refine_chunk,
+                                            compile_backend=compile_backend),
                      repeats, device)
     idx = refine_matches(D11, D21, res.idx_proj, radius=mcfg.radius, dilation_max=mcfg.dilation_max,
                          chunk=mcfg.refine_chunk)[0]
@@ -99,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="timed runs per stage (median reported)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)")
+    p.add_argument("--compile", default=None, metavar="BACKEND",
+                   help="torch.compile backend for the refinement's fused gather-dot (e.g. inductor); the first "
+                        "(untimed) call compiles")
     args = p.parse_args(argv)
     try:
         sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
@@ -117,12 +122,13 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-    print(f"frontend bench on {name}, torch {torch.__version__}, median of {args.repeats}")
+    print(f"frontend bench on {name}, torch {torch.__version__}, median of {args.repeats}, "
+          f"refinement {'compiled with ' + args.compile if args.compile else 'eager'}")
     print(f"{'size':>9} | {'matching':>9} | {'refinement':>10} | {'tracking':>9} | {'fusion':>7} | "
           f"{'match+ref+track':>15} | GN iters")
     with torch.inference_mode():
         for W, H in sizes:
-            r = bench_size(W, H, repeats=args.repeats, device=device)
+            r = bench_size(W, H, repeats=args.repeats, device=device, compile_backend=args.compile)
             tot = r["matching"] + r["refinement"] + r["tracking"]
             print(f"{W:>4}x{H:<4} | {r['matching']:>7.1f}ms | {r['refinement']:>8.1f}ms | {r['tracking']:>7.1f}ms | "
                   f"{r['fusion']:>5.1f}ms | {tot:>13.1f}ms | {int(r['gn_iters'])}", flush=True)

@@ -30,6 +30,8 @@ class MatchingConfig:
     """Refinement runs the dilation levels dilation_max, ..., 1."""
     refine_chunk: int = 32768
     """Pixels per refinement chunk (bounds memory: chunk x candidates x descriptor floats)."""
+    refine_compile: str | None = None
+    """torch.compile backend (e.g. "inductor") for a fused gather-dot in the refinement; None = eager gather+bmm."""
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:

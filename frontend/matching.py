@@ -128,8 +128,30 @@ def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.
     return uv, converged
 
 
+def _scores_eager(table: torch.Tensor, q: torch.Tensor, lin: torch.Tensor) -> torch.Tensor:
+    """Scores ``[n, K]`` = ``<table[lin[i, k]], q[i]>`` by gather + batched matmul (materialises ``[n, K, F]``)."""
+    cand = table.index_select(0, lin.reshape(-1)).reshape(*lin.shape, table.shape[1])
+    return torch.bmm(cand, q[:, :, None])[..., 0]
+
+
+def _scores_fused(table: torch.Tensor, q: torch.Tensor, lin: torch.Tensor) -> torch.Tensor:
+    """The same scores written as one expression, for ``torch.compile`` to fuse into a single gather-dot loop."""
+    return (table[lin] * q[:, None, :]).sum(-1)
+
+
+_COMPILED: dict[str, object] = {}
+
+
+def _scorer(backend: str | None):
+    if backend is None:
+        return _scores_eager
+    if backend not in _COMPILED:
+        _COMPILED[backend] = torch.compile(_scores_fused, dynamic=True, backend=backend)
+    return _COMPILED[backend]
+
+
 def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, radius: int = 3,
-                   dilation_max: int = 5, chunk: int = 32768) -> torch.Tensor:
+                   dilation_max: int = 5, chunk: int = 32768, compile_backend: str | None = None) -> torch.Tensor:
     """Descriptor refinement over dilated windows (§5.4).
 
     ``D11 [B, H, W, F]`` view-1 descriptors, ``D21 [B, N, F]`` view-2 descriptors, ``idx [B, N]`` int64 start matches.
@@ -137,7 +159,10 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     scored by the descriptor dot product; a candidate replaces the running best only if it scores strictly higher
     (the best score is never reset between levels; it starts at the smallest fp16 normal), and the window re-centres
     on the best after each level. Candidates outside the image are skipped. Scores are accumulated in float32.
-    Returns refined ``idx [B, N]``. Memory: ``chunk x (2·radius+1)^2 x F`` floats at a time.
+    Returns refined ``idx [B, N]``. Memory: ``chunk x (2·radius+1)^2 x F`` floats at a time (eager path).
+    ``compile_backend`` (e.g. ``"inductor"``) scores each level with a ``torch.compile``-fused gather-dot instead,
+    which never materialises the candidate descriptors (compiled once per process; summation order may differ in
+    the last bit, so exact ties can resolve differently).
     """
     B, H, W, Fd = D11.shape
     N = D21.shape[1]
@@ -151,6 +176,7 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     off_u = offs.repeat_interleave(offs.numel())  # i (u offset) outer
     off_v = offs.repeat(offs.numel())  # j (v offset) inner
     out = torch.empty_like(idx)
+    scorer = _scorer(compile_backend)
     for b in range(B):
         base = b * H * W
         for start in range(0, N, chunk):
@@ -165,8 +191,7 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
                 v = bv[:, None] + off_v * d
                 inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
                 lin = torch.where(inside, u + W * v, torch.zeros_like(u)) + base
-                cand = table.index_select(0, lin.reshape(-1)).reshape(*lin.shape, Fd)
-                score = torch.bmm(cand, q[:, :, None])[..., 0]
+                score = scorer(table, q, lin)
                 score = torch.where(inside, score, torch.full_like(score, -torch.inf))
                 lmax, larg = score.max(dim=1)
                 better = lmax > best
@@ -213,7 +238,8 @@ def match(X11: torch.Tensor, X21: torch.Tensor, D11: torch.Tensor | None, D21: t
             raise FrontendError(f"matching: descriptors must be [B, H, W, F] with B, H, W = {(B, H, W)}, "
                                 f"got {tuple(D11.shape)} and {tuple(D21.shape)}")
         idx = refine_matches(D11, D21.reshape(B, N, -1), idx_proj, radius=cfg.radius,
-                             dilation_max=cfg.dilation_max, chunk=cfg.refine_chunk)
+                             dilation_max=cfg.dilation_max, chunk=cfg.refine_chunk,
+                             compile_backend=cfg.refine_compile)
     else:
         idx = idx_proj
     return MatchResult(idx=idx, valid=valid, idx_proj=idx_proj)
