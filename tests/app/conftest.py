@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-DOUBLES = {"tracker": "app_doubles", "backend": "app_doubles", "tuner": "app_doubles"}
+DOUBLES = {"tracker": "tests.app.app_doubles", "backend": "tests.app.app_doubles", "tuner": "tests.app.app_doubles"}
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
-DOUBLES = {"tracker": "app_doubles", "backend": "app_doubles", "tuner": "app_doubles"}
+DOUBLES = {"tracker": "tests.app.app_doubles", "backend": "tests.app.app_doubles", "tuner": "tests.app.app_doubles"}
 
 
 def write_config(path: Path, *, modules: dict | None = None, **runtime) -> Path:

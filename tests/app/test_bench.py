@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from helpers import write_config
 
 from app.bench import SUITES, find_sequences, main
+from tests.app.helpers import write_config
 
 
 @pytest.fixture

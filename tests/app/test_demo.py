@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from helpers import run_app, summary, write_config
-
 from app import demo
+from tests.app.helpers import run_app, summary, write_config
 
 
 def test_demo_missing_is_a_clear_exit_2(tmp_path, monkeypatch, capfd):

@@ -13,7 +13,8 @@ import time
 import cv2
 import numpy as np
 import pytest
-from helpers import HERE, REPO, cli, run_app, summary, tum_lines, wait_ready, write_config
+
+from tests.app.helpers import HERE, REPO, cli, run_app, summary, tum_lines, wait_ready, write_config
 
 SLOW = {"ONLINE3R_TEST_SLOW": "0.12"}  # seconds per tracked frame, so that faults land mid-run
 

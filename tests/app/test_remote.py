@@ -8,10 +8,10 @@ import subprocess
 import sys
 
 import pytest
-from helpers import HERE, REPO, run_app, summary, write_config
 
 from app.remote import endpoints_from
 from ipc.transport import TransportError
+from tests.app.helpers import HERE, REPO, run_app, summary, write_config
 
 
 def _free_pair() -> int:

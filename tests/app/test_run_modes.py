@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from helpers import run_app, summary, tum_lines, write_config
 
 from app.outputs import read_ply
+from tests.app.helpers import run_app, summary, tum_lines, write_config
 
 
 def _check_outputs(out, n_frames):

@@ -87,7 +87,7 @@ def test_tracker_node_protocol(tmp_path):
 @pytest.mark.slow
 def test_real_frontend_tracker_with_oracle(tmp_path, kitchen, capfd):
     """Three frames of the 7-Scenes excerpt through the frontend's Tracker (oracle predictor), single-process."""
-    from helpers import run_app, summary, tum_lines, write_config
+    from tests.app.helpers import run_app, summary, tum_lines, write_config
 
     out = tmp_path / "out"
     cfg = write_config(tmp_path / "c.yaml", modules={})  # the real modules, 224 px

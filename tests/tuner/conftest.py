@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from tuner_frames import load_frames
-from tuner_toynet import ToyNet
+
+from tests.tuner.tuner_frames import load_frames
+from tests.tuner.tuner_toynet import ToyNet
 
 
 @pytest.fixture(autouse=True)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from tuner_frames import load_frames
 
 import model
+from tests.tuner.tuner_frames import load_frames
 from tuner.config import TuningConfig
 from tuner.evaluate import consistency_on_sequence
 from tuner.inline import run_inline

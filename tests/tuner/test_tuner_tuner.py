@@ -6,8 +6,8 @@ import warnings
 
 import pytest
 import torch
-from tuner_toynet import ToyNet
 
+from tests.tuner.tuner_toynet import ToyNet
 from tuner.config import TunerError, TuningConfig
 from tuner.inline import run_inline
 from tuner.net import parameter_digest

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tuner_toynet import ToyNet
 
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, PromptVersion, TuningStats, decode, encode
+from tests.tuner.tuner_toynet import ToyNet
 from tuner.config import TunerError, TuningConfig
 from tuner.swap import PromptVersion as Version
 from tuner.swap import TrackerPrompt

@@ -4,9 +4,9 @@ import time
 
 import numpy as np
 import pytest
-from conftest import PALETTE, synthetic_keyframe
-from pixels import count_colour, load_rgb
 
+from tests.viewer.conftest import PALETTE, synthetic_keyframe
+from tests.viewer.pixels import count_colour, load_rgb
 from viewer import convert
 from viewer.browser import Browser, png_to_rgb
 from viewer.ply import read_ply

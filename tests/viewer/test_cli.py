@@ -7,8 +7,8 @@ import urllib.request
 
 import numpy as np
 import pytest
-from pixels import load_rgb
 
+from tests.viewer.pixels import load_rgb
 from viewer.cli import main
 
 

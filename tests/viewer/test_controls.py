@@ -1,8 +1,8 @@
 from types import SimpleNamespace
 
 import numpy as np
-from conftest import synthetic_keyframe
 
+from tests.viewer.conftest import synthetic_keyframe
 from viewer import ply
 from viewer.state import RunStats
 

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-from conftest import synthetic_keyframe
 
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
@@ -15,6 +14,7 @@ from ipc.schema import (
     encode,
 )
 from ipc.worker_link import Node
+from tests.viewer.conftest import synthetic_keyframe
 from viewer.controls import Command
 from viewer.live import LiveViewer
 

@@ -2,8 +2,8 @@ import json
 
 import numpy as np
 import pytest
-from conftest import synthetic_keyframe
 
+from tests.viewer.conftest import synthetic_keyframe
 from viewer.errors import ViewerError
 from viewer.ply import ply_bytes
 from viewer.run_files import read_run

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
-from conftest import synthetic_keyframe
 
+from tests.viewer.conftest import synthetic_keyframe
 from viewer import convert
 from viewer.errors import ViewerError
 

@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 import pytest
-from conftest import PALETTE, synthetic_keyframe
-from pixels import count_colour, load_rgb
 
 from ipc.schema import Control, Finished, Hello, KeyframeAdded, Ready, Shutdown, TrackingState, TuningStats, WorkerError
 from ipc.transport import Broker, BusClient, Endpoints, make_runtime_dir, wait_for
 from ipc.worker_link import WorkerSpec
+from tests.viewer.conftest import PALETTE, synthetic_keyframe
+from tests.viewer.pixels import count_colour, load_rgb
 from viewer.errors import ViewerError
 from viewer.worker import run_worker, viewer_config_from
 
