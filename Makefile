@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 install: $(VENV)/.installed
 
 demo: install
-	$(PY) bench/model.py --quick
+	$(VENV)/bin/online3r-app --demo --out runs/demo
 
 test: install
 	$(PY) -m pytest -q
