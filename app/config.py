@@ -21,6 +21,24 @@ class ConfigError(ValueError):
     """The run configuration is invalid; the message says which setting and what to do."""
 
 
+THREAD_ROLES = ("tracker", "backend", "tuner", "viewer", "ingest")
+"""Processes that get an explicit torch thread count (``runtime.<role>_threads``)."""
+
+
+def resolve_threads(runtime: dict[str, Any], role: str) -> int:
+    """Torch CPU threads for ``role`` from a run config's ``runtime`` section (plain dict): its
+    ``<role>_threads`` value, 0 meaning every core (``os.cpu_count()``); roles without a field get 1."""
+    import os
+
+    n = int(runtime.get(f"{role}_threads", 1) if role in THREAD_ROLES else 1)
+    return max(1, os.cpu_count() or 1) if n == 0 else max(1, n)
+
+
+def asdict_runtime(r: Any) -> dict[str, Any]:
+    """The thread fields of a ``RuntimeConfig`` as a plain dict."""
+    return {f"{role}_threads": getattr(r, f"{role}_threads") for role in THREAD_ROLES}
+
+
 @dataclass
 class SourceConfig:
     """Where frames come from (exactly one of video, dataset, camera, demo)."""
@@ -84,6 +102,17 @@ class TuningConfig:
 
     mode: str = "full"
     """``off``, ``local`` (local loss only), ``global`` (global loss only) or ``full`` (both)."""
+    lam: float = 0.5
+    """λ in L_total = λ·L_local + (1-λ)·L_global (paper Eq. 6); used in mode ``full``; in [0, 1]."""
+    lr: float = 1e-4
+    """AdamW learning rate of the prompt tokens."""
+    iters_per_keyframe: int = 32
+    """Optimizer iterations run for each new keyframe (paper Table 4: 32)."""
+    backlog: str = "newest"
+    """When keyframes arrive faster than tuning: ``newest`` (train on the newest pending keyframe, drop the others)
+    or ``fifo`` (every pending keyframe in order, the oldest dropped beyond ``max_backlog``)."""
+    max_backlog: int = 4
+    """Bound on the queue of keyframes waiting to be tuned on; older ones beyond it are dropped (and counted)."""
 
 
 @dataclass
@@ -126,6 +155,21 @@ class RuntimeConfig:
     (needs ``bus: tcp``); the app waits for them in the handshake."""
     worker_modules: dict = field(default_factory=dict)
     """Advanced: replace a role's module (``{"tuner": "my.module"}``; it must define ``run_worker`` / ``make_node``)."""
+    tracker_threads: int = 0
+    """Torch CPU threads of the tracker process (0 = every core of the machine); also used by ``--single-process``,
+    where all components share one process."""
+    backend_threads: int = 1
+    """Torch CPU threads of the backend process (0 = every core)."""
+    tuner_threads: int = 1
+    """Torch CPU threads of the tuner process (0 = every core)."""
+    viewer_threads: int = 1
+    """Torch CPU threads of the viewer process (0 = every core)."""
+    ingest_threads: int = 1
+    """Torch CPU threads of the ingestion process (0 = every core)."""
+
+    def threads_for(self, role: str) -> int:
+        """Torch CPU threads for ``role`` (``tracker``, ``backend``, ``tuner``, ``viewer``, ``ingest``), >= 1."""
+        return resolve_threads(asdict_runtime(self), role)
 
 
 @dataclass
@@ -196,6 +240,21 @@ class RunConfig:
         for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s"):
             if getattr(r, name) <= 0:
                 raise ConfigError(f"runtime.{name} must be > 0, got {getattr(r, name)}")
+        for role in THREAD_ROLES:
+            if getattr(r, f"{role}_threads") < 0:
+                raise ConfigError(f"runtime.{role}_threads must be >= 0 (0 = every core), got "
+                                  f"{getattr(r, f'{role}_threads')}")
+        t = self.tuning
+        if not 0.0 <= t.lam <= 1.0:
+            raise ConfigError(f"tuning.lam must be in [0, 1], got {t.lam}")
+        if not t.lr > 0:
+            raise ConfigError(f"tuning.lr must be > 0, got {t.lr}")
+        if t.iters_per_keyframe < 1:
+            raise ConfigError(f"tuning.iters_per_keyframe must be >= 1, got {t.iters_per_keyframe}")
+        if t.backlog not in ("newest", "fifo"):
+            raise ConfigError(f"tuning.backlog must be newest or fifo, got {t.backlog!r}")
+        if t.max_backlog < 1:
+            raise ConfigError(f"tuning.max_backlog must be >= 1, got {t.max_backlog}")
         if self.output.conf_threshold < 0:
             raise ConfigError(f"conf_threshold must be >= 0, got {self.output.conf_threshold}")
         if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):

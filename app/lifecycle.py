@@ -91,8 +91,20 @@ def load_role(role: str, overrides: dict[str, str] | None = None) -> Any | None:
         raise
 
 
+def set_worker_threads(role: str, config: dict | None) -> int:
+    """Set this process's torch CPU thread count for ``role`` from the run config (``runtime.<role>_threads``;
+    see ``app.config.RuntimeConfig``) and return it. Called once at worker start, before any torch work."""
+    from app.config import resolve_threads
+
+    n = resolve_threads((config or {}).get("runtime") or {}, role)
+    import torch
+
+    torch.set_num_threads(n)
+    return n
+
+
 def worker_main(module_name: str, spec: Any) -> None:
-    """Entry point of every spawned worker process: logging, signals, then ``module.run_worker(spec)``.
+    """Entry point of every spawned worker process: logging, signals, torch threads, then ``module.run_worker(spec)``.
 
     SIGINT is ignored (Ctrl-C reaches the whole process group; the app coordinates the stop with a Shutdown
     message); SIGTERM keeps its default (the app uses it only on workers that do not stop by themselves).
@@ -100,6 +112,8 @@ def worker_main(module_name: str, spec: Any) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
     log = logging.getLogger(f"online3r.{spec.role}")
+    threads = set_worker_threads(spec.role, spec.config)
+    log.debug("%s: %d torch threads", spec.role, threads)
     try:
         module = importlib.import_module(module_name)
         code = int(module.run_worker(spec) or 0)

@@ -11,7 +11,8 @@ Files written into ``--out`` (every file is written even when the run stopped ea
 * ``keyframes/`` - per keyframe ``NNNNNN.png`` (RGB image) and ``NNNNNN.npz`` (``pointmap [H, W, 3]`` float32 in the
   keyframe's camera frame, ``conf [H, W]`` float32, ``T_world_cam [8]``, ``timestamp``, ``frame_index``);
 * ``prompt.safetensors`` - the newest visual prompt (tensor ``prompt``), when the run used one;
-* ``summary.json`` - counts, frames/s, per-stage seconds, tuning statistics, prompt versions, failures,
+* ``summary.json`` - counts, frames/s, per-stage seconds, tuning statistics (``tuning_steps``: every update's
+  losses and seconds), prompt versions, failures,
   relocalisations, device, wall time, exit code, and ``ate_rmse`` / ``trajectory_length`` with ground truth;
 * ``run.log`` - the log (written by ``app.lifecycle.setup_logging`` during the run).
 """
@@ -153,6 +154,7 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
         "stage_ms_per_frame": {k: round(1000 * v / max(n_frames, 1), 3) for k, v in sorted(rec.stage_s.items())},
         "tuning": {"steps": len(rec.tuning_steps), "last": rec.tuning_steps[-1] if rec.tuning_steps else None,
                    "seconds": round(sum(s["seconds"] for s in rec.tuning_steps), 3)},
+        "tuning_steps": rec.tuning_steps,
         "prompt_versions": rec.prompt_versions,
         "prompt_file": prompt_file,
         "failures": rec.failures,

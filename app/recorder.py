@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from geometry import sim3
+from backend.trajectory import all_frame_poses
 from ipc.schema import (
     EndOfStream,
     Finished,
@@ -147,17 +147,19 @@ class RunRecorder:
 
     def frame_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """``(timestamps [N], T_world_cam [N, 8])`` of every tracked frame in index order, with the newest
-        keyframe poses applied."""
+        keyframe poses applied (``backend.trajectory.all_frame_poses``); a frame whose keyframe the app never saw
+        keeps its pose at tracking time."""
         idx = sorted(self.frames)
         ts = np.array([self.frames[i].timestamp for i in idx], np.float64)
-        poses = np.zeros((len(idx), 8), np.float64)
-        for row, i in enumerate(idx):
-            f = self.frames[i]
-            kf = self.keyframes.get(f.kf_id)
-            if kf is None:
-                poses[row] = f.T_world_cam
-            else:
-                poses[row] = sim3.compose(torch.from_numpy(kf.T_world_cam), torch.from_numpy(f.T_kf_cam)).numpy()
+        poses = np.array([self.frames[i].T_world_cam for i in idx], np.float64).reshape(-1, 8)
+        kf_ids = sorted(self.keyframes)
+        row_of = {k: r for r, k in enumerate(kf_ids)}
+        rows = [r for r, i in enumerate(idx) if self.frames[i].kf_id in row_of]  # others keep the tracked pose
+        if rows:
+            kf_poses = torch.from_numpy(np.stack([self.keyframes[k].T_world_cam for k in kf_ids]))
+            kf_index = torch.tensor([row_of[self.frames[idx[r]].kf_id] for r in rows], dtype=torch.long)
+            rel = torch.from_numpy(np.stack([self.frames[idx[r]].T_kf_cam for r in rows]))
+            poses[rows] = all_frame_poses(kf_poses=kf_poses, kf_index=kf_index, T_kf_cam=rel).numpy()
         return ts, poses
 
     def keyframe_poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -37,10 +37,13 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
             raise BadInput(f"the bundled demo sequence is not installed (expected at {demo.DEMO_SEQUENCE}); "
                            "run on your own input with --video FILE or --dataset DIR")
         src.dataset, src.demo = str(seq), False
-        if model.checkpoint is None and model.predictor == "network" and demo.demo_checkpoint() is None:
+        if model.checkpoint is None and model.predictor == "network" and (
+                demo.demo_checkpoint() is None or not demo.DEMO_NETWORK_TRACKS):
             model.predictor = "oracle"
-            notes.append("demo: the bundled demo network is not available yet, so this demo runs the ORACLE "
-                         "predictor (ground-truth depth and poses of the demo sequence), not a network")
+            why = "not installed" if demo.demo_checkpoint() is None else "not trained well enough to track yet"
+            notes.append(f"demo: the bundled demo network is {why}, so this demo tracks with the ORACLE predictor "
+                         "(ground-truth depth and poses of the demo sequence), not a network; pass --checkpoint "
+                         "FILE to track with a network")
     if src.video is not None:
         check_file(src.video, what="video")
     if src.dataset is not None and not Path(src.dataset).exists():

@@ -16,7 +16,7 @@ from collections import deque
 from collections.abc import Iterable
 from typing import Any
 
-from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_role
+from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_role, set_worker_threads
 from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
@@ -69,6 +69,7 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
     """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
     from frontend.ingest import Ingestor, open_run_source
 
+    set_worker_threads("tracker", cfg)  # one process: the tracker's share (by default every core)
     overrides = cfg["runtime"].get("worker_modules") or {}
     rec = RunRecorder()
     placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")

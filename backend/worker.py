@@ -12,9 +12,10 @@
   candidates instead of to the previous keyframe.
 
 Relocalisation is answered before queued keyframes (the tracker is waiting for it); one unit of work per ``step``.
-The predictor is the network (``frontend.network.make_predictor``) or the oracle; the oracle needs each keyframe's
-depth and ground-truth pose, read from optional ``depth`` / ``T_world_cam_gt`` message fields; when the messages do
-not carry them the node keeps the poses as tracked and says so in its summary (it never stops the run).
+The predictor comes from ``frontend.network.make_predictor`` (network or oracle, built as the tracker builds it); the
+oracle needs each keyframe's depth and ground-truth pose, read from optional ``depth`` / ``T_world_cam_gt`` message
+fields; when the messages do not carry them the node keeps the poses as tracked and says so in its summary (it never
+stops the run).
 """
 
 from __future__ import annotations
@@ -279,18 +280,11 @@ def _oracle_inputs(msg: Message) -> tuple[torch.Tensor | None, torch.Tensor | No
 
 
 def _predictor_factory(config: dict) -> Any:
-    """``(intrinsics) -> Predictor``: the network adapter, or the oracle (needs intrinsics)."""
-    kind = config.get("model", {}).get("predictor", "network")
+    """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run config (the same builder the
+    tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
+    from frontend.network import make_predictor
 
     def make(K: Intrinsics | None) -> Predictor | None:
-        if kind == "oracle":
-            if K is None:
-                raise ValueError("the oracle predictor needs the working-resolution intrinsics")
-            from frontend.predictor import OraclePredictor
-
-            return OraclePredictor(K)
-        from frontend.network import make_predictor  # the frontend's network adapter
-
         return make_predictor(config, K)
 
     return make

@@ -76,6 +76,17 @@ class TrajectoryMetrics:
         return {k: v for k, v in asdict(self).items() if not isinstance(v, np.ndarray)}
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to each ``M [..., 3, 3]`` with positive determinant: ``U·diag(1, 1, d)·Vᵀ``
+    from the SVD ``M = U·S·Vᵀ``, ``d = det(U·Vᵀ)``. Removes a uniform scale and small non-orthonormality."""
+    M = np.asarray(M, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(M.shape[:-1])
+    D[..., -1] = d
+    return (U * D[..., None, :]) @ Vt
+
+
 def make_trajectory(timestamps: np.ndarray, poses: np.ndarray) -> PoseTrajectory3D:
     """An evo trajectory from timestamps ``[N]`` and poses ``[N, 4, 4]`` or ``[N, 7]`` (t, q_xyzw), ``T_world_cam``."""
     poses = np.asarray(poses, dtype=np.float64)
@@ -85,10 +96,11 @@ def make_trajectory(timestamps: np.ndarray, poses: np.ndarray) -> PoseTrajectory
         raise TrajectoryEvalError(f"need {len(timestamps)} poses as [N, 4, 4] or [N, 7], got {poses.shape}")
     T = poses.copy()
     R = T[:, :3, :3]
-    s = np.cbrt(np.linalg.det(R))  # accept similarity matrices: drop the scale as MASt3R-SLAM's output does
-    if np.any(s <= 0):
+    if np.any(np.linalg.det(R) <= 0):
         raise TrajectoryEvalError("a pose has a non-positive determinant")
-    T[:, :3, :3] = R / s[:, None, None]
+    # accept similarity matrices (the scale is dropped, as MASt3R-SLAM's output does) and rotations that are not
+    # exactly orthonormal (7-Scenes ground truth): evo refuses anything that is not in SO(3) to 1e-6
+    T[:, :3, :3] = nearest_rotation(R)
     return PoseTrajectory3D(poses_se3=list(T), timestamps=np.asarray(timestamps, dtype=np.float64))
 
 

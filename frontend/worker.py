@@ -35,6 +35,21 @@ from ipc.schema import (
 
 log = logging.getLogger("online3r.tracker")
 
+THUMBNAIL_MAX_SIDE = 160
+"""Long side, pixels, of the frame thumbnail each ``TrackingState`` carries for the viewer."""
+
+
+def thumbnail(rgb: np.ndarray, *, max_side: int = THUMBNAIL_MAX_SIDE) -> np.ndarray:
+    """RGB ``uint8 [H, W, 3]`` -> a copy whose long side is at most ``max_side`` pixels (area resampling)."""
+    h, w = rgb.shape[:2]
+    scale = max_side / max(h, w)
+    if scale >= 1.0:
+        return np.ascontiguousarray(rgb, dtype=np.uint8).copy()
+    import cv2
+
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
+
 
 @dataclass
 class NewKeyframe:
@@ -140,7 +155,15 @@ class TrackerNode:
         self.send_keyframe_arrays = send_keyframe_arrays
         self.buffer: KeyframeBuffer | None = None
         self.prompt_version = 0
+        """Prompt version the tracker uses (changes only between frames, see :meth:`_swap_prompt`)."""
         self.initial_prompt = initial_prompt
+        self.prompt_state: Any = None
+        """``tuner.swap.TrackerPrompt``: validates offered versions and swaps them in between frames."""
+        if initial_prompt is not None:
+            self.prompt_state = _tracker_prompt(initial_prompt[0], int(initial_prompt[1]))
+            self.prompt_version = int(initial_prompt[1])
+        self.prompts_refused = 0
+        """Prompt messages refused (stale, non-finite or of another shape)."""
         self.n_frames = 0
         self.n_keyframes = 0
         self.n_reloc_requests = 0
@@ -161,8 +184,15 @@ class TrackerNode:
         if self.n_frames == 0 and self.initial_prompt is not None:
             prompt, version = self.initial_prompt
             out.append(PromptVersion(version=version, prompt=prompt))
+        self._swap_prompt()
         t0 = time.perf_counter()
-        res = self.tracker.process(msg)
+        if self.prompt_state is not None:
+            self.prompt_state.begin_frame()
+        try:
+            res = self.tracker.process(msg)
+        finally:
+            if self.prompt_state is not None:
+                self.prompt_state.end_frame()
         timings = dict(res.timings)
         timings.setdefault("tracker_total", time.perf_counter() - t0)
         for k, v in timings.items():
@@ -185,7 +215,8 @@ class TrackerNode:
                                  T_world_cam=np.asarray(res.T_world_cam, np.float64), kf_id=int(kf_id),
                                  T_kf_cam=T_kf_cam, is_keyframe=res.new_keyframe is not None,
                                  n_keyframes=self.n_keyframes, prompt_version=self.prompt_version,
-                                 match_fraction=float(res.match_fraction), timings=timings))
+                                 match_fraction=float(res.match_fraction), timings=timings,
+                                 rgb=thumbnail(np.asarray(msg.rgb))))
         self.n_frames += 1
         return out
 
@@ -219,9 +250,7 @@ class TrackerNode:
         if isinstance(msg, PosesUpdated):
             self.tracker.set_keyframe_poses(np.asarray(msg.kf_ids), np.asarray(msg.T_world_cam))
         elif isinstance(msg, PromptVersion):
-            if msg.version > self.prompt_version:
-                self.tracker.set_prompt(np.array(msg.prompt), msg.version)
-                self.prompt_version = msg.version
+            self._offer_prompt(msg)
         elif isinstance(msg, RelocResult):
             if msg.success and msg.T_world_cam is not None:
                 r = self.tracker.relocalised(index=msg.index, kf_id=msg.kf_id, T_world_cam=np.array(msg.T_world_cam))
@@ -235,6 +264,39 @@ class TrackerNode:
             self.paused = msg.paused
         return []
 
+    # ------------------------------------------------------------------------------------------------ prompts
+
+    def _offer_prompt(self, msg: PromptVersion) -> None:
+        """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
+        from tuner.config import TunerError
+
+        prompt = np.array(msg.prompt, np.float32)
+        if self.prompt_state is None:  # no initial prompt (oracle runs): the first valid message sets the shape
+            if prompt.ndim != 3 or not np.isfinite(prompt).all():
+                self.prompts_refused += 1
+                log.warning("tracker: prompt version %d refused (not a finite [L, N, D] array)", msg.version)
+                return
+            self.prompt_state = _tracker_prompt(np.zeros_like(prompt), 0)
+        try:
+            v = _prompt_version(prompt, int(msg.version))
+        except (TunerError, ValueError) as exc:
+            self.prompts_refused += 1
+            log.warning("tracker: prompt version %s refused: %s", msg.version, exc)
+            return
+        before = self.prompt_state.refused
+        if not self.prompt_state.offer(v) and self.prompt_state.refused > before:
+            self.prompts_refused += 1
+            log.warning("tracker: prompt version %d refused (stale or of another shape)", msg.version)
+
+    def _swap_prompt(self) -> None:
+        """Between frames: adopt the newest offered prompt; the tracker drops features made with the old one."""
+        if self.prompt_state is None:
+            return
+        new = self.prompt_state.swap()
+        if new is not None:
+            self.tracker.set_prompt(new.prompt.numpy(), new.version)
+            self.prompt_version = new.version
+
     def step(self) -> list[Message]:
         """The tracker has no idle work."""
         return []
@@ -244,6 +306,7 @@ class TrackerNode:
         s: dict[str, Any] = {"frames": self.n_frames, "keyframes": self.n_keyframes,
                              "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
                              "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
+                             "prompts_refused": self.prompts_refused,
                              "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()}}
         if self.end is not None:
             s.update(input_frames=self.end.n_frames, dropped=self.end.n_dropped, input_error=self.end.error)
@@ -293,6 +356,21 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
     return code
 
 
+def _prompt_version(prompt: np.ndarray, version: int) -> Any:
+    """A validated ``tuner.swap.PromptVersion`` owning a float32 copy of ``prompt``."""
+    import torch
+
+    from tuner.swap import PromptVersion as TunerPromptVersion
+
+    return TunerPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
+
+
+def _tracker_prompt(prompt: np.ndarray, version: int) -> Any:
+    from tuner.swap import TrackerPrompt
+
+    return TrackerPrompt(_prompt_version(prompt, version))
+
+
 class TrackerUnavailable(RuntimeError):
     """The frontend's tracking component is not available in this installation."""
 
@@ -326,19 +404,21 @@ class FrontendFrameTracker:
     """:class:`FrameTracker` over the frontend's ``frontend.tracker.Tracker`` and a predictor.
 
     The predictor is built on the first frame, when the working-resolution intrinsics are known: the oracle
-    (``frontend.predictor.OraclePredictor``, needs depth and ground truth from the source) or the network
-    (``make_network_predictor``).
+    (``frontend.predictor.OraclePredictor``, needs depth and ground truth from the source) or the network adapter,
+    both through ``frontend.network.make_predictor``.
     """
 
-    def __init__(self, config: dict, *, make_network_predictor: Any = None) -> None:
+    def __init__(self, config: dict, *, network: tuple[Any, Any, int] | None = None) -> None:
         self.config = config
-        self.make_network_predictor = make_network_predictor
+        self.network = network
+        """``(net, prompt, version)`` already loaded for ``network`` runs (else ``make_predictor`` loads it)."""
         self.tracker: Any = None
         self.predictor: _TimedPredictor | None = None
         self.H = self.W = 0
 
     def _build(self, frame: FrameMsg) -> None:
         from frontend.config import FrontendConfig
+        from frontend.network import make_predictor
         from frontend.tracker import Tracker
         from geometry.camera import Intrinsics
 
@@ -348,18 +428,11 @@ class FrontendFrameTracker:
         if frame.intrinsics is not None:
             fx, fy, cx, cy = frame.intrinsics
             K = Intrinsics(fx, fy, cx, cy, w, h)
-        if self.config["model"]["predictor"] == "oracle":
-            from frontend.predictor import OraclePredictor
-
-            if K is None or frame.depth is None or frame.T_world_cam_gt is None:
-                raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
-                                 "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
-            inner = OraclePredictor(K)
-        else:
-            if self.make_network_predictor is None:
-                raise TrackerUnavailable("the network predictor adapter (frontend/network.py) is not in this "
-                                         "installation yet; use --predictor oracle")
-            inner = self.make_network_predictor(self.config, K)
+        if self.config["model"]["predictor"] == "oracle" and (
+                K is None or frame.depth is None or frame.T_world_cam_gt is None):
+            raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
+                             "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
+        inner = make_predictor(self.config, K, network=self.network)
         self.predictor = _TimedPredictor(inner)
         calibrated = bool(self.config.get("calibrated", False))
         if calibrated and K is None:
@@ -455,40 +528,15 @@ def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
         raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
     info: dict[str, Any] = {"predictor": config["model"]["predictor"], "device": config["model"]["device"]}
-    make_net = None
+    network = None
     if config["model"]["predictor"] == "network":
-        net, prompt, version = load_network(config)
+        from frontend.network import load_network
+
+        network = load_network(config)
+        net, prompt, version = network
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
-
-        def make_net(cfg: dict, K: Any) -> Any:
-            from frontend.network import NetworkPredictor
-
-            return NetworkPredictor(net, prompt=prompt, prompt_version=version)
-
-    return FrontendFrameTracker(config, make_network_predictor=make_net), info
-
-
-def load_network(config: dict) -> tuple[Any, Any, int]:
-    """The network of a run config (``model.checkpoint`` on ``model.device``) and its initial prompt: the
-    ``--prompt`` file when given (with its saved version), else the network's zero prompt (version 0)."""
-    import torch
-
-    import model
-
-    m = config["model"]
-    device = m.get("device") or "cpu"
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    net = model.load_checkpoint(m["checkpoint"], device=device, dtype=torch.float32)
-    net.eval()
-    zero = net.new_prompt()
-    if m.get("prompt"):
-        from tuner.prompt_io import load_prompt
-
-        pv = load_prompt(m["prompt"], like=zero)
-        return net, pv.prompt, int(pv.version)
-    return net, zero, 0
+    return FrontendFrameTracker(config, network=network), info
 
 
 def make_node(spec: Any) -> TrackerNode:

@@ -59,7 +59,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Bumped whenever a message's fields or meaning change; peers with another version are refused."""
 
 _COPY_BELOW = 65536
@@ -251,7 +251,7 @@ class EndOfStream(Message):
 # --------------------------------------------------------------------------------------------------- tracker
 
 
-@message("tracking_state", arrays=("T_world_cam", "T_kf_cam"))
+@message("tracking_state", arrays=("T_world_cam", "T_kf_cam", "rgb"))
 @dataclass(frozen=True, kw_only=True)
 class TrackingState(Message):
     """The tracker's result for one frame. ``T_kf_cam`` lets the app re-express every frame after backend solves."""
@@ -278,6 +278,9 @@ class TrackingState(Message):
     """Fraction of valid matches against the keyframe."""
     timings: dict = field(default_factory=dict)
     """Per-stage seconds for this frame (e.g. ``{"network": .., "match": .., "track": ..}``)."""
+    rgb: np.ndarray | None = None
+    """Optional small thumbnail of the frame, RGB ``uint8 [h, w, 3]`` (long side at most
+    ``frontend.worker.THUMBNAIL_MAX_SIDE`` pixels), for the viewer's current-frame panel."""
 
 
 @message("keyframe_added", arrays=("rgb", "pointmap", "conf", "T_world_cam", "depth", "T_world_cam_gt"))

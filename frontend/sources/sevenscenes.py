@@ -56,7 +56,8 @@ def read_matrix_file(path: Path, shape: tuple[int, int]) -> np.ndarray:
 
 
 def read_pose(path: Path) -> np.ndarray | None:
-    """A 7-Scenes ``pose.txt`` as ``float64 [4, 4]``; None (with a warning) when missing, malformed or non-finite."""
+    """A 7-Scenes ``pose.txt`` as ``float64 [4, 4]`` with its rotation re-orthonormalised (nearest rotation, SVD);
+    None (with a warning) when missing, malformed, non-finite or a reflection."""
     if not path.is_file():
         return None
     try:
@@ -67,6 +68,15 @@ def read_pose(path: Path) -> np.ndarray | None:
     if not np.all(np.isfinite(T)) or np.abs(T[:3, :3]).max() > 1.5:
         log.warning("7-Scenes pose %s is invalid; frame has no ground truth", path)
         return None
+    # The files' rotations are orthonormal to about 1e-3 only; project onto SO(3) (SVD) so that every consumer
+    # (oracle predictor, ATE with evo, Sim(3) conversions) gets a valid rotation.
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    if np.linalg.det(U @ Vt) < 0:
+        log.warning("7-Scenes pose %s has a reflection, not a rotation; frame has no ground truth", path)
+        return None
+    T = T.copy()
+    T[:3, :3] = U @ Vt
+    T[3] = (0.0, 0.0, 0.0, 1.0)
     return T
 
 

@@ -2,9 +2,9 @@
 
 They are NOT SLAM: the tracker reads the ground-truth pose and depth that ingestion attaches in oracle mode, the
 backend re-publishes the poses it was given, the tuner publishes a prompt per keyframe. Selected through
-``RuntimeConfig.worker_modules`` (``{"tracker": "tests.app.app_doubles", ...}``); the module is importable in spawned workers
-because pytest puts this folder on ``sys.path`` and spawn passes ``sys.path`` on. ``ONLINE3R_TEST_SLOW`` (seconds)
-slows every tracked frame so that fault tests can act mid-run.
+``RuntimeConfig.worker_modules`` (``{"tracker": "tests.app.app_doubles", ...}``); the module is importable in spawned
+workers because pytest puts this folder on ``sys.path`` and spawn passes ``sys.path`` on. ``ONLINE3R_TEST_SLOW``
+(seconds) slows every tracked frame so that fault tests can act mid-run.
 """
 
 from __future__ import annotations

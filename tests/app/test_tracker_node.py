@@ -75,11 +75,15 @@ def test_tracker_node_protocol(tmp_path):
     node.handle(PosesUpdated(version=1, kf_ids=np.array([0, 1]), T_world_cam=np.tile(I8, (2, 1))))
     assert t.poses[0] == [0, 1]
     node.handle(PromptVersion(version=4, prompt=np.ones((1, 2, 3), np.float32)))
-    node.handle(PromptVersion(version=2, prompt=np.ones((1, 2, 3), np.float32)))  # older: ignored
-    assert t.prompt == 4 and node.prompt_version == 4
-    assert node.handle_frame(EndOfStream(n_frames=3))[0].n_frames == 3
+    node.handle(PromptVersion(version=2, prompt=np.ones((1, 2, 3), np.float32)))  # older: refused
+    assert t.prompt is None and node.prompt_version == 0  # offered; swapped in only before the next frame
+    out3 = node.handle_frame(_frame(3))
+    assert t.prompt == 4 and node.prompt_version == 4 and out3[-1].prompt_version == 4
+    assert out3[-1].rgb.shape == (H, W, 3) and out3[-1].rgb.dtype == np.uint8  # thumbnail for the viewer
+    assert node.handle_frame(EndOfStream(n_frames=4))[0].n_frames == 4
     s = node.summary()
-    assert s["frames"] == 3 and s["keyframes"] == 2 and s["lost_frames"] == 1 and s["relocalised"] == 1
+    assert s["frames"] == 4 and s["keyframes"] == 2 and s["lost_frames"] == 2 and s["relocalised"] == 1
+    assert s["prompts_refused"] == 1 and s["prompt_version"] == 4
     reader.close()
     node.close()
 
@@ -108,3 +112,52 @@ def test_keyframe_added_carries_oracle_inputs_when_the_frame_has_them(tmp_path):
     kf = [m for m in node.handle_frame(f) if isinstance(m, KeyframeAdded)][0]
     assert kf.depth.shape == (H, W) and kf.T_world_cam_gt.shape == (4, 4)
     node.close()
+
+
+class _PromptSpy(Scripted):
+    """Records the prompt version in use while each frame is processed."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def process(self, frame):
+        self.seen.append(self.prompt)
+        return TrackResult("tracking", I8, 0, I8)
+
+
+def test_tracker_node_validates_prompts_and_swaps_between_frames(tmp_path):
+    t = _PromptSpy()
+    node = TrackerNode(t, keyframe_dir=str(tmp_path), initial_prompt=(np.zeros((2, 3, 4), np.float32), 0))
+    node.handle_frame(_frame(0))
+    bad = np.ones((2, 3, 4), np.float32)
+    bad[0, 0, 0] = np.nan
+    node.handle(PromptVersion(version=1, prompt=bad))  # non-finite: refused
+    node.handle(PromptVersion(version=2, prompt=np.ones((2, 5, 4), np.float32)))  # another shape: refused
+    node.handle_frame(_frame(1))
+    assert t.seen == [None, None] and node.prompts_refused == 2
+    node.handle(PromptVersion(version=3, prompt=np.full((2, 3, 4), 0.5, np.float32)))
+    node.handle(PromptVersion(version=5, prompt=np.full((2, 3, 4), 0.7, np.float32)))  # newest offered wins
+    node.handle_frame(_frame(2))
+    assert t.seen[-1] == 5 and node.prompt_version == 5 and node.prompt_state.swaps == 1
+    node.close()
+
+
+def test_tracker_node_without_initial_prompt_takes_the_first_valid_version(tmp_path):
+    t = _PromptSpy()
+    node = TrackerNode(t, keyframe_dir=str(tmp_path))  # e.g. an oracle run: no prompt of its own
+    node.handle(PromptVersion(version=1, prompt=np.ones((2, 3), np.float32)))  # not [L, N, D]: refused
+    node.handle(PromptVersion(version=1, prompt=np.ones((1, 2, 3), np.float32)))
+    node.handle_frame(_frame(0))
+    assert t.seen == [1] and node.prompts_refused == 1
+    node.close()
+
+
+def test_thumbnail_bounds_the_long_side():
+    from frontend.worker import THUMBNAIL_MAX_SIDE, thumbnail
+
+    img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    th = thumbnail(img)
+    assert th.shape == (120, THUMBNAIL_MAX_SIDE, 3) and th.dtype == np.uint8
+    small = np.zeros((20, 30, 3), np.uint8)
+    assert thumbnail(small).shape == (20, 30, 3)
