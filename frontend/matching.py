@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from frontend.config import MatchingConfig
 from frontend.errors import FrontendError
+from frontend.kernels import select
 from geometry.rays import safe_normalize
 
 __all__ = [
@@ -87,7 +88,71 @@ def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.
     start pixels. Runs exactly ``max_iter`` LM iterations for every lane (absolute damping, x0.1 / x10 schedule,
     accept-if-better). Returns float pixels ``[B, N, 2]`` clamped to ``[1, W-2] x [1, H-2]`` and the converged flag of
     the last iteration ``[B, N]``.
+
+    Works channel-major: the bilinear samples stay in ``grid_sample``'s ``[B, 9, N]`` layout and every per-pixel
+    quantity is a contiguous ``[B, N]`` row, with the 3-vector dot products and norms written out per channel (a
+    reduction over a trailing dimension of 3 on a strided tensor is what made the straightforward form slow). The
+    arithmetic is that of :func:`_projective_match_reference` up to float round-off in the ray norms.
     """
+    B, H, W, _ = rays9.shape
+    N = targets.shape[1]
+    img = rays9.permute(0, 3, 1, 2).contiguous()
+    dt = uv_init.dtype
+    sx = torch.tensor(2.0 / (W - 1), dtype=dt)
+    sy = torch.tensor(2.0 / (H - 1), dtype=dt)
+    t = targets.to(dt).transpose(1, 2).contiguous()  # [B, 3, N]
+    grid = torch.empty((B, 1, N, 2), dtype=dt, device=uv_init.device)
+
+    def evaluate(u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, 9, N]`` = [ray error e | d/du | d/dv] at ``(u, v)`` and the cost ``|e|² [B, N]``."""
+        torch.mul(u, sx, out=grid[:, 0, :, 0])
+        torch.mul(v, sy, out=grid[:, 0, :, 1])
+        grid.sub_(1.0)
+        smp = F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=True)[:, :, 0]
+        x0, x1, x2 = smp[:, 0], smp[:, 1], smp[:, 2]
+        n = torch.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        ok = n > 1e-12
+        okf = ok[:, None].expand(B, 3, N)
+        r = select(okf, smp[:, :3] / select(ok, n, 1.0)[:, None], 0.0)
+        e = smp[:, :3]
+        torch.sub(r, t, out=e)
+        e0, e1, e2 = e[:, 0], e[:, 1], e[:, 2]
+        return smp, e0 * e0 + e1 * e1 + e2 * e2
+
+    u = uv_init[..., 0].clamp(1.0, W - 2.0)
+    v = uv_init[..., 1].clamp(1.0, H - 2.0)
+    lam = torch.full((B, N), lambda_init, dtype=dt, device=uv_init.device)
+    G, cost = evaluate(u, v)
+    converged = torch.zeros((B, N), dtype=torch.bool, device=uv_init.device)
+    for _ in range(max_iter):
+        e0, e1, e2, gx0, gx1, gx2, gy0, gy1, gy2 = G.unbind(1)
+        a00 = gx0 * gx0 + gx1 * gx1 + gx2 * gx2 + lam
+        a01 = gx0 * gy0 + gx1 * gy1 + gx2 * gy2
+        a11 = gy0 * gy0 + gy1 * gy1 + gy2 * gy2 + lam
+        b0 = -(gx0 * e0 + gx1 * e1 + gx2 * e2)
+        b1 = -(gy0 * e0 + gy1 * e1 + gy2 * e2)
+        det = a00 * a11 - a01 * a01
+        ok = det > 0
+        det = select(ok, det, 1.0)
+        du = select(ok, (a11 * b0 - a01 * b1) / det, 0.0).nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+        dv = select(ok, (a00 * b1 - a01 * b0) / det, 0.0).nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+        cu = du.add_(u).clamp_(1.0, W - 2.0)
+        cv = dv.add_(v).clamp_(1.0, H - 2.0)
+        G_new, cost_new = evaluate(cu, cv)
+        accept = cost_new < cost
+        u = select(accept, cu, u)
+        v = select(accept, cv, v)
+        G = select(accept[:, None].expand(B, 9, N), G_new, G)
+        converged = (accept & (cost_new < convergence_thresh)) | (~accept & (cost < convergence_thresh))
+        cost = select(accept, cost_new, cost)
+        lam = select(accept, lam * 0.1, lam * 10.0)
+    return torch.stack([u, v], dim=-1), converged
+
+
+def _projective_match_reference(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.Tensor, *,
+                                max_iter: int = 10, lambda_init: float = 1e-8, convergence_thresh: float = 1e-6
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Straightforward ``[B, N, 9]`` form of :func:`projective_match`: the reference it is tested against."""
     B, H, W, _ = rays9.shape
     img = rays9.permute(0, 3, 1, 2).contiguous()
     lo = uv_init.new_tensor([1.0, 1.0])
@@ -157,13 +222,72 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     ``D11 [B, H, W, F]`` view-1 descriptors, ``D21 [B, N, F]`` view-2 descriptors, ``idx [B, N]`` int64 start matches.
     For d = dilation_max..1 the (2·radius+1)^2 candidates ``c + d·(i - radius, j - radius)`` (i along u, outer) are
     scored by the descriptor dot product; a candidate replaces the running best only if it scores strictly higher
-    (the best score is never reset between levels; it starts at the smallest fp16 normal), and the window re-centres
-    on the best after each level. Candidates outside the image are skipped. Scores are accumulated in float32.
-    Returns refined ``idx [B, N]``. Memory: ``chunk x (2·radius+1)^2 x F`` floats at a time (eager path).
-    ``compile_backend`` (e.g. ``"inductor"``) scores each level with a ``torch.compile``-fused gather-dot instead,
-    which never materialises the candidate descriptors (compiled once per process; summation order may differ in
-    the last bit, so exact ties can resolve differently).
+    (the best score is never reset between levels; it starts at the smallest fp16 normal; among equal scores of one
+    level the first candidate wins), and the window re-centres on the best after each level. Candidates outside the
+    image are skipped. Scores are accumulated in float32 (float64 for float64 descriptors). Returns refined
+    ``idx [B, N]``.
+
+    Fast path (default): the view-1 descriptors are copied once into a zero-padded contiguous table (a border of
+    ``radius·dilation_max`` pixels), so every candidate is the window centre's padded linear index plus a constant
+    and needs no bounds test: a padded (outside) candidate scores exactly 0, which never beats the running best
+    (>= the fp16 minimum > 0). Per level and candidate one row gather, one in-place multiply and one matrix-vector
+    product write the score row of a ``[K, chunk]`` buffer; one max over the K rows picks the level's winner.
+    Memory: ``chunk x (K + F)`` floats plus the padded table. Results equal :func:`_refine_matches_reference` except
+    where two candidates' scores differ only by float round-off (the dot products are summed in another order).
+    ``compile_backend`` (e.g. ``"inductor"``) runs the reference loop with a ``torch.compile``-fused gather-dot
+    (compiled once per process).
     """
+    if radius == 0:
+        return idx.clone()
+    if compile_backend is not None:
+        return _refine_matches_reference(D11, D21, idx, radius=radius, dilation_max=dilation_max, chunk=chunk,
+                                         compile_backend=compile_backend)
+    B, H, W, Fd = D11.shape
+    N = D21.shape[1]
+    dt = D11.dtype if D11.dtype in (torch.float32, torch.float64) else torch.float32
+    pad = radius * dilation_max
+    Hp, Wp = H + 2 * pad, W + 2 * pad
+    table = torch.zeros((B, Hp, Wp, Fd), dtype=dt, device=D11.device)
+    table[:, pad:pad + H, pad:pad + W] = D11
+    table = table.reshape(B * Hp * Wp, Fd)
+    itype = torch.int32 if B * Hp * Wp < 2**31 else torch.int64
+    k = 2 * radius + 1
+    offsets = [(i - radius) + Wp * (j - radius) for i in range(k) for j in range(k)]  # i (u offset) outer
+    off_t = torch.tensor(offsets, dtype=itype, device=idx.device)
+    ones = torch.ones(Fd, dtype=dt, device=D11.device)
+    step = min(chunk, N) if N else 1
+    scores = torch.empty((k * k, step), dtype=dt, device=D11.device)
+    buf = torch.empty((step, Fd), dtype=dt, device=D11.device)
+    lin = torch.empty(step, dtype=itype, device=idx.device)
+    out = torch.empty_like(idx)
+    for b in range(B):
+        for start in range(0, N, step):
+            sl = slice(start, min(N, start + step))
+            n = sl.stop - sl.start
+            c = idx[b, sl]
+            q = D21[b, sl].to(dt).contiguous()
+            pos = ((c // W + pad) * Wp + (c % W + pad) + b * Hp * Wp).to(itype)
+            best = torch.full((n,), _HALF_MIN, dtype=dt, device=D11.device)
+            sc, bf, ln = scores[:, :n], buf[:n], lin[:n]
+            for d in range(dilation_max, 0, -1):
+                for kk, off in enumerate(offsets):
+                    torch.add(pos, off * d, out=ln)
+                    torch.index_select(table, 0, ln, out=bf)
+                    bf.mul_(q)
+                    torch.mv(bf, ones, out=sc[kk])
+                lmax, larg = sc.max(dim=0)
+                better = lmax > best
+                best = torch.where(better, lmax, best)
+                pos = torch.where(better, pos + off_t[larg] * d, pos)
+            p = pos.to(torch.long) - b * Hp * Wp
+            out[b, sl] = (p // Wp - pad) * W + (p % Wp - pad)
+    return out
+
+
+def _refine_matches_reference(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, radius: int = 3,
+                   dilation_max: int = 5, chunk: int = 32768, compile_backend: str | None = None) -> torch.Tensor:
+    """Straightforward refinement (gather ``[chunk, K, F]`` candidates + bmm per level): the reference that
+    :func:`refine_matches` is tested against, and the scoring path of ``compile_backend``. Same contract."""
     B, H, W, Fd = D11.shape
     N = D21.shape[1]
     if radius == 0:
