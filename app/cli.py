@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "source's intrinsics (default: uncalibrated, as the paper)")
     mdl = p.add_argument_group("network")
     mdl.add_argument("--checkpoint", metavar="FILE", help="MASt3R checkpoint (default: the bundled demo network)")
+    mdl.add_argument("--image-size", type=int, choices=(0, 224, 512), default=None,
+                     help="network input: 512 (long side), 224 (square) or 0 (the source's own size, cropped to "
+                     "multiples of 16); default 512, and 0 for --demo")
     mdl.add_argument("--predictor", choices=("network", "oracle"), default=None,
                      help="network (default) or oracle (ground-truth depth and poses; testing only)")
     mdl.add_argument("--device", default=None, help="torch device: auto (default: cuda if available), cpu, cuda:N")
@@ -83,7 +86,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                    "camera": args.camera, "demo": args.demo, "calib": args.calib, "max_frames": args.max_frames,
                    "stride": args.stride, "realtime": args.realtime},
         "model": {"checkpoint": args.checkpoint, "predictor": args.predictor, "device": args.device,
-                  "prompt": args.prompt},
+                  "prompt": args.prompt, "image_size": args.image_size},
         "tuning": {"mode": args.tuning},
         "viewer": {"enabled": None if args.no_viewer is None else not args.no_viewer, "host": args.viewer_host,
                    "port": args.viewer_port},

@@ -92,8 +92,10 @@ class ModelConfig:
     """Torch device: ``auto`` (cuda if available, else cpu), ``cpu``, ``cuda``, ``cuda:1``, ..."""
     prompt: str | None = None
     """Initial visual prompt (``.safetensors`` written by a previous run)."""
-    image_size: int = 512
-    """Network input size: 512 (long side) or 224 (square crop)."""
+    image_size: int | None = None
+    """Network input size: 512 (long side), 224 (square crop), 0 (the source's own size cropped to multiples of 16;
+    for small inputs) or None = automatic (0 for ``--demo``, whose network was trained at the demo's size, else
+    512)."""
 
 
 @dataclass
@@ -217,8 +219,8 @@ class RunConfig:
             raise ConfigError(f"fps must be > 0, got {s.fps}")
         if m.predictor not in PREDICTORS:
             raise ConfigError(f"--predictor must be one of {', '.join(PREDICTORS)}, got {m.predictor!r}")
-        if m.image_size not in (224, 512):
-            raise ConfigError(f"image_size must be 224 or 512, got {m.image_size}")
+        if m.image_size not in (None, 0, 224, 512):
+            raise ConfigError(f"image_size must be 224 or 512 (or 0 = native size), got {m.image_size}")
         if self.tuning.mode not in TUNING_MODES:
             raise ConfigError(f"--tuning must be one of {', '.join(TUNING_MODES)}, got {self.tuning.mode!r}")
         if r.bus not in ("ipc", "tcp"):

@@ -31,6 +31,7 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
     """Resolve ``--demo`` and the default checkpoint in place; returns notes to tell the user. Raises BadInput."""
     notes: list[str] = []
     src, model = cfg.source, cfg.model
+    demo_run = src.demo
     if src.demo:
         seq = demo.demo_sequence()
         if seq is None:
@@ -44,6 +45,8 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
             notes.append(f"demo: the bundled demo network is {why}, so this demo tracks with the ORACLE predictor "
                          "(ground-truth depth and poses of the demo sequence), not a network; pass --checkpoint "
                          "FILE to track with a network")
+    if model.image_size is None:
+        model.image_size = 0 if demo_run else 512
     if src.video is not None:
         check_file(src.video, what="video")
     if src.dataset is not None and not Path(src.dataset).exists():
@@ -59,6 +62,8 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
                 raise BadInput("no --checkpoint given and the bundled demo network is not installed; pass "
                                "--checkpoint FILE (a MASt3R checkpoint) or --predictor oracle")
             model.checkpoint = str(ck)
+        model.checkpoint = str(check_checkpoint(model.checkpoint))
+    elif model.checkpoint is not None:  # oracle run: the checkpoint is the tuner's network
         model.checkpoint = str(check_checkpoint(model.checkpoint))
     return notes
 
@@ -94,12 +99,17 @@ def choose_roles(cfg: RunConfig) -> tuple[list[str], list[str]]:
     else:
         roles.append("backend")
     if cfg.tuning.mode != "off":
-        if cfg.model.predictor == "oracle" and "tuner" not in overrides:
-            notes.append("tuning is off: the oracle predictor has no network prompt to tune")
+        oracle_net = cfg.model.checkpoint or demo.demo_checkpoint()
+        if cfg.model.predictor == "oracle" and "tuner" not in overrides and oracle_net is None:
+            notes.append("tuning is off: the oracle predictor has no network prompt to tune, and no --checkpoint "
+                         "names a network whose prompt could be tuned")
         elif load_role("tuner", overrides) is None:
             notes.append("the tuner (tuner/worker.py) is not installed: running without prompt tuning")
         else:
             roles.append("tuner")
+            if cfg.model.predictor == "oracle" and "tuner" not in overrides:
+                notes.append(f"the tuner tunes the prompt of {Path(str(oracle_net)).name} on the oracle's maps; "
+                             "the oracle tracker itself does not use the prompt")
     remote = set(cfg.runtime.remote_roles)
     if cfg.viewer.enabled and "viewer" not in remote:
         if load_role("viewer", overrides) is None:

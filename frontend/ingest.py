@@ -39,16 +39,21 @@ class Resize:
 
 
 def plan_resize(width: int, height: int, *, size: int = 512) -> Resize:
-    """The resize + crop that turns a ``width x height`` image into network input of ``size`` (512 or 224)."""
+    """The resize + crop that turns a ``width x height`` image into network input of ``size``: 512 (long side),
+    224 (square), or 0 (the source size itself, centre-cropped to multiples of the 16-pixel patch; for small inputs
+    such as the bundled demo, whose network was trained at that size)."""
     if width < 16 or height < 16:
         raise ValueError(f"image {width}x{height} is too small for the network (needs at least 16x16)")
+    if size == 0:
+        cw, ch = (width // 16) * 16, (height // 16) * 16
+        return Resize((width, height), ((width - cw) // 2, (height - ch) // 2, cw, ch))
     if size == 224:
         scale = 224 / min(width, height)
         w, h = max(224, round(width * scale)), max(224, round(height * scale))
         side = 224
         return Resize((w, h), ((w - side) // 2, (h - side) // 2, side, side))
     if size != 512:
-        raise ValueError(f"network size must be 512 or 224, got {size}")
+        raise ValueError(f"network size must be 512, 224 or 0 (native), got {size}")
     s = max(width, height)
     w, h = round(width * size / s), round(height * size / s)
     cx, cy = w // 2, h // 2
