@@ -24,6 +24,7 @@ import torch
 
 from frontend.config import TrackingConfig
 from frontend.errors import FrontendError
+from frontend.kernels import select
 from geometry import sim3
 from geometry.camera import Intrinsics
 from geometry.projection import project
@@ -75,8 +76,7 @@ class GNResult:
 
 def huber_weight(x: torch.Tensor, k: float) -> torch.Tensor:
     """IRLS Huber weights: 1 where ``|x| < k``, else ``k/|x|`` (``x`` = whitened residual)."""
-    a = x.abs()
-    return torch.where(a < k, torch.ones_like(a), k / torch.where(a < k, torch.ones_like(a), a))
+    return torch.div(k, x.abs().clamp_min_(k))  # k/k == 1 exactly; NaN stays NaN (as k/|x| would)
 
 
 def ray_dist_residuals(T: torch.Tensor, Xf: torch.Tensor, Xk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -136,6 +136,68 @@ def pixel_logdepth_residuals(T: torch.Tensor, Xf: torch.Tensor, meas: torch.Tens
     return r, J, valid
 
 
+def _ray_dist_system(T: torch.Tensor, XfT: torch.Tensor, rk: torch.Tensor, dk: torch.Tensor, J: torch.Tensor
+                     ) -> torch.Tensor:
+    """:func:`ray_dist_residuals` in the channel-major layout of the fast Gauss-Newton step; fills ``J`` in place.
+
+    ``XfT [3, N]`` frame points, ``rk [3, N]`` / ``dk [N]`` the keyframe rays and distances (constant over the
+    iterations), ``J [7, 4, N]`` (parameter, residual row, pixel) whose structurally zero entries are already zero.
+    Returns the residuals ``r [4, N]``. Same entries as :func:`ray_dist_residuals` (``J`` transposed) up to float
+    round-off in ``T·Xf`` (one ``addmm``).
+    """
+    Tf = T.to(device=XfT.device, dtype=XfT.dtype)
+    sR = sim3.quat_to_rotmat(Tf[3:7]) * Tf[7]
+    P = torch.addmm(Tf[:3, None], sR, XfT)  # [3, N]
+    p0, p1, p2 = P[0], P[1], P[2]
+    dp = torch.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+    ok = dp > 1e-12
+    rp = select(ok[None].expand_as(P), P / select(ok, dp, 1.0)[None], 0.0)
+    pos = dp > 0
+    inv_d = select(pos, 1.0 / select(pos, dp, 1.0), 0.0)
+    r = torch.empty((4, P.shape[1]), dtype=P.dtype, device=P.device)
+    torch.sub(rk, rp, out=r[:3])
+    torch.sub(dk, dp, out=r[3])
+    rx, ry, rz = rp[0], rp[1], rp[2]
+    a = rp * inv_d  # [3, N]: r_c / d
+    for c in range(3):
+        for i in range(3):
+            torch.mul(rp[i], a[c], out=J[c, i])
+        J[c, c].sub_(inv_d)
+        torch.neg(rp[c], out=J[c, 3])
+    J[4, 0].copy_(rz).neg_()
+    J[5, 0].copy_(ry)
+    J[3, 1].copy_(rz)
+    J[5, 1].copy_(rx).neg_()
+    J[3, 2].copy_(ry).neg_()
+    J[4, 2].copy_(rx)
+    torch.neg(dp, out=J[6, 3])
+    return r
+
+
+def _solve(H: torch.Tensor, g: torch.Tensor, cost: float) -> tuple[torch.Tensor | None, float]:
+    L, info = torch.linalg.cholesky_ex(H.double())
+    if int(info) != 0 or not math.isfinite(cost):
+        return None, cost
+    tau = torch.cholesky_solve(g.double()[:, None], L)[:, 0].cpu()  # poses live on the CPU in float64
+    if not bool(torch.isfinite(tau).all()):
+        return None, cost
+    return tau, cost
+
+
+def _gn_step_fast(r: torch.Tensor, J: torch.Tensor, sqrt_info: torch.Tensor, huber: float
+                  ) -> tuple[torch.Tensor | None, float]:
+    """:func:`_gn_step` on ``J [7, R, N]``: the weighted Jacobian is one ``[7, R·N]`` matrix, ``H = A Aᵀ`` one GEMM."""
+    x = sqrt_info * r
+    w = huber_weight(x, huber).sqrt_().mul_(sqrt_info)
+    b = w * r
+    A = (J * w).reshape(7, -1)
+    bf = b.reshape(-1)
+    H = A @ A.T
+    g = -(A @ bf)
+    cost = 0.5 * float(torch.dot(bf, bf))
+    return _solve(H, g, cost)
+
+
 def _gn_step(r: torch.Tensor, J: torch.Tensor, sqrt_info: torch.Tensor, huber: float
              ) -> tuple[torch.Tensor | None, float]:
     """One robust GN step on ``r [R, N]``, ``J [R, 7, N]``, ``sqrt_info [R, N]``: (τ [7] or None if singular, cost)."""
@@ -146,18 +208,25 @@ def _gn_step(r: torch.Tensor, J: torch.Tensor, sqrt_info: torch.Tensor, huber: f
     H = torch.bmm(A, A.transpose(1, 2)).sum(0)
     g = -torch.bmm(A, b[:, :, None]).sum(0)[:, 0]
     cost = 0.5 * float((b * b).sum())
-    L, info = torch.linalg.cholesky_ex(H.double())
-    if int(info) != 0 or not math.isfinite(cost):
-        return None, cost
-    tau = torch.cholesky_solve(g.double()[:, None], L)[:, 0].cpu()  # poses live on the CPU in float64
-    if not bool(torch.isfinite(tau).all()):
-        return None, cost
-    return tau, cost
+    return _solve(H, g, cost)
 
 
 def optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: torch.Tensor, T_init: torch.Tensor, *,
                   config: TrackingConfig | None = None, mode: str = "ray", K: Intrinsics | None = None) -> GNResult:
     """Estimate ``T_kf_frame`` from matched points (see module docstring).
+
+    ``Xf [N, 3]`` frame points matched to each keyframe pixel (frame coords), ``Xk [N, 3]`` keyframe points
+    (keyframe coords; in ``calib`` mode both should already be ray-constrained and ``N = K.height·K.width``),
+    ``Q [N]`` match qualities (information weights), ``valid [N]`` bool gate, ``T_init [8]`` initial guess.
+    The normal equations are formed from a channel-major ``[7, R·N]`` weighted Jacobian with one GEMM (the
+    straightforward per-row form, ``_optimize_sim3(..., fast=False)``, is kept as the tests' reference).
+    """
+    return _optimize_sim3(Xf, Xk, Q, valid, T_init, config=config, mode=mode, K=K, fast=True)
+
+
+def _optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: torch.Tensor, T_init: torch.Tensor,
+                   *, config: TrackingConfig | None, mode: str, K: Intrinsics | None, fast: bool) -> GNResult:
+    """:func:`optimize_sim3`; ``fast=False`` runs the straightforward reference form of every iteration.
 
     ``Xf [N, 3]`` frame points matched to each keyframe pixel (frame coords), ``Xk [N, 3]`` keyframe points
     (keyframe coords; in ``calib`` mode both should already be ray-constrained and ``N = K.height·K.width``),
@@ -192,18 +261,36 @@ def optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: to
         meas = torch.where(valid_meas[:, None], full, torch.zeros_like(full))
         sq = sq * valid_meas.to(sq.dtype)
         base_info = torch.stack([sq / cfg.sigma_pixel] * 2 + [sq / cfg.sigma_depth])
+    if fast:  # zero-information pixels add nothing to H, g or the cost: drop them once
+        keep = sq > 0
+        Xf, Xk = Xf[keep], Xk[keep]
+        if mode == "ray":
+            sqrt_info = sqrt_info[:, keep]
+        else:
+            meas, base_info = meas[keep], base_info[:, keep]
+        N = Xf.shape[0]
+    if fast and mode == "ray":
+        XfT = Xf.T.contiguous()
+        rk, dk = safe_normalize(Xk)
+        rkT = rk.T.contiguous()
+        J7 = torch.zeros((7, 4, N), dtype=Xf.dtype, device=Xf.device)
     old_cost = math.inf
     converged = False
     cost = math.nan
     it = 0
     for it in range(1, cfg.max_iters + 1):
-        if mode == "ray":
+        if mode == "ray" and fast:
+            r = _ray_dist_system(T, XfT, rkT, dk, J7)
+            tau, cost = _gn_step_fast(r, J7, sqrt_info, cfg.huber)
+        elif mode == "ray":
             r, J = ray_dist_residuals(T, Xf, Xk)
+            tau, cost = _gn_step(r, J, sqrt_info, cfg.huber)
         else:
             r, J, vproj = pixel_logdepth_residuals(T, Xf, meas, K, depth_eps=cfg.depth_eps,
                                                    pixel_border=cfg.pixel_border)
             sqrt_info = base_info * vproj[None].to(base_info.dtype)
-        tau, cost = _gn_step(r, J, sqrt_info, cfg.huber)
+            step = _gn_step_fast if fast else _gn_step
+            tau, cost = step(r, J.transpose(0, 1) if fast else J, sqrt_info, cfg.huber)
         if tau is None:
             return GNResult(T=T_init.to(torch.float64).clone(), status=TrackStatus.SINGULAR, iters=it,
                             converged=False, cost=cost, valid_frac=valid_frac)
