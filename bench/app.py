@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="default: network when a checkpoint is available, else oracle")
     p.add_argument("--checkpoint", help="network checkpoint (default: the demo network)")
     p.add_argument("--device", default="auto")
-    p.add_argument("--image-size", type=int, default=512, choices=(224, 512))
+    p.add_argument("--image-size", type=int, default=None, choices=(0, 224, 512),
+                   help="network input (0 = the source's own size); default 0 on the bundled demo, else 512")
     p.add_argument("--single-process", action="store_true")
     p.add_argument("--cases", nargs="+", default=["off/noviewer", "full/noviewer", "off/viewer", "full/viewer"],
                    help="tuning/viewer cases to run, e.g. off/noviewer full/viewer")
@@ -57,7 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     if dataset is None:
         print("bench/app.py: no sequence: pass --dataset DIR", file=sys.stderr)
         return 2
-    predictor = args.predictor or ("network" if (args.checkpoint or demo_checkpoint()) else "oracle")
+    from app.demo import DEMO_NETWORK_TRACKS, demo_sequence
+
+    on_demo = demo_sequence() is not None and Path(dataset).resolve() == demo_sequence().resolve()
+    if args.image_size is None:
+        args.image_size = 0 if on_demo else 512
+    # the network only when one is named, or the bundled one tracks (else its frames are all lost: no figure)
+    use_net = args.checkpoint is not None or (DEMO_NETWORK_TRACKS and demo_checkpoint() is not None)
+    predictor = args.predictor or ("network" if use_net else "oracle")
     out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
     rows = []
     for case in args.cases:

@@ -1,0 +1,123 @@
+"""Integration settings: tuning fields reach the tuner, per-worker torch threads, --demo paths and predictor
+choice, the native image size, and the one predictor builder shared by tracker and backend."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from app import demo
+from app.config import ConfigError, RunConfig, config_from_dict, resolve_threads
+from app.lifecycle import set_worker_threads
+from app.run import choose_roles, resolve_inputs
+from frontend.ingest import plan_resize
+
+
+def test_tuning_fields_from_yaml_reach_the_tuner_config():
+    from tuner.worker import tuning_config_from_run
+
+    cfg = config_from_dict({"source": {"demo": True}, "tuning": {"mode": "local", "lam": 0.25, "lr": 3e-4,
+                                                                 "iters_per_keyframe": 5, "backlog": "fifo",
+                                                                 "max_backlog": 2}}).validate()
+    t = tuning_config_from_run(cfg.to_dict())
+    assert (t.mode, t.lam, t.lr, t.iters_per_keyframe, t.backlog, t.max_backlog) == ("local", 0.25, 3e-4, 5,
+                                                                                        "fifo", 2)
+    default = tuning_config_from_run(RunConfig().to_dict())
+    from tuner.config import TuningConfig
+
+    paper = TuningConfig()
+    assert (default.lam, default.lr, default.iters_per_keyframe, default.backlog, default.max_backlog) == (
+        paper.lam, paper.lr, paper.iters_per_keyframe, paper.backlog, paper.max_backlog)
+
+
+@pytest.mark.parametrize(("section", "needle"), [
+    ({"lam": 1.5}, "tuning.lam"), ({"lr": 0.0}, "tuning.lr"), ({"iters_per_keyframe": 0}, "iters_per_keyframe"),
+    ({"backlog": "lifo"}, "newest or fifo"), ({"max_backlog": 0}, "max_backlog")])
+def test_bad_tuning_fields_are_config_errors(section, needle):
+    with pytest.raises(ConfigError, match=needle):
+        config_from_dict({"source": {"demo": True}, "tuning": section}).validate()
+
+
+def test_thread_defaults_and_resolution():
+    r = RunConfig().runtime
+    cores = max(1, os.cpu_count() or 1)
+    assert r.threads_for("tracker") == cores
+    assert r.threads_for("backend") == r.threads_for("tuner") == r.threads_for("viewer") == 1
+    assert resolve_threads({"tuner_threads": 3}, "tuner") == 3
+    assert resolve_threads({}, "unknown-role") == 1
+    with pytest.raises(ConfigError, match="backend_threads"):
+        config_from_dict({"source": {"demo": True}, "runtime": {"backend_threads": -1}}).validate()
+
+
+def test_set_worker_threads_applies_the_config():
+    before = torch.get_num_threads()
+    try:
+        assert set_worker_threads("tuner", {"runtime": {"tuner_threads": 1}}) == 1
+        assert torch.get_num_threads() == 1
+        assert set_worker_threads("backend", {"runtime": {"backend_threads": 2}}) == 2
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_demo_points_at_the_bundled_files():
+    assert demo.DEMO_SEQUENCE.name == "demo_sequence" and demo.DEMO_SEQUENCE.parent.name == "app"
+    assert demo.DEMO_CHECKPOINT.parts[-3:] == ("model", "weights", "demo.safetensors")
+    if demo.demo_sequence() is not None:
+        assert (demo.DEMO_SEQUENCE / "rgb.txt").is_file()
+
+
+def test_demo_uses_the_oracle_until_the_network_tracks(tmp_path, monkeypatch):
+    ck = tmp_path / "demo.safetensors"
+    ck.write_bytes(b"x")
+    monkeypatch.setattr(demo, "DEMO_CHECKPOINT", ck)
+    monkeypatch.setattr(demo, "DEMO_SEQUENCE", tmp_path)
+    monkeypatch.setattr(demo, "DEMO_NETWORK_TRACKS", False)
+    cfg = config_from_dict({"source": {"demo": True}})
+    notes = resolve_inputs(cfg)
+    assert cfg.model.predictor == "oracle" and any("not trained well enough" in n for n in notes)
+    assert cfg.model.image_size == 0 and cfg.source.dataset == str(tmp_path)
+    roles, notes = choose_roles(cfg)
+    assert "tuner" in roles and any("oracle tracker itself does not use the prompt" in n for n in notes)
+
+
+def test_image_size_default_and_native_plan(tmp_path):
+    cfg = config_from_dict({"source": {"dataset": str(tmp_path)}, "model": {"predictor": "oracle"}})
+    assert cfg.model.image_size is None
+    resolve_inputs(cfg)
+    assert cfg.model.image_size == 512  # not the demo: MASt3R's size
+    p = plan_resize(130, 100, size=0)
+    assert p.resized == (130, 100) and p.crop == (1, 2, 128, 96)
+    assert plan_resize(128, 96, size=0).crop == (0, 0, 128, 96)
+    with pytest.raises(ConfigError, match="224 or 512"):
+        config_from_dict({"source": {"demo": True}, "model": {"image_size": 300}}).validate()
+
+
+def test_make_predictor_builds_the_oracle_and_the_network():
+    from frontend.network import NetworkPredictor, make_predictor
+    from frontend.predictor import OraclePredictor
+    from geometry.camera import Intrinsics
+
+    K = Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)
+    assert isinstance(make_predictor({"model": {"predictor": "oracle"}}, K), OraclePredictor)
+    with pytest.raises(ValueError, match="intrinsics"):
+        make_predictor({"model": {"predictor": "oracle"}}, None)
+    with pytest.raises(ValueError, match="checkpoint"):
+        make_predictor({"model": {"predictor": "network", "checkpoint": None}}, K)
+    if demo.demo_checkpoint() is None:
+        pytest.skip("bundled demo network not installed")
+    cfg = {"model": {"predictor": "network", "checkpoint": str(demo.demo_checkpoint()), "device": "cpu"}}
+    p = make_predictor(cfg, K)
+    assert isinstance(p, NetworkPredictor) and p.prompt_version == 0
+    assert p.prompt.shape == p.net.new_prompt().shape and float(p.prompt.abs().sum()) == 0.0
+
+
+def test_backend_worker_uses_the_shared_builder():
+    from backend.worker import _predictor_factory
+    from frontend.predictor import OraclePredictor
+    from geometry.camera import Intrinsics
+
+    make = _predictor_factory({"model": {"predictor": "oracle"}})
+    assert isinstance(make(Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)), OraclePredictor)
