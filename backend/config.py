@@ -37,10 +37,14 @@ class SolverConfig:
     """Number of keyframes (smallest ids) held fixed; 1 removes the 7 Sim(3) gauge freedoms."""
     max_pixels_per_edge: int | None = None
     """Use at most this many valid correspondences per directed edge (evenly strided); None uses all."""
-    chunk_pixels: int = 131_072
-    """Correspondences processed at once when building the normal equations (bounds peak memory)."""
+    segment_pixels: int = 1024
+    """Each directed edge's correspondences are cut into rows of at most this many (padded); rows are the unit of
+    batching, so long and short edges batch alike."""
+    chunk_pixels: int = 32_768
+    """Correspondences (rows x segment) processed at once when building the normal equations; small enough that
+    the working buffers stay in the CPU's L2 cache, large enough to amortise per-operation overhead."""
     cache_bytes: int = 1 << 30
-    """Keep the gathered pointmap data of one solve in memory (32 bytes per float32 correspondence) up to this
+    """Keep the gathered pointmap data of one solve in memory (60 bytes per float32 correspondence) up to this
     size; larger problems regather it every iteration."""
     dense_solve_max: int = 1400
     """Solve the normal equations densely (torch Cholesky) up to this many unknowns, sparsely (SciPy) above."""

@@ -10,7 +10,8 @@ Memory: see :class:`KeyframeGraph` (only usable correspondences are kept, 12 byt
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -100,6 +101,9 @@ class Correspondences:
     """``[M]`` int32, pixel of ``ii`` (linear index)."""
     q: torch.Tensor
     """``[M]`` float32, match quality."""
+    cache: dict[Any, Any] = field(default_factory=dict, compare=False, repr=False)
+    """Derived index tensors (the solver's padded row layout), built once per object and reused by every solve
+    on these correspondences; the graph hands out the same object until an edge is added or removed."""
 
     @property
     def n_edges(self) -> int:

@@ -23,7 +23,8 @@ tensors directly; keyframes that no edge touches are left alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -128,20 +129,14 @@ def pixel_grid(width: int, height: int, *, dtype: torch.dtype = torch.float32,
 
 
 # --------------------------------------------------------------------------------------------------------------------
-# Batching correspondences per edge.
-
-
-@dataclass(frozen=True)
-class _Chunk:
-    edges: torch.Tensor  # [Ec] directed-edge ids
-    flat_j: torch.Tensor  # [Ec, N] long, jj*HW + k (padding 0)
-    flat_i: torch.Tensor  # [Ec, N] long, ii*HW + m
-    m: torch.Tensor  # [Ec, N] long, pixel of i
-    q: torch.Tensor  # [Ec, N] quality, 0 = padding
+# Subsampling and the segmented layout.
 
 
 def subsample(corr: Correspondences, *, max_per_edge: int | None) -> Correspondences:
-    """Keep at most ``max_per_edge`` correspondences per directed edge, evenly strided (None keeps all)."""
+    """Keep at most ``max_per_edge`` correspondences per directed edge, evenly strided (None keeps all).
+
+    Edge ``e`` with ``n`` correspondences keeps every ``ceil(n / max_per_edge)``-th one, starting with the first.
+    """
     if max_per_edge is None:
         return corr
     if max_per_edge < 1:
@@ -149,255 +144,269 @@ def subsample(corr: Correspondences, *, max_per_edge: int | None) -> Corresponde
     counts = corr.offsets[1:] - corr.offsets[:-1]
     if counts.numel() == 0 or int(counts.max()) <= max_per_edge:
         return corr
-    sel, new_counts = [], []
-    for a, n in zip(corr.offsets[:-1].tolist(), counts.tolist(), strict=True):
-        stride = max(1, -(-n // max_per_edge))
-        idx = torch.arange(a, a + n, stride)
-        sel.append(idx)
-        new_counts.append(idx.numel())
-    keep = torch.cat(sel)
-    offsets = torch.cumsum(torch.tensor([0] + new_counts, dtype=torch.long), 0)
-    return Correspondences(ii=corr.ii, jj=corr.jj, offsets=offsets, k=corr.k[keep], m=corr.m[keep], q=corr.q[keep])
+    stride = torch.clamp((counts + max_per_edge - 1) // max_per_edge, min=1)
+    new_counts = (counts + stride - 1) // stride
+    edge = torch.repeat_interleave(torch.arange(counts.numel()), new_counts)
+    new_off = torch.zeros(counts.numel() + 1, dtype=torch.long)
+    torch.cumsum(new_counts, 0, out=new_off[1:])
+    rank = torch.arange(int(new_off[-1])) - new_off[:-1][edge]
+    keep = corr.offsets[:-1][edge] + rank * stride[edge]
+    return Correspondences(ii=corr.ii, jj=corr.jj, offsets=new_off, k=corr.k[keep], m=corr.m[keep], q=corr.q[keep])
 
 
-def _chunks(corr: Correspondences, hw: int, *, chunk_pixels: int, dtype: torch.dtype, device: torch.device
-            ) -> list[_Chunk]:
-    """Group consecutive directed edges so that ``n_edges x max_count <= chunk_pixels``; pad each group."""
-    counts_t = corr.offsets[1:] - corr.offsets[:-1]
-    counts = counts_t.tolist()
-    bounds: list[tuple[int, int, int]] = []
-    start, n_e = 0, corr.n_edges
-    while start < n_e:
-        stop, nmax = start, 0
-        while stop < n_e:
-            cand = max(nmax, counts[stop], 1)
-            if stop > start and cand * (stop - start + 1) > chunk_pixels:
-                break
-            nmax, stop = cand, stop + 1
-        bounds.append((start, stop, nmax))
-        start = stop
-    edge_of = torch.repeat_interleave(torch.arange(n_e), counts_t)
-    rank = torch.arange(corr.k.numel()) - corr.offsets[:-1][edge_of]
-    out: list[_Chunk] = []
-    for start, stop, nmax in bounds:
-        a, b = int(corr.offsets[start]), int(corr.offsets[stop])
-        row = edge_of[a:b] - start
-        col = rank[a:b]
-        ec = stop - start
-        k = torch.zeros(ec, nmax, dtype=torch.long)
-        m = torch.zeros(ec, nmax, dtype=torch.long)
-        q = torch.zeros(ec, nmax, dtype=dtype)
-        k[row, col] = corr.k[a:b].long()
-        m[row, col] = corr.m[a:b].long()
-        q[row, col] = corr.q[a:b].to(dtype)
-        edges = torch.arange(start, stop)
-        ii = corr.ii[edges].cpu()[:, None]
-        jj = corr.jj[edges].cpu()[:, None]
-        out.append(_Chunk(edges=edges.to(device), flat_j=(jj * hw + k).to(device), flat_i=(ii * hw + m).to(device),
-                          m=m.to(device), q=q.to(device)))
-    return out
+@dataclass(frozen=True)
+class _Layout:
+    """Correspondences cut into rows of at most ``S`` (padded with ``q = 0``); each row belongs to one edge."""
+
+    ii: torch.Tensor  # [E] long, measured keyframe per directed edge (on the solve's device)
+    jj: torch.Tensor  # [E] long, predicting keyframe per directed edge
+    row_edge: torch.Tensor  # [R] long, directed edge of each row
+    flat_j: torch.Tensor  # [R, S] long, jj*HW + k (padding 0)
+    flat_i: torch.Tensor  # [R, S] long, ii*HW + m
+    m: torch.Tensor  # [R, S] long, pixel of i
+    q: torch.Tensor  # [R, S] quality, 0 = padding
+    rows_per_chunk: int
+
+
+def _layout(corr: Correspondences, hw: int, *, segment: int, chunk_pixels: int, dtype: torch.dtype,
+            device: torch.device) -> _Layout:
+    """Cut every directed edge's correspondences into rows of ``S = min(segment, max count)`` (all vectorised)."""
+    counts = (corr.offsets[1:] - corr.offsets[:-1]).cpu()
+    n_max = int(counts.max()) if counts.numel() else 0
+    S = max(1, min(int(segment), n_max))
+    n_seg = (counts + S - 1) // S
+    row_edge = torch.repeat_interleave(torch.arange(counts.numel()), n_seg)
+    seg_off = torch.cumsum(n_seg, 0) - n_seg
+    rank = torch.arange(row_edge.numel()) - seg_off[row_edge]
+    start = corr.offsets[:-1].cpu()[row_edge] + rank * S
+    length = torch.minimum(counts[row_edge] - rank * S, torch.tensor(S))
+    col = torch.arange(S)
+    valid = col[None, :] < length[:, None]
+    src = torch.where(valid, start[:, None] + col[None, :], torch.zeros((), dtype=torch.long))
+    k = corr.k.cpu().long()[src]
+    m = corr.m.cpu().long()[src]
+    q = torch.where(valid, corr.q.cpu().to(dtype)[src], torch.zeros((), dtype=dtype))
+    ii = corr.ii.cpu()[row_edge][:, None]
+    jj = corr.jj.cpu()[row_edge][:, None]
+    return _Layout(ii=corr.ii.to(device), jj=corr.jj.to(device), row_edge=row_edge.to(device),
+                   flat_j=(jj * hw + k).to(device), flat_i=(ii * hw + m).to(device),
+                   m=m.to(device), q=q.to(device), rows_per_chunk=max(1, int(chunk_pixels) // S))
 
 
 # --------------------------------------------------------------------------------------------------------------------
-# Normal equations.
+# Per-row data fixed during one solve, and the per-iteration kernels.
+
+
+@dataclass(frozen=True)
+class _Static:
+    """Rows ``[a:b]`` of the problem, component-major ``[Rc, c, S]``."""
+
+    Xj: torch.Tensor  # [Rc, 3, S] predicting points (ray-constrained in calib mode)
+    meas: torch.Tensor  # ray: [Rc, 4, S] (unit ray of X_i, |X_i|); calib: [Rc, 3, S] (u_m, v_m, log z_i)
+    sqrt_info: torch.Tensor  # [Rc, c, S] sqrt(q)/sigma per residual row, 0 = unused
+    sqrt_info_k: torch.Tensor  # [Rc, c, S] sqrt_info * sqrt(huber)
 
 
 @dataclass(frozen=True)
 class _Problem:
     points: torch.Tensor  # [N*HW, 3] (ray-constrained in calib mode)
     conf: torch.Tensor  # [N*HW]
-    chunks: list[_Chunk]
+    layout: _Layout
     corr: Correspondences
     K: Intrinsics | None
     uv: torch.Tensor | None  # [HW, 2] pixel grid (calib)
 
-
-@dataclass(frozen=True)
-class _Static:
-    """Per-chunk data that stays fixed during one solve (component-major, ``[Ec, c, N]``)."""
-
-    Xj: torch.Tensor  # [Ec, 3, N] predicting points
-    meas: torch.Tensor  # ray: [Ec, 3, N] unit rays of X_i; calib: [Ec, 2, N] target pixel (u, v)
-    size: torch.Tensor  # ray: [Ec, N] |X_i|; calib: [Ec, N] log z_i
-    q: torch.Tensor  # [Ec, N] quality, 0 = unused
+    def chunks(self) -> list[tuple[int, int]]:
+        R, rc = self.layout.row_edge.numel(), self.layout.rows_per_chunk
+        return [(a, min(a + rc, R)) for a in range(0, R, rc)]
 
 
-def _static(prob: _Problem, ch: _Chunk, cfg: SolverConfig) -> _Static:
-    Xj = prob.points[ch.flat_j]
-    Xi = prob.points[ch.flat_i]
-    q = ch.q
+def _static(prob: _Problem, a: int, b: int, cfg: SolverConfig) -> _Static:
+    lay = prob.layout
+    Rc, S = b - a, lay.q.shape[1]
+    fj, fi = lay.flat_j[a:b].reshape(-1), lay.flat_i[a:b].reshape(-1)
+    Xj = prob.points.index_select(0, fj).reshape(Rc, S, 3).transpose(1, 2).contiguous()
+    Xi = prob.points.index_select(0, fi).reshape(Rc, S, 3)
+    q = lay.q[a:b]
     if cfg.C_conf > 0:
-        q = torch.where((prob.conf[ch.flat_i] > cfg.C_conf) & (prob.conf[ch.flat_j] > cfg.C_conf), q,
-                        torch.zeros_like(q))
+        ok_c = (prob.conf.index_select(0, fi) > cfg.C_conf) & (prob.conf.index_select(0, fj) > cfg.C_conf)
+        q = torch.where(ok_c.reshape(Rc, S), q, torch.zeros_like(q))
     if prob.K is None:
-        di = Xi.norm(dim=-1)
+        di = torch.linalg.vector_norm(Xi, dim=-1)
         q = torch.where(di > 0, q, torch.zeros_like(q))
         ri = Xi / torch.where(di > 0, di, torch.ones_like(di))[..., None]
-        return _Static(Xj=Xj.transpose(1, 2).contiguous(), meas=ri.transpose(1, 2).contiguous(), size=di, q=q)
-    zi = Xi[..., 2]
-    q = torch.where(zi > cfg.depth_eps, q, torch.zeros_like(q))
-    logz = torch.log(torch.where(zi > cfg.depth_eps, zi, torch.ones_like(zi)))
-    uv = prob.uv[ch.m]  # [Ec, N, 2]
-    return _Static(Xj=Xj.transpose(1, 2).contiguous(), meas=uv.transpose(1, 2).contiguous(), size=logz, q=q)
+        meas = torch.cat([ri.transpose(1, 2), di[:, None]], dim=1).contiguous()
+        sq = torch.sqrt(q)[:, None]
+        sig = torch.tensor([cfg.sigma_ray] * 3 + [cfg.sigma_dist], dtype=q.dtype, device=q.device)[None, :, None]
+    else:
+        zi = Xi[..., 2]
+        q = torch.where(zi > cfg.depth_eps, q, torch.zeros_like(q))
+        logz = torch.log(torch.where(zi > cfg.depth_eps, zi, torch.ones_like(zi)))
+        uv = prob.uv.index_select(0, lay.m[a:b].reshape(-1)).reshape(Rc, S, 2)
+        meas = torch.cat([uv.transpose(1, 2), logz[:, None]], dim=1).contiguous()
+        sq = torch.sqrt(q)[:, None]
+        sig = torch.tensor([cfg.sigma_pixel] * 2 + [cfg.sigma_depth], dtype=q.dtype, device=q.device)[None, :, None]
+    sqrt_info = (sq / sig).contiguous()
+    return _Static(Xj=Xj, meas=meas, sqrt_info=sqrt_info, sqrt_info_k=sqrt_info * math.sqrt(cfg.huber))
 
 
-def _robust_sqrt_weight(e: torch.Tensor, s: torch.Tensor | float, k: float) -> torch.Tensor:
-    """``sqrt(info · min(1, k/|sqrt(info)·e|))`` for sqrt-information ``s``."""
-    x = (e * s).abs()
-    return s * torch.sqrt(torch.clamp(k / torch.clamp(x, min=1e-30), max=1.0))
+class _Workspace:
+    """Buffers for one chunk of rows, allocated once per solve and reused (the zero entries of ``A`` stay zero)."""
+
+    def __init__(self, rows: int, S: int, n_res: int, dtype: torch.dtype, device: torch.device) -> None:
+        def e(*shape: int) -> torch.Tensor:
+            return torch.empty(rows, *shape, dtype=dtype, device=device)
+
+        self.P, self.E, self.SW = e(3, S), e(n_res, S), e(n_res, S)
+        self.RD = e(4, S)  # ray: (r, |P|)
+        self.inv = e(1, S)
+        self.t3a, self.t3b = e(3, S), e(3, S)
+        self.t2a, self.t2b = e(2, S), e(2, S)
+        self.t1 = e(1, S)
+        # Rows of sqrt(w)·J (7 columns) and sqrt(w)·e (8th row), per residual row and correspondence.
+        self.A = torch.zeros(rows, 8, n_res, S, dtype=dtype, device=device)
+        self.G = e(8, 8)
 
 
-def _gram(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(A A^T [Ec, c, c], A b [Ec, c])`` for ``A [Ec, c, L]`` and ``b [Ec, L]``."""
-    return torch.bmm(A, A.transpose(1, 2)), torch.bmm(A, b[..., None])[..., 0]
-
-
-def _ray_system(P: torch.Tensor, st: _Static, cfg: SolverConfig
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Local ``H [Ec, 7, 7]``, ``g [Ec, 7]`` and cost ``[Ec]`` of the ray + distance rows for points ``P``."""
-    Ec, _, N = P.shape
-    px, py, pz = P[:, 0], P[:, 1], P[:, 2]
-    d = torch.sqrt(px * px + py * py + pz * pz)
-    ok = (d > 0) & (st.q > 0)
-    d = torch.where(ok, d, torch.ones_like(d))
-    inv = 1.0 / d
-    r = P * inv[:, None]  # [Ec, 3, N]
-    sq = torch.sqrt(st.q) * ok
-    e_ray = r - st.meas  # [Ec, 3, N]
-    e_d = d - st.size
-    w_ray = _robust_sqrt_weight(e_ray, (sq / cfg.sigma_ray)[:, None], cfg.huber)  # [Ec, 3, N]
-    w_d = _robust_sqrt_weight(e_d, sq / cfg.sigma_dist, cfg.huber)
+def _ray_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace, k: float) -> torch.Tensor:
+    """``G [Rc, 8, 8] = [A; b][A; b]^T`` of the ray + distance rows (``H = G[:7, :7]``, ``g = G[:7, 7]``,
+    ``sum w e^2 = G[7, 7]``) for rows with local poses ``sR [Rc, 3, 3]``, ``t [Rc, 3, 1]``."""
+    Rc, S = st.Xj.shape[0], st.Xj.shape[2]
+    P, RD, E, SW, inv, a, nar = (x[:Rc] for x in (ws.P, ws.RD, ws.E, ws.SW, ws.inv, ws.t3a, ws.t3b))
+    A = ws.A[:Rc]
+    torch.baddbmm(t, sR, st.Xj, out=P)
+    d = RD[:, 3]
+    torch.mul(P[:, 0], P[:, 0], out=d)  # (vector_norm over a middle dimension is slow on the CPU)
+    d.addcmul_(P[:, 1], P[:, 1]).addcmul_(P[:, 2], P[:, 2]).sqrt_()
+    torch.clamp(d[:, None], min=1e-30, out=inv)
+    inv.reciprocal_()
+    r = RD[:, :3]
+    torch.mul(P, inv, out=r)
+    torch.sub(RD, st.meas, out=E)
+    # sqrt of the IRLS Huber weight: s·sqrt(min(1, k/|s·e|)) = s·sqrt(k)/sqrt(max(|s·e|, k)).
+    torch.mul(E, st.sqrt_info, out=SW)
+    SW.abs_().clamp_(min=k).rsqrt_().mul_(st.sqrt_info_k)
+    torch.mul(E, SW, out=A[:, 7])
+    w = SW[:, :3]
+    # Ray rows, translation columns: sqrt(w_c)/|P| · (delta_ca - r_c r_a).
+    torch.mul(w, inv, out=a)
+    torch.mul(a, r, out=nar)
+    nar.neg_()
+    torch.mul(nar[:, None], r[:, :, None], out=A[:, 0:3, 0:3])
+    torch.diagonal(A[:, 0:3, 0:3], dim1=1, dim2=2).add_(a.transpose(1, 2))
+    # Ray rows, rotation columns: -[r]x, rows (0, rz, -ry), (-rz, 0, rx), (ry, -rx, 0).
     rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]
-    w0, w1, w2 = w_ray[:, 0], w_ray[:, 1], w_ray[:, 2]
-    a = w_ray * inv[:, None]
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    # Ray rows [(I - r r^T)/|P| | -[r]x | 0] (columns 0-5), each times its sqrt weight.
-    A = P.new_empty(Ec, 6, 3, N)
-    ra = r[:, :, None] * (r * a)[:, None]  # [Ec, 3(col), 3(row), N] = r_col * r_row * a_row
-    A[:, 0] = -ra[:, 0]
-    A[:, 1] = -ra[:, 1]
-    A[:, 2] = -ra[:, 2]
-    A[:, 0, 0] += a0
-    A[:, 1, 1] += a1
-    A[:, 2, 2] += a2
-    # -[r]x rows: row0 = (0, rz, -ry), row1 = (-rz, 0, rx), row2 = (ry, -rx, 0).
-    A[:, 3, 0] = 0.0
-    A[:, 4, 0] = rz * w0
-    A[:, 5, 0] = -ry * w0
-    A[:, 3, 1] = -rz * w1
-    A[:, 4, 1] = 0.0
-    A[:, 5, 1] = rx * w1
-    A[:, 3, 2] = ry * w2
-    A[:, 4, 2] = -rx * w2
-    A[:, 5, 2] = 0.0
-    b_ray = (e_ray * w_ray).reshape(Ec, 3 * N)
-    H6, g6 = _gram(A.reshape(Ec, 6, 3 * N), b_ray)
-    # Distance row [r^T | 0 | |P|] on columns (0, 1, 2, 6).
-    Ad = torch.cat([r * w_d[:, None], (d * w_d)[:, None]], dim=1)  # [Ec, 4, N]
-    b_d = e_d * w_d
-    H4, g4 = _gram(Ad, b_d)
-    H = P.new_zeros(Ec, 7, 7)
-    H[:, :6, :6] = H6
-    H[:, :3, :3] += H4[:, :3, :3]
-    H[:, :3, 6] = H4[:, :3, 3]
-    H[:, 6, :3] = H4[:, 3, :3]
-    H[:, 6, 6] = H4[:, 3, 3]
-    g = P.new_zeros(Ec, 7)
-    g[:, :6] = g6
-    g[:, :3] += g4[:, :3]
-    g[:, 6] = g4[:, 3]
-    cost = 0.5 * ((b_ray * b_ray).sum(1) + (b_d * b_d).sum(1))
-    return H, g, cost
+    w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
+    torch.mul(rz, w0, out=A[:, 4, 0])
+    torch.mul(ry, w0, out=A[:, 5, 0]).neg_()
+    torch.mul(rz, w1, out=A[:, 3, 1]).neg_()
+    torch.mul(rx, w1, out=A[:, 5, 1])
+    torch.mul(ry, w2, out=A[:, 3, 2])
+    torch.mul(rx, w2, out=A[:, 4, 2]).neg_()
+    # Distance row: (r^T, 0, |P|).
+    torch.mul(r, SW[:, 3:4], out=A[:, 0:3, 3])
+    torch.mul(d, SW[:, 3], out=A[:, 6, 3])
+    A2 = A.view(Rc, 8, 4 * S)
+    return torch.bmm(A2, A2.transpose(1, 2), out=ws.G[:Rc])
 
 
-def _calib_system(P: torch.Tensor, st: _Static, K: Intrinsics, cfg: SolverConfig
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Local ``H [Ec, 7, 7]``, ``g [Ec, 7]`` and cost ``[Ec]`` of the pixel + log-depth rows for points ``P``."""
-    Ec, _, N = P.shape
-    x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    ok = (z > cfg.depth_eps) & (st.q > 0)
-    z = torch.where(ok, z, torch.ones_like(z))
-    iz = 1.0 / z
-    xb, yb = x * iz, y * iz
-    u = K.fx * xb + K.cx
-    v = K.fy * yb + K.cy
+def _calib_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace, K: Intrinsics,
+                  cfg: SolverConfig) -> torch.Tensor:
+    """Like :func:`_ray_kernel` for the pixel + log-depth rows (points behind the camera or beyond the border get
+    zero weight)."""
+    Rc, S = st.Xj.shape[0], st.Xj.shape[2]
+    P, E, SW, iz, XY, UV, tmp = (x[:Rc] for x in (ws.P, ws.E, ws.SW, ws.inv, ws.t2a, ws.t2b, ws.t3a))
+    A = ws.A[:Rc]
+    dt, dev = P.dtype, P.device
+    torch.baddbmm(t, sR, st.Xj, out=P)
+    z = P[:, 2:3]
+    ok = z > cfg.depth_eps  # [Rc, 1, S]
+    torch.where(ok, z, torch.ones((), dtype=dt, device=dev), out=iz)
+    torch.log(iz, out=tmp[:, 2:3])
+    iz.reciprocal_()
+    torch.mul(P[:, :2], iz, out=XY)
+    f = torch.tensor([K.fx, K.fy], dtype=dt, device=dev)[None, :, None]
+    c = torch.tensor([K.cx, K.cy], dtype=dt, device=dev)[None, :, None]
+    torch.addcmul(c, XY, f, out=UV)
     bd = cfg.pixel_border
-    ok = ok & (u > bd) & (u < K.width - 1 - bd) & (v > bd) & (v < K.height - 1 - bd)
-    sq = torch.sqrt(st.q) * ok
-    e = P.new_empty(Ec, 3, N)
-    e[:, 0] = u - st.meas[:, 0]
-    e[:, 1] = v - st.meas[:, 1]
-    e[:, 2] = torch.log(z) - st.size
-    e = torch.where(ok[:, None], e, torch.zeros_like(e))
-    sw = e.new_empty(e.shape)
-    sw[:, :2] = _robust_sqrt_weight(e[:, :2], (sq / cfg.sigma_pixel)[:, None], cfg.huber)
-    sw[:, 2] = _robust_sqrt_weight(e[:, 2], sq / cfg.sigma_depth, cfg.huber)
-    w0, w1, w2 = sw.unbind(1)
-    fx, fy = K.fx, K.fy
-    A = P.new_zeros(Ec, 7, 3, N)
-    A[:, 0, 0] = fx * iz * w0
-    A[:, 2, 0] = -fx * xb * iz * w0
-    A[:, 3, 0] = -fx * xb * yb * w0
-    A[:, 4, 0] = fx * (1 + xb * xb) * w0
-    A[:, 5, 0] = -fx * yb * w0
-    A[:, 1, 1] = fy * iz * w1
-    A[:, 2, 1] = -fy * yb * iz * w1
-    A[:, 3, 1] = -fy * (1 + yb * yb) * w1
-    A[:, 4, 1] = fy * xb * yb * w1
-    A[:, 5, 1] = fy * xb * w1
-    A[:, 2, 2] = iz * w2
-    A[:, 3, 2] = yb * w2
-    A[:, 4, 2] = -xb * w2
-    A[:, 6, 2] = w2
-    b = (e * sw).reshape(Ec, 3 * N)
-    H, g = _gram(A.reshape(Ec, 7, 3 * N), b)
-    return H, g, 0.5 * (b * b).sum(1)
+    ctr = torch.tensor([(K.width - 1) / 2, (K.height - 1) / 2], dtype=dt, device=dev)[None, :, None]
+    inside = ((UV - ctr).abs_() < ctr - bd).all(dim=1, keepdim=True)
+    ok = ok & inside
+    torch.sub(UV, st.meas[:, :2], out=E[:, :2])
+    torch.sub(tmp[:, 2], st.meas[:, 2], out=E[:, 2])
+    torch.mul(E, st.sqrt_info, out=SW)
+    SW.abs_().clamp_(min=cfg.huber).rsqrt_().mul_(st.sqrt_info_k).mul_(ok)
+    torch.mul(E, SW, out=A[:, 7])
+    swf, t2 = tmp[:, :2], ws.t2b[:Rc]  # UV is no longer needed: reuse its buffer
+    torch.mul(SW[:, :2], f, out=swf)  # (fx·w0, fy·w1)
+    torch.mul(swf, iz, out=t2)
+    torch.diagonal(A[:, 0:2, 0:2], dim1=1, dim2=2).copy_(t2.transpose(1, 2))
+    torch.mul(t2, XY, out=A[:, 2, 0:2]).neg_()
+    xb, yb = XY[:, 0], XY[:, 1]
+    xy = ws.t1[:Rc, 0]
+    torch.mul(xb, yb, out=xy)
+    torch.mul(swf[:, 0], xy, out=A[:, 3, 0]).neg_()
+    torch.mul(swf[:, 1], xy, out=A[:, 4, 1])
+    torch.addcmul(torch.ones((), dtype=dt, device=dev), XY, XY, out=t2)
+    t2.mul_(swf)
+    A[:, 4, 0].copy_(t2[:, 0])
+    torch.neg(t2[:, 1], out=A[:, 3, 1])
+    torch.mul(swf[:, 0], yb, out=A[:, 5, 0]).neg_()
+    torch.mul(swf[:, 1], xb, out=A[:, 5, 1])
+    w2 = SW[:, 2]
+    torch.mul(iz[:, 0], w2, out=A[:, 2, 2])
+    torch.mul(yb, w2, out=A[:, 3, 2])
+    torch.mul(xb, w2, out=A[:, 4, 2]).neg_()
+    A[:, 6, 2].copy_(w2)
+    A2 = A.view(Rc, 8, 3 * S)
+    return torch.bmm(A2, A2.transpose(1, 2), out=ws.G[:Rc])
 
 
-def _edge_blocks(prob: _Problem, statics: list[_Static] | None, poses: torch.Tensor, cfg: SolverConfig
-                 ) -> tuple[torch.Tensor, torch.Tensor, float]:
+# --------------------------------------------------------------------------------------------------------------------
+# Normal equations.
+
+
+def _edge_blocks(prob: _Problem, statics: list[_Static] | None, ws: _Workspace, poses: torch.Tensor,
+                 cfg: SolverConfig) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Local per-directed-edge ``H [E, 7, 7]``, ``g [E, 7]`` (in float64) and the robust cost."""
     E = prob.corr.n_edges
-    M = sim3.to_matrix(sim3.relative(poses[prob.corr.ii], poses[prob.corr.jj]))  # [E, 4, 4]
-    sR, t = M[:, :3, :3], M[:, :3, 3:]
-    H = torch.zeros(E, 7, 7, dtype=torch.float64, device=poses.device)
-    g = torch.zeros(E, 7, dtype=torch.float64, device=poses.device)
-    cost = 0.0
-    for c, ch in enumerate(prob.chunks):
-        st = statics[c] if statics is not None else _static(prob, ch, cfg)
-        P = torch.baddbmm(t[ch.edges], sR[ch.edges], st.Xj)  # [Ec, 3, N]
+    lay = prob.layout
+    M = sim3.to_matrix(sim3.relative(poses[lay.ii], poses[lay.jj]))  # [E, 4, 4]
+    Mr = M[lay.row_edge]
+    sR, t = Mr[:, :3, :3].contiguous(), Mr[:, :3, 3:].contiguous()
+    G = torch.empty(lay.row_edge.numel(), 8, 8, dtype=poses.dtype, device=poses.device)
+    for c, (a, b) in enumerate(prob.chunks()):
+        st = statics[c] if statics is not None else _static(prob, a, b, cfg)
         if prob.K is None:
-            He, ge, ce = _ray_system(P, st, cfg)
+            G[a:b] = _ray_kernel(sR[a:b], t[a:b], st, ws, cfg.huber)
         else:
-            He, ge, ce = _calib_system(P, st, prob.K, cfg)
-        H[ch.edges] = He.double()
-        g[ch.edges] = ge.double()
-        cost += float(ce.double().sum())
-    return H, g, cost
+            G[a:b] = _calib_kernel(sR[a:b], t[a:b], st, ws, prob.K, cfg)
+    Gd = G.double()
+    H = torch.zeros(E, 7, 7, dtype=torch.float64, device=poses.device).index_add_(0, lay.row_edge, Gd[:, :7, :7])
+    g = torch.zeros(E, 7, dtype=torch.float64, device=poses.device).index_add_(0, lay.row_edge, Gd[:, :7, 7])
+    return H, g, 0.5 * float(Gd[:, 7, 7].sum())
 
 
 def _assemble(prob: _Problem, poses: torch.Tensor, H_loc: torch.Tensor, g_loc: torch.Tensor, var_of: torch.Tensor,
               n_var: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Global ``H [7n, 7n]`` and ``g [7n]`` (float64) from local edge blocks; blocks of fixed nodes are dropped."""
-    ii, jj = prob.corr.ii, prob.corr.jj
+    ii, jj = prob.layout.ii, prob.layout.jj
     Adj = sim3.adjoint(sim3.inverse(poses[ii])).double()  # [E, 7, 7]
     Hjj = Adj.transpose(1, 2) @ H_loc @ Adj
     gj = (Adj.transpose(1, 2) @ g_loc[..., None])[..., 0]
     vi, vj = var_of[ii], var_of[jj]
     dev = H_loc.device
-    Hg = torch.zeros(n_var + 1, n_var + 1, 7, 7, dtype=torch.float64, device=dev)  # slot n_var = fixed (dropped)
-    gg = torch.zeros(n_var + 1, 7, dtype=torch.float64, device=dev)
+    s = n_var + 1  # slot n_var = fixed (dropped)
     vi_s = torch.where(vi < 0, n_var, vi)
     vj_s = torch.where(vj < 0, n_var, vj)
-    flat = Hg.view(-1, 7, 7)
-    s = n_var + 1
-    flat.index_add_(0, vi_s * s + vi_s, Hjj)  # J_i = -J_j: H_ii = H_jj
-    flat.index_add_(0, vj_s * s + vj_s, Hjj)
-    flat.index_add_(0, vi_s * s + vj_s, -Hjj)
-    flat.index_add_(0, vj_s * s + vi_s, -Hjj.transpose(1, 2))
-    gg.index_add_(0, vi_s, -gj)
-    gg.index_add_(0, vj_s, gj)
-    Hm = Hg[:n_var, :n_var].permute(0, 2, 1, 3).reshape(7 * n_var, 7 * n_var)
+    # Block (a, b) of the [7s, 7s] matrix is entry a*s + b of a [s*s, 7, 7] stack; adding in that layout and
+    # permuting once is cheaper than 7x7 scatters into the big matrix.
+    flat = torch.zeros(s * s, 7, 7, dtype=torch.float64, device=dev)
+    idx = torch.cat([vi_s * s + vi_s, vj_s * s + vj_s, vi_s * s + vj_s, vj_s * s + vi_s])
+    flat.index_add_(0, idx, torch.cat([Hjj, Hjj, -Hjj, -Hjj.transpose(1, 2)]))  # J_i = -J_j: H_ii = H_jj
+    gg = torch.zeros(s, 7, dtype=torch.float64, device=dev)
+    gg.index_add_(0, torch.cat([vi_s, vj_s]), torch.cat([-gj, gj]))
+    Hm = flat.view(s, s, 7, 7)[:n_var, :n_var].permute(0, 2, 1, 3).reshape(7 * n_var, 7 * n_var)
     return Hm, gg[:n_var].reshape(-1)
 
 
@@ -440,6 +449,7 @@ def _check_inputs(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor,
 class _Setup:
     prob: _Problem
     statics: list[_Static] | None
+    workspace: _Workspace
     fixed: list[int]
     free: list[int]
     var_of: torch.Tensor
@@ -452,6 +462,9 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
         raise BackendError("solve: use_calib needs intrinsics; pass intrinsics= or set use_calib=False")
     if config.max_iters < 0 or config.n_fixed < 1:
         raise BackendError(f"solve: need max_iters >= 0 and n_fixed >= 1, got {config.max_iters}, {config.n_fixed}")
+    if config.segment_pixels < 1 or config.chunk_pixels < 1:
+        raise BackendError(f"solve: segment_pixels and chunk_pixels must be >= 1, got {config.segment_pixels}, "
+                           f"{config.chunk_pixels}")
     dtype, dev = poses.dtype, poses.device
     n, hw = points.shape[0], points.shape[1]
     nodes = torch.unique(torch.cat([corr.ii, corr.jj])).tolist() if corr.n_edges else []
@@ -466,15 +479,22 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
         pts = constrain_to_rays(pts, K=K)
         uv = pixel_grid(K.width, K.height, dtype=dtype, device=dev)
     cs = subsample(corr, max_per_edge=config.max_pixels_per_edge)
-    cs = Correspondences(ii=cs.ii.to(dev), jj=cs.jj.to(dev), offsets=cs.offsets, k=cs.k, m=cs.m, q=cs.q)
-    prob = _Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1),
-                    chunks=_chunks(cs, hw, chunk_pixels=config.chunk_pixels, dtype=dtype, device=dev),
+    key = ("layout", hw, config.segment_pixels, config.chunk_pixels, dtype, str(dev))
+    lay = cs.cache.get(key)
+    if lay is None:
+        lay = _layout(cs, hw, segment=config.segment_pixels, chunk_pixels=config.chunk_pixels, dtype=dtype,
+                      device=dev)
+        cs.cache.clear()  # one layout per correspondence set
+        cs.cache[key] = lay
+    prob = _Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1), layout=lay,
                     corr=cs, K=K, uv=uv)
-    n_pad = sum(ch.q.numel() for ch in prob.chunks)
     statics = None
-    if n_pad * 8 * pts.element_size() <= config.cache_bytes:
-        statics = [_static(prob, ch, config) for ch in prob.chunks]
-    return _Setup(prob=prob, statics=statics, fixed=fixed, free=free, var_of=var_of.to(dev))
+    # 15 numbers per correspondence stay in memory (points, measurements, two sqrt-informations).
+    if lay.q.numel() * 15 * pts.element_size() <= config.cache_bytes:
+        statics = [_static(prob, a, b, config) for a, b in prob.chunks()]
+    ws = _Workspace(min(lay.rows_per_chunk, max(lay.row_edge.numel(), 1)), int(lay.q.shape[1]),
+                    3 if K is not None else 4, dtype, dev)
+    return _Setup(prob=prob, statics=statics, workspace=ws, fixed=fixed, free=free, var_of=var_of.to(dev))
 
 
 @dataclass(frozen=True)
@@ -496,7 +516,7 @@ def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`)."""
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
-    H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, poses, config)
+    H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, st.workspace, poses, config)
     H, g = _assemble(st.prob, poses, H_loc, g_loc, st.var_of, len(st.free))
     return Linearisation(H=H, g=g, cost=cost, free=st.free)
 
@@ -506,31 +526,37 @@ def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
               ) -> tuple[torch.Tensor, torch.Tensor]:
     """Residuals ``e [M, r]`` and sqrt-information ``[M, r]`` of every correspondence, in ``corr`` order.
 
-    ``r`` is 4 (ray mode) or 3 (calibrated). Subsampling (``max_pixels_per_edge``) is ignored here.
+    ``r`` is 4 (ray mode) or 3 (calibrated). Subsampling (``max_pixels_per_edge``) is ignored here. Computed with
+    the plain per-correspondence functions (:func:`ray_residuals`, :func:`calib_residuals`), not the solver's
+    kernels, so that it can check them.
     """
     config = config or SolverConfig()
-    st = _setup(poses, points, conf, corr, replace(config, max_pixels_per_edge=None), intrinsics)
-    prob = st.prob
-    T_rel = sim3.relative(poses[prob.corr.ii], poses[prob.corr.jj])
-    out_e, out_s = [], []
-    for ch in prob.chunks:
-        Xj, Xi = prob.points[ch.flat_j], prob.points[ch.flat_i]
-        P = sim3.act(T_rel[ch.edges][:, None, :], Xj)
-        q = ch.q
-        if config.C_conf > 0:
-            q = torch.where((prob.conf[ch.flat_i] > config.C_conf) & (prob.conf[ch.flat_j] > config.C_conf), q,
-                            torch.zeros_like(q))
-        if prob.K is None:
-            e, si = ray_residuals(P, Xi, q, sigma_ray=config.sigma_ray, sigma_dist=config.sigma_dist)
-        else:
-            e, si = calib_residuals(P, prob.uv[ch.m], Xi[..., 2], q, K=prob.K, sigma_pixel=config.sigma_pixel,
-                                       sigma_depth=config.sigma_depth, pixel_border=config.pixel_border,
-                                       depth_eps=config.depth_eps)
-        counts = (prob.corr.offsets[1:] - prob.corr.offsets[:-1])[ch.edges.cpu()]
-        for r, c in enumerate(counts.tolist()):
-            out_e.append(e[r, :c])
-            out_s.append(si[r, :c])
-    return torch.cat(out_e), torch.cat(out_s)
+    _check_inputs(poses, points, conf, corr)
+    if config.use_calib and intrinsics is None:
+        raise BackendError("residuals: use_calib needs intrinsics; pass intrinsics= or set use_calib=False")
+    dtype, dev = poses.dtype, poses.device
+    hw = points.shape[1]
+    pts = points.to(device=dev, dtype=dtype)
+    K = intrinsics if config.use_calib else None
+    if K is not None:
+        pts = constrain_to_rays(pts, K=K)
+    pts = pts.reshape(-1, 3)
+    cf = conf.to(device=dev, dtype=dtype).reshape(-1)
+    edge = corr.edge_of().to(dev)
+    ii, jj = corr.ii.to(dev)[edge], corr.jj.to(dev)[edge]
+    T_rel = sim3.relative(poses[corr.ii.to(dev)], poses[corr.jj.to(dev)])
+    k, m = corr.k.to(dev).long(), corr.m.to(dev).long()
+    fj, fi = jj * hw + k, ii * hw + m
+    Xj, Xi = pts[fj], pts[fi]
+    P = sim3.act(T_rel[edge], Xj)
+    q = corr.q.to(device=dev, dtype=dtype)
+    if config.C_conf > 0:
+        q = torch.where((cf[fi] > config.C_conf) & (cf[fj] > config.C_conf), q, torch.zeros_like(q))
+    if K is None:
+        return ray_residuals(P, Xi, q, sigma_ray=config.sigma_ray, sigma_dist=config.sigma_dist)
+    uv = pixel_grid(K.width, K.height, dtype=dtype, device=dev)[m]
+    return calib_residuals(P, uv, Xi[..., 2], q, K=K, sigma_pixel=config.sigma_pixel, sigma_depth=config.sigma_depth,
+                           pixel_border=config.pixel_border, depth_eps=config.depth_eps)
 
 
 def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
@@ -549,7 +575,7 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     costs: list[float] = []
     steps: list[float] = []
     for _ in range(config.max_iters):
-        H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, T, config)
+        H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, st.workspace, T, config)
         Hm, gm = _assemble(st.prob, T, H_loc, g_loc, st.var_of, len(st.free))
         delta = _solve_linear(Hm, gm, dense_max=config.dense_solve_max)
         costs.append(cost)

@@ -3,7 +3,10 @@
 Synthetic ray-mode graphs (``backend.synthetic.ray_graph``): every keyframe has edges to the two previous ones
 (70 % and 40 % image overlap) and every 10th keyframe a loop edge across the ring's seam, i.e. about 2 edges per
 keyframe, 10 % of matches invalid, 1 % multiplicative noise on the pointmaps. Poses start perturbed; the solver runs
-exactly ``--iters`` iterations. ``dev_vs_all`` is the largest pose difference (``|log(T_all^-1 T_capped)|``, max
+exactly ``--iters`` iterations on the graph's capped correspondences (``graph.correspondences(max_per_edge=...)``,
+what the backend passes); ``ms/opt`` is the best of ``--repeats`` solves (the row layout is built on the first and
+reused, as in the backend), ``cold`` the first solve. ``dev_vs_all`` is the largest pose difference
+(``|log(T_all^-1 T_capped)|``, max
 over components) between a capped solve and the all-correspondence solve; ``err_gt`` the same against the truth.
 
     python bench/backend.py                       # 224x160 and 512x384, all correspondences and subsampled
@@ -57,13 +60,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32")
-    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'ms/iter':>8} "
-          f"{'err_gt':>8} {'dev_vs_all':>10}")
+    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'cold':>9} "
+          f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}")
     for (w, h) in args.sizes:
         for n in args.keyframes:
             sg = ray_graph(n_keyframes=n, width=w, height=h, overlap=0.7, extra_edges=1, loop_every=10, seed=0,
                            dtype=torch.float32)
-            corr = sg.graph.correspondences()
             init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(1), rot=0.02, trans=0.02,
                            log_scale=0.02).to(dev)
             noise = 1.0 + 0.01 * torch.randn(sg.points.shape[:2], generator=torch.Generator().manual_seed(2))
@@ -71,9 +73,10 @@ def main(argv: list[str] | None = None) -> int:
             ref = None
             for mp in args.max_pixels:
                 cap = None if mp == "all" else int(mp)
+                corr = sg.graph.correspondences(max_per_edge=cap)
                 cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
-                best = float("inf")
-                for _ in range(args.repeats):
+                best, cold = float("inf"), None
+                for _ in range(max(args.repeats, 1)):
                     if dev.type == "cuda":
                         torch.cuda.synchronize()
                     t0 = time.perf_counter()
@@ -81,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
                     if dev.type == "cuda":
                         torch.cuda.synchronize()
                     best = min(best, time.perf_counter() - t0)
-                counts = corr.offsets[1:] - corr.offsets[:-1]
-                n_corr = int(counts.clamp(max=cap).sum()) if cap else int(counts.sum())
+                    cold = best if cold is None else cold
+                n_corr = int(corr.k.numel())
                 T = r.poses.double().cpu()
                 err = float(sim3.log(sim3.relative(T, sg.poses_gt.double())).abs().max())
                 if cap is None:
@@ -91,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
                 if ref is not None and cap is not None:
                     dev_all = f"{float(sim3.log(sim3.relative(ref, T)).abs().max()):.2e}"
                 print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
-                      f"{best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}", flush=True)
+                      f"{cold * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}",
+                      flush=True)
             del sg, pts, conf
     return 0
 
