@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 import torch
 
@@ -121,3 +122,21 @@ def test_backend_worker_uses_the_shared_builder():
 
     make = _predictor_factory({"model": {"predictor": "oracle"}})
     assert isinstance(make(Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)), OraclePredictor)
+
+
+def test_prompt_swap_drops_the_network_feature_cache():
+    if demo.demo_checkpoint() is None:
+        pytest.skip("bundled demo network not installed")
+    from frontend.network import load_network, make_predictor
+    from frontend.worker import FrontendFrameTracker, _TimedPredictor
+
+    cfg = {"model": {"predictor": "network", "checkpoint": str(demo.demo_checkpoint()), "device": "cpu"}}
+    network = load_network(cfg)
+    fft = FrontendFrameTracker(cfg, network=network)
+    fft.predictor = _TimedPredictor(make_predictor(cfg, None, network=network))
+    inner = fft.predictor.inner
+    inner._cache[7] = object()  # features of frame 7 under prompt version 0
+    new = np.full(tuple(network[1].shape), 0.5, np.float32)
+    fft.set_prompt(new, 3)
+    assert len(inner._cache) == 0 and inner.prompt_version == 3
+    assert torch.equal(inner.prompt, torch.from_numpy(new))
