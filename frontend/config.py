@@ -29,7 +29,8 @@ class MatchingConfig:
     dilation_max: int = 5
     """Refinement runs the dilation levels dilation_max, ..., 1."""
     refine_chunk: int = 32768
-    """Pixels per refinement chunk (bounds memory: chunk x candidates x descriptor floats)."""
+    """Pixels per refinement chunk (bounds memory: chunk x (candidates + descriptor) floats on the default path,
+    chunk x candidates x descriptor floats with refine_compile)."""
     refine_compile: str | None = None
     """torch.compile backend (e.g. "inductor") for a fused gather-dot in the refinement; None = eager gather+bmm."""
 

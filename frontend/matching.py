@@ -98,8 +98,8 @@ def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.
     N = targets.shape[1]
     img = rays9.permute(0, 3, 1, 2).contiguous()
     dt = uv_init.dtype
-    sx = torch.tensor(2.0 / (W - 1), dtype=dt)
-    sy = torch.tensor(2.0 / (H - 1), dtype=dt)
+    sx = torch.tensor(2.0 / (W - 1), dtype=dt, device=uv_init.device)
+    sy = torch.tensor(2.0 / (H - 1), dtype=dt, device=uv_init.device)
     t = targets.to(dt).transpose(1, 2).contiguous()  # [B, 3, N]
     grid = torch.empty((B, 1, N, 2), dtype=dt, device=uv_init.device)
 
