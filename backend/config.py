@@ -46,8 +46,9 @@ class SolverConfig:
     cache_bytes: int = 1 << 30
     """Keep the gathered pointmap data of one solve in memory (60 bytes per float32 correspondence) up to this
     size; larger problems regather it every iteration."""
-    dense_solve_max: int = 1400
-    """Solve the normal equations densely (torch Cholesky) up to this many unknowns, sparsely (SciPy) above."""
+    dense_solve_max: int = 280
+    """Solve the normal equations densely (torch Cholesky) up to this many unknowns (40 keyframes), above with
+    SciPy's sparse LU on the block matrix (faster from about 50 keyframes on, and far faster at 200)."""
 
 
 @dataclass(frozen=True)

@@ -263,18 +263,20 @@ class _Workspace:
         self.t3a, self.t3b = e(3, S), e(3, S)
         self.t2a, self.t2b = e(2, S), e(2, S)
         self.t1 = e(1, S)
-        # Rows of sqrt(w)·J (7 columns) and sqrt(w)·e (8th row), per residual row and correspondence.
-        self.A = torch.zeros(rows, 8, n_res, S, dtype=dtype, device=device)
+        # Rows of sqrt(w)·J (7 columns) and sqrt(w)·e (8th row), per residual row and correspondence. Each line
+        # is padded by 16 zeros: with power-of-two strides the strided writes below alias in the CPU caches.
+        self.A_full = torch.zeros(rows, 8, n_res, S + 16, dtype=dtype, device=device)
+        self.A = self.A_full[..., :S]
         self.G = e(8, 8)
 
 
 def _ray_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace, k: float) -> torch.Tensor:
     """``G [Rc, 8, 8] = [A; b][A; b]^T`` of the ray + distance rows (``H = G[:7, :7]``, ``g = G[:7, 7]``,
     ``sum w e^2 = G[7, 7]``) for rows with local poses ``sR [Rc, 3, 3]``, ``t [Rc, 3, 1]``."""
-    Rc, S = st.Xj.shape[0], st.Xj.shape[2]
+    Rc = st.Xj.shape[0]
     P, RD, E, SW, inv, a, nar = (x[:Rc] for x in (ws.P, ws.RD, ws.E, ws.SW, ws.inv, ws.t3a, ws.t3b))
     A = ws.A[:Rc]
-    torch.baddbmm(t, sR, st.Xj, out=P)
+    torch.bmm(sR, st.Xj, out=P).add_(t)  # (baddbmm first copies t into P)
     d = RD[:, 3]
     torch.mul(P[:, 0], P[:, 0], out=d)  # (vector_norm over a middle dimension is slow on the CPU)
     d.addcmul_(P[:, 1], P[:, 1]).addcmul_(P[:, 2], P[:, 2]).sqrt_()
@@ -306,7 +308,7 @@ def _ray_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace, 
     # Distance row: (r^T, 0, |P|).
     torch.mul(r, SW[:, 3:4], out=A[:, 0:3, 3])
     torch.mul(d, SW[:, 3], out=A[:, 6, 3])
-    A2 = A.view(Rc, 8, 4 * S)
+    A2 = ws.A_full[:Rc].view(Rc, 8, -1)
     return torch.bmm(A2, A2.transpose(1, 2), out=ws.G[:Rc])
 
 
@@ -314,11 +316,11 @@ def _calib_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace
                   cfg: SolverConfig) -> torch.Tensor:
     """Like :func:`_ray_kernel` for the pixel + log-depth rows (points behind the camera or beyond the border get
     zero weight)."""
-    Rc, S = st.Xj.shape[0], st.Xj.shape[2]
+    Rc = st.Xj.shape[0]
     P, E, SW, iz, XY, UV, tmp = (x[:Rc] for x in (ws.P, ws.E, ws.SW, ws.inv, ws.t2a, ws.t2b, ws.t3a))
     A = ws.A[:Rc]
     dt, dev = P.dtype, P.device
-    torch.baddbmm(t, sR, st.Xj, out=P)
+    torch.bmm(sR, st.Xj, out=P).add_(t)  # (baddbmm first copies t into P)
     z = P[:, 2:3]
     ok = z > cfg.depth_eps  # [Rc, 1, S]
     torch.where(ok, z, torch.ones((), dtype=dt, device=dev), out=iz)
@@ -358,7 +360,7 @@ def _calib_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace
     torch.mul(yb, w2, out=A[:, 3, 2])
     torch.mul(xb, w2, out=A[:, 4, 2]).neg_()
     A[:, 6, 2].copy_(w2)
-    A2 = A.view(Rc, 8, 3 * S)
+    A2 = ws.A_full[:Rc].view(Rc, 8, -1)
     return torch.bmm(A2, A2.transpose(1, 2), out=ws.G[:Rc])
 
 
@@ -387,44 +389,84 @@ def _edge_blocks(prob: _Problem, statics: list[_Static] | None, ws: _Workspace, 
     return H, g, 0.5 * float(Gd[:, 7, 7].sum())
 
 
-def _assemble(prob: _Problem, poses: torch.Tensor, H_loc: torch.Tensor, g_loc: torch.Tensor, var_of: torch.Tensor,
-              n_var: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Global ``H [7n, 7n]`` and ``g [7n]`` (float64) from local edge blocks; blocks of fixed nodes are dropped."""
-    ii, jj = prob.layout.ii, prob.layout.jj
-    Adj = sim3.adjoint(sim3.inverse(poses[ii])).double()  # [E, 7, 7]
-    Hjj = Adj.transpose(1, 2) @ H_loc @ Adj
-    gj = (Adj.transpose(1, 2) @ g_loc[..., None])[..., 0]
-    vi, vj = var_of[ii], var_of[jj]
-    dev = H_loc.device
+@dataclass(frozen=True)
+class _System:
+    """The normal equations as ``nb`` non-zero 7x7 blocks of the ``[7n, 7n]`` matrix (float64)."""
+
+    rows: torch.Tensor  # [nb] long, block row (free-keyframe position), sorted by (row, col)
+    cols: torch.Tensor  # [nb] long, block column
+    blocks: torch.Tensor  # [nb, 7, 7]
+    g: torch.Tensor  # [7n]
+    n_var: int
+
+    def dense(self) -> torch.Tensor:
+        n = self.n_var
+        H = torch.zeros(n * n, 7, 7, dtype=torch.float64, device=self.blocks.device)
+        H[self.rows * n + self.cols] = self.blocks
+        return H.view(n, n, 7, 7).permute(0, 2, 1, 3).reshape(7 * n, 7 * n)
+
+
+@dataclass(frozen=True)
+class _BlockIndex:
+    """Where each directed edge's four 7x7 blocks go (fixed for one solve)."""
+
+    keep: torch.Tensor  # [4E] bool, block touches no fixed keyframe
+    inv: torch.Tensor  # [kept] long, position among the unique blocks
+    rows: torch.Tensor  # [nb] long
+    cols: torch.Tensor  # [nb] long
+    gi: torch.Tensor  # [E] long, gradient slot of ii (n_var = fixed)
+    gj: torch.Tensor  # [E] long, gradient slot of jj
+    n_var: int
+
+
+def _block_index(lay: _Layout, var_of: torch.Tensor, n_var: int) -> _BlockIndex:
+    vi, vj = var_of[lay.ii], var_of[lay.jj]
     s = n_var + 1  # slot n_var = fixed (dropped)
     vi_s = torch.where(vi < 0, n_var, vi)
     vj_s = torch.where(vj < 0, n_var, vj)
-    # Block (a, b) of the [7s, 7s] matrix is entry a*s + b of a [s*s, 7, 7] stack; adding in that layout and
-    # permuting once is cheaper than 7x7 scatters into the big matrix.
-    flat = torch.zeros(s * s, 7, 7, dtype=torch.float64, device=dev)
-    idx = torch.cat([vi_s * s + vi_s, vj_s * s + vj_s, vi_s * s + vj_s, vj_s * s + vi_s])
-    flat.index_add_(0, idx, torch.cat([Hjj, Hjj, -Hjj, -Hjj.transpose(1, 2)]))  # J_i = -J_j: H_ii = H_jj
-    gg = torch.zeros(s, 7, dtype=torch.float64, device=dev)
-    gg.index_add_(0, torch.cat([vi_s, vj_s]), torch.cat([-gj, gj]))
-    Hm = flat.view(s, s, 7, 7)[:n_var, :n_var].permute(0, 2, 1, 3).reshape(7 * n_var, 7 * n_var)
-    return Hm, gg[:n_var].reshape(-1)
+    keys = torch.cat([vi_s * s + vi_s, vj_s * s + vj_s, vi_s * s + vj_s, vj_s * s + vi_s])
+    keep = (keys // s < n_var) & (keys % s < n_var)
+    uk, inv = torch.unique(keys[keep], return_inverse=True)
+    return _BlockIndex(keep=keep, inv=inv, rows=uk // s, cols=uk % s, gi=vi_s, gj=vj_s, n_var=n_var)
 
 
-def _solve_linear(H: torch.Tensor, g: torch.Tensor, *, dense_max: int) -> torch.Tensor:
-    """``delta = -H^-1 g`` in float64; zeros if the system is not positive definite."""
-    n = H.shape[0]
+def _assemble(prob: _Problem, poses: torch.Tensor, H_loc: torch.Tensor, g_loc: torch.Tensor, bi: _BlockIndex
+              ) -> _System:
+    """Global normal equations (float64) from local edge blocks; blocks of fixed nodes are dropped."""
+    Adj = sim3.adjoint(sim3.inverse(poses[prob.layout.ii])).double()  # [E, 7, 7]
+    AdjT = Adj.transpose(1, 2)
+    Hjj = AdjT @ H_loc @ Adj
+    gj = (AdjT @ g_loc[..., None])[..., 0]
+    vals = torch.cat([Hjj, Hjj, -Hjj, -Hjj.transpose(1, 2)])  # J_i = -J_j: H_ii = H_jj
+    blocks = torch.zeros(bi.rows.numel(), 7, 7, dtype=torch.float64, device=H_loc.device)
+    blocks.index_add_(0, bi.inv, vals[bi.keep])
+    gg = torch.zeros(bi.n_var + 1, 7, dtype=torch.float64, device=H_loc.device)
+    gg.index_add_(0, torch.cat([bi.gi, bi.gj]), torch.cat([-gj, gj]))
+    return _System(rows=bi.rows, cols=bi.cols, blocks=blocks, g=gg[:bi.n_var].reshape(-1), n_var=bi.n_var)
+
+
+def _solve_linear(system: _System, *, dense_max: int) -> torch.Tensor:
+    """``delta = -H^-1 g`` in float64; zeros if the system is not positive definite (or singular).
+
+    Up to ``dense_max`` unknowns: dense Cholesky (torch); above: SciPy's sparse LU on the block matrix, built
+    directly from the blocks (never densified).
+    """
+    g = system.g
+    n = g.shape[0]
     if n <= dense_max:
-        L, info = torch.linalg.cholesky_ex(H)
+        L, info = torch.linalg.cholesky_ex(system.dense())
         if int(info) != 0:
             return torch.zeros_like(g)
         return -torch.cholesky_solve(g[:, None], L)[:, 0]
     import scipy.sparse
     import scipy.sparse.linalg
 
-    Hn = H.cpu().numpy()
-    S = scipy.sparse.csc_matrix(Hn)
+    rows = system.rows.cpu().numpy()
+    indptr = np.zeros(system.n_var + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=system.n_var), out=indptr[1:])
+    S = scipy.sparse.bsr_matrix((system.blocks.cpu().numpy(), system.cols.cpu().numpy(), indptr), shape=(n, n))
     try:
-        lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A")
+        lu = scipy.sparse.linalg.splu(S.tocsc(), permc_spec="MMD_AT_PLUS_A")
         x = lu.solve(-g.cpu().numpy())
     except RuntimeError:  # singular factor
         return torch.zeros_like(g)
@@ -450,6 +492,7 @@ class _Setup:
     prob: _Problem
     statics: list[_Static] | None
     workspace: _Workspace
+    blocks: _BlockIndex
     fixed: list[int]
     free: list[int]
     var_of: torch.Tensor
@@ -494,7 +537,8 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
         statics = [_static(prob, a, b, config) for a, b in prob.chunks()]
     ws = _Workspace(min(lay.rows_per_chunk, max(lay.row_edge.numel(), 1)), int(lay.q.shape[1]),
                     3 if K is not None else 4, dtype, dev)
-    return _Setup(prob=prob, statics=statics, workspace=ws, fixed=fixed, free=free, var_of=var_of.to(dev))
+    return _Setup(prob=prob, statics=statics, workspace=ws, blocks=_block_index(lay, var_of.to(dev), len(free)),
+                  fixed=fixed, free=free, var_of=var_of.to(dev))
 
 
 @dataclass(frozen=True)
@@ -517,8 +561,8 @@ def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
     H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, st.workspace, poses, config)
-    H, g = _assemble(st.prob, poses, H_loc, g_loc, st.var_of, len(st.free))
-    return Linearisation(H=H, g=g, cost=cost, free=st.free)
+    system = _assemble(st.prob, poses, H_loc, g_loc, st.blocks)
+    return Linearisation(H=system.dense(), g=system.g, cost=cost, free=st.free)
 
 
 def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
@@ -576,8 +620,8 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     steps: list[float] = []
     for _ in range(config.max_iters):
         H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, st.workspace, T, config)
-        Hm, gm = _assemble(st.prob, T, H_loc, g_loc, st.var_of, len(st.free))
-        delta = _solve_linear(Hm, gm, dense_max=config.dense_solve_max)
+        system = _assemble(st.prob, T, H_loc, g_loc, st.blocks)
+        delta = _solve_linear(system, dense_max=config.dense_solve_max)
         costs.append(cost)
         steps.append(float(delta.norm()))
         T[free_t] = sim3.retract(T[free_t], delta.reshape(-1, 7).to(T.dtype))

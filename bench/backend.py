@@ -11,6 +11,11 @@ over components) between a capped solve and the all-correspondence solve; ``err_
 
     python bench/backend.py                       # 224x160 and 512x384, all correspondences and subsampled
     python bench/backend.py --device cuda --sizes 512x384
+    python bench/backend.py --reference --max-pixels 1024 2048   # also the first solver, side by side
+
+``--reference`` times the first implementation (``tests/backend/reference_solver.py``, with its own defaults:
+131072-correspondence chunks, dense Cholesky up to 1400 unknowns) on the same problem right after the fast one and
+prints ``ref_ms``, the speed-up and the largest pose difference between the two results.
 """
 
 from __future__ import annotations
@@ -41,6 +46,21 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _timed(fn, init, pts, conf, corr, cfg, repeats, dev):  # noqa: ANN001, ANN202
+    """``(result, best seconds, first seconds)`` of ``repeats`` solves."""
+    best, cold, r = float("inf"), None, None
+    for _ in range(max(repeats, 1)):
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        r = fn(poses=init, points=pts, conf=conf, corr=corr, config=cfg)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+        cold = best if cold is None else cold
+    return r, best, cold
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", nargs="+", type=_size, default=[(224, 160), (512, 384)], help="WxH image sizes")
@@ -51,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=2, help="timed runs per setting (the best is reported)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    ap.add_argument("--reference", action="store_true", help="also time the first solver (see above)")
     args = ap.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -61,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32")
     print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'cold':>9} "
-          f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}")
+          f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}"
+          + (f" {'ref_ms':>9} {'speedup':>8} {'ref_diff':>9}" if args.reference else ""))
     for (w, h) in args.sizes:
         for n in args.keyframes:
             sg = ray_graph(n_keyframes=n, width=w, height=h, overlap=0.7, extra_edges=1, loop_every=10, seed=0,
@@ -75,16 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                 cap = None if mp == "all" else int(mp)
                 corr = sg.graph.correspondences(max_per_edge=cap)
                 cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
-                best, cold = float("inf"), None
-                for _ in range(max(args.repeats, 1)):
-                    if dev.type == "cuda":
-                        torch.cuda.synchronize()
-                    t0 = time.perf_counter()
-                    r = solve(poses=init, points=pts, conf=conf, corr=corr, config=cfg)
-                    if dev.type == "cuda":
-                        torch.cuda.synchronize()
-                    best = min(best, time.perf_counter() - t0)
-                    cold = best if cold is None else cold
+                r, best, cold = _timed(solve, init, pts, conf, corr, cfg, args.repeats, dev)
                 n_corr = int(corr.k.numel())
                 T = r.poses.double().cpu()
                 err = float(sim3.log(sim3.relative(T, sg.poses_gt.double())).abs().max())
@@ -93,8 +106,16 @@ def main(argv: list[str] | None = None) -> int:
                 dev_all = "-"
                 if ref is not None and cap is not None:
                     dev_all = f"{float(sim3.log(sim3.relative(ref, T)).abs().max()):.2e}"
+                extra = ""
+                if args.reference:
+                    from tests.backend import reference_solver
+
+                    rcfg = replace(cfg, chunk_pixels=131_072, dense_solve_max=1400)
+                    rr, rbest, _ = _timed(reference_solver.solve, init, pts, conf, corr, rcfg, args.repeats, dev)
+                    diff = float(sim3.log(sim3.relative(rr.poses.double().cpu(), T)).abs().max())
+                    extra = f" {rbest * 1e3:>9.1f} {rbest / best:>7.1f}x {diff:>9.1e}"
                 print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
-                      f"{cold * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}",
+                      f"{cold * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}{extra}",
                       flush=True)
             del sg, pts, conf
     return 0
