@@ -38,10 +38,12 @@ def test_7scenes_redkitchen(kitchen):
     for rec in recs:
         T = rec.T_world_cam
         assert T is not None and T.dtype == np.float64
-        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3)  # KinectFusion GT: near-rigid
+        # KinectFusion GT is only near-rigid; the reader re-orthonormalises the rotation (SVD)
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(T[3], [0, 0, 0, 1])
     first = np.loadtxt(kitchen / "seq-01" / "frame-000000.pose.txt")
-    np.testing.assert_allclose(recs[0].T_world_cam, first)
+    np.testing.assert_allclose(recs[0].T_world_cam[:3, 3], first[:3, 3])
+    np.testing.assert_allclose(recs[0].T_world_cam[:3, :3], first[:3, :3], atol=1e-3)
     # the camera moves smoothly: consecutive centres less than 10 cm apart
     steps = np.linalg.norm(np.diff([rec.T_world_cam[:3, 3] for rec in recs], axis=0), axis=1)
     assert steps.max() < 0.1 and steps.sum() > 0.05
