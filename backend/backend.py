@@ -40,6 +40,59 @@ from frontend.predictor import Predictor, ViewLike
 from geometry.camera import Intrinsics
 
 
+def _version(t: torch.Tensor) -> int | None:
+    """In-place version counter of ``t``; None for inference tensors (they have none: always treated as changed)."""
+    try:
+        return int(t._version)
+    except RuntimeError:
+        return None
+
+
+class _MapCache:
+    """The solver's stacked keyframe maps ``[n, HW, 3]`` and average confidences ``[n, HW]``, kept between solves.
+
+    Only keyframes whose map changed since the last solve are copied again: a keyframe is current when its ``X`` and
+    ``C`` are the very tensor objects seen last time (references are held, so identities cannot be reused), with
+    unchanged in-place version counters and fusion count ``N`` (inference tensors have no counter and are always
+    copied). The buffers grow by doubling (no fixed cap).
+    """
+
+    def __init__(self) -> None:
+        self.points: torch.Tensor | None = None
+        self.conf: torch.Tensor | None = None
+        self.seen: list[tuple[torch.Tensor, int | None, torch.Tensor, int | None, int] | None] = []
+        self.n_copied = 0
+        """Keyframe maps copied so far (for tests and reports)."""
+
+    def update(self, kfs: list[Keyframe], *, device: torch.device, dtype: torch.dtype
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        n = len(kfs)
+        hw = int(kfs[0].X.reshape(-1, 3).shape[0])
+        if self.points is None or self.points.shape[1] != hw or self.points.device != device or \
+                self.points.dtype != dtype:
+            self.points, self.conf, self.seen = None, None, []
+        if self.points is None or self.points.shape[0] < n:
+            cap = max(n, 2 * (0 if self.points is None else self.points.shape[0]), 8)
+            pts = torch.empty(cap, hw, 3, dtype=dtype, device=device)
+            cf = torch.empty(cap, hw, dtype=dtype, device=device)
+            if self.points is not None:
+                m = len(self.seen)
+                pts[:m], cf[:m] = self.points[:m], self.conf[:m]
+            self.points, self.conf = pts, cf
+        self.seen += [None] * (n - len(self.seen))
+        for i, kf in enumerate(kfs):
+            s = self.seen[i]
+            vx, vc = _version(kf.X), _version(kf.C)
+            if s is not None and vx is not None and vc is not None and s[0] is kf.X and s[1] == vx and \
+                    s[2] is kf.C and s[3] == vc and s[4] == kf.N:
+                continue
+            self.points[i].copy_(kf.X.reshape(-1, 3))
+            self.conf[i].copy_(kf.average_conf().reshape(-1))
+            self.seen[i] = (kf.X, vx, kf.C, vc, kf.N)
+            self.n_copied += 1
+        return self.points[:n], self.conf[:n]
+
+
 class TokenSource(Protocol):
     """Local features ``[P, D]`` of a view for retrieval (e.g. the frozen encoder's patch tokens)."""
 
@@ -154,6 +207,7 @@ class Backend:
         self.seconds: dict[str, float] = {"edges": 0.0, "solve": 0.0, "reloc": 0.0}
         self.last_solve: SolveResult | None = None
         self._processed: set[int] = set()
+        self._maps = _MapCache()
 
     # ------------------------------------------------------------------ edges
     def match_pairs(self, ii: list[int], jj: list[int], *, views: dict[int, ViewLike] | None = None) -> PairMatches:
@@ -254,9 +308,7 @@ class Backend:
             return None
         t0 = time.perf_counter()
         n = len(self.keyframes)
-        kfs = [self.keyframes[i] for i in range(n)]
-        points = torch.stack([kf.X.reshape(-1, 3) for kf in kfs]).to(self.device, self.dtype)
-        conf = torch.stack([kf.average_conf().reshape(-1) for kf in kfs]).to(self.device, self.dtype)
+        points, conf = self._maps.update([self.keyframes[i] for i in range(n)], device=self.device, dtype=self.dtype)
         poses64 = self.keyframes.poses().to(torch.float64)
         scfg = self.config.solver
         corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)

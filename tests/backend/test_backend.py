@@ -123,3 +123,40 @@ def test_encoder_tokens_with_the_real_network_class():
     rgb = (torch.rand(32, 48, 3) * 255).to(torch.uint8)
     t = EncoderTokens(net).tokens(Frame(frame_id=0, timestamp=0.0, rgb=rgb))
     assert t.shape == (6, 64) and torch.isfinite(t).all()
+
+
+def test_map_cache_copies_only_changed_keyframes():
+    from backend.backend import _MapCache
+
+    frames, pred, store, K, kfs = _tracked()
+    cache = _MapCache()
+    n = len(store)
+
+    def fresh():
+        return (torch.stack([store[i].X.reshape(-1, 3) for i in range(n)]).float(),
+                torch.stack([store[i].average_conf().reshape(-1) for i in range(n)]).float())
+
+    def check():
+        pts, cf = cache.update([store[i] for i in range(n)], device=torch.device("cpu"), dtype=torch.float32)
+        ref_p, ref_c = fresh()
+        assert torch.equal(pts, ref_p) and torch.equal(cf, ref_c)
+
+    check()
+    assert cache.n_copied == n
+    check()
+    assert cache.n_copied == n  # nothing changed: nothing copied
+    store[1].X.mul_(1.5)  # fused in place
+    check()
+    assert cache.n_copied == n + 1
+    store[0].C = store[0].C * 2.0  # replaced
+    check()
+    assert cache.n_copied == n + 2
+    store[2].N += 1  # average confidence changes with the fusion count
+    check()
+    assert cache.n_copied == n + 3
+    # Growing past the buffer keeps what was copied.
+    cap = cache.points.shape[0]
+    more = [store[i % n] for i in range(cap + 3)]
+    pts, _ = cache.update(more, device=torch.device("cpu"), dtype=torch.float32)
+    assert pts.shape[0] == cap + 3 and cache.points.shape[0] >= cap + 3
+    assert torch.equal(pts[cap + 2], store[(cap + 2) % n].X.reshape(-1, 3).float())
