@@ -4,12 +4,14 @@ online3r-train-demo pool --out runs/pool_val --capacity 128 --family train --see
 online3r-train-demo pool --out runs/pool_val_stripes --capacity 128 --family stripes --seed 3
 online3r-train-demo train --pool runs/pool_train --out runs/demo_v1 --steps 900 --batch 8 --lr 4e-4 --warmup 60 \
     --curriculum.start 0.3 --curriculum.full-at 0.4 --eval-pool runs/pool_val --eval-every 150 --eval-pairs 16 \
-    --ckpt-every 25 --log-every 10 --max-minutes 100 --no-progress
+    --ckpt-every 25 --log-every 10 --max-minutes 100 --no-progress   # stopped (SIGTERM) at step 184, then the same
+# command resumed it with --max-minutes 78 (ran to step 900); then resumed again with --steps 2200 --max-minutes 32
+# (warm restart of the cosine; stopped by the time limit at step 1775)
 online3r-train-demo export --run runs/demo_v1 --out model/weights/demo.safetensors
 online3r-train-demo eval --weights model/weights/demo.safetensors --pool runs/pool_val --json runs/eval_train.json
 online3r-train-demo eval --weights model/weights/demo.safetensors --pool runs/pool_val_stripes --json runs/eval_stripes.json
 online3r-train-demo track --weights model/weights/demo.safetensors --sequence app/demo_sequence --json runs/track_demo.json
-online3r-train-demo track --oracle --sequence app/demo_sequence --json runs/track_oracle.json
+online3r-train-demo track --oracle --sequence app/demo_sequence --max-frames 40 --json runs/track_oracle.json
 online3r-synth --out app/demo_sequence --seed 4242 --frames 150 --width 128 --height 96 --family apartment --no-cloud
 
 # Continue from the bundled weights alone (fresh optimizer state), e.g. in a later session:

@@ -86,7 +86,7 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
     v = verdicts(first) if first else {}
     out = ["# Model card: the bundled Online3R demo network", ""]
     if first:
-        status = "reaches stage 1" if v["stage1"] else "does **not** reach stage 1 (blocked on compute; see below)"
+        status = "reaches stage 1" if v["stage1"] else "does NOT reach stage 1 (blocked on compute; see below)"
         out += [f"**Status: this network {status}.** Matching criterion (>= 80 % within 2 px): "
                 f"{'met' if v['matching'] else 'not met'}. It is not a tracking-grade network: no claim of tracking "
                 "is made for it anywhere in the project unless a stage-2 figure below says otherwise.", ""]

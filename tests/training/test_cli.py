@@ -50,7 +50,7 @@ def test_model_card_is_written_from_measured_files(tiny_pool, tmp_path, capsys):
                  "--out", str(card)]) == 0
     text = card.read_text()
     res = json.loads(ev.read_text())
-    assert "does **not** reach stage 1" in text  # a 2-step network cannot
+    assert "does NOT reach stage 1" in text  # a 2-step network cannot
     assert f"{res['rot_err_mean']:.3f}" in text and "| 2 | 4 |" in text  # measured figure, last curve row
     assert main(["card", "--weights", str(weights), "--evals", "train=/nope.json", "--log", str(run / "log.jsonl"),
                  "--out", str(card)]) == 2

@@ -27,4 +27,4 @@ def test_card_states_the_measured_status():
     assert "this network reaches stage 1" in good and "| view-1 rel. error | 0.050 | 0.200 |" in good
     bad = render_card(weights_json=meta, weights_mb=18.0, evals={"train": {**GOOD, "rot_err_mean": 9.0}},
                       log_rows=[], hardware="cpu")
-    assert "does **not** reach stage 1" in bad
+    assert "does NOT reach stage 1" in bad
