@@ -229,6 +229,10 @@ def _run_export(cmd: ExportCommand) -> int:
     net, state = load_network(str(path))
     extra = {"step": state["step"], "pairs_seen": state["pairs_seen"], "wall_s": round(state["wall_s"], 1),
              "train_config": state["train_config"]}
+    pool_meta = Path(state["train_config"].get("pool", "")) / "meta.json"
+    if pool_meta.is_file():  # the input the network was trained on: what an app should feed it
+        pairs = json.loads(pool_meta.read_text())["pairs"]
+        extra["input"] = {"width": pairs["width"], "height": pairs["height"], "focal_px": pairs["focal"]}
     w, m = export_weights(net, cmd.out, half=not cmd.full_precision, extra=extra)
     print(f"wrote {w} ({w.stat().st_size / 1e6:.1f} MB) and {m}")
     return 0
