@@ -17,6 +17,8 @@ import pytest
 from tests.app.helpers import HERE, REPO, cli, run_app, summary, tum_lines, wait_ready, write_config
 
 SLOW = {"ONLINE3R_TEST_SLOW": "0.12"}  # seconds per tracked frame, so that faults land mid-run
+SLOW_DOUBLES = {"tracker": "tests.app.app_doubles_slow", "backend": "tests.app.app_doubles_slow",
+                "tuner": "tests.app.app_doubles_slow"}  # the same slowness for workers of the fork server
 
 
 def _run_args(kitchen, out, cfg, n=60):
@@ -39,7 +41,7 @@ def _kill(role, sig, roles=("tracker", "backend", "ingest")):
 @pytest.mark.slow
 def test_kill_9_tuner_run_completes_with_warning(tmp_path, kitchen, capfd):
     out = tmp_path / "out"
-    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), env=SLOW,
+    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES)), env=SLOW,
                    during=_kill("tuner", signal.SIGKILL))
     err = capfd.readouterr().err
     assert code == 0, err
@@ -54,7 +56,8 @@ def test_kill_9_tuner_run_completes_with_warning(tmp_path, kitchen, capfd):
 @pytest.mark.parametrize("victim,sig", [("backend", signal.SIGTERM), ("tracker", signal.SIGKILL)])
 def test_kill_backend_or_tracker_stops_with_outputs_and_exit_1(tmp_path, kitchen, victim, sig, capfd):
     out = tmp_path / "out"
-    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")), env=SLOW, during=_kill(victim, sig))
+    cfg = write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES)
+    code = run_app(_run_args(kitchen, out, cfg), env=SLOW, during=_kill(victim, sig))
     err = capfd.readouterr().err
     assert code == 1, err
     assert f"{victim} process died" in err
@@ -182,7 +185,8 @@ def test_argparse_errors_are_exit_2():
 @pytest.mark.slow
 def test_realtime_live_mode_drops_and_says_how_many(tmp_path, kitchen, capfd):
     out = tmp_path / "out"
-    code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml", queue_size=1), n=40) + ["--realtime"],
+    cfg = write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES, queue_size=1)
+    code = run_app(_run_args(kitchen, out, cfg, n=40) + ["--realtime"],
                    env=SLOW)
     err = capfd.readouterr().err
     assert code == 0, err
@@ -214,7 +218,7 @@ def test_checkpoint_that_is_not_mast3r_is_exit_2(tmp_path, kitchen, capfd, singl
 def test_hung_tuner_is_noticed_by_heartbeats_and_killed(tmp_path, kitchen, capfd):
     """SIGSTOP: the process is alive but silent; after worker_timeout_s the app kills it and goes on."""
     out = tmp_path / "out"
-    cfg = write_config(tmp_path / "c.yaml", worker_timeout_s=5.0)
+    cfg = write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES, worker_timeout_s=5.0)
     code = run_app(_run_args(kitchen, out, cfg, n=80), env=SLOW, during=_kill("tuner", signal.SIGSTOP))
     err = capfd.readouterr().err
     assert code == 0, err
@@ -236,7 +240,8 @@ def test_single_process_sigint_writes_outputs_and_exits_130(tmp_path, kitchen, c
             time.sleep(2.0)
             os.kill(os.getpid(), signal.SIGINT)
 
-        code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml")) + ["--single-process"], env=SLOW,
+        cfg = write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES)
+        code = run_app(_run_args(kitchen, out, cfg) + ["--single-process"], env=SLOW,
                        during=interrupt)
     finally:
         signal.signal(signal.SIGINT, previous)
