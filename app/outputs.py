@@ -32,6 +32,7 @@ import torch
 from app.metrics import ate
 from app.outdir import OutputError, prepare_out_dir  # noqa: F401  (re-exported)
 from app.recorder import RunRecorder
+from evaluation.ply import read_ply, write_ply  # noqa: F401  (read_ply re-exported)
 from evaluation.tum_io import write_tum
 from geometry import sim3
 from ipc.keyframe_buffer import KeyframeBufferError
@@ -44,31 +45,6 @@ def _tum_rows(poses8: np.ndarray) -> np.ndarray:
     p = np.asarray(poses8, np.float64).reshape(-1, 8)
     q = p[:, 3:7] / np.linalg.norm(p[:, 3:7], axis=1, keepdims=True).clip(1e-12)
     return np.concatenate([p[:, :3], q], axis=1)
-
-
-def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """Binary little-endian PLY of ``xyz [N, 3]`` float32 and ``rgb [N, 3]`` uint8."""
-    n = len(xyz)
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
-    rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
-    rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    rec["r"], rec["g"], rec["b"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    with open(path, "wb") as f:
-        f.write(header)
-        f.write(rec.tobytes())
-
-
-def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PLY written by :func:`write_ply`: ``(xyz [N, 3] float32, rgb [N, 3] uint8)``."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    header = data[:end].decode()
-    n = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
-    rec = np.frombuffer(data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
-                                           ("b", "u1")], count=n)
-    return np.stack([rec["x"], rec["y"], rec["z"]], 1), np.stack([rec["r"], rec["g"], rec["b"]], 1)
 
 
 def _keyframe_data(keyframe_dir: str | None) -> Any:
