@@ -71,6 +71,11 @@ class MASt3RConfig:
     """Indices into the head's token list (0 = encoder, k = decoder block k); None = ``[0, L/2, 3L/4, L]``."""
     local_mlp_ratio: float = 4.0
     """Hidden width of the local-feature MLP as a multiple of its input width ``enc + dec`` (official 4)."""
+    pixel_branch: int = 0
+    """Demo-only (never in an official config): channel width of a full-resolution conv branch on the input
+    image whose features are fused into the descriptors (:mod:`model.pixel_branch`); 0 = off (official head)."""
+    pixel_branch_dpt: bool = False
+    """Demo-only, with ``pixel_branch > 0``: also add a 1x1 projection of the branch to the DPT's raw output."""
     prompt_mode: str = "vpt"
     """How visual prompts enter the encoder: ``vpt`` (paper Eq. 1, prompt i before block i) or ``t3r``
     (Test3R's published code, off by one; kept for comparison)."""
@@ -109,6 +114,10 @@ class MASt3RConfig:
             problems.append(f"desc_mode {self.desc_mode!r} must be one of {DESC_MODES}")
         if self.prompt_mode not in PROMPT_MODES:
             problems.append(f"prompt_mode {self.prompt_mode!r} must be one of {PROMPT_MODES}")
+        if not isinstance(self.pixel_branch, int) or isinstance(self.pixel_branch, bool) or self.pixel_branch < 0:
+            problems.append(f"pixel_branch must be an integer >= 0 (0 = off), got {self.pixel_branch!r}")
+        elif self.pixel_branch_dpt and self.pixel_branch == 0:
+            problems.append("pixel_branch_dpt needs pixel_branch > 0 (the branch width)")
         if self.mlp_ratio <= 0 or self.local_mlp_ratio <= 0 or self.norm_eps <= 0 or self.rope_base <= 0:
             problems.append("mlp_ratio, local_mlp_ratio, norm_eps and rope_base must be positive")
         if problems:

@@ -18,6 +18,8 @@ from torch import Tensor, nn
 from model.blocks import Mlp
 from model.config import MASt3RConfig
 from model.dpt import DPT
+from model.errors import ModelInputError
+from model.pixel_branch import DPTFuse, LocalFuse
 
 
 def reg_dense_depth(xyz: Tensor, mode: tuple[str, float, float]) -> Tensor:
@@ -64,20 +66,39 @@ class CatMLPDPTHead(nn.Module):
         in_dim = ed + dd
         out_dim = (cfg.desc_dim + int(cfg.two_confs)) * cfg.patch_size ** 2
         self.head_local_features = Mlp(in_dim, int(cfg.local_mlp_ratio * in_dim), out_dim)
+        if cfg.pixel_branch:  # demo-only modules (model.pixel_branch); absent in the official layout
+            self.local_fuse = LocalFuse(cfg.desc_dim + int(cfg.two_confs), cfg.pixel_branch)
+            if cfg.pixel_branch_dpt:
+                self.dpt_fuse = DPTFuse(cfg.pixel_branch)
 
-    def raw_dpt(self, decout: list[Tensor], *, grid: tuple[int, int]) -> Tensor:
-        """``[B, 4, H, W]`` raw DPT channels (xyz, confidence logit)."""
+    def _check_pixels(self, pixels: Tensor | None) -> None:
+        if self.cfg.pixel_branch and pixels is None:
+            raise ModelInputError("this network has a pixel branch (pixel_branch > 0): pass the features' "
+                                  "pixels (Features.pixels from MASt3R.encode)")
+
+    def raw_dpt(self, decout: list[Tensor], *, grid: tuple[int, int], pixels: Tensor | None = None) -> Tensor:
+        """``[B, 4, H, W]`` raw DPT channels (xyz, confidence logit); ``pixels`` = pixel-branch features."""
         hooks = self.cfg.hooks
-        return self.dpt([decout[h] for h in hooks], grid=grid)
+        raw = self.dpt([decout[h] for h in hooks], grid=grid)
+        if self.cfg.pixel_branch_dpt:
+            self._check_pixels(pixels)
+            raw = self.dpt_fuse(raw, pixels)
+        return raw
 
-    def raw_local(self, decout: list[Tensor], *, grid: tuple[int, int]) -> Tensor:
-        """``[B, desc_dim + two_confs, H, W]`` raw local-feature channels."""
+    def raw_local(self, decout: list[Tensor], *, grid: tuple[int, int], pixels: Tensor | None = None) -> Tensor:
+        """``[B, desc_dim + two_confs, H, W]`` raw local-feature channels; ``pixels`` = pixel-branch features."""
         ht, wt = grid
         feats = self.head_local_features(torch.cat((decout[0], decout[-1]), dim=-1))  # [B, N, C*p*p]
         b = feats.shape[0]
         feats = feats.transpose(1, 2).reshape(b, -1, ht, wt)
-        return F.pixel_shuffle(feats, self.cfg.patch_size)
+        local = F.pixel_shuffle(feats, self.cfg.patch_size)
+        if self.cfg.pixel_branch:
+            self._check_pixels(pixels)
+            local = self.local_fuse(local, pixels)
+        return local
 
-    def forward(self, decout: list[Tensor], *, grid: tuple[int, int]) -> dict[str, Tensor]:
-        raw = torch.cat((self.raw_dpt(decout, grid=grid), self.raw_local(decout, grid=grid)), dim=1)
+    def forward(self, decout: list[Tensor], *, grid: tuple[int, int],
+                pixels: Tensor | None = None) -> dict[str, Tensor]:
+        raw = torch.cat((self.raw_dpt(decout, grid=grid, pixels=pixels),
+                         self.raw_local(decout, grid=grid, pixels=pixels)), dim=1)
         return postprocess(raw, self.cfg)

@@ -25,6 +25,7 @@ from model.decoder import decode_tokens
 from model.encoder import PatchEmbed, encode_tokens
 from model.errors import ModelInputError
 from model.heads import CatMLPDPTHead, reg_dense_conf, reg_dense_depth
+from model.pixel_branch import PixelStem
 from model.prompts import check_prompt, prompt_tag, zeros_prompt
 from model.views import Features, View
 
@@ -51,6 +52,8 @@ class MASt3R(nn.Module):
             for _ in range(cfg.dec_depth))
         self.downstream_head1 = CatMLPDPTHead(cfg)
         self.downstream_head2 = CatMLPDPTHead(cfg)
+        if cfg.pixel_branch:  # demo-only full-resolution conv branch (model.pixel_branch); off = official layout
+            self.pixel_stem = PixelStem(cfg.pixel_branch)
         self.autocast_dtype: torch.dtype | None = None
         self.requires_grad_(False)
         self.eval()
@@ -60,6 +63,10 @@ class MASt3R(nn.Module):
         """Store the DPT conv weights channels-last (call again after replacing parameters). Returns self."""
         for head in (self.downstream_head1, self.downstream_head2):
             head.dpt.to(memory_format=torch.channels_last)
+            if self.config.pixel_branch:
+                head.local_fuse.to(memory_format=torch.channels_last)
+        if self.config.pixel_branch:
+            self.pixel_stem.to(memory_format=torch.channels_last)
         return self
 
     # ------------------------------------------------------------------ properties and settings
@@ -116,8 +123,12 @@ class MASt3R(nn.Module):
         img = img.to(self.dtype)
         with self._grad_context(prompt), self._autocast():
             tokens = self._encode_tokens(img, prompt)
+        pixels = None
+        if self.config.pixel_branch:
+            with self._grad_context(None), self._no_autocast():
+                pixels = self.pixel_stem(img.contiguous(memory_format=torch.channels_last))
         return Features(tokens=tokens, grid=(img.shape[-2] // ps, img.shape[-1] // ps), patch_size=ps,
-                        prompt=prompt_tag(prompt, prompt_version))
+                        prompt=prompt_tag(prompt, prompt_version), pixels=pixels)
 
     def decode(self, feat1: Features, feat2: Features) -> tuple[View, View]:
         """Decode pairs (view 1 = ``feat1``, view 2 = ``feat2``, matched by batch index) into two views.
@@ -127,8 +138,8 @@ class MASt3R(nn.Module):
         dec1, dec2 = self._decode(feat1, feat2)
         head_dtype = self.downstream_head1.dpt.head[0].weight.dtype
         with self._grad_context(None, feat1.tokens, feat2.tokens), self._no_autocast():
-            r1 = self.downstream_head1([t.to(head_dtype) for t in dec1], grid=feat1.grid)
-            r2 = self.downstream_head2([t.to(head_dtype) for t in dec2], grid=feat2.grid)
+            r1 = self.downstream_head1([t.to(head_dtype) for t in dec1], grid=feat1.grid, pixels=feat1.pixels)
+            r2 = self.downstream_head2([t.to(head_dtype) for t in dec2], grid=feat2.grid, pixels=feat2.pixels)
         return View(**r1), View(**r2)
 
     def pointmap1(self, feat1: Features, feat2: Features) -> tuple[Tensor, Tensor]:
@@ -140,7 +151,8 @@ class MASt3R(nn.Module):
         head = self.downstream_head1
         head_dtype = head.dpt.head[0].weight.dtype
         with self._grad_context(None, feat1.tokens, feat2.tokens), self._no_autocast():
-            raw = head.raw_dpt([t.to(head_dtype) for t in dec1], grid=feat1.grid).permute(0, 2, 3, 1)
+            raw = head.raw_dpt([t.to(head_dtype) for t in dec1], grid=feat1.grid,
+                               pixels=feat1.pixels).permute(0, 2, 3, 1)
             return reg_dense_depth(raw[..., :3], self.config.depth_mode), reg_dense_conf(raw[..., 3],
                                                                                            self.config.conf_mode)
 
@@ -184,6 +196,8 @@ class MASt3R(nn.Module):
         if feat1.prompt != feat2.prompt:
             raise ModelInputError(f"feat1 and feat2 were encoded with different prompts ({feat1.prompt} vs "
                                   f"{feat2.prompt}); re-encode both with the same prompt version")
+        if self.config.pixel_branch and (feat1.pixels is None or feat2.pixels is None):
+            raise ModelInputError("this network has a pixel branch: decode features made by its own encode()")
         if len(feat1) != len(feat2):
             raise ModelInputError(f"feat1 and feat2 must have the same batch size, got {len(feat1)} and "
                                   f"{len(feat2)}")

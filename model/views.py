@@ -46,6 +46,8 @@ class Features:
     """Patch side in pixels."""
     prompt: tuple | None = None
     """Prompt identity (see :func:`model.prompts.prompt_tag`)."""
+    pixels: Tensor | None = None
+    """``[B, C, H, W]`` full-resolution pixel-branch features (demo-only ``pixel_branch`` networks), else None."""
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -65,7 +67,9 @@ class Features:
         """The features of a subset of the batch (index along dim 0; an int keeps a batch of one)."""
         if isinstance(index, int):
             index = slice(index, index + 1)
-        return Features(tokens=self.tokens[index], grid=self.grid, patch_size=self.patch_size, prompt=self.prompt)
+        pixels = None if self.pixels is None else self.pixels[index]
+        return Features(tokens=self.tokens[index], grid=self.grid, patch_size=self.patch_size, prompt=self.prompt,
+                        pixels=pixels)
 
     @staticmethod
     def stack(items: list[Features]) -> Features:
@@ -74,8 +78,10 @@ class Features:
             raise ModelInputError("Features.stack needs at least one item")
         first = items[0]
         for f in items[1:]:
-            if f.grid != first.grid or f.prompt != first.prompt or f.patch_size != first.patch_size:
+            if f.grid != first.grid or f.prompt != first.prompt or f.patch_size != first.patch_size \
+                    or (f.pixels is None) != (first.pixels is None):
                 raise ModelInputError("Features.stack needs equal token grids and prompts; got "
                                       f"{first.grid}/{first.prompt} and {f.grid}/{f.prompt}")
+        pixels = None if first.pixels is None else torch.cat([f.pixels for f in items], dim=0)  # type: ignore[misc]
         return Features(tokens=torch.cat([f.tokens for f in items], dim=0), grid=first.grid,
-                        patch_size=first.patch_size, prompt=first.prompt)
+                        patch_size=first.patch_size, prompt=first.prompt, pixels=pixels)

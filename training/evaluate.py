@@ -10,6 +10,9 @@ Per pair (view 1, view 2; ground truth from :func:`training.pairs.pair_geometry`
   The same fit on the ground-truth maps recovers the true rotation to numerical precision.
 - **Confidence informativeness**: the mean view-1/2 relative error of the pixels above the pair's median
   confidence against the pixels below it.
+- **Descriptor top-1**: the training InfoNCE's accuracy (:func:`training.losses.descriptor_loss`, fixed sampling
+  seed): the fraction of sampled ground-truth correspondences whose best candidate (a 9 x 9 window around the
+  true match plus the other samples' matches) is the true match, both directions. Chance is about 0.003.
 - **Matching**: :func:`frontend.matching.match` on the predicted pointmaps and descriptors; the fraction of view-2
   pixels with a ground-truth correspondence whose matched view-1 pixel is within 2 px of the true one.
 """
@@ -25,6 +28,7 @@ from torch import Tensor
 
 from geometry.align import umeyama
 from training.data import AugmentConfig, make_batch
+from training.losses import descriptor_loss
 from training.pool import PairPool
 
 
@@ -64,6 +68,8 @@ class EvalResult:
     """Fraction of pixels with a ground-truth correspondence that the matcher flags valid."""
     qconf_mean: float
     """Mean descriptor confidence."""
+    desc_top1: float = math.nan
+    """Descriptor top-1 accuracy of the InfoNCE candidates (see the module docstring)."""
     plane_view1_err: float = math.nan
     """Baseline without learning: view 1 as a constant-depth plane, same alignment and metric."""
     plane_view2_err: float = math.nan
@@ -143,6 +149,9 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
         put("err_high_conf", (e * hi).sum(1) / hi.sum(1).clamp(min=1))
         put("err_low_conf", (e * lo).sum(1) / lo.sum(1).clamp(min=1))
         put("conf_mean", c.mean(1))
+        _, dm = descriptor_loss(v1.desc, v2.desc, v1.desc_conf, v2.desc_conf, data["corr"].to(v1.desc.device),
+                                gen=gen)
+        put("desc_top1", dm["acc"].reshape(1).repeat(b))  # one value per batch, weighted by its pairs
         put("qconf_mean", torch.cat((v1.desc_conf.reshape(b, -1), v2.desc_conf.reshape(b, -1)), 1).mean(1))
         if match:
             res = dense_match(v1.pts3d.float(), v2.pts3d.float(), v1.desc.float(), v2.desc.float())
@@ -169,5 +178,6 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
                       err_high_conf=mean("err_high_conf"), err_low_conf=mean("err_low_conf"),
                       conf_mean=mean("conf_mean"), match_within2px=mean("match_within2px"),
                       match_valid_within2px=mean("match_valid_within2px"), match_valid_frac=mean("match_valid_frac"),
-                      qconf_mean=mean("qconf_mean"), plane_view1_err=mean("plane_view1_err"),
+                      qconf_mean=mean("qconf_mean"), desc_top1=mean("desc_top1"),
+                      plane_view1_err=mean("plane_view1_err"),
                       plane_view2_err=mean("plane_view2_err"))

@@ -21,17 +21,30 @@ class SynthSource:
     """Pairs from ``synth`` camera paths."""
 
     family: str = "apartment"
-    """A ``synth.families`` family (training families: apartment, office, workshop; held out: neon, lowtex)."""
+    """A ``synth.families`` family (training families: apartment, office, workshop; held out: neon, lowtex), or
+    several joined by commas (``apartment,office,workshop``): chunk ``c`` of a pool then uses family
+    ``c mod n`` of the list."""
     path_frames: int = 240
     """Poses per camera path (30 frames/s)."""
     max_gap: int = 20
     """Largest frame gap of a pair."""
 
+    @property
+    def families(self) -> tuple[str, ...]:
+        """The family names of ``family`` (one or several, comma-separated)."""
+        return tuple(name.strip() for name in self.family.split(","))
+
+    def family_of_chunk(self, seed: int) -> str:
+        """The family a chunk seeded by ``seed`` renders (cycles through :attr:`families`)."""
+        names = self.families
+        return names[seed % len(names)]
+
     def check(self) -> None:
         """Raise ``ValueError`` for an unknown family or bad ranges."""
         from synth.families import get_family
 
-        get_family(self.family)
+        for name in self.families:
+            get_family(name)
         if self.path_frames < 2 or not 1 <= self.max_gap < self.path_frames:
             raise ValueError("synth source needs path_frames >= 2 and 1 <= max_gap < path_frames")
 
@@ -53,10 +66,11 @@ def render_synth_chunk(source: SynthSource, pairs: PairConfig, *, seed: int, n: 
 
     K = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
     rng = np.random.default_rng(seed)
+    family = source.family_of_chunk(seed)
     out: dict[str, list] = {"rgb": [], "depth": [], "pose": [], "difficulty": []}
     attempt = 0
     while len(out["pose"]) < n:
-        scene = build_scene(seed=seed * 7919 + attempt, family=source.family)
+        scene = build_scene(seed=seed * 7919 + attempt, family=family)
         path = camera_path(scene, seed=seed * 7919 + attempt, options=PathOptions(n_frames=source.path_frames))
         attempt += 1
         want = 2 * (n - len(out["pose"]))
@@ -82,5 +96,5 @@ def render_synth_chunk(source: SynthSource, pairs: PairConfig, *, seed: int, n: 
             out["pose"].append(T12.astype(np.float32))
             out["difficulty"].append(np.float32(g / source.max_gap))
         if attempt > 50:
-            raise RuntimeError(f"could not draw {n} overlapping pairs from synth family {source.family!r}")
+            raise RuntimeError(f"could not draw {n} overlapping pairs from synth family {family!r}")
     return {k: np.stack(v) for k, v in out.items()}

@@ -18,14 +18,14 @@ def test_bad_input_exits_with_code_2(tmp_path, capsys):
 
 def test_eval_and_export_of_a_trained_run(tiny_pool, tmp_path, capsys):
     run = tmp_path / "run"
-    train(TrainConfig(pool=str(tiny_pool), out=str(run), preset="demo-tiny", steps=1, batch=2, warmup=1,
+    train(TrainConfig(pool=str(tiny_pool), out=str(run), preset="demo-tiny-pix", steps=1, batch=2, warmup=1,
                       desc_samples=8, progress=False, curriculum=CurriculumConfig(start=1.0)))
     out_json = tmp_path / "eval.json"
     assert main(["eval", "--weights", str(run / "last.pt"), "--pool", str(tiny_pool), "--pairs", "3",
                  "--json", str(out_json)]) == 0
     res = json.loads(out_json.read_text())
     assert res["pairs"] == 3
-    for key in ("view1_err", "view2_err", "rot_err_mean", "rot_identity_mean", "match_within2px"):
+    for key in ("view1_err", "view2_err", "rot_err_mean", "rot_identity_mean", "match_within2px", "desc_top1"):
         assert math.isfinite(res[key]), key
     assert 0.5 < res["rot_identity_mean"] < 15.0  # the true rotations of the pool: 0-15 degrees
     weights = tmp_path / "w" / "demo.safetensors"

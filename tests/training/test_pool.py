@@ -94,3 +94,15 @@ def test_synth_pool_pairs_have_consistent_ground_truth(tmp_path):
     c1 = torch.gather(i1, 1, corr.clamp(min=0)[..., None].expand(-1, -1, 3))
     assert float((c1 - i2).abs()[ok].mean()) < 0.3 * float((i1 - i2.roll(1, 0)).abs().mean())
     assert ((pool.difficulty > 0) & (pool.difficulty <= 1)).all()
+
+
+def test_synth_source_with_several_families_cycles_them_per_chunk():
+    from training.synth_pairs import SynthSource
+
+    src = SynthSource(family="apartment, office,workshop")
+    src.check()
+    assert src.families == ("apartment", "office", "workshop")
+    assert [src.family_of_chunk(s) for s in range(4)] == ["apartment", "office", "workshop", "apartment"]
+    assert SynthSource(family="neon").families == ("neon",)
+    with pytest.raises(ValueError, match="unknown scene family 'kitchen'"):
+        SynthSource(family="apartment,kitchen").check()
