@@ -231,8 +231,12 @@ def _run_export(cmd: ExportCommand) -> int:
              "train_config": state["train_config"]}
     pool_meta = Path(state["train_config"].get("pool", "")) / "meta.json"
     if pool_meta.is_file():  # the input the network was trained on: what an app should feed it
-        pairs = json.loads(pool_meta.read_text())["pairs"]
+        pool = json.loads(pool_meta.read_text())
+        pairs = pool["pairs"]
         extra["input"] = {"width": pairs["width"], "height": pairs["height"], "focal_px": pairs["focal"]}
+        synth = pool.get("synth")
+        extra["data"] = ({"source": "synth", "family": synth["family"], "max_gap": synth["max_gap"]} if synth
+                         else {"source": "boxes", "family": pool["scene"].get("family")})
     w, m = export_weights(net, cmd.out, half=not cmd.full_precision, extra=extra)
     print(f"wrote {w} ({w.stat().st_size / 1e6:.1f} MB) and {m}")
     return 0

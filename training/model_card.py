@@ -76,6 +76,17 @@ def _held_out(evals: dict[str, dict]) -> list[str]:
             "baselines; the numbers above state where this network stands."]
 
 
+def _data_line(data: dict | None) -> str:
+    """The card's training-data bullet from the export's ``training.data`` record (pool source and family)."""
+    if data and data.get("source") == "synth":
+        return (f"- Training data: the project's synthetic scenes (`synth/`, `online3r-synth`), families "
+                f"{data.get('family')}: pairs of frames of one camera path at 30 frames/s, 1 to {data.get('max_gap')} "
+                "frames apart; exact ground-truth pointmaps and pixel correspondences.")
+    return ("- Training data: procedural box rooms rendered by `training/render.py` (3-6 m rooms, 3-8 boxes, tileable "
+            "noise/stripe/checker/blob textures, Lambertian point light, pixel noise 0.01); pairs with camera 2 "
+            "moved 0-30 cm and turned 0-15 degrees; exact ground-truth pointmaps and pixel correspondences.")
+
+
 def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict], log_rows: list[dict],
                 hardware: str, notes: str = "", commands: str = "", tracks: dict[str, dict] | None = None) -> str:
     """The Markdown text of the model card."""
@@ -99,10 +110,14 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
             f"- Files: `model/weights/demo.safetensors` (float16, {weights_mb:.1f} MB) + `demo.json` (config and "
             "training provenance); loads with `model.load_checkpoint` (cast to float32).",
             "- Input: 128 x 96 RGB in [-1, 1], pinhole focal about 100 px (65 degree horizontal field of view).",
-            "- Training data: procedural box rooms rendered by `training/render.py` (3-6 m rooms, 3-8 boxes, tileable "
-            "noise/stripe/checker/blob textures, Lambertian point light, pixel noise 0.01); pairs with camera 2 "
-            "moved 0-30 cm and turned 0-15 degrees; exact ground-truth pointmaps and pixel correspondences.",
-            "", "## Recipe", ""]
+            _data_line(tr.get("data")), "", "## Recipe", ""]
+    if cfg.get("pixel_branch"):
+        out.insert(out.index("## Recipe") - 1,
+                   f"- Demo-only pixel branch (`pixel_branch={cfg['pixel_branch']}`, `model/pixel_branch.py`): three "
+                   "3x3 convolutions on the full-resolution image whose features are fused into the descriptors "
+                   "and their confidence by a two-layer 1x1 projection"
+                   + (" and added to the DPT output" if cfg.get("pixel_branch_dpt") else "")
+                   + "; off in the official preset and in every other checkpoint.")
     if tcfg:
         cur = tcfg.get("curriculum", {})
         out += [f"- Steps {tr.get('step')} x batch {tcfg.get('batch')} = {tr.get('pairs_seen')} pairs seen; wall "
@@ -127,7 +142,8 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
             ("rot_err_mean", "rotation error, mean (deg)"), ("rot_err_median", "rotation error, median (deg)"),
             ("rot_identity_mean", "no-rotation baseline (deg)"), ("trans_dir_err_median", "translation dir. (deg)"),
             ("err_high_conf", "error, high-confidence half"), ("err_low_conf", "error, low-confidence half"),
-            ("conf_mean", "mean confidence"), ("match_within2px", "matched within 2 px"),
+            ("conf_mean", "mean confidence"), ("desc_top1", "descriptor top-1 (InfoNCE candidates)"),
+            ("match_within2px", "matched within 2 px"),
             ("match_valid_frac", "matcher-valid fraction"), ("qconf_mean", "mean descriptor confidence"),
             ("pairs", "pairs")]
     names = list(evals)

@@ -28,3 +28,20 @@ def test_card_states_the_measured_status():
     bad = render_card(weights_json=meta, weights_mb=18.0, evals={"train": {**GOOD, "rot_err_mean": 9.0}},
                       log_rows=[], hardware="cpu")
     assert "does NOT reach stage 1" in bad
+
+
+def test_card_names_the_synth_data_and_the_pixel_branch():
+    meta = {"config": {"patch_size": 16, "enc_embed_dim": 192, "enc_depth": 6, "enc_num_heads": 3,
+                       "dec_embed_dim": 128, "dec_depth": 6, "dec_num_heads": 2, "dpt_layer_dims": [32, 64, 96, 128],
+                       "dpt_feature_dim": 32, "desc_dim": 24, "pixel_branch": 16, "pixel_branch_dpt": False},
+            "training": {"data": {"source": "synth", "family": "apartment,office,workshop", "max_gap": 20}}}
+    text = render_card(weights_json=meta, weights_mb=18.0, evals={"train": {**GOOD, "desc_top1": 0.42}},
+                       log_rows=[], hardware="cpu")
+    assert "families apartment,office,workshop" in text and "training/render.py" not in text
+    assert "`pixel_branch=16`" in text and "added to the DPT output" not in text
+    assert "| descriptor top-1 (InfoNCE candidates) | 0.420 |" in text
+    lines = text.splitlines()
+    assert lines.index(next(x for x in lines if "pixel_branch=16" in x)) < lines.index("## Recipe")
+    old = render_card(weights_json={"config": {**meta["config"], "pixel_branch": 0}}, weights_mb=18.0, evals={},
+                      log_rows=[], hardware="cpu")
+    assert "training/render.py" in old and "pixel_branch=" not in old
