@@ -107,9 +107,13 @@ def worker_main(module_name: str, spec: Any) -> None:
     """Entry point of every spawned worker process: logging, signals, torch threads, then ``module.run_worker(spec)``.
 
     SIGINT is ignored (Ctrl-C reaches the whole process group; the app coordinates the stop with a Shutdown
-    message); SIGTERM keeps its default (the app uses it only on workers that do not stop by themselves).
+    message); SIGTERM waits briefly for that Shutdown too (``ipc.worker_link.SigtermGrace``), so SIGTERM sent to
+    the whole group stops the run as cleanly as Ctrl-C, while SIGTERM to one worker still ends it.
     """
+    from ipc.worker_link import SIGTERM_GRACE
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    SIGTERM_GRACE.install(grace_s=2.0)
     setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
     log = logging.getLogger(f"online3r.{spec.role}")
     threads = set_worker_threads(spec.role, spec.config)

@@ -138,12 +138,14 @@ def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyfr
 
 def _context(modules: list[str]) -> Any:
     """``forkserver`` processes (safe with threads and CUDA, like spawn, but each worker is forked from a server
-    that imported torch and the worker modules once, so start-up does not pay those imports per process)."""
+    that imported torch and the worker modules once, so start-up does not pay those imports per process). The
+    server ignores SIGTERM (``app.forkserver_signals``)."""
     try:
         ctx = mp.get_context("forkserver")
     except ValueError:  # platforms without fork
         return mp.get_context("spawn")
-    ctx.set_forkserver_preload(["torch", "numpy", "cv2", "zmq", "app.lifecycle", *modules])
+    ctx.set_forkserver_preload(["app.forkserver_signals", "torch", "numpy", "cv2", "zmq", "app.lifecycle",
+                                *modules])
     return ctx
 
 

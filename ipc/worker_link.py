@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -59,6 +61,54 @@ class WorkerSpec:
     """Logging level name."""
 
 
+class SigtermGrace:
+    """How a worker process takes SIGTERM: as part of a stop of the whole run, or as an order to die.
+
+    ``timeout`` or a service manager sends SIGTERM to the whole process group: the app gets it too and answers by
+    publishing ``Shutdown``, so a worker that died at once would turn a clean stop (exit 130, outputs written) into
+    a "worker died" failure. So the first SIGTERM only arms a timer of ``grace_s`` seconds: a ``Shutdown`` seen
+    before it expires (:meth:`note_shutdown`, called by :class:`WorkerLink`) cancels it and the worker stops the
+    normal way; otherwise the process exits with 143 (128 + SIGTERM) when it expires. A SIGTERM after a Shutdown was
+    seen, or a second SIGTERM, exits at once: that is the app terminating a worker that did not stop by itself.
+
+    One instance per process (signal handlers are per process): :data:`SIGTERM_GRACE`, installed by the app's
+    worker entry point before the worker module runs.
+    """
+
+    def __init__(self) -> None:
+        self.grace_s = 2.0
+        self.shutdown_seen = False
+        self._timer: threading.Timer | None = None
+
+    def install(self, *, grace_s: float = 2.0) -> None:
+        """Handle SIGTERM in this (main) thread from now on."""
+        self.grace_s = float(grace_s)
+        signal.signal(signal.SIGTERM, self._on_sigterm)
+
+    def note_shutdown(self) -> None:
+        """A Shutdown from the app arrived: a pending SIGTERM timer no longer applies."""
+        self.shutdown_seen = True
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _on_sigterm(self, signum, frame) -> None:
+        if self.shutdown_seen or self._timer is not None:
+            os._exit(128 + signum)
+        logging.getLogger("online3r.worker").info("SIGTERM: waiting up to %.1f s for the app's Shutdown",
+                                                  self.grace_s)
+        self._timer = threading.Timer(self.grace_s, self._expire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _expire(self) -> None:
+        if not self.shutdown_seen:
+            os._exit(128 + signal.SIGTERM)
+
+
+SIGTERM_GRACE = SigtermGrace()
+"""This process's SIGTERM policy (see :class:`SigtermGrace`)."""
+
+
 class WorkerLink:
     """A worker's bus connection with the lifecycle protocol (handshake, heartbeats, shutdown, finish)."""
 
@@ -84,6 +134,7 @@ class WorkerLink:
                 self._ready_sent = True
                 return True
             if isinstance(msg, Shutdown):
+                SIGTERM_GRACE.note_shutdown()
                 self.stopping, self.shutdown_reason = True, msg.reason
                 return False
         return False
@@ -99,6 +150,7 @@ class WorkerLink:
                     self.bus.publish(Ready(run_id=msg.run_id, role=self.spec.role, pid=os.getpid()))
             else:
                 if isinstance(msg, Shutdown):
+                    SIGTERM_GRACE.note_shutdown()
                     self.stopping, self.shutdown_reason = True, msg.reason
                 out.append(msg)
             msg = self.bus.recv(0.0)

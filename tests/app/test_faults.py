@@ -92,6 +92,34 @@ def test_sigint_writes_outputs_and_exits_130(tmp_path, kitchen):
     _no_traceback(stderr)
 
 
+@pytest.mark.slow
+def test_sigterm_to_the_process_group_writes_outputs_and_exits_130(tmp_path, kitchen):
+    """As `timeout` or a service manager stops a job: SIGTERM to the app and every worker at once. The workers
+    must wait for the app's Shutdown instead of dying, so the run ends as cleanly as after Ctrl-C."""
+    out = tmp_path / "out"
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), e.get("PYTHONPATH", "")])
+    e.update(SLOW)
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", *_run_args(kitchen, out, write_config(tmp_path / "c.yaml"))],
+                         cwd=REPO, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        wait_ready(out, ["tracker", "backend", "tuner", "ingest"])
+        time.sleep(1.5)
+        os.killpg(p.pid, signal.SIGTERM)
+        stdout, stderr = p.communicate(timeout=200)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, stderr
+    s = summary(out)
+    assert 0 < s["frames"] < 60 and s["exit_code"] == 130 and "SIGTERM" in s["end_reason"]
+    assert not [f for f in s["failures"] if f["fatal"]], s["failures"]
+    assert "process died" not in stderr, stderr
+    assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
+    _no_traceback(stderr)
+
+
 def _video(path, n=30, truncate=None):
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
     for i in range(n):
