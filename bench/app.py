@@ -5,8 +5,14 @@
 
 Each case is one full multiprocess run of the app (``--single-process`` to compare the in-process driver); the
 figure is the tracked frames per second between the first and the last tracked frame (``summary.json`` ``fps``),
-so process start-up is excluded; the wall time including start-up is printed too. Ratios are relative to the first
-case. Results also go to ``--out/bench_app.json``.
+so process start-up is excluded; the wall time including start-up is printed too. Cases run in turn, ``--rounds``
+times (alternating, so a change in the machine's load hits every case alike); the table shows the median over the
+rounds and the ratio to the first case, and "viewer on / off" pairs each ``X/viewer`` case with ``X/noviewer``.
+
+In the viewer cases one headless Chromium (``viewer.browser``; Debian's ``chromium``) has the viewer page open for
+the whole run, as a user watching would; it is started before the run (its start-up is not timed) at ``nice``
+``--browser-nice``, since on a machine that also renders the page in software the browser would otherwise take the
+tracker's cores. ``--no-browser`` measures the viewer process alone. Results also go to ``--out/bench_app.json``.
 """
 
 from __future__ import annotations
@@ -14,8 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
+import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -34,6 +43,24 @@ def _default_dataset() -> Path | None:
     return p if p.is_dir() else None
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _open_when_up(browser, port: int, stop: threading.Event) -> None:
+    """Point ``browser`` at the viewer as soon as its port accepts connections (the page then stays open)."""
+    while not stop.is_set():
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                break
+        except OSError:
+            time.sleep(0.1)
+    if not stop.is_set():
+        browser.open(f"http://127.0.0.1:{port}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", type=Path, help="sequence folder (default: demo, else the shared 7-Scenes excerpt)")
@@ -47,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--single-process", action="store_true")
     p.add_argument("--cases", nargs="+", default=["off/noviewer", "full/noviewer", "off/viewer", "full/viewer"],
                    help="tuning/viewer cases to run, e.g. off/noviewer full/viewer")
+    p.add_argument("--rounds", type=int, default=2, help="runs of every case (alternating); medians are shown")
+    p.add_argument("--no-browser", dest="browser", action="store_false",
+                   help="viewer cases without a connected browser")
+    p.add_argument("--browser-nice", type=int, default=10, help="nice level of the headless Chromium")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
 
@@ -67,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     use_net = args.checkpoint is not None or (DEMO_NETWORK_TRACKS and demo_checkpoint() is not None)
     predictor = args.predictor or ("network" if use_net else "oracle")
     out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
-    rows = []
-    for case in args.cases:
+    runs = []
+    for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:
         tuning, viewer = case.split("/")
         cfg = RunConfig()
         cfg.source.dataset = str(dataset)
@@ -79,31 +110,64 @@ def main(argv: list[str] | None = None) -> int:
         cfg.model.image_size = args.image_size
         cfg.tuning.mode = tuning
         cfg.viewer.enabled = viewer == "viewer"
-        cfg.viewer.port = 0
+        cfg.viewer.port = _free_port() if cfg.viewer.enabled else 0
         cfg.runtime.single_process = args.single_process
-        cfg.output.out = str(out_root / case.replace("/", "_"))
-        t0 = time.perf_counter()
-        code = run(cfg)
-        wall = time.perf_counter() - t0
+        cfg.output.out = str(out_root / f"{case.replace('/', '_')}_r{rnd}")
+        browser, opener, stop = None, None, threading.Event()
+        if cfg.viewer.enabled and args.browser:
+            from viewer.browser import Browser
+
+            browser = Browser(nice=args.browser_nice)
+            opener = threading.Thread(target=_open_when_up, args=(browser, cfg.viewer.port, stop), daemon=True)
+            opener.start()
+        try:
+            t0 = time.perf_counter()
+            code = run(cfg)
+            wall = time.perf_counter() - t0
+        finally:
+            stop.set()
+            if opener is not None:
+                opener.join(5)
+            if browser is not None:
+                browser.close()
         s = json.loads((Path(cfg.output.out) / "summary.json").read_text())
-        rows.append({"case": case, "exit_code": code, "fps": s["fps"], "frames": s["frames"],
+        runs.append({"case": case, "round": rnd, "exit_code": code, "fps": s["fps"], "frames": s["frames"],
                      "keyframes": s["keyframes"], "wall_s": round(wall, 2), "roles": s["roles"],
-                     "ms_per_frame": s["stage_ms_per_frame"], "device": s["device"], "tuning_steps":
-                     s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse")})
-    base = rows[0]["fps"] or float("nan")
+                     "browser": browser is not None,
+                     "browsers_seen": (s.get("workers", {}).get("viewer") or {}).get("clients_max"),
+                     "ms_per_frame": s["stage_ms_per_frame"], "device": s["device"],
+                     "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse")})
+        print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}"
+              + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else ""),
+              flush=True)
+        if browser is not None and not runs[-1]["browsers_seen"]:
+            print(f"bench/app.py: the browser never reached the viewer in {case} (round {rnd})", file=sys.stderr)
+            return 1
+    fps = {c: statistics.median(r["fps"] for r in runs if r["case"] == c) for c in args.cases}
+    base = fps[args.cases[0]] or float("nan")
+    browser_note = f"connected (nice {args.browser_nice})" if args.browser else "none"
     print(f"\nonline3r-app end to end on {dataset} ({args.max_frames} frames, predictor {predictor}, "
           f"{args.image_size} px, {'single-process' if args.single_process else 'multiprocess'}, "
-          f"device {rows[0]['device']})")
-    print("| case | frames/s | ratio | frames | keyframes | tuning steps | wall s (incl. start-up) | workers |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        ratio = r["fps"] / base if base == base and base > 0 else float("nan")
-        print(f"| {r['case']} | {r['fps']:.2f} | {ratio:.2f} | {r['frames']} | {r['keyframes']} | "
-              f"{r['tuning_steps']} | {r['wall_s']:.1f} | {'+'.join(r['roles'])} |")
-    (out_root / "bench_app.json").write_text(json.dumps(rows, indent=2))
-    print(f"\nper-stage ms/frame of the first case: {rows[0]['ms_per_frame']}")
+          f"device {runs[0]['device']}, {args.rounds} round(s), browser "
+          f"{browser_note})")
+    print("| case | frames/s (median) | per round | ratio | frames | keyframes | tuning steps | wall s | workers |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for c in args.cases:
+        rs = [r for r in runs if r["case"] == c]
+        ratio = fps[c] / base if base == base and base > 0 else float("nan")
+        per_round = " ".join(f"{r['fps']:.2f}" for r in rs)
+        print(f"| {c} | {fps[c]:.2f} | {per_round} | {ratio:.2f} | "
+              f"{rs[-1]['frames']} | {rs[-1]['keyframes']} | {rs[-1]['tuning_steps']} | "
+              f"{statistics.median(r['wall_s'] for r in rs):.1f} | {'+'.join(rs[-1]['roles'])} |")
+    pairs = [(c, c.replace("/viewer", "/noviewer")) for c in args.cases
+             if c.endswith("/viewer") and c.replace("/viewer", "/noviewer") in fps]
+    for on, off in pairs:
+        print(f"viewer on / off, tuning {on.split('/')[0]}: {fps[on] / fps[off]:.3f}"
+              f" ({fps[on]:.2f} / {fps[off]:.2f} frames/s)")
+    (out_root / "bench_app.json").write_text(json.dumps(runs, indent=2))
+    print(f"\nper-stage ms/frame of the first run: {runs[0]['ms_per_frame']}")
     print(f"results: {out_root / 'bench_app.json'}")
-    return 0 if all(r["exit_code"] == 0 for r in rows) else 1
+    return 0 if all(r["exit_code"] == 0 for r in runs) else 1
 
 
 if __name__ == "__main__":

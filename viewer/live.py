@@ -66,6 +66,8 @@ class LiveCounters:
     """Calls of ``step`` that drew something."""
     rejected: int = 0
     """Updates not drawn because their data was malformed (logged as warnings)."""
+    clients_max: int = 0
+    """Most browsers connected at once, sampled at each step (benchmarks check that theirs was there)."""
 
 
 class _KeyframeSource:
@@ -183,6 +185,7 @@ class LiveViewer:
 
     def step(self) -> list[Message]:
         """Draw what is pending if due; return the ``Control`` messages browsers asked for since the last step."""
+        self.counters.clients_max = max(self.counters.clients_max, self.viewer.n_clients())
         self.draw()
         return list(self.take_controls())
 

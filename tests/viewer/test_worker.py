@@ -81,6 +81,7 @@ def test_worker_draws_the_stream_and_finishes(viewer_process):
     assert summary["frames_seen"] == 15
     assert 1 <= summary["frames_drawn"] <= 15  # newest-only: some frames may be skipped, never queued
     assert summary["url"] == url
+    assert summary["clients_max"] == 0
 
 
 @pytest.mark.browser
@@ -102,7 +103,7 @@ def test_live_page_shows_the_map_and_pause_reaches_the_bus(viewer_process, chrom
         assert b.click_button("Pause"), "no enabled Pause button on the live page"
         ctl = wait_for(app, [Control], timeout_s=20, predicate=lambda m: m.paused is True)
         assert ctl is not None, "clicking Pause in the browser sent no Control(paused=True)"
-    _shutdown(app, proc)
+    assert _shutdown(app, proc)["clients_max"] == 1
 
 
 def test_viewer_config_from_run_config():
