@@ -33,15 +33,16 @@ tensors directly; keyframes that no edge touches are left alone.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from backend import posemath
 from backend.config import SolverConfig
 from backend.errors import BackendError
 from backend.graph import Correspondences
+from backend.rows import WIDE_COLS, Layout, Problem, RowProgram, build_layout, mode_of, static_bytes
 from geometry import sim3
 from geometry.camera import Intrinsics
 
@@ -164,239 +165,35 @@ def subsample(corr: Correspondences, *, max_per_edge: int | None) -> Corresponde
     return Correspondences(ii=corr.ii, jj=corr.jj, offsets=new_off, k=corr.k[keep], m=corr.m[keep], q=corr.q[keep])
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """Correspondences cut into rows of at most ``S`` (padded with ``q = 0``); each row belongs to one edge."""
+def _edge_blocks(setup: _Setup, T64: np.ndarray, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Local per-directed-edge ``H [E, 7, 7]``, ``g [E, 7]`` (float64) and the robust cost ``0.5·sum(w e^2)`` at
+    the poses ``T64 [N, 8]`` (NumPy float64).
 
-    ii: torch.Tensor  # [E] long, measured keyframe per directed edge (on the solve's device)
-    jj: torch.Tensor  # [E] long, predicting keyframe per directed edge
-    row_edge: torch.Tensor  # [R] long, directed edge of each row
-    flat_j: torch.Tensor  # [R, S] long, jj*HW + k (padding 0)
-    flat_i: torch.Tensor  # [R, S] long, ii*HW + m
-    m: torch.Tensor  # [R, S] long, pixel of i
-    q: torch.Tensor  # [R, S] quality, 0 = padding
-    rows_per_chunk: int
-
-
-def _layout(corr: Correspondences, hw: int, *, segment: int, chunk_pixels: int, dtype: torch.dtype,
-            device: torch.device) -> _Layout:
-    """Cut every directed edge's correspondences into rows of ``S = min(segment, max count)`` (all vectorised)."""
-    counts = (corr.offsets[1:] - corr.offsets[:-1]).cpu()
-    n_max = int(counts.max()) if counts.numel() else 0
-    S = max(1, min(int(segment), n_max))
-    n_seg = (counts + S - 1) // S
-    row_edge = torch.repeat_interleave(torch.arange(counts.numel()), n_seg)
-    seg_off = torch.cumsum(n_seg, 0) - n_seg
-    rank = torch.arange(row_edge.numel()) - seg_off[row_edge]
-    start = corr.offsets[:-1].cpu()[row_edge] + rank * S
-    length = torch.minimum(counts[row_edge] - rank * S, torch.tensor(S))
-    col = torch.arange(S)
-    valid = col[None, :] < length[:, None]
-    src = torch.where(valid, start[:, None] + col[None, :], torch.zeros((), dtype=torch.long))
-    k = corr.k.cpu().long()[src]
-    m = corr.m.cpu().long()[src]
-    q = torch.where(valid, corr.q.cpu().to(dtype)[src], torch.zeros((), dtype=dtype))
-    ii = corr.ii.cpu()[row_edge][:, None]
-    jj = corr.jj.cpu()[row_edge][:, None]
-    return _Layout(ii=corr.ii.to(device), jj=corr.jj.to(device), row_edge=row_edge.to(device),
-                   flat_j=(jj * hw + k).to(device), flat_i=(ii * hw + m).to(device),
-                   m=m.to(device), q=q.to(device), rows_per_chunk=max(1, int(chunk_pixels) // S))
+    The rows' Grams (:class:`backend.rows.RowProgram`) are summed into edges in float64 and scattered into the
+    ``[8, 8]`` block ``[[H, g], [g^T, sum w e^2]]`` of each edge by one product with a constant 0/1 matrix.
+    """
+    lay = setup.prob.layout
+    dev = lay.row_edge.device
+    M = torch.from_numpy(posemath.relative_matrices(T64, setup.ii_np, setup.jj_np)).to(device=dev, dtype=dtype)
+    G7, G5 = setup.program.run(M)
+    R, E = G7.shape[0], setup.ii_np.shape[0]
+    G = torch.cat([G7.reshape(R, 49), G5.reshape(R, 25)], dim=1).double()
+    blk = (torch.zeros(E, 74, dtype=torch.float64, device=dev).index_add_(0, lay.row_edge, G) @ setup.scatter)
+    blk = blk.view(E, 8, 8)
+    return blk[:, :7, :7], blk[:, :7, 7], 0.5 * float(blk[:, 7, 7].sum())
 
 
-# --------------------------------------------------------------------------------------------------------------------
-# Per-row data fixed during one solve, and the per-iteration kernels.
-
-
-@dataclass(frozen=True)
-class _Static:
-    """Rows ``[a:b]`` of the problem, component-major ``[Rc, c, S]``."""
-
-    Xj: torch.Tensor  # [Rc, 3, S] predicting points (ray-constrained in calib mode)
-    meas: torch.Tensor  # ray: [Rc, 4, S] (unit ray of X_i, |X_i|); calib: [Rc, 3, S] (u_m, v_m, log z_i)
-    sqrt_info: torch.Tensor  # [Rc, c, S] sqrt(q)/sigma per residual row, 0 = unused
-    sqrt_info_k: torch.Tensor  # [Rc, c, S] sqrt_info * sqrt(huber)
-
-
-@dataclass(frozen=True)
-class _Problem:
-    points: torch.Tensor  # [N*HW, 3] (ray-constrained in calib mode)
-    conf: torch.Tensor  # [N*HW]
-    layout: _Layout
-    corr: Correspondences
-    K: Intrinsics | None
-    uv: torch.Tensor | None  # [HW, 2] pixel grid (calib)
-
-    def chunks(self) -> list[tuple[int, int]]:
-        R, rc = self.layout.row_edge.numel(), self.layout.rows_per_chunk
-        return [(a, min(a + rc, R)) for a in range(0, R, rc)]
-
-
-def _static(prob: _Problem, a: int, b: int, cfg: SolverConfig) -> _Static:
-    lay = prob.layout
-    Rc, S = b - a, lay.q.shape[1]
-    fj, fi = lay.flat_j[a:b].reshape(-1), lay.flat_i[a:b].reshape(-1)
-    Xj = prob.points.index_select(0, fj).reshape(Rc, S, 3).transpose(1, 2).contiguous()
-    Xi = prob.points.index_select(0, fi).reshape(Rc, S, 3)
-    q = lay.q[a:b]
-    if cfg.C_conf > 0:
-        ok_c = (prob.conf.index_select(0, fi) > cfg.C_conf) & (prob.conf.index_select(0, fj) > cfg.C_conf)
-        q = torch.where(ok_c.reshape(Rc, S), q, torch.zeros_like(q))
-    if prob.K is None:
-        di = torch.linalg.vector_norm(Xi, dim=-1)
-        q = torch.where(di > 0, q, torch.zeros_like(q))
-        ri = Xi / torch.where(di > 0, di, torch.ones_like(di))[..., None]
-        meas = torch.cat([ri.transpose(1, 2), di[:, None]], dim=1).contiguous()
-        sq = torch.sqrt(q)[:, None]
-        sig = torch.tensor([cfg.sigma_ray] * 3 + [cfg.sigma_dist], dtype=q.dtype, device=q.device)[None, :, None]
-    else:
-        zi = Xi[..., 2]
-        q = torch.where(zi > cfg.depth_eps, q, torch.zeros_like(q))
-        logz = torch.log(torch.where(zi > cfg.depth_eps, zi, torch.ones_like(zi)))
-        uv = prob.uv.index_select(0, lay.m[a:b].reshape(-1)).reshape(Rc, S, 2)
-        meas = torch.cat([uv.transpose(1, 2), logz[:, None]], dim=1).contiguous()
-        sq = torch.sqrt(q)[:, None]
-        sig = torch.tensor([cfg.sigma_pixel] * 2 + [cfg.sigma_depth], dtype=q.dtype, device=q.device)[None, :, None]
-    sqrt_info = (sq / sig).contiguous()
-    return _Static(Xj=Xj, meas=meas, sqrt_info=sqrt_info, sqrt_info_k=sqrt_info * math.sqrt(cfg.huber))
-
-
-class _Workspace:
-    """Buffers for one chunk of rows, allocated once per solve and reused (the zero entries of ``A`` stay zero)."""
-
-    def __init__(self, rows: int, S: int, n_res: int, dtype: torch.dtype, device: torch.device) -> None:
-        def e(*shape: int) -> torch.Tensor:
-            return torch.empty(rows, *shape, dtype=dtype, device=device)
-
-        self.P, self.E, self.SW = e(3, S), e(n_res, S), e(n_res, S)
-        self.RD = e(4, S)  # ray: (r, |P|)
-        self.inv = e(1, S)
-        self.t3a, self.t3b = e(3, S), e(3, S)
-        self.t2a, self.t2b = e(2, S), e(2, S)
-        self.t1 = e(1, S)
-        # Rows of sqrt(w)·J (7 columns) and sqrt(w)·e (8th row), per residual row and correspondence. Each line
-        # is padded by 16 zeros: with power-of-two strides the strided writes below alias in the CPU caches.
-        self.A_full = torch.zeros(rows, 8, n_res, S + 16, dtype=dtype, device=device)
-        self.A = self.A_full[..., :S]
-        self.G = e(8, 8)
-
-
-def _ray_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace, k: float) -> torch.Tensor:
-    """``G [Rc, 8, 8] = [A; b][A; b]^T`` of the ray + distance rows (``H = G[:7, :7]``, ``g = G[:7, 7]``,
-    ``sum w e^2 = G[7, 7]``) for rows with local poses ``sR [Rc, 3, 3]``, ``t [Rc, 3, 1]``."""
-    Rc = st.Xj.shape[0]
-    P, RD, E, SW, inv, a, nar = (x[:Rc] for x in (ws.P, ws.RD, ws.E, ws.SW, ws.inv, ws.t3a, ws.t3b))
-    A = ws.A[:Rc]
-    torch.bmm(sR, st.Xj, out=P).add_(t)  # (baddbmm first copies t into P)
-    d = RD[:, 3]
-    torch.mul(P[:, 0], P[:, 0], out=d)  # (vector_norm over a middle dimension is slow on the CPU)
-    d.addcmul_(P[:, 1], P[:, 1]).addcmul_(P[:, 2], P[:, 2]).sqrt_()
-    torch.clamp(d[:, None], min=1e-30, out=inv)
-    inv.reciprocal_()
-    r = RD[:, :3]
-    torch.mul(P, inv, out=r)
-    torch.sub(RD, st.meas, out=E)
-    # sqrt of the IRLS Huber weight: s·sqrt(min(1, k/|s·e|)) = s·sqrt(k)/sqrt(max(|s·e|, k)).
-    torch.mul(E, st.sqrt_info, out=SW)
-    SW.abs_().clamp_(min=k).rsqrt_().mul_(st.sqrt_info_k)
-    torch.mul(E, SW, out=A[:, 7])
-    w = SW[:, :3]
-    # Ray rows, translation columns: sqrt(w_c)/|P| · (delta_ca - r_c r_a).
-    torch.mul(w, inv, out=a)
-    torch.mul(a, r, out=nar)
-    nar.neg_()
-    torch.mul(nar[:, None], r[:, :, None], out=A[:, 0:3, 0:3])
-    torch.diagonal(A[:, 0:3, 0:3], dim1=1, dim2=2).add_(a.transpose(1, 2))
-    # Ray rows, rotation columns: -[r]x, rows (0, rz, -ry), (-rz, 0, rx), (ry, -rx, 0).
-    rx, ry, rz = r[:, 0], r[:, 1], r[:, 2]
-    w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
-    torch.mul(rz, w0, out=A[:, 4, 0])
-    torch.mul(ry, w0, out=A[:, 5, 0]).neg_()
-    torch.mul(rz, w1, out=A[:, 3, 1]).neg_()
-    torch.mul(rx, w1, out=A[:, 5, 1])
-    torch.mul(ry, w2, out=A[:, 3, 2])
-    torch.mul(rx, w2, out=A[:, 4, 2]).neg_()
-    # Distance row: (r^T, 0, |P|).
-    torch.mul(r, SW[:, 3:4], out=A[:, 0:3, 3])
-    torch.mul(d, SW[:, 3], out=A[:, 6, 3])
-    A2 = ws.A_full[:Rc].view(Rc, 8, -1)
-    return torch.bmm(A2, A2.transpose(1, 2), out=ws.G[:Rc])
-
-
-def _calib_kernel(sR: torch.Tensor, t: torch.Tensor, st: _Static, ws: _Workspace, K: Intrinsics,
-                  cfg: SolverConfig) -> torch.Tensor:
-    """Like :func:`_ray_kernel` for the pixel + log-depth rows (points behind the camera or beyond the border get
-    zero weight)."""
-    Rc = st.Xj.shape[0]
-    P, E, SW, iz, XY, UV, tmp = (x[:Rc] for x in (ws.P, ws.E, ws.SW, ws.inv, ws.t2a, ws.t2b, ws.t3a))
-    A = ws.A[:Rc]
-    dt, dev = P.dtype, P.device
-    torch.bmm(sR, st.Xj, out=P).add_(t)  # (baddbmm first copies t into P)
-    z = P[:, 2:3]
-    ok = z > cfg.depth_eps  # [Rc, 1, S]
-    torch.where(ok, z, torch.ones((), dtype=dt, device=dev), out=iz)
-    torch.log(iz, out=tmp[:, 2:3])
-    iz.reciprocal_()
-    torch.mul(P[:, :2], iz, out=XY)
-    f = torch.tensor([K.fx, K.fy], dtype=dt, device=dev)[None, :, None]
-    c = torch.tensor([K.cx, K.cy], dtype=dt, device=dev)[None, :, None]
-    torch.addcmul(c, XY, f, out=UV)
-    bd = cfg.pixel_border
-    ctr = torch.tensor([(K.width - 1) / 2, (K.height - 1) / 2], dtype=dt, device=dev)[None, :, None]
-    inside = ((UV - ctr).abs_() < ctr - bd).all(dim=1, keepdim=True)
-    ok = ok & inside
-    torch.sub(UV, st.meas[:, :2], out=E[:, :2])
-    torch.sub(tmp[:, 2], st.meas[:, 2], out=E[:, 2])
-    torch.mul(E, st.sqrt_info, out=SW)
-    SW.abs_().clamp_(min=cfg.huber).rsqrt_().mul_(st.sqrt_info_k).mul_(ok)
-    torch.mul(E, SW, out=A[:, 7])
-    swf, t2 = tmp[:, :2], ws.t2b[:Rc]  # UV is no longer needed: reuse its buffer
-    torch.mul(SW[:, :2], f, out=swf)  # (fx·w0, fy·w1)
-    torch.mul(swf, iz, out=t2)
-    torch.diagonal(A[:, 0:2, 0:2], dim1=1, dim2=2).copy_(t2.transpose(1, 2))
-    torch.mul(t2, XY, out=A[:, 2, 0:2]).neg_()
-    xb, yb = XY[:, 0], XY[:, 1]
-    xy = ws.t1[:Rc, 0]
-    torch.mul(xb, yb, out=xy)
-    torch.mul(swf[:, 0], xy, out=A[:, 3, 0]).neg_()
-    torch.mul(swf[:, 1], xy, out=A[:, 4, 1])
-    torch.addcmul(torch.ones((), dtype=dt, device=dev), XY, XY, out=t2)
-    t2.mul_(swf)
-    A[:, 4, 0].copy_(t2[:, 0])
-    torch.neg(t2[:, 1], out=A[:, 3, 1])
-    torch.mul(swf[:, 0], yb, out=A[:, 5, 0]).neg_()
-    torch.mul(swf[:, 1], xb, out=A[:, 5, 1])
-    w2 = SW[:, 2]
-    torch.mul(iz[:, 0], w2, out=A[:, 2, 2])
-    torch.mul(yb, w2, out=A[:, 3, 2])
-    torch.mul(xb, w2, out=A[:, 4, 2]).neg_()
-    A[:, 6, 2].copy_(w2)
-    A2 = ws.A_full[:Rc].view(Rc, 8, -1)
-    return torch.bmm(A2, A2.transpose(1, 2), out=ws.G[:Rc])
-
-
-# --------------------------------------------------------------------------------------------------------------------
-# Normal equations.
-
-
-def _edge_blocks(prob: _Problem, statics: list[_Static] | None, ws: _Workspace, poses: torch.Tensor,
-                 cfg: SolverConfig) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Local per-directed-edge ``H [E, 7, 7]``, ``g [E, 7]`` (in float64) and the robust cost."""
-    E = prob.corr.n_edges
-    lay = prob.layout
-    M = sim3.to_matrix(sim3.relative(poses[lay.ii], poses[lay.jj]))  # [E, 4, 4]
-    Mr = M[lay.row_edge]
-    sR, t = Mr[:, :3, :3].contiguous(), Mr[:, :3, 3:].contiguous()
-    G = torch.empty(lay.row_edge.numel(), 8, 8, dtype=poses.dtype, device=poses.device)
-    for c, (a, b) in enumerate(prob.chunks()):
-        st = statics[c] if statics is not None else _static(prob, a, b, cfg)
-        if prob.K is None:
-            G[a:b] = _ray_kernel(sR[a:b], t[a:b], st, ws, cfg.huber)
-        else:
-            G[a:b] = _calib_kernel(sR[a:b], t[a:b], st, ws, prob.K, cfg)
-    Gd = G.double()
-    H = torch.zeros(E, 7, 7, dtype=torch.float64, device=poses.device).index_add_(0, lay.row_edge, Gd[:, :7, :7])
-    g = torch.zeros(E, 7, dtype=torch.float64, device=poses.device).index_add_(0, lay.row_edge, Gd[:, :7, 7])
-    return H, g, 0.5 * float(Gd[:, 7, 7].sum())
+def _scatter_matrix(narrow_cols: tuple[int, ...], device: torch.device) -> torch.Tensor:
+    """``[74, 64]`` 0/1 matrix taking a row's ``[G7 (49), G5 (25)]`` to its ``[8, 8]`` edge block."""
+    P = torch.zeros(74, 64, dtype=torch.float64)
+    i5 = (*narrow_cols, 7)
+    for a in range(7):
+        for b in range(7):
+            P[7 * a + b, 8 * WIDE_COLS[a] + WIDE_COLS[b]] = 1.0
+    for a in range(5):
+        for b in range(5):
+            P[49 + 5 * a + b, 8 * i5[a] + i5[b]] = 1.0
+    return P.to(device)
 
 
 @dataclass(frozen=True)
@@ -408,6 +205,7 @@ class _System:
     blocks: torch.Tensor  # [nb, 7, 7]
     g: torch.Tensor  # [7n]
     n_var: int
+    csc: tuple[np.ndarray, np.ndarray, np.ndarray]  # see _BlockIndex
 
     def dense(self) -> torch.Tensor:
         n = self.n_var
@@ -427,9 +225,10 @@ class _BlockIndex:
     gi: torch.Tensor  # [E] long, gradient slot of ii (n_var = fixed)
     gj: torch.Tensor  # [E] long, gradient slot of jj
     n_var: int
+    csc: tuple[np.ndarray, np.ndarray, np.ndarray]  # (order, indices, indptr): blocks.ravel()[order] is CSC data
 
 
-def _block_index(lay: _Layout, var_of: torch.Tensor, n_var: int) -> _BlockIndex:
+def _block_index(lay: Layout, var_of: torch.Tensor, n_var: int) -> _BlockIndex:
     vi, vj = var_of[lay.ii], var_of[lay.jj]
     s = n_var + 1  # slot n_var = fixed (dropped)
     vi_s = torch.where(vi < 0, n_var, vi)
@@ -437,13 +236,22 @@ def _block_index(lay: _Layout, var_of: torch.Tensor, n_var: int) -> _BlockIndex:
     keys = torch.cat([vi_s * s + vi_s, vj_s * s + vj_s, vi_s * s + vj_s, vj_s * s + vi_s])
     keep = (keys // s < n_var) & (keys % s < n_var)
     uk, inv = torch.unique(keys[keep], return_inverse=True)
-    return _BlockIndex(keep=keep, inv=inv, rows=uk // s, cols=uk % s, gi=vi_s, gj=vj_s, n_var=n_var)
+    rows, cols = uk // s, uk % s
+    # Compressed-column pattern of the [7n, 7n] matrix, fixed for the solve.
+    a = np.arange(7)
+    r = (7 * rows.cpu().numpy()[:, None, None] + a[None, :, None] + 0 * a[None, None, :]).ravel()
+    c = (7 * cols.cpu().numpy()[:, None, None] + 0 * a[None, :, None] + a[None, None, :]).ravel()
+    order = np.lexsort((r, c))
+    indptr = np.zeros(7 * n_var + 1, dtype=np.int64)
+    np.cumsum(np.bincount(c, minlength=7 * n_var), out=indptr[1:])
+    return _BlockIndex(keep=keep, inv=inv, rows=rows, cols=cols, gi=vi_s, gj=vj_s, n_var=n_var,
+                       csc=(order, r[order].astype(np.int32), indptr.astype(np.int32)))
 
 
-def _assemble(prob: _Problem, poses: torch.Tensor, H_loc: torch.Tensor, g_loc: torch.Tensor, bi: _BlockIndex
-              ) -> _System:
+def _assemble(setup: _Setup, T64: np.ndarray, H_loc: torch.Tensor, g_loc: torch.Tensor) -> _System:
     """Global normal equations (float64) from local edge blocks; blocks of fixed nodes are dropped."""
-    Adj = sim3.adjoint(sim3.inverse(poses[prob.layout.ii])).double()  # [E, 7, 7]
+    bi = setup.blocks
+    Adj = torch.from_numpy(posemath.inverse_adjoints(T64)).to(H_loc.device)[setup.prob.layout.ii]  # [E, 7, 7]
     AdjT = Adj.transpose(1, 2)
     Hjj = AdjT @ H_loc @ Adj
     gj = (AdjT @ g_loc[..., None])[..., 0]
@@ -452,14 +260,16 @@ def _assemble(prob: _Problem, poses: torch.Tensor, H_loc: torch.Tensor, g_loc: t
     blocks.index_add_(0, bi.inv, vals[bi.keep])
     gg = torch.zeros(bi.n_var + 1, 7, dtype=torch.float64, device=H_loc.device)
     gg.index_add_(0, torch.cat([bi.gi, bi.gj]), torch.cat([-gj, gj]))
-    return _System(rows=bi.rows, cols=bi.cols, blocks=blocks, g=gg[:bi.n_var].reshape(-1), n_var=bi.n_var)
+    return _System(rows=bi.rows, cols=bi.cols, blocks=blocks, g=gg[:bi.n_var].reshape(-1), n_var=bi.n_var,
+                   csc=bi.csc)
 
 
 def _solve_linear(system: _System, *, dense_max: int) -> torch.Tensor:
     """``delta = -H^-1 g`` in float64; zeros if the system is not positive definite (or singular).
 
-    Up to ``dense_max`` unknowns: dense Cholesky (torch); above: SciPy's sparse LU on the block matrix, built
-    directly from the blocks (never densified).
+    Up to ``dense_max`` unknowns: dense Cholesky (torch); above: SciPy's sparse LU (SuperLU) on the block matrix in
+    symmetric mode (minimum-degree ordering of ``H``, diagonal pivots: ``H`` is symmetric positive semi-definite),
+    its compressed-column form gathered directly from the blocks with a pattern fixed per solve.
     """
     g = system.g
     n = g.shape[0]
@@ -471,12 +281,11 @@ def _solve_linear(system: _System, *, dense_max: int) -> torch.Tensor:
     import scipy.sparse
     import scipy.sparse.linalg
 
-    rows = system.rows.cpu().numpy()
-    indptr = np.zeros(system.n_var + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=system.n_var), out=indptr[1:])
-    S = scipy.sparse.bsr_matrix((system.blocks.cpu().numpy(), system.cols.cpu().numpy(), indptr), shape=(n, n))
+    order, indices, indptr = system.csc
+    S = scipy.sparse.csc_matrix((system.blocks.cpu().numpy().ravel()[order], indices, indptr), shape=(n, n))
     try:
-        lu = scipy.sparse.linalg.splu(S.tocsc(), permc_spec="MMD_AT_PLUS_A")
+        lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                      options={"SymmetricMode": True})
         x = lu.solve(-g.cpu().numpy())
     except RuntimeError:  # singular factor
         return torch.zeros_like(g)
@@ -499,9 +308,11 @@ def _check_inputs(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor,
 
 @dataclass(frozen=True)
 class _Setup:
-    prob: _Problem
-    statics: list[_Static] | None
-    workspace: _Workspace
+    prob: Problem
+    program: RowProgram
+    scatter: torch.Tensor  # [74, 64] row Grams -> [8, 8] edge block
+    ii_np: np.ndarray  # [E] measuring keyframe per directed edge
+    jj_np: np.ndarray  # [E] predicting keyframe
     blocks: _BlockIndex
     fixed: list[int]
     free: list[int]
@@ -535,19 +346,17 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     key = ("layout", hw, config.segment_pixels, config.chunk_pixels, dtype, str(dev))
     lay = cs.cache.get(key)
     if lay is None:
-        lay = _layout(cs, hw, segment=config.segment_pixels, chunk_pixels=config.chunk_pixels, dtype=dtype,
-                      device=dev)
+        lay = build_layout(cs, hw, segment=config.segment_pixels, chunk_pixels=config.chunk_pixels, dtype=dtype,
+                           device=dev)
         cs.cache.clear()  # one layout per correspondence set
         cs.cache[key] = lay
-    prob = _Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1), layout=lay,
-                    corr=cs, K=K, uv=uv)
-    statics = None
-    # 15 numbers per correspondence stay in memory (points, measurements, two sqrt-informations).
-    if lay.q.numel() * 15 * pts.element_size() <= config.cache_bytes:
-        statics = [_static(prob, a, b, config) for a, b in prob.chunks()]
-    ws = _Workspace(min(lay.rows_per_chunk, max(lay.row_edge.numel(), 1)), int(lay.q.shape[1]),
-                    3 if K is not None else 4, dtype, dev)
-    return _Setup(prob=prob, statics=statics, workspace=ws, blocks=_block_index(lay, var_of.to(dev), len(free)),
+    mode = mode_of(config, K is not None)
+    prob = Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1), layout=lay,
+                   mode=mode, K=K, uv=uv)
+    program = RowProgram(prob, config, cache=static_bytes(lay, mode) <= config.cache_bytes)
+    return _Setup(prob=prob, program=program, scatter=_scatter_matrix(mode.narrow_cols, dev),
+                  ii_np=lay.ii.cpu().numpy(), jj_np=lay.jj.cpu().numpy(),
+                  blocks=_block_index(lay, var_of.to(dev), len(free)),
                   fixed=fixed, free=free, var_of=var_of.to(dev))
 
 
@@ -570,8 +379,9 @@ def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`)."""
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
-    H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, st.workspace, poses, config)
-    system = _assemble(st.prob, poses, H_loc, g_loc, st.blocks)
+    T64 = poses.detach().cpu().double().numpy()
+    H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
+    system = _assemble(st, T64, H_loc, g_loc)
     return Linearisation(H=system.dense(), g=system.g, cost=cost, free=st.free)
 
 
@@ -624,18 +434,22 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     st = _setup(poses, points, conf, corr, config, intrinsics)
     if not st.free:
         return SolveResult(poses=poses.clone(), n_iters=0, costs=[], step_norms=[], fixed=st.fixed, optimised=[])
-    T = poses.clone()
-    free_t = torch.tensor(st.free, device=poses.device)
+    # The poses live in float64 NumPy during the solve (the per-iteration pose arithmetic is :mod:`posemath`).
+    T64 = poses.detach().cpu().double().numpy().copy()
+    free = np.asarray(st.free)
     costs: list[float] = []
     steps: list[float] = []
     for _ in range(config.max_iters):
-        H_loc, g_loc, cost = _edge_blocks(st.prob, st.statics, st.workspace, T, config)
-        system = _assemble(st.prob, T, H_loc, g_loc, st.blocks)
-        delta = _solve_linear(system, dense_max=config.dense_solve_max)
+        H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
+        system = _assemble(st, T64, H_loc, g_loc)
+        delta = _solve_linear(system, dense_max=config.dense_solve_max).cpu().numpy()
         costs.append(cost)
-        steps.append(float(delta.norm()))
-        T[free_t] = sim3.retract(T[free_t], delta.reshape(-1, 7).to(T.dtype))
+        steps.append(float(np.linalg.norm(delta)))
+        T64[free] = posemath.retract(T64[free], delta.reshape(-1, 7))
         if steps[-1] < config.delta_norm:
             break
+    T = poses.clone()
+    T[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(T64[free]).to(device=poses.device,
+                                                                                   dtype=poses.dtype)
     return SolveResult(poses=T, n_iters=len(steps), costs=costs, step_norms=steps, fixed=st.fixed,
                        optimised=st.free)

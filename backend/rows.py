@@ -1,0 +1,386 @@
+"""Correspondence rows of the global problem and the bound programs that reduce them to per-row Gram blocks.
+
+The solver (:mod:`backend.solver`) cuts every directed edge's correspondences into rows of at most ``S`` slots
+(padded with quality 0) so that all edges batch alike (:class:`Layout`, built once per
+:class:`~backend.graph.Correspondences` and cached on it). Per solve, the pointmap data of every slot is gathered
+once (:class:`Static`: the predicting point ``X_j``, the measurement from ``X_i`` and the two robust-weight
+constants of every scalar residual); per Gauss-Newton iteration, a :class:`RowProgram` turns the rows' local poses
+into Gram blocks.
+
+The sqrt-weighted rows ``sqrt(w)·[J_local | e]`` of each correspondence fall into two groups with a fixed zero
+pattern (mast3r_slam.md §7.2):
+
+* the *wide* rows (the 3 ray rows, or the 2 pixel rows when calibrated) have no scale column: their Gram over
+  ``(tau, omega, e)`` is ``[7, 7]`` per row of the layout;
+* the *narrow* row (the distance row, or the log-depth row) has 4 non-zero Jacobian columns
+  (:attr:`Mode.narrow_cols`): its Gram over those and ``e`` is ``[5, 5]``.
+
+Both Grams are batched matrix products (``bmm``) over the rows of a chunk; the sign of a residual's whole row is
+free (``(-a)(-a)^T = a a^T``), which the ray rows use to skip negations.
+
+How it is fast: each chunk's calls (``torch`` functions with ``out=``) are bound once per solve with
+``functools.partial`` to views of buffers allocated once per solve, so an iteration is a flat loop over prepared
+calls without Python-side tensor bookkeeping; zero entries of the row buffers are never rewritten; the robust
+weight needs 4 passes (``sqrt(w) = c1·rsqrt(max(|e|, ks))`` with ``c1 = sqrt(k·s)``, ``ks = k/s``, ``s`` the
+sqrt-information, constants of the layout); chunks are sized for the CPU's L2 cache.
+
+Shapes: ``R`` rows of ``S`` slots; component-major ``[Rc, c, S]`` per chunk of ``Rc`` rows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+
+import torch
+
+from backend.config import SolverConfig
+from backend.graph import Correspondences
+from geometry.camera import Intrinsics
+
+PAD = 16
+"""Zeros after each ``S``-slot line of the row buffers (power-of-two strides alias in the CPU caches)."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Correspondences cut into rows of at most ``S`` slots (padded with ``q = 0``); each row belongs to one edge."""
+
+    ii: torch.Tensor
+    """``[E]`` long, measuring keyframe of each directed edge (on the solve's device)."""
+    jj: torch.Tensor
+    """``[E]`` long, predicting keyframe of each directed edge."""
+    row_edge: torch.Tensor
+    """``[R]`` long, directed edge of each row."""
+    flat_j: torch.Tensor
+    """``[R, S]`` long, ``jj·HW + k`` (padding: the edge's first pixel)."""
+    flat_i: torch.Tensor
+    """``[R, S]`` long, ``ii·HW + m``."""
+    m: torch.Tensor
+    """``[R, S]`` long, pixel of ``i``."""
+    q: torch.Tensor
+    """``[R, S]`` match quality, 0 marks padding."""
+    rows_per_chunk: int
+    """Rows processed together."""
+    derived: dict = field(default_factory=dict, compare=False, repr=False)
+    """Per-config constants derived from ``q`` (robust-weight constants), cached with the layout."""
+
+    @property
+    def n_rows(self) -> int:
+        """Number of rows ``R``."""
+        return int(self.row_edge.numel())
+
+    @property
+    def segment(self) -> int:
+        """Slots per row ``S``."""
+        return int(self.q.shape[1])
+
+    def chunks(self) -> list[tuple[int, int]]:
+        """Row ranges ``[a, b)`` of the chunks."""
+        R, rc = self.n_rows, self.rows_per_chunk
+        return [(a, min(a + rc, R)) for a in range(0, R, rc)]
+
+
+def build_layout(corr: Correspondences, hw: int, *, segment: int, chunk_pixels: int, dtype: torch.dtype,
+                 device: torch.device) -> Layout:
+    """Cut every directed edge's correspondences into rows of ``S = min(segment, max count)`` (all vectorised)."""
+    counts = (corr.offsets[1:] - corr.offsets[:-1]).cpu()
+    n_max = int(counts.max()) if counts.numel() else 0
+    S = max(1, min(int(segment), n_max))
+    n_seg = (counts + S - 1) // S
+    row_edge = torch.repeat_interleave(torch.arange(counts.numel()), n_seg)
+    seg_off = torch.cumsum(n_seg, 0) - n_seg
+    rank = torch.arange(row_edge.numel()) - seg_off[row_edge]
+    start = corr.offsets[:-1].cpu()[row_edge] + rank * S
+    length = torch.minimum(counts[row_edge] - rank * S, torch.tensor(S))
+    col = torch.arange(S)
+    valid = col[None, :] < length[:, None]
+    src = torch.where(valid, start[:, None] + col[None, :], start[:, None])
+    k = corr.k.cpu().long()[src]
+    m = corr.m.cpu().long()[src]
+    q = torch.where(valid, corr.q.cpu().to(dtype)[src], torch.zeros((), dtype=dtype))
+    ii = corr.ii.cpu()[row_edge][:, None]
+    jj = corr.jj.cpu()[row_edge][:, None]
+    return Layout(ii=corr.ii.to(device), jj=corr.jj.to(device), row_edge=row_edge.to(device),
+                  flat_j=(jj * hw + k).to(device), flat_i=(ii * hw + m).to(device),
+                  m=m.to(device), q=q.to(device), rows_per_chunk=max(1, int(chunk_pixels) // S))
+
+
+@dataclass(frozen=True)
+class Mode:
+    """Residual type: the scalar residuals per correspondence, wide ones first (mast3r_slam.md §7.2)."""
+
+    name: str
+    """``"ray"`` or ``"calib"``."""
+    sigmas: tuple[float, ...]
+    """Standard deviation of each scalar residual."""
+    narrow_cols: tuple[int, ...]
+    """Columns (of ``tau0..2, omega0..2, sigma``) of the narrow row's 4 non-zero Jacobian entries."""
+
+    @property
+    def n_res(self) -> int:
+        """Scalar residuals per correspondence."""
+        return len(self.sigmas)
+
+    @property
+    def n_wide(self) -> int:
+        """Wide rows per correspondence."""
+        return len(self.sigmas) - 1
+
+
+def mode_of(cfg: SolverConfig, calibrated: bool) -> Mode:
+    """The residual type of a solve."""
+    if calibrated:
+        return Mode("calib", (cfg.sigma_pixel, cfg.sigma_pixel, cfg.sigma_depth), (2, 3, 4, 6))
+    return Mode("ray", (cfg.sigma_ray, cfg.sigma_ray, cfg.sigma_ray, cfg.sigma_dist), (0, 1, 2, 6))
+
+
+def _weight_constants(lay: Layout, mode: Mode, k: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(c1, ks) [R, n_res, S]``: ``sqrt(k·s)`` and ``k/s`` (inf where ``s = 0``) of ``s = sqrt(q)/sigma``."""
+    key = ("weights", mode.sigmas, float(k))
+    hit = lay.derived.get(key)
+    if hit is None:
+        sig = torch.tensor(mode.sigmas, dtype=lay.q.dtype, device=lay.q.device)[None, :, None]
+        s = torch.sqrt(lay.q)[:, None] / sig
+        c1 = torch.sqrt(s * k).contiguous()
+        ks = torch.where(s > 0, k / torch.where(s > 0, s, torch.ones_like(s)), torch.full_like(s, math.inf))
+        hit = (c1, ks.contiguous())
+        lay.derived[key] = hit
+    return hit
+
+
+@dataclass(frozen=True)
+class Static:
+    """Pointmap data of rows ``[a, b)`` for one solve, component-major ``[Rc, c, S]``."""
+
+    Xj: torch.Tensor
+    """``[Rc, 3, S]`` predicting points in ``j``'s frame (ray-constrained when calibrated)."""
+    meas: torch.Tensor
+    """Ray: ``[Rc, 4, S]`` unit ray and norm of ``X_i``; calibrated: ``[Rc, 3, S]`` ``(u_m, v_m, log z_i)``."""
+    c1: torch.Tensor
+    """``[Rc, n_res, S]`` ``sqrt(k·s)`` per scalar residual (0: unused)."""
+    ks: torch.Tensor
+    """``[Rc, n_res, S]`` ``k/s`` (inf: unused)."""
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What one solve reads: flattened maps and the layout."""
+
+    points: torch.Tensor
+    """``[N·HW, 3]`` pointmaps (ray-constrained when calibrated)."""
+    conf: torch.Tensor
+    """``[N·HW]`` average confidences."""
+    layout: Layout
+    mode: Mode
+    K: Intrinsics | None
+    uv: torch.Tensor | None
+    """``[HW, 2]`` pixel grid (calibrated)."""
+
+
+def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig) -> Static:
+    """Gather and derive the data of rows ``[a, b)`` (mast3r_slam.md §7.2 validity rules)."""
+    lay = prob.layout
+    Rc, S = b - a, lay.segment
+    fj, fi = lay.flat_j[a:b].reshape(-1), lay.flat_i[a:b].reshape(-1)
+    Xj = prob.points.index_select(0, fj).reshape(Rc, S, 3).transpose(1, 2).contiguous()
+    Xi = prob.points.index_select(0, fi).reshape(Rc, S, 3)
+    if prob.mode.name == "ray":
+        di = torch.linalg.vector_norm(Xi, dim=-1)
+        valid = di > 0
+        ri = Xi / torch.where(valid, di, torch.ones_like(di))[..., None]
+        meas = torch.cat([ri.transpose(1, 2), di[:, None]], dim=1).contiguous()
+    else:
+        zi = Xi[..., 2]
+        valid = zi > cfg.depth_eps
+        logz = torch.log(torch.where(valid, zi, torch.ones_like(zi)))
+        uv = prob.uv.index_select(0, lay.m[a:b].reshape(-1)).reshape(Rc, S, 2)
+        meas = torch.cat([uv.transpose(1, 2), logz[:, None]], dim=1).contiguous()
+    if cfg.C_conf > 0:
+        valid = valid & (prob.conf.index_select(0, fi) > cfg.C_conf).reshape(Rc, S) & \
+            (prob.conf.index_select(0, fj) > cfg.C_conf).reshape(Rc, S)
+    c1, ks = _weight_constants(lay, prob.mode, cfg.huber)
+    c1, ks = c1[a:b], ks[a:b]
+    if not bool(valid.all()):
+        v = valid[:, None]
+        c1 = torch.where(v, c1, torch.zeros((), dtype=c1.dtype, device=c1.device))
+        ks = torch.where(v, ks, torch.full((), math.inf, dtype=ks.dtype, device=ks.device))
+    return Static(Xj=Xj, meas=meas, c1=c1, ks=ks)
+
+
+def static_bytes(lay: Layout, mode: Mode) -> int:
+    """Bytes the gathered data of all rows takes: ``3 + |meas| + 2·n_res`` numbers per slot."""
+    n = 3 + (4 if mode.name == "ray" else 3) + 2 * mode.n_res
+    return lay.q.numel() * n * lay.q.element_size()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Bound programs.
+
+
+def _ray_calls(sR: torch.Tensor, t: torch.Tensor, st: Static, buf: dict[str, torch.Tensor], Rc: int,
+               G7: torch.Tensor, G5: torch.Tensor) -> list[Callable[[], object]]:
+    """Calls that write ``G7 = Aw·Aw^T`` and ``G5 = An·An^T`` of ``Rc`` rows (ray + distance residuals)."""
+    S = st.Xj.shape[2]
+    P, RD, E, SW, inv, a, ar, nr = (buf[n][:Rc] for n in ("P", "RD", "E", "SW", "inv", "a", "ar", "nr"))
+    Aw_full, An_full = buf["Aw"][:Rc], buf["An"][:Rc]
+    Aw, An = Aw_full[..., :S], An_full[..., :S]
+    d, r = RD[:, 3], RD[:, :3]
+    w = SW[:, :3]
+    T3, ROT, EROW = Aw[:, 0:3], Aw[:, 3:6], Aw[:, 6]  # [Rc, col, c, S], c = ray component
+    Aw2 = Aw_full.view(Rc, 7, -1)
+    m = torch.mul
+    return [
+        partial(torch.bmm, sR, st.Xj, out=P), partial(torch.Tensor.add_, P, t),  # P = sR·X_j + t
+        partial(m, P[:, 0], P[:, 0], out=d), partial(torch.Tensor.addcmul_, d, P[:, 1], P[:, 1]),
+        partial(torch.Tensor.addcmul_, d, P[:, 2], P[:, 2]), partial(torch.Tensor.sqrt_, d),  # d = |P|
+        partial(torch.clamp, d[:, None], min=1e-30, out=inv), partial(torch.Tensor.reciprocal_, inv),
+        partial(m, P, inv, out=r),  # r = P/|P|
+        partial(torch.sub, RD, st.meas, out=E),  # e = (r - r_i, |P| - |X_i|)
+        partial(torch.abs, E, out=SW), partial(torch.maximum, SW, st.ks, out=SW),
+        partial(torch.Tensor.rsqrt_, SW), partial(torch.Tensor.mul_, SW, st.c1),  # sqrt(w)
+        # Ray rows, stored negated: -sqrt(w_c)·[(delta_ca - r_c r_a)/|P|, -[r]x row c, e_c].
+        partial(m, E[:, :3], w, out=EROW), partial(torch.Tensor.neg_, EROW),
+        partial(m, w, inv, out=a), partial(m, a, r, out=ar),
+        partial(m, r[:, :, None], ar[:, None], out=T3),
+        partial(torch.Tensor.sub_, torch.diagonal(T3, dim1=1, dim2=2), a.transpose(1, 2)),
+        partial(torch.neg, r, out=nr),
+        partial(m, nr[:, 2], w[:, 0], out=ROT[:, 1, 0]), partial(m, r[:, 1], w[:, 0], out=ROT[:, 2, 0]),
+        partial(m, r[:, 2], w[:, 1], out=ROT[:, 0, 1]), partial(m, nr[:, 0], w[:, 1], out=ROT[:, 2, 1]),
+        partial(m, nr[:, 1], w[:, 2], out=ROT[:, 0, 2]), partial(m, r[:, 0], w[:, 2], out=ROT[:, 1, 2]),
+        # Distance row: sqrt(w_d)·[r^T, 0, |P|, e_d] over (tau, sigma, e).
+        partial(m, r, SW[:, 3:4], out=An[:, 0:3]), partial(m, d, SW[:, 3], out=An[:, 3]),
+        partial(m, E[:, 3], SW[:, 3], out=An[:, 4]),
+        partial(torch.bmm, Aw2, Aw2.transpose(1, 2), out=G7),
+        partial(torch.bmm, An_full, An_full.transpose(1, 2), out=G5),
+    ]
+
+
+def _calib_calls(sR: torch.Tensor, t: torch.Tensor, st: Static, buf: dict[str, torch.Tensor], Rc: int,
+                 G7: torch.Tensor, G5: torch.Tensor, K: Intrinsics, cfg: SolverConfig
+                 ) -> list[Callable[[], object]]:
+    """Like :func:`_ray_calls` for the pixel + log-depth residuals (points behind the camera or beyond the border
+    get zero weight)."""
+    S = st.Xj.shape[2]
+    P, E, SW, iz, lz, XY, UV, t2, xy, ok, ok2 = (
+        buf[n][:Rc] for n in ("P", "E", "SW", "iz", "lz", "XY", "UV", "t2", "xy", "ok", "ok2"))
+    Aw_full, An_full = buf["Aw"][:Rc], buf["An"][:Rc]
+    Aw, An = Aw_full[..., :S], An_full[..., :S]
+    dt, dev = P.dtype, P.device
+    f = torch.tensor([K.fx, K.fy], dtype=dt, device=dev)[None, :, None]
+    c = torch.tensor([K.cx, K.cy], dtype=dt, device=dev)[None, :, None]
+    ctr = torch.tensor([(K.width - 1) / 2, (K.height - 1) / 2], dtype=dt, device=dev)[None, :, None]
+    half = ctr - cfg.pixel_border
+    one = torch.ones((), dtype=dt, device=dev)
+    z = P[:, 2:3]
+    xb, yb = XY[:, 0], XY[:, 1]
+    swf = UV  # (fx·w0, fy·w1), reusing UV's buffer once the residual is formed
+    w2 = SW[:, 2]
+    Aw2 = Aw_full.view(Rc, 7, -1)
+    m = torch.mul
+    return [
+        partial(torch.bmm, sR, st.Xj, out=P), partial(torch.Tensor.add_, P, t),
+        partial(torch.gt, z, cfg.depth_eps, out=ok),
+        partial(torch.where, ok, z, one, out=iz), partial(torch.log, iz, out=lz), partial(torch.Tensor.reciprocal_, iz),
+        partial(m, P[:, :2], iz, out=XY), partial(torch.addcmul, c, XY, f, out=UV),  # (u, v)
+        partial(torch.sub, UV, ctr, out=t2), partial(torch.Tensor.abs_, t2), partial(torch.lt, t2, half, out=ok2),
+        partial(torch.logical_and, ok, ok2[:, 0:1], out=ok), partial(torch.logical_and, ok, ok2[:, 1:2], out=ok),
+        partial(torch.sub, UV, st.meas[:, :2], out=E[:, :2]), partial(torch.sub, lz, st.meas[:, 2:3], out=E[:, 2:3]),
+        partial(torch.abs, E, out=SW), partial(torch.maximum, SW, st.ks, out=SW),
+        partial(torch.Tensor.rsqrt_, SW), partial(torch.Tensor.mul_, SW, st.c1), partial(torch.Tensor.mul_, SW, ok),
+        # Pixel rows: sqrt(w)·[fx/z, 0, -fx x/z, -fx x y, fx(1 + x^2), -fx y, e_u] and the same for v (x, y = x/z,
+        # y/z).
+        partial(m, E[:, :2], SW[:, :2], out=Aw[:, 6]),
+        partial(m, SW[:, :2], f, out=swf), partial(m, swf, iz, out=t2),
+        partial(torch.Tensor.copy_, torch.diagonal(Aw[:, 0:2], dim1=1, dim2=2), t2.transpose(1, 2)),
+        partial(m, t2, XY, out=Aw[:, 2]), partial(torch.Tensor.neg_, Aw[:, 2]),
+        partial(m, xb, yb, out=xy[:, 0]),
+        partial(m, swf[:, 0], xy[:, 0], out=Aw[:, 3, 0]), partial(torch.Tensor.neg_, Aw[:, 3, 0]),
+        partial(m, swf[:, 1], xy[:, 0], out=Aw[:, 4, 1]),
+        partial(torch.addcmul, one, XY, XY, out=t2), partial(torch.Tensor.mul_, t2, swf),
+        partial(torch.Tensor.copy_, Aw[:, 4, 0], t2[:, 0]), partial(torch.neg, t2[:, 1], out=Aw[:, 3, 1]),
+        partial(m, swf[:, 0], yb, out=Aw[:, 5, 0]), partial(torch.Tensor.neg_, Aw[:, 5, 0]),
+        partial(m, swf[:, 1], xb, out=Aw[:, 5, 1]),
+        # Log-depth row: sqrt(w)·[1/z, y, -x, 1, e] over (tau_z, omega_x, omega_y, sigma, e).
+        partial(m, iz[:, 0], w2, out=An[:, 0]), partial(m, yb, w2, out=An[:, 1]),
+        partial(m, xb, w2, out=An[:, 2]), partial(torch.Tensor.neg_, An[:, 2]),
+        partial(torch.Tensor.copy_, An[:, 3], w2), partial(m, E[:, 2], w2, out=An[:, 4]),
+        partial(torch.bmm, Aw2, Aw2.transpose(1, 2), out=G7),
+        partial(torch.bmm, An_full, An_full.transpose(1, 2), out=G5),
+    ]
+
+
+def _buffers(mode: Mode, rows: int, S: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    def e(*shape: int, dt: torch.dtype = dtype) -> torch.Tensor:
+        return torch.empty(rows, *shape, dtype=dt, device=device)
+
+    nw = mode.n_wide
+    buf = {"P": e(3, S), "E": e(mode.n_res, S), "SW": e(mode.n_res, S),
+           # Row buffers: entries that are structurally zero are never written and stay zero.
+           "Aw": torch.zeros(rows, 7, nw, S + PAD, dtype=dtype, device=device),
+           "An": torch.zeros(rows, 5, S + PAD, dtype=dtype, device=device)}
+    if mode.name == "ray":
+        buf.update(RD=e(4, S), inv=e(1, S), a=e(3, S), ar=e(3, S), nr=e(3, S))
+    else:
+        buf.update(iz=e(1, S), lz=e(1, S), XY=e(2, S), UV=e(2, S), t2=e(2, S), xy=e(1, S),
+                   ok=e(1, S, dt=torch.bool), ok2=e(2, S, dt=torch.bool))
+    return buf
+
+
+WIDE_COLS = (0, 1, 2, 3, 4, 5, 7)
+"""Where the wide Gram's rows go in the ``[8, 8]`` block ``[[H, g], [g^T, w e^2]]`` (7 = residual)."""
+
+
+class RowProgram:
+    """Everything one solve runs per iteration on the rows: local poses in, per-row Gram blocks out.
+
+    ``statics`` (one :class:`Static` per chunk) are bound directly; without them (problems above
+    ``SolverConfig.cache_bytes``) each chunk's data is gathered again into a shared buffer every iteration.
+    """
+
+    def __init__(self, prob: Problem, cfg: SolverConfig, *, cache: bool) -> None:
+        lay = prob.layout
+        self.prob, self.cfg = prob, cfg
+        dt, dev = prob.points.dtype, prob.points.device
+        R, S = lay.n_rows, lay.segment
+        self.sR = torch.empty(R, 3, 3, dtype=dt, device=dev)
+        self.t = torch.empty(R, 3, 1, dtype=dt, device=dev)
+        self.G7 = torch.empty(R, 7, 7, dtype=dt, device=dev)
+        self.G5 = torch.empty(R, 5, 5, dtype=dt, device=dev)
+        rows = min(lay.rows_per_chunk, max(R, 1))
+        buf = _buffers(prob.mode, rows, S, dt, dev)
+        self.calls: list[Callable[[], object]] = []
+        for a, b in lay.chunks():
+            if cache:
+                st = gather_static(prob, a, b, cfg)
+            else:
+                st = self._shared_static(rows, S, dt, dev)
+                self.calls.append(partial(self._refill, st, a, b))
+                st = Static(*(x[: b - a] for x in (st.Xj, st.meas, st.c1, st.ks)))
+            args = (self.sR[a:b], self.t[a:b], st, buf, b - a, self.G7[a:b], self.G5[a:b])
+            if prob.mode.name == "ray":
+                self.calls += _ray_calls(*args)
+            else:
+                self.calls += _calib_calls(*args, prob.K, cfg)
+
+    def _shared_static(self, rows: int, S: int, dt: torch.dtype, dev: torch.device) -> Static:
+        if not hasattr(self, "_shared"):
+            nr, nm = self.prob.mode.n_res, (4 if self.prob.mode.name == "ray" else 3)
+            self._shared = Static(*(torch.empty(rows, c, S, dtype=dt, device=dev) for c in (3, nm, nr, nr)))
+        return self._shared
+
+    def _refill(self, out: Static, a: int, b: int) -> None:
+        st = gather_static(self.prob, a, b, self.cfg)
+        for dst, src in zip((out.Xj, out.meas, out.c1, out.ks), (st.Xj, st.meas, st.c1, st.ks), strict=True):
+            dst[: b - a].copy_(src)
+
+    def run(self, M_edges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-row Grams ``(G7 [R, 7, 7], G5 [R, 5, 5])`` for local poses ``M_edges [E, 4, 4]`` (``T_ij``)."""
+        re = self.prob.layout.row_edge
+        torch.index_select(M_edges[:, :3, :3].contiguous(), 0, re, out=self.sR)
+        torch.index_select(M_edges[:, :3, 3:].contiguous(), 0, re, out=self.t)
+        for call in self.calls:
+            call()
+        return self.G7, self.G5
