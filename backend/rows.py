@@ -85,10 +85,14 @@ class Layout:
 
 def build_layout(corr: Correspondences, hw: int, *, segment: int, chunk_pixels: int, dtype: torch.dtype,
                  device: torch.device) -> Layout:
-    """Cut every directed edge's correspondences into rows of ``S = min(segment, max count)`` (all vectorised)."""
+    """Cut every directed edge's correspondences into rows of ``S`` slots (all vectorised).
+
+    ``S`` is the largest count rounded up to a multiple of 16 (aligned lines in the row buffers), at most
+    ``segment``.
+    """
     counts = (corr.offsets[1:] - corr.offsets[:-1]).cpu()
     n_max = int(counts.max()) if counts.numel() else 0
-    S = max(1, min(int(segment), n_max))
+    S = max(1, min(int(segment), -(-n_max // 16) * 16))
     n_seg = (counts + S - 1) // S
     row_edge = torch.repeat_interleave(torch.arange(counts.numel()), n_seg)
     seg_off = torch.cumsum(n_seg, 0) - n_seg
@@ -180,30 +184,50 @@ class Problem:
     """``[HW, 2]`` pixel grid (calibrated)."""
 
 
+def _component_index(lay: Layout, which: str, comps: tuple[int, ...]) -> torch.Tensor:
+    """``[R, len(comps), S]`` indices of ``points.view(-1)`` (``[N·HW, 3]`` row-major) that gather the slots'
+    points of ``j`` (``which = "j"``) or ``i`` component-major in one pass (cached with the layout)."""
+    key = ("component index", which, comps)
+    hit = lay.derived.get(key)
+    if hit is None:
+        flat = lay.flat_j if which == "j" else lay.flat_i
+        c = torch.tensor(comps, dtype=flat.dtype, device=flat.device)
+        hit = 3 * flat[:, None, :] + c[None, :, None]
+        lay.derived[key] = hit
+    return hit
+
+
 def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig) -> Static:
     """Gather and derive the data of rows ``[a, b)`` (mast3r_slam.md §7.2 validity rules)."""
     lay = prob.layout
     Rc, S = b - a, lay.segment
-    fj, fi = lay.flat_j[a:b].reshape(-1), lay.flat_i[a:b].reshape(-1)
-    Xj = prob.points.index_select(0, fj).reshape(Rc, S, 3).transpose(1, 2).contiguous()
-    Xi = prob.points.index_select(0, fi).reshape(Rc, S, 3)
+    flat_pts = prob.points.reshape(-1)
+    Xj = flat_pts.index_select(0, _component_index(lay, "j", (0, 1, 2))[a:b].reshape(-1)).view(Rc, 3, S)
     if prob.mode.name == "ray":
-        di = torch.linalg.vector_norm(Xi, dim=-1)
-        valid = di > 0
-        ri = Xi / torch.where(valid, di, torch.ones_like(di))[..., None]
-        meas = torch.cat([ri.transpose(1, 2), di[:, None]], dim=1).contiguous()
+        Xi = flat_pts.index_select(0, _component_index(lay, "i", (0, 1, 2))[a:b].reshape(-1)).view(Rc, 3, S)
+        meas = torch.empty(Rc, 4, S, dtype=Xj.dtype, device=Xj.device)
+        di = meas[:, 3]
+        torch.mul(Xi[:, 0], Xi[:, 0], out=di)
+        di.addcmul_(Xi[:, 1], Xi[:, 1]).addcmul_(Xi[:, 2], Xi[:, 2]).sqrt_()
+        valid = None if (di.numel() == 0 or bool(di.min() > 0)) else di > 0
+        torch.div(Xi, (di if valid is None else torch.where(valid, di, torch.ones_like(di)))[:, None],
+                  out=meas[:, :3])
     else:
-        zi = Xi[..., 2]
-        valid = zi > cfg.depth_eps
-        logz = torch.log(torch.where(valid, zi, torch.ones_like(zi)))
-        uv = prob.uv.index_select(0, lay.m[a:b].reshape(-1)).reshape(Rc, S, 2)
-        meas = torch.cat([uv.transpose(1, 2), logz[:, None]], dim=1).contiguous()
+        zi = flat_pts.index_select(0, _component_index(lay, "i", (2,))[a:b].reshape(-1)).view(Rc, S)
+        valid = None if (zi.numel() == 0 or bool(zi.min() > cfg.depth_eps)) else zi > cfg.depth_eps
+        meas = torch.empty(Rc, 3, S, dtype=Xj.dtype, device=Xj.device)
+        m, W = lay.m[a:b], prob.K.width
+        meas[:, 0].copy_(m % W)
+        meas[:, 1].copy_(torch.div(m, W, rounding_mode="floor"))
+        torch.log(zi if valid is None else torch.where(valid, zi, torch.ones_like(zi)), out=meas[:, 2])
     if cfg.C_conf > 0:
-        valid = valid & (prob.conf.index_select(0, fi) > cfg.C_conf).reshape(Rc, S) & \
-            (prob.conf.index_select(0, fj) > cfg.C_conf).reshape(Rc, S)
+        fj, fi = lay.flat_j[a:b].reshape(-1), lay.flat_i[a:b].reshape(-1)
+        ok_c = ((prob.conf.index_select(0, fi) > cfg.C_conf) & (prob.conf.index_select(0, fj) > cfg.C_conf))
+        ok_c = ok_c.reshape(Rc, S)
+        valid = ok_c if valid is None else valid & ok_c
     c1, ks = _weight_constants(lay, prob.mode, cfg.huber)
     c1, ks = c1[a:b], ks[a:b]
-    if not bool(valid.all()):
+    if valid is not None and not bool(valid.all()):
         v = valid[:, None]
         c1 = torch.where(v, c1, torch.zeros((), dtype=c1.dtype, device=c1.device))
         ks = torch.where(v, ks, torch.full((), math.inf, dtype=ks.dtype, device=ks.device))

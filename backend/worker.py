@@ -38,8 +38,10 @@ from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, Re
 
 log = logging.getLogger("online3r.backend")
 
-CPU_PIXELS_PER_EDGE = 2048
-"""Correspondences per directed edge the solve uses when the backend runs on a CPU."""
+CPU_PIXELS_PER_EDGE = 1024
+"""Correspondences per directed edge the solve uses when the backend runs on a CPU. Chosen with ``bench/backend.py``
+(100 keyframes, 128x96, 1 % pointmap noise): 1024 is as accurate as 2048 (pose error to the truth 1.7e-3 vs 2.0e-3,
+difference to the all-correspondence solve 1.3e-3 vs 1.5e-3) at half the cost; 512 is clearly worse (4.7e-3)."""
 
 
 class NodeKeyframeStore:

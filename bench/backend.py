@@ -1,15 +1,21 @@
 """Milliseconds per global optimisation (10 Gauss-Newton iterations) for 50/100/200 keyframes.
 
+Sizes: 128x96 is the demo resolution (the bundled demo sequence, run at its own size), 512x384 the full network
+resolution. The backend worker caps the correspondences per directed edge on a CPU
+(``backend.worker.CPU_PIXELS_PER_EDGE``); ``--max-pixels`` compares caps (and ``all``).
+
 Synthetic ray-mode graphs (``backend.synthetic.ray_graph``): every keyframe has edges to the two previous ones
 (70 % and 40 % image overlap) and every 10th keyframe a loop edge across the ring's seam, i.e. about 2 edges per
 keyframe, 10 % of matches invalid, 1 % multiplicative noise on the pointmaps. Poses start perturbed; the solver runs
-exactly ``--iters`` iterations on the graph's capped correspondences (``graph.correspondences(max_per_edge=...)``,
-what the backend passes); ``ms/opt`` is the best of ``--repeats`` solves (the row layout is built on the first and
-reused, as in the backend), ``cold`` the first solve. ``dev_vs_all`` is the largest pose difference
-(``|log(T_all^-1 T_capped)|``, max
-over components) between a capped solve and the all-correspondence solve; ``err_gt`` the same against the truth.
+exactly ``--iters`` iterations (no early exit, so that figures are comparable) on the graph's capped
+correspondences (``graph.correspondences(max_per_edge=...)``, what the backend passes). ``ms/opt`` is the best of
+``--repeats`` solves: each gathers the pointmap data again (as every backend solve does) but reuses the row layout
+built by the first (the backend rebuilds it, ~10-25 ms, whenever an edge was added); ``cold`` is the first solve
+(layout and first-use costs). ``dev_vs_all`` is the largest pose difference (``|log(T_all^-1 T_capped)|``, max over
+components) between a capped solve and the all-correspondence solve; ``err_gt`` the same against the truth.
 
-    python bench/backend.py                       # 224x160 and 512x384, all correspondences and subsampled
+    python bench/backend.py                       # 128x96 and 512x384, caps 1024 and 2048
+    python bench/backend.py --sizes 128x96 --keyframes 50 100 200 --max-pixels 1024 2048 --threads 1
     python bench/backend.py --device cuda --sizes 512x384
     python bench/backend.py --reference --max-pixels 1024 2048   # also the first solver, side by side
 
@@ -42,7 +48,7 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"size must look like 224x160, got {text!r}") from exc
+        raise argparse.ArgumentTypeError(f"size must look like 128x96, got {text!r}") from exc
     return w, h
 
 
@@ -63,12 +69,13 @@ def _timed(fn, init, pts, conf, corr, cfg, repeats, dev):  # noqa: ANN001, ANN20
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", nargs="+", type=_size, default=[(224, 160), (512, 384)], help="WxH image sizes")
+    ap.add_argument("--sizes", nargs="+", type=_size, default=[(128, 96), (512, 384)], help="WxH image sizes")
     ap.add_argument("--keyframes", nargs="+", type=int, default=[50, 100, 200])
-    ap.add_argument("--max-pixels", nargs="+", default=["all", "4096"],
-                    help="max_pixels_per_edge settings to compare ('all' = every correspondence)")
+    ap.add_argument("--max-pixels", nargs="+", default=["1024", "2048"],
+                    help="max_pixels_per_edge settings to compare ('all' = every correspondence; list it first so "
+                         "that dev_vs_all is filled)")
     ap.add_argument("--iters", type=int, default=10)
-    ap.add_argument("--repeats", type=int, default=2, help="timed runs per setting (the best is reported)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per setting (the best is reported)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     ap.add_argument("--reference", action="store_true", help="also time the first solver (see above)")
