@@ -7,6 +7,7 @@ from typing import Literal
 
 from frontend.errors import FrontendConfigError
 
+RefinePrecision = Literal["full", "float16", "bfloat16"]
 FilteringMode = Literal["weighted_pointmap", "weighted_spherical", "first", "recent", "best_score", "indep_conf"]
 FILTERING_MODES: tuple[str, ...] = ("weighted_pointmap", "weighted_spherical", "first", "recent", "best_score",
                                     "indep_conf")
@@ -32,7 +33,15 @@ class MatchingConfig:
     """Pixels per refinement chunk (bounds memory: chunk x (candidates + descriptor) floats on the default path,
     chunk x candidates x descriptor floats with refine_compile)."""
     refine_compile: str | None = None
-    """torch.compile backend (e.g. "inductor") for a fused gather-dot in the refinement; None = eager gather+bmm."""
+    """torch.compile backend (e.g. "inductor", needs a C++ compiler) that fuses each refinement level into one
+    gather-dot-argmax loop (about 5x faster on a CPU; compiled once per process); None = the eager kernel. Matches
+    can differ from the eager ones where two candidate scores tie up to float round-off."""
+    refine_precision: RefinePrecision = "full"
+    """Storage precision of the descriptors in the refinement: "full" (their own), "float16" (as MASt3R-SLAM's CUDA
+    kernel) or "bfloat16"; products and sums stay float32. Changes which candidate wins near-ties."""
+    match_compile: str | None = None
+    """torch.compile backend (e.g. "inductor") that fuses the projective matcher's LM iterations into one loop per
+    image; None = the eager kernel. Results agree with it to float round-off."""
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -43,6 +52,9 @@ class MatchingConfig:
             raise FrontendConfigError(f"matching.refine_chunk must be >= 1, got {self.refine_chunk}")
         if self.dist_thresh <= 0:
             raise FrontendConfigError(f"matching.dist_thresh must be > 0, got {self.dist_thresh}")
+        if self.refine_precision not in ("full", "float16", "bfloat16"):
+            raise FrontendConfigError(f"matching.refine_precision must be 'full', 'float16' or 'bfloat16', "
+                                      f"got {self.refine_precision!r}")
 
 
 @dataclass

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from frontend.compiled import projective_step, refine_levels, run_compiled
 from frontend.config import MatchingConfig
 from frontend.errors import FrontendError
 from frontend.kernels import select
@@ -30,6 +31,9 @@ __all__ = [
     "ray_image",
     "refine_matches",
 ]
+
+_PRECISION: dict[str, torch.dtype | None] = {"full": None, "float16": torch.float16, "bfloat16": torch.bfloat16}
+"""``MatchingConfig.refine_precision`` -> descriptor table dtype (None = the descriptors' own float dtype)."""
 
 _HALF_MIN = 6.103515625e-05
 """Start value of the refinement's running best score (the smallest normal fp16): a match must score above it."""
@@ -81,7 +85,8 @@ def _sample(img_chw: torch.Tensor, uv: torch.Tensor, width: int, height: int) ->
 
 
 def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.Tensor, *, max_iter: int = 10,
-                     lambda_init: float = 1e-8, convergence_thresh: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+                     lambda_init: float = 1e-8, convergence_thresh: float = 1e-6,
+                     compile_backend: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Iterative projective matching (§5.2): per target ray, the view-1 pixel whose ray is closest.
 
     ``rays9 [B, H, W, 9]`` from :func:`ray_image`; ``targets [B, N, 3]`` unit rays; ``uv_init [B, N, 2]`` float
@@ -93,9 +98,17 @@ def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.
     quantity is a contiguous ``[B, N]`` row, with the 3-vector dot products and norms written out per channel (a
     reduction over a trailing dimension of 3 on a strided tensor is what made the straightforward form slow). The
     arithmetic is that of :func:`_projective_match_reference` up to float round-off in the ray norms.
+    ``compile_backend`` (e.g. ``"inductor"``) runs all iterations as one ``torch.compile``-fused loop per image
+    (:func:`frontend.compiled.projective_step`, one compiled graph per iteration; the eager kernel if compilation
+    fails).
     """
     B, H, W, _ = rays9.shape
     N = targets.shape[1]
+    if compile_backend is not None:
+        out = _projective_compiled(rays9, targets, uv_init, max_iter=max_iter, lambda_init=lambda_init,
+                                   convergence_thresh=convergence_thresh, backend=compile_backend)
+        if out is not None:
+            return out
     img = rays9.permute(0, 3, 1, 2).contiguous()
     dt = uv_init.dtype
     sx = torch.tensor(2.0 / (W - 1), dtype=dt, device=uv_init.device)
@@ -149,6 +162,31 @@ def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.
     return torch.stack([u, v], dim=-1), converged
 
 
+def _projective_compiled(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.Tensor, *, max_iter: int,
+                         lambda_init: float, convergence_thresh: float, backend: str
+                         ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """:func:`projective_match` through the compiled :func:`frontend.compiled.projective_step`, one image at a time
+    (None if the backend failed to compile)."""
+    B, H, W, _ = rays9.shape
+    dt = uv_init.dtype
+    uvs, convs = [], []
+    for b in range(B):
+        img = rays9[b].reshape(H * W, 9).to(dt).contiguous()
+        t = targets[b].to(dt).T.contiguous()
+        n = t.shape[1]
+        state = torch.zeros((14, n), dtype=dt, device=uv_init.device)
+        state[0] = uv_init[b, :, 0].clamp(1.0, W - 2.0)
+        state[1] = uv_init[b, :, 1].clamp(1.0, H - 2.0)
+        state[2] = lambda_init
+        for it in range(max_iter + 1):
+            state = run_compiled(projective_step, backend, img, t, state, W, H, convergence_thresh, it == 0)
+            if state is None:
+                return None
+        uvs.append(state[:2].T)
+        convs.append(state[4] > 0.5)
+    return torch.stack(uvs), torch.stack(convs)
+
+
 def _projective_match_reference(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.Tensor, *,
                                 max_iter: int = 10, lambda_init: float = 1e-8, convergence_thresh: float = 1e-6
                                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -193,30 +231,9 @@ def _projective_match_reference(rays9: torch.Tensor, targets: torch.Tensor, uv_i
     return uv, converged
 
 
-def _scores_eager(table: torch.Tensor, q: torch.Tensor, lin: torch.Tensor) -> torch.Tensor:
-    """Scores ``[n, K]`` = ``<table[lin[i, k]], q[i]>`` by gather + batched matmul (materialises ``[n, K, F]``)."""
-    cand = table.index_select(0, lin.reshape(-1)).reshape(*lin.shape, table.shape[1])
-    return torch.bmm(cand, q[:, :, None])[..., 0]
-
-
-def _scores_fused(table: torch.Tensor, q: torch.Tensor, lin: torch.Tensor) -> torch.Tensor:
-    """The same scores written as one expression, for ``torch.compile`` to fuse into a single gather-dot loop."""
-    return (table[lin] * q[:, None, :]).sum(-1)
-
-
-_COMPILED: dict[str, object] = {}
-
-
-def _scorer(backend: str | None):
-    if backend is None:
-        return _scores_eager
-    if backend not in _COMPILED:
-        _COMPILED[backend] = torch.compile(_scores_fused, dynamic=True, backend=backend)
-    return _COMPILED[backend]
-
-
 def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, radius: int = 3,
-                   dilation_max: int = 5, chunk: int = 32768, compile_backend: str | None = None) -> torch.Tensor:
+                   dilation_max: int = 5, chunk: int = 32768, compile_backend: str | None = None,
+                   table_dtype: torch.dtype | None = None) -> torch.Tensor:
     """Descriptor refinement over dilated windows (§5.4).
 
     ``D11 [B, H, W, F]`` view-1 descriptors, ``D21 [B, N, F]`` view-2 descriptors, ``idx [B, N]`` int64 start matches.
@@ -227,52 +244,65 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     image are skipped. Scores are accumulated in float32 (float64 for float64 descriptors). Returns refined
     ``idx [B, N]``.
 
-    Fast path (default): the view-1 descriptors are copied once into a zero-padded contiguous table (a border of
-    ``radius·dilation_max`` pixels), so every candidate is the window centre's padded linear index plus a constant
-    and needs no bounds test: a padded (outside) candidate scores exactly 0, which never beats the running best
-    (>= the fp16 minimum > 0). Per level and candidate one row gather, one in-place multiply and one matrix-vector
-    product write the score row of a ``[K, chunk]`` buffer; one max over the K rows picks the level's winner.
-    Memory: ``chunk x (K + F)`` floats plus the padded table. Results equal :func:`_refine_matches_reference` except
+    The view-1 descriptors are copied once into a zero-padded contiguous table (a border of ``radius·dilation_max``
+    pixels), so every candidate is the window centre's padded linear index plus a constant and needs no bounds test:
+    a padded (outside) candidate scores exactly 0, which never beats the running best (>= the fp16 minimum > 0).
+
+    Eager path (default): per level and candidate one row gather, one in-place multiply and one matrix-vector product
+    write the score row of a ``[K, chunk]`` buffer; one max over the K rows picks the level's winner. Memory:
+    ``chunk x (K + F)`` floats plus the padded table. ``compile_backend`` (e.g. ``"inductor"``) instead runs all
+    levels of a chunk as one ``torch.compile``-fused gather-dot-argmax loop (:func:`frontend.compiled.refine_levels`;
+    ``chunk x K`` floats; the eager path if compilation fails). Both equal :func:`_refine_matches_reference` except
     where two candidates' scores differ only by float round-off (the dot products are summed in another order).
-    ``compile_backend`` (e.g. ``"inductor"``) runs the reference loop with a ``torch.compile``-fused gather-dot
-    (compiled once per process).
+
+    ``table_dtype`` (``torch.float16`` / ``torch.bfloat16``; None = the descriptors' float dtype) stores both
+    descriptor sets rounded to that precision (MASt3R-SLAM's CUDA kernel uses fp16); products and sums stay float32.
+    This changes the numerics: ``bench/frontend.py --refine-dtype`` reports the agreement with the float32 path.
     """
     if radius == 0:
         return idx.clone()
-    if compile_backend is not None:
-        return _refine_matches_reference(D11, D21, idx, radius=radius, dilation_max=dilation_max, chunk=chunk,
-                                         compile_backend=compile_backend)
     B, H, W, Fd = D11.shape
     N = D21.shape[1]
     dt = D11.dtype if D11.dtype in (torch.float32, torch.float64) else torch.float32
+    store = dt if table_dtype is None else table_dtype
     pad = radius * dilation_max
     Hp, Wp = H + 2 * pad, W + 2 * pad
-    table = torch.zeros((B, Hp, Wp, Fd), dtype=dt, device=D11.device)
+    table = torch.zeros((B, Hp, Wp, Fd), dtype=store, device=D11.device)
     table[:, pad:pad + H, pad:pad + W] = D11
     table = table.reshape(B * Hp * Wp, Fd)
-    itype = torch.int32 if B * Hp * Wp < 2**31 else torch.int64
     k = 2 * radius + 1
     offsets = [(i - radius) + Wp * (j - radius) for i in range(k) for j in range(k)]  # i (u offset) outer
+    c_all = idx.to(torch.long)
+    pos_all = (c_all // W + pad) * Wp + (c_all % W + pad) + (torch.arange(B, device=idx.device) * (Hp * Wp))[:, None]
+    if compile_backend is not None:
+        out = _refine_compiled(table, D21.to(store), pos_all, offsets, dilation_max, chunk, compile_backend, dt)
+        if out is not None:
+            p = out - (torch.arange(B, device=idx.device) * (Hp * Wp))[:, None]
+            return ((p // Wp - pad) * W + (p % Wp - pad)).to(idx.dtype)
+    itype = torch.int32 if B * Hp * Wp < 2**31 else torch.int64
     off_t = torch.tensor(offsets, dtype=itype, device=idx.device)
     ones = torch.ones(Fd, dtype=dt, device=D11.device)
     step = min(chunk, N) if N else 1
     scores = torch.empty((k * k, step), dtype=dt, device=D11.device)
     buf = torch.empty((step, Fd), dtype=dt, device=D11.device)
+    sbuf = buf if store == dt else torch.empty((step, Fd), dtype=store, device=D11.device)
     lin = torch.empty(step, dtype=itype, device=idx.device)
     out = torch.empty_like(idx)
     for b in range(B):
         for start in range(0, N, step):
             sl = slice(start, min(N, start + step))
             n = sl.stop - sl.start
-            c = idx[b, sl]
-            q = D21[b, sl].to(dt).contiguous()
-            pos = ((c // W + pad) * Wp + (c % W + pad) + b * Hp * Wp).to(itype)
+            q = D21[b, sl].to(store).to(dt).contiguous()
+            pos = pos_all[b, sl].to(itype)
             best = torch.full((n,), _HALF_MIN, dtype=dt, device=D11.device)
             sc, bf, ln = scores[:, :n], buf[:n], lin[:n]
+            sb = bf if sbuf is buf else sbuf[:n]
             for d in range(dilation_max, 0, -1):
                 for kk, off in enumerate(offsets):
                     torch.add(pos, off * d, out=ln)
-                    torch.index_select(table, 0, ln, out=bf)
+                    torch.index_select(table, 0, ln, out=sb)
+                    if sb is not bf:
+                        bf.copy_(sb)
                     bf.mul_(q)
                     torch.mv(bf, ones, out=sc[kk])
                 lmax, larg = sc.max(dim=0)
@@ -284,10 +314,30 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     return out
 
 
+def _refine_compiled(table: torch.Tensor, D21: torch.Tensor, pos_all: torch.Tensor, offsets: list[int],
+                     dilation_max: int, chunk: int, backend: str, dt: torch.dtype) -> torch.Tensor | None:
+    """Padded refined positions ``[B, N]`` through the compiled :func:`frontend.compiled.refine_levels`."""
+    B, N, Fd = D21.shape
+    q_all = D21.reshape(B * N, Fd).contiguous()
+    pos_flat = pos_all.reshape(B * N)
+    offs = torch.tensor(offsets, dtype=torch.long, device=pos_all.device)
+    dil = tuple(range(dilation_max, 0, -1))
+    res = torch.empty_like(pos_flat)
+    for start in range(0, B * N, chunk):
+        sl = slice(start, min(B * N, start + chunk))
+        best = torch.full((sl.stop - sl.start,), _HALF_MIN, dtype=torch.float32 if dt != torch.float64 else dt,
+                          device=pos_all.device)
+        r = run_compiled(refine_levels, backend, table, q_all[sl], pos_flat[sl].contiguous(), offs, best, dil)
+        if r is None:
+            return None
+        res[sl] = r
+    return res.reshape(B, N)
+
+
 def _refine_matches_reference(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, radius: int = 3,
-                   dilation_max: int = 5, chunk: int = 32768, compile_backend: str | None = None) -> torch.Tensor:
+                              dilation_max: int = 5, chunk: int = 32768) -> torch.Tensor:
     """Straightforward refinement (gather ``[chunk, K, F]`` candidates + bmm per level): the reference that
-    :func:`refine_matches` is tested against, and the scoring path of ``compile_backend``. Same contract."""
+    :func:`refine_matches` is tested against. Same contract (float32 / float64 tables only)."""
     B, H, W, Fd = D11.shape
     N = D21.shape[1]
     if radius == 0:
@@ -300,7 +350,6 @@ def _refine_matches_reference(D11: torch.Tensor, D21: torch.Tensor, idx: torch.T
     off_u = offs.repeat_interleave(offs.numel())  # i (u offset) outer
     off_v = offs.repeat(offs.numel())  # j (v offset) inner
     out = torch.empty_like(idx)
-    scorer = _scorer(compile_backend)
     for b in range(B):
         base = b * H * W
         for start in range(0, N, chunk):
@@ -315,7 +364,8 @@ def _refine_matches_reference(D11: torch.Tensor, D21: torch.Tensor, idx: torch.T
                 v = bv[:, None] + off_v * d
                 inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
                 lin = torch.where(inside, u + W * v, torch.zeros_like(u)) + base
-                score = scorer(table, q, lin)
+                cand = table.index_select(0, lin.reshape(-1)).reshape(*lin.shape, Fd)
+                score = torch.bmm(cand, q[:, :, None])[..., 0]
                 score = torch.where(inside, score, torch.full_like(score, -torch.inf))
                 lmax, larg = score.max(dim=1)
                 better = lmax > best
@@ -350,7 +400,7 @@ def match(X11: torch.Tensor, X21: torch.Tensor, D11: torch.Tensor | None, D21: t
     idx_init = idx_init.to(torch.long)
     uv0 = torch.stack([idx_init % W, idx_init // W], dim=-1).to(X11.dtype)
     uv, converged = projective_match(rays9, targets, uv0, max_iter=cfg.max_iter, lambda_init=cfg.lambda_init,
-                                     convergence_thresh=cfg.convergence_thresh)
+                                     convergence_thresh=cfg.convergence_thresh, compile_backend=cfg.match_compile)
     uv_i = uv.to(torch.long)  # truncation (= floor, since u, v >= 1)
     idx_proj = uv_i[..., 0] + W * uv_i[..., 1]
     X11f = X11.reshape(B, N, 3)
@@ -363,7 +413,7 @@ def match(X11: torch.Tensor, X21: torch.Tensor, D11: torch.Tensor | None, D21: t
                                 f"got {tuple(D11.shape)} and {tuple(D21.shape)}")
         idx = refine_matches(D11, D21.reshape(B, N, -1), idx_proj, radius=cfg.radius,
                              dilation_max=cfg.dilation_max, chunk=cfg.refine_chunk,
-                             compile_backend=cfg.refine_compile)
+                             compile_backend=cfg.refine_compile, table_dtype=_PRECISION[cfg.refine_precision])
     else:
         idx = idx_proj
     return MatchResult(idx=idx, valid=valid, idx_proj=idx_proj)

@@ -12,6 +12,8 @@ lose most of their digits), then cast back.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = [
@@ -288,8 +290,75 @@ def log(T: torch.Tensor) -> torch.Tensor:
 
 
 def retract(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
-    """Left retraction ``Exp(xi)·T`` (the update every Gauss-Newton solver in this project applies)."""
+    """Left retraction ``Exp(xi)·T`` (the update every Gauss-Newton solver in this project applies).
+
+    A single float64 CPU pose ``T [8]`` with ``xi [7]`` (the tracker's case, once per Gauss-Newton iteration) is
+    computed on Python floats by :func:`_retract_one`: the same formulas without ~100 tiny tensor ops (agrees with
+    the tensor path to float64 round-off).
+    """
+    if (T.shape == (8,) and xi.shape == (7,) and T.dtype == torch.float64 and T.device.type == "cpu"
+            and xi.device.type == "cpu" and not (T.requires_grad or xi.requires_grad)):
+        return _retract_one(T, xi)
     return compose(exp(xi), T)
+
+
+def _w_coeffs_one(theta: float, sigma: float) -> tuple[float, float, float]:
+    """:func:`_w_coeffs` for one ``(theta, sigma)`` on Python floats (the same branches and formulas)."""
+    small_t = theta < _THETA_EPS
+    small_s = abs(sigma) < _SIGMA_EPS
+    if small_s:
+        if small_t:
+            return 1.0, 0.5, 1.0 / 6.0
+        return 1.0, 2.0 * math.sin(theta / 2) ** 2 / theta**2, (theta - math.sin(theta)) / theta**3
+    C = math.expm1(sigma) / sigma
+    if small_t:
+        if abs(sigma) > 0.1:
+            e = math.exp(sigma)
+            return C, ((sigma - 1) * e + 1) / sigma**2, (e * (sigma**2 / 2 - sigma + 1) - 1) / sigma**3
+        A = B = 0.0
+        term = 1.0
+        for k in range(12):
+            if k > 0:
+                term = term * sigma / k
+            A = A + term / (k + 2)
+            B = B + term / (2 * (k + 3))
+        return C, A, B
+    s = math.exp(sigma)
+    a, b = s * math.sin(theta), s * math.cos(theta)
+    c = theta**2 + sigma**2
+    return C, (a * sigma + (1 - b) * theta) / (theta * c), (C - ((b - 1) * sigma + a * theta) / c) / theta**2
+
+
+def _retract_one(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+    """``Exp(xi)·T`` for one float64 pose ``[8]`` and tangent ``[7]``, on Python floats."""
+    tx, ty, tz, ux, uy, uz, sg = xi.tolist()
+    theta2 = ux * ux + uy * uy + uz * uz
+    theta = math.sqrt(theta2)
+    if theta2 < 1e-6:
+        imag, real = 0.5 - theta2 / 48 + theta2**2 / 3840, 1 - theta2 / 8 + theta2**2 / 384
+    else:
+        imag, real = math.sin(theta / 2) / theta, math.cos(theta / 2)
+    ax, ay, az, aw = imag * ux, imag * uy, imag * uz, real
+    C, A, B = _w_coeffs_one(theta, sg)
+    # W·tau with W = C·I + A·[w]x + B·[w]x^2:  [w]x tau = w x tau,  [w]x^2 tau = w x (w x tau)
+    cx, cy, cz = uy * tz - uz * ty, uz * tx - ux * tz, ux * ty - uy * tx
+    ccx, ccy, ccz = uy * cz - uz * cy, uz * cx - ux * cz, ux * cy - uy * cx
+    dx, dy, dz = C * tx + A * cx + B * ccx, C * ty + A * cy + B * ccy, C * tz + A * cz + B * ccz
+    ds = math.exp(sg)
+    bx, by, bz, bqx, bqy, bqz, bqw, bs = T.tolist()
+    # rotate b's translation by the increment's quaternion: p + w·uv + qv x uv with uv = 2 qv x p
+    uvx, uvy, uvz = 2 * (ay * bz - az * by), 2 * (az * bx - ax * bz), 2 * (ax * by - ay * bx)
+    rx = bx + aw * uvx + (ay * uvz - az * uvy)
+    ry = by + aw * uvy + (az * uvx - ax * uvz)
+    rz = bz + aw * uvz + (ax * uvy - ay * uvx)
+    return torch.tensor([
+        ds * rx + dx, ds * ry + dy, ds * rz + dz,
+        aw * bqx + ax * bqw + ay * bqz - az * bqy,
+        aw * bqy - ax * bqz + ay * bqw + az * bqx,
+        aw * bqz + ax * bqy - ay * bqx + az * bqw,
+        aw * bqw - ax * bqx - ay * bqy - az * bqz,
+        ds * bs,
+    ], dtype=torch.float64)
 
 
 def adjoint(T: torch.Tensor) -> torch.Tensor:

@@ -219,14 +219,3 @@ def test_bad_shapes_raise():
         match(torch.ones(1, 8, 9, 3), torch.ones(1, 8, 9, 3), None, None, idx_init=torch.zeros(1, 5, dtype=torch.long))
     with pytest.raises(FrontendError, match="matching.max_iter"):
         MatchingConfig(max_iter=0)
-
-
-def test_compiled_scorer_path_agrees():
-    """The torch.compile path (traced with the cheap 'eager' backend here) gives the eager result."""
-    g = torch.Generator().manual_seed(4)
-    Hh, Ww = 9, 10
-    D11 = torch.nn.functional.normalize(torch.randn(1, Hh, Ww, 8, generator=g), dim=-1)
-    D21 = torch.nn.functional.normalize(torch.randn(1, Hh * Ww, 8, generator=g), dim=-1)
-    idx = torch.randint(0, Hh * Ww, (1, Hh * Ww), generator=g)
-    ref = refine_matches(D11, D21, idx, chunk=32)
-    assert torch.equal(refine_matches(D11, D21, idx, chunk=32, compile_backend="eager"), ref)

@@ -226,3 +226,17 @@ def test_group_axioms_hypothesis(a, b):
                                atol=1e-9, rtol=0)
     # matrix homomorphism
     torch.testing.assert_close(sim3.to_matrix(AB), sim3.to_matrix(A) @ sim3.to_matrix(B), atol=1e-9, rtol=1e-9)
+
+
+def test_single_pose_retract_fast_path_equals_tensor_path(gen):
+    """``retract`` of one float64 CPU pose takes the Python-float path; it agrees with ``compose(exp(xi), T)``."""
+    xs = torch.cat([special_xi(), random_xi(60, gen=gen, rot=3.0, trans=2.0, scale=1.0)])
+    for T in (sim3.identity(dtype=D), sim3.exp(random_xi(1, gen=gen, rot=2.0, trans=3.0)[0])):
+        for xi in xs:
+            fast = sim3.retract(T, xi)
+            slow = sim3.compose(sim3.exp(xi[None]), T[None])[0]  # batched input: the tensor path
+            assert fast.dtype == D and fast.shape == (8,)
+            torch.testing.assert_close(fast, slow, rtol=0, atol=1e-13)
+    # float32 or batched inputs keep the tensor path (dtype preserved)
+    T32 = sim3.identity(dtype=torch.float32)
+    assert sim3.retract(T32, xs[3].float()).dtype == torch.float32
