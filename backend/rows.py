@@ -146,11 +146,17 @@ def _weight_constants(lay: Layout, mode: Mode, k: float) -> tuple[torch.Tensor, 
     key = ("weights", mode.sigmas, float(k))
     hit = lay.derived.get(key)
     if hit is None:
-        sig = torch.tensor(mode.sigmas, dtype=lay.q.dtype, device=lay.q.device)[None, :, None]
-        s = torch.sqrt(lay.q)[:, None] / sig
-        c1 = torch.sqrt(s * k).contiguous()
-        ks = torch.where(s > 0, k / torch.where(s > 0, s, torch.ones_like(s)), torch.full_like(s, math.inf))
-        hit = (c1, ks.contiguous())
+        # c1 = sqrt(k/sigma)·q^(1/4), ks = k·sigma/sqrt(q): two passes over q, then one product per residual.
+        q = torch.clamp(lay.q, min=0.0)
+        q4 = torch.sqrt(torch.sqrt(q))
+        iq2 = torch.rsqrt(q)  # inf where q = 0 (padding): ks = inf, c1 = 0
+        R, S = q.shape
+        c1 = torch.empty(R, mode.n_res, S, dtype=q.dtype, device=q.device)
+        ks = torch.empty_like(c1)
+        for c, sig in enumerate(mode.sigmas):
+            torch.mul(q4, math.sqrt(k / sig), out=c1[:, c])
+            torch.mul(iq2, k * sig, out=ks[:, c])
+        hit = (c1, ks)
         lay.derived[key] = hit
     return hit
 

@@ -264,6 +264,10 @@ def _assemble(setup: _Setup, T64: np.ndarray, H_loc: torch.Tensor, g_loc: torch.
                    csc=bi.csc)
 
 
+PIVOT_RTOL = 1e-12
+"""Sparse path: the factorisation counts as failed (zero step) if a pivot is below this times the largest."""
+
+
 def _solve_linear(system: _System, *, dense_max: int) -> torch.Tensor:
     """``delta = -H^-1 g`` in float64; zeros if the system is not positive definite (or singular).
 
@@ -286,9 +290,14 @@ def _solve_linear(system: _System, *, dense_max: int) -> torch.Tensor:
     try:
         lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                                       options={"SymmetricMode": True})
-        x = lu.solve(-g.cpu().numpy())
     except RuntimeError:  # singular factor
         return torch.zeros_like(g)
+    # The pivots are those of an LDL^T factorisation: H is positive definite iff all are clearly positive (a gauge
+    # freedom, e.g. a part of the graph not connected to the fixed keyframe, leaves round-off-sized ones).
+    piv = lu.U.diagonal()
+    if not (piv.size and piv.min() > PIVOT_RTOL * piv.max()):
+        return torch.zeros_like(g)
+    x = lu.solve(-g.cpu().numpy())
     if not np.all(np.isfinite(x)):
         return torch.zeros_like(g)
     return torch.from_numpy(x).to(g.device)

@@ -246,3 +246,20 @@ def test_bad_inputs_raise_clear_errors(rays):
     with pytest.raises(BackendError, match="max_pixels_per_edge"):
         solve(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr,
               config=replace(SolverConfig(), max_pixels_per_edge=0))
+
+
+@pytest.mark.parametrize("dense_max", [0, 10_000])
+def test_part_of_the_graph_not_tied_to_the_fixed_keyframe_gives_zero_step(dense_max):
+    """Edges (0, 1) and (2, 3) only: keyframes 2 and 3 keep a 7-DoF gauge freedom, so H is singular; both the
+    sparse (pivot test) and the dense (Cholesky) path must refuse the step instead of moving the poses."""
+    sg = ray_graph(n_keyframes=4, width=16, height=12, extra_edges=0, seed=3)
+    graph = KeyframeGraph()
+    for i, j in ((0, 1), (2, 3)):
+        e = next(e for e in sg.graph._edges if (e.i, e.j) == (i, j))
+        graph._edges.append(e)
+    corr = graph.correspondences()
+    init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(0), rot=0.05, trans=0.05, log_scale=0.05)
+    r = solve(poses=init, points=sg.points, conf=sg.conf, corr=corr,
+              config=SolverConfig(max_iters=2, dense_solve_max=dense_max))
+    assert r.step_norms == [0.0]
+    torch.testing.assert_close(r.poses, init)

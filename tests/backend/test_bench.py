@@ -1,0 +1,40 @@
+"""bench/backend.py: runs on a tiny problem, prints its table (with the reference solver side by side) and turns
+bad input into exit code 2."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_backend", REPO / "bench" / "backend.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_backend"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_tiny_run_with_reference(bench, capsys):
+    rc = bench.main(["--sizes", "16x12", "--keyframes", "6", "--max-pixels", "all", "40", "--iters", "3",
+                     "--repeats", "1", "--threads", "1", "--reference"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0
+    assert "ms/opt" in out[1] and "ref_ms" in out[1]
+    rows = [line.split() for line in out[2:]]
+    assert [r[4] for r in rows] == ["all", "40"]
+    assert rows[0][9] == "-" and float(rows[1][9]) >= 0.0  # dev_vs_all of the capped solve
+    assert all(float(r[-1]) < 1e-3 for r in rows)  # same poses as the reference solver
+
+
+@pytest.mark.parametrize("args", [["--sizes", "16by12"], ["--keyframes", "x"]])
+def test_bad_input_exits_2(bench, args):
+    with pytest.raises(SystemExit) as exc:
+        bench.main(args)
+    assert exc.value.code == 2
