@@ -42,7 +42,8 @@ from backend import posemath
 from backend.config import SolverConfig
 from backend.errors import BackendError
 from backend.graph import Correspondences
-from backend.rows import WIDE_COLS, Layout, Problem, RowProgram, build_layout, mode_of, static_bytes
+from backend.normal_equations import Pattern, System, assemble, build_pattern, solve_step
+from backend.rows import WIDE_COLS, Problem, RowProgram, build_layout, mode_of, static_bytes
 from geometry import sim3
 from geometry.camera import Intrinsics
 
@@ -196,111 +197,10 @@ def _scatter_matrix(narrow_cols: tuple[int, ...], device: torch.device) -> torch
     return P.to(device)
 
 
-@dataclass(frozen=True)
-class _System:
-    """The normal equations as ``nb`` non-zero 7x7 blocks of the ``[7n, 7n]`` matrix (float64)."""
-
-    rows: torch.Tensor  # [nb] long, block row (free-keyframe position), sorted by (row, col)
-    cols: torch.Tensor  # [nb] long, block column
-    blocks: torch.Tensor  # [nb, 7, 7]
-    g: torch.Tensor  # [7n]
-    n_var: int
-    csc: tuple[np.ndarray, np.ndarray, np.ndarray]  # see _BlockIndex
-
-    def dense(self) -> torch.Tensor:
-        n = self.n_var
-        H = torch.zeros(n * n, 7, 7, dtype=torch.float64, device=self.blocks.device)
-        H[self.rows * n + self.cols] = self.blocks
-        return H.view(n, n, 7, 7).permute(0, 2, 1, 3).reshape(7 * n, 7 * n)
-
-
-@dataclass(frozen=True)
-class _BlockIndex:
-    """Where each directed edge's four 7x7 blocks go (fixed for one solve)."""
-
-    keep: torch.Tensor  # [4E] bool, block touches no fixed keyframe
-    inv: torch.Tensor  # [kept] long, position among the unique blocks
-    rows: torch.Tensor  # [nb] long
-    cols: torch.Tensor  # [nb] long
-    gi: torch.Tensor  # [E] long, gradient slot of ii (n_var = fixed)
-    gj: torch.Tensor  # [E] long, gradient slot of jj
-    n_var: int
-    csc: tuple[np.ndarray, np.ndarray, np.ndarray]  # (order, indices, indptr): blocks.ravel()[order] is CSC data
-
-
-def _block_index(lay: Layout, var_of: torch.Tensor, n_var: int) -> _BlockIndex:
-    vi, vj = var_of[lay.ii], var_of[lay.jj]
-    s = n_var + 1  # slot n_var = fixed (dropped)
-    vi_s = torch.where(vi < 0, n_var, vi)
-    vj_s = torch.where(vj < 0, n_var, vj)
-    keys = torch.cat([vi_s * s + vi_s, vj_s * s + vj_s, vi_s * s + vj_s, vj_s * s + vi_s])
-    keep = (keys // s < n_var) & (keys % s < n_var)
-    uk, inv = torch.unique(keys[keep], return_inverse=True)
-    rows, cols = uk // s, uk % s
-    # Compressed-column pattern of the [7n, 7n] matrix, fixed for the solve.
-    a = np.arange(7)
-    r = (7 * rows.cpu().numpy()[:, None, None] + a[None, :, None] + 0 * a[None, None, :]).ravel()
-    c = (7 * cols.cpu().numpy()[:, None, None] + 0 * a[None, :, None] + a[None, None, :]).ravel()
-    order = np.lexsort((r, c))
-    indptr = np.zeros(7 * n_var + 1, dtype=np.int64)
-    np.cumsum(np.bincount(c, minlength=7 * n_var), out=indptr[1:])
-    return _BlockIndex(keep=keep, inv=inv, rows=rows, cols=cols, gi=vi_s, gj=vj_s, n_var=n_var,
-                       csc=(order, r[order].astype(np.int32), indptr.astype(np.int32)))
-
-
-def _assemble(setup: _Setup, T64: np.ndarray, H_loc: torch.Tensor, g_loc: torch.Tensor) -> _System:
-    """Global normal equations (float64) from local edge blocks; blocks of fixed nodes are dropped."""
-    bi = setup.blocks
-    Adj = torch.from_numpy(posemath.inverse_adjoints(T64)).to(H_loc.device)[setup.prob.layout.ii]  # [E, 7, 7]
-    AdjT = Adj.transpose(1, 2)
-    Hjj = AdjT @ H_loc @ Adj
-    gj = (AdjT @ g_loc[..., None])[..., 0]
-    vals = torch.cat([Hjj, Hjj, -Hjj, -Hjj.transpose(1, 2)])  # J_i = -J_j: H_ii = H_jj
-    blocks = torch.zeros(bi.rows.numel(), 7, 7, dtype=torch.float64, device=H_loc.device)
-    blocks.index_add_(0, bi.inv, vals[bi.keep])
-    gg = torch.zeros(bi.n_var + 1, 7, dtype=torch.float64, device=H_loc.device)
-    gg.index_add_(0, torch.cat([bi.gi, bi.gj]), torch.cat([-gj, gj]))
-    return _System(rows=bi.rows, cols=bi.cols, blocks=blocks, g=gg[:bi.n_var].reshape(-1), n_var=bi.n_var,
-                   csc=bi.csc)
-
-
-PIVOT_RTOL = 1e-12
-"""Sparse path: the factorisation counts as failed (zero step) if a pivot is below this times the largest."""
-
-
-def _solve_linear(system: _System, *, dense_max: int) -> torch.Tensor:
-    """``delta = -H^-1 g`` in float64; zeros if the system is not positive definite (or singular).
-
-    Up to ``dense_max`` unknowns: dense Cholesky (torch); above: SciPy's sparse LU (SuperLU) on the block matrix in
-    symmetric mode (minimum-degree ordering of ``H``, diagonal pivots: ``H`` is symmetric positive semi-definite),
-    its compressed-column form gathered directly from the blocks with a pattern fixed per solve.
-    """
-    g = system.g
-    n = g.shape[0]
-    if n <= dense_max:
-        L, info = torch.linalg.cholesky_ex(system.dense())
-        if int(info) != 0:
-            return torch.zeros_like(g)
-        return -torch.cholesky_solve(g[:, None], L)[:, 0]
-    import scipy.sparse
-    import scipy.sparse.linalg
-
-    order, indices, indptr = system.csc
-    S = scipy.sparse.csc_matrix((system.blocks.cpu().numpy().ravel()[order], indices, indptr), shape=(n, n))
-    try:
-        lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                      options={"SymmetricMode": True})
-    except RuntimeError:  # singular factor
-        return torch.zeros_like(g)
-    # The pivots are those of an LDL^T factorisation: H is positive definite iff all are clearly positive (a gauge
-    # freedom, e.g. a part of the graph not connected to the fixed keyframe, leaves round-off-sized ones).
-    piv = lu.U.diagonal()
-    if not (piv.size and piv.min() > PIVOT_RTOL * piv.max()):
-        return torch.zeros_like(g)
-    x = lu.solve(-g.cpu().numpy())
-    if not np.all(np.isfinite(x)):
-        return torch.zeros_like(g)
-    return torch.from_numpy(x).to(g.device)
+def _assemble(setup: _Setup, T64: np.ndarray, H_loc: torch.Tensor, g_loc: torch.Tensor) -> System:
+    """Global normal equations (float64) at the poses ``T64`` from the local edge blocks."""
+    adj = torch.from_numpy(posemath.inverse_adjoints(T64)).to(H_loc.device)[setup.prob.layout.ii]  # [E, 7, 7]
+    return assemble(setup.pattern, adj, H_loc, g_loc)
 
 
 def _check_inputs(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences) -> None:
@@ -322,7 +222,7 @@ class _Setup:
     scatter: torch.Tensor  # [74, 64] row Grams -> [8, 8] edge block
     ii_np: np.ndarray  # [E] measuring keyframe per directed edge
     jj_np: np.ndarray  # [E] predicting keyframe
-    blocks: _BlockIndex
+    pattern: Pattern
     fixed: list[int]
     free: list[int]
     var_of: torch.Tensor
@@ -365,7 +265,7 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     program = RowProgram(prob, config, cache=static_bytes(lay, mode) <= config.cache_bytes)
     return _Setup(prob=prob, program=program, scatter=_scatter_matrix(mode.narrow_cols, dev),
                   ii_np=lay.ii.cpu().numpy(), jj_np=lay.jj.cpu().numpy(),
-                  blocks=_block_index(lay, var_of.to(dev), len(free)),
+                  pattern=build_pattern(lay.ii, lay.jj, var_of.to(dev), len(free)),
                   fixed=fixed, free=free, var_of=var_of.to(dev))
 
 
@@ -451,7 +351,7 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     for _ in range(config.max_iters):
         H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
         system = _assemble(st, T64, H_loc, g_loc)
-        delta = _solve_linear(system, dense_max=config.dense_solve_max).cpu().numpy()
+        delta = solve_step(system, dense_max=config.dense_solve_max).cpu().numpy()
         costs.append(cost)
         steps.append(float(np.linalg.norm(delta)))
         T64[free] = posemath.retract(T64[free], delta.reshape(-1, 7))
