@@ -40,15 +40,15 @@ class SolverConfig:
     segment_pixels: int = 1024
     """Each directed edge's correspondences are cut into rows of at most this many (padded); rows are the unit of
     batching, so long and short edges batch alike."""
-    chunk_pixels: int = 32_768
+    chunk_pixels: int = 16_384
     """Correspondences (rows x segment) processed at once when building the normal equations; small enough that
     the working buffers stay in the CPU's L2 cache, large enough to amortise per-operation overhead."""
     cache_bytes: int = 1 << 30
-    """Keep the gathered pointmap data of one solve in memory (60 bytes per float32 correspondence) up to this
-    size; larger problems regather it every iteration."""
-    dense_solve_max: int = 280
-    """Solve the normal equations densely (torch Cholesky) up to this many unknowns (40 keyframes), above with
-    SciPy's sparse LU on the block matrix (faster from about 50 keyframes on, and far faster at 200)."""
+    """Keep the gathered pointmap data of one solve in memory (at most 60 bytes per float32 correspondence slot)
+    up to this size; larger problems regather it every iteration."""
+    dense_solve_max: int = 350
+    """Solve the normal equations densely (torch Cholesky) up to this many unknowns (50 keyframes), above with
+    SciPy's sparse LU in symmetric mode (measured on one core: equal at ~50 keyframes, 6x faster at 100)."""
 
 
 @dataclass(frozen=True)

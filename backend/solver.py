@@ -13,18 +13,22 @@ and compares them with the matched points of ``i``:
 Each scalar residual gets the IRLS Huber weight ``info · min(1, k/|sqrt(info)·e|)``. The per-edge 7x7 blocks are
 reduced in the edge's local frame and moved to the two poses with the adjoint: ``J_j = J_local·Adj(T_WCi^-1)``,
 ``J_i = -J_j``. The normal equations are assembled per edge in float64, the smallest-id keyframe(s) held fixed, and
-solved with a dense Cholesky (torch, small systems) or a sparse LU on the block matrix (SciPy); a failed
-factorisation gives a zero step. Poses are updated with the left retraction ``T <- Exp(delta)·T``.
+solved with a dense Cholesky (torch, small systems) or SciPy's sparse LU in symmetric mode
+(:mod:`backend.normal_equations`); a failed factorisation gives a zero step. Poses are updated with the left
+retraction ``T <- Exp(delta)·T``; during a solve they are kept in float64.
 
-How it is fast (eager PyTorch, no custom kernels): every directed edge's correspondences are cut into rows of at most
-``segment_pixels`` (padded with zero quality), so all edges batch alike; the row layout is built once per
-:class:`~backend.graph.Correspondences` object and cached on it. Per solve, the pointmap data of every row is gathered
-once (``_Static``). Per iteration and chunk of rows (``chunk_pixels``, sized for the L2 cache), the residual,
-the robust sqrt-weights and the weighted Jacobian rows are written with ``out=`` into buffers allocated once per solve
-(``_Workspace``; zero Jacobian entries are never rewritten), and one batched product ``[A; b][A; b]^T`` per row gives
-``H``, ``g`` and the cost together. Rows are summed into edges with ``index_add_``; the block positions of the global
-system are fixed per solve. ``tests/backend/reference_solver.py`` keeps the first implementation; the tests check
-that both give the same normal equations and poses.
+How it is fast (eager PyTorch, no custom kernels), per solve of ~400k correspondences (100 keyframes, 1024 per
+directed edge) on one CPU core: ~90 % of an iteration is the per-correspondence work of :mod:`backend.rows`. Every
+directed edge's correspondences are cut into rows of at most ``segment_pixels`` slots, so all edges batch alike; the
+row layout (and constants derived from the frozen match qualities) is built once per
+:class:`~backend.graph.Correspondences` object and cached on it. Per solve, the pointmap data of every slot is
+gathered once and a :class:`~backend.rows.RowProgram` binds, per chunk of ``chunk_pixels`` slots, every ``out=``
+call of an iteration to views of buffers allocated once; an iteration then runs those calls and two batched Gram
+products per row (the wide rows without a scale column, the narrow row with 4 columns), sums rows into edges with
+one ``index_add_`` and scatters them into the global system through a pattern fixed per solve. The small pose
+arithmetic (relative poses, adjoints, retraction) is NumPy float64 (:mod:`backend.posemath`).
+``tests/backend/reference_solver.py`` keeps the first implementation; the tests check that both give the same
+normal equations and poses.
 
 Shapes: ``poses [N, 8]`` (``T_world_cam`` per keyframe id), ``points [N, HW, 3]`` (canonical pointmaps, each in its
 own camera frame, linear pixel index ``u + W·v``), ``conf [N, HW]`` (average confidences). Keyframe ids index these

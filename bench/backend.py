@@ -10,9 +10,10 @@ keyframe, 10 % of matches invalid, 1 % multiplicative noise on the pointmaps. Po
 exactly ``--iters`` iterations (no early exit, so that figures are comparable) on the graph's capped
 correspondences (``graph.correspondences(max_per_edge=...)``, what the backend passes). ``ms/opt`` is the best of
 ``--repeats`` solves: each gathers the pointmap data again (as every backend solve does) but reuses the row layout
-built by the first (the backend rebuilds it, ~10-25 ms, whenever an edge was added); ``cold`` is the first solve
-(layout and first-use costs). ``dev_vs_all`` is the largest pose difference (``|log(T_all^-1 T_capped)|``, max over
-components) between a capped solve and the all-correspondence solve; ``err_gt`` the same against the truth.
+built by the first; ``fresh`` is one more solve on a copy of the correspondences without that layout, i.e. what a
+backend solve costs right after an edge was added (the layout and its constants are rebuilt). ``dev_vs_all`` is the
+largest pose difference (``|log(T_all^-1 T_capped)|``, max over components) between a capped solve and the
+all-correspondence solve; ``err_gt`` the same against the truth.
 
     python bench/backend.py                       # 128x96 and 512x384, caps 1024 and 2048
     python bench/backend.py --sizes 128x96 --keyframes 50 100 200 --max-pixels 1024 2048 --threads 1
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32")
-    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'cold':>9} "
+    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'fresh':>9} "
           f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}"
           + (f" {'ref_ms':>9} {'speedup':>8} {'ref_diff':>9}" if args.reference else ""))
     for (w, h) in args.sizes:
@@ -104,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
                 cap = None if mp == "all" else int(mp)
                 corr = sg.graph.correspondences(max_per_edge=cap)
                 cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
-                r, best, cold = _timed(solve, init, pts, conf, corr, cfg, args.repeats, dev)
+                r, best, _ = _timed(solve, init, pts, conf, corr, cfg, args.repeats, dev)
+                _, fresh, _ = _timed(solve, init, pts, conf, replace(corr, cache={}), cfg, 1, dev)
                 n_corr = int(corr.k.numel())
                 T = r.poses.double().cpu()
                 err = float(sim3.log(sim3.relative(T, sg.poses_gt.double())).abs().max())
@@ -122,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                     diff = float(sim3.log(sim3.relative(rr.poses.double().cpu(), T)).abs().max())
                     extra = f" {rbest * 1e3:>9.1f} {rbest / best:>7.1f}x {diff:>9.1e}"
                 print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
-                      f"{cold * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}{extra}",
+                      f"{fresh * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}{extra}",
                       flush=True)
             del sg, pts, conf
     return 0
