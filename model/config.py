@@ -21,6 +21,7 @@ DEPTH_MODES = ("exp", "square", "linear")
 CONF_MODES = ("exp", "sigmoid")
 DESC_MODES = ("norm", "linear")
 HEAD_TYPES = ("catmlp+dpt",)
+DESC_UPSAMPLE = ("shuffle", "bilinear")
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,11 @@ class MASt3RConfig:
     image whose features are fused into the descriptors (:mod:`model.pixel_branch`); 0 = off (official head)."""
     pixel_branch_dpt: bool = False
     """Demo-only, with ``pixel_branch > 0``: also add a 1x1 projection of the branch to the DPT's raw output."""
+    desc_upsample: str = "shuffle"
+    """How token-level local features reach the pixels: ``shuffle`` (official: the MLP emits ``16 x 16`` values
+    per token, pixel-shuffled) or, demo-only with ``pixel_branch > 0``, ``bilinear`` (the MLP emits
+    ``pixel_branch`` features per token, upsampled bilinearly; no per-sub-pixel weights, so the descriptors
+    cannot encode the position inside a patch)."""
     prompt_mode: str = "vpt"
     """How visual prompts enter the encoder: ``vpt`` (paper Eq. 1, prompt i before block i) or ``t3r``
     (Test3R's published code, off by one; kept for comparison)."""
@@ -118,6 +124,10 @@ class MASt3RConfig:
             problems.append(f"pixel_branch must be an integer >= 0 (0 = off), got {self.pixel_branch!r}")
         elif self.pixel_branch_dpt and self.pixel_branch == 0:
             problems.append("pixel_branch_dpt needs pixel_branch > 0 (the branch width)")
+        if self.desc_upsample not in DESC_UPSAMPLE:
+            problems.append(f"desc_upsample {self.desc_upsample!r} must be one of {DESC_UPSAMPLE}")
+        elif self.desc_upsample == "bilinear" and not self.pixel_branch:
+            problems.append("desc_upsample 'bilinear' needs pixel_branch > 0 (the branch supplies pixel detail)")
         if self.mlp_ratio <= 0 or self.local_mlp_ratio <= 0 or self.norm_eps <= 0 or self.rope_base <= 0:
             problems.append("mlp_ratio, local_mlp_ratio, norm_eps and rope_base must be positive")
         if problems:

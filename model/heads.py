@@ -5,6 +5,9 @@ output (after ``enc_norm``), index k the output of decoder block k (the last one
 - DPT on ``decout[hooks]`` -> xyz (3) + confidence logit (1) per pixel.
 - Local-feature MLP on ``cat(decout[0], decout[L])`` -> per token ``(desc_dim + two_confs) * 16 * 16`` values,
   pixel-shuffled by 16 (output channel c at pixel (16y+i, 16x+j) is input channel c*256 + i*16 + j).
+- Demo-only (``pixel_branch > 0``, :mod:`model.pixel_branch`): the local features are fused with full-resolution
+  image features; with ``desc_upsample="bilinear"`` the MLP emits ``pixel_branch`` values per token, upsampled
+  bilinearly instead of pixel-shuffled.
 Post-processing turns the raw channels into points (camera frame of view 1, metres for the metric checkpoint),
 confidences, unit descriptors and descriptor confidences.
 """
@@ -64,10 +67,12 @@ class CatMLPDPTHead(nn.Module):
         self.dpt = DPT(token_dims=(ed, dd, dd, dd), layer_dims=tuple(cfg.dpt_layer_dims),
                        feature_dim=cfg.dpt_feature_dim, last_dim=cfg.dpt_last_dim, num_channels=4)
         in_dim = ed + dd
-        out_dim = (cfg.desc_dim + int(cfg.two_confs)) * cfg.patch_size ** 2
+        n_desc = cfg.desc_dim + int(cfg.two_confs)
+        bilinear = cfg.desc_upsample == "bilinear"
+        out_dim = cfg.pixel_branch if bilinear else n_desc * cfg.patch_size ** 2
         self.head_local_features = Mlp(in_dim, int(cfg.local_mlp_ratio * in_dim), out_dim)
         if cfg.pixel_branch:  # demo-only modules (model.pixel_branch); absent in the official layout
-            self.local_fuse = LocalFuse(cfg.desc_dim + int(cfg.two_confs), cfg.pixel_branch)
+            self.local_fuse = LocalFuse(n_desc, cfg.pixel_branch, n_local=cfg.pixel_branch if bilinear else n_desc)
             if cfg.pixel_branch_dpt:
                 self.dpt_fuse = DPTFuse(cfg.pixel_branch)
 
@@ -91,7 +96,10 @@ class CatMLPDPTHead(nn.Module):
         feats = self.head_local_features(torch.cat((decout[0], decout[-1]), dim=-1))  # [B, N, C*p*p]
         b = feats.shape[0]
         feats = feats.transpose(1, 2).reshape(b, -1, ht, wt)
-        local = F.pixel_shuffle(feats, self.cfg.patch_size)
+        if self.cfg.desc_upsample == "bilinear":
+            local = F.interpolate(feats, scale_factor=self.cfg.patch_size, mode="bilinear", align_corners=False)
+        else:
+            local = F.pixel_shuffle(feats, self.cfg.patch_size)
         if self.cfg.pixel_branch:
             self._check_pixels(pixels)
             local = self.local_fuse(local, pixels)

@@ -9,6 +9,11 @@ pixels, a strong bottleneck for a small trunk trained from scratch. The branch a
 - :class:`LocalFuse` (one per head): the pixel-shuffled local-feature MLP output ``[B, desc_dim + two_confs, H,
   W]`` concatenated with the stem features, then a two-layer 1x1 projection (hidden width ``C``, ReLU) back to
   ``desc_dim + two_confs`` channels (descriptor + its confidence logit).
+- With ``desc_upsample="bilinear"`` the local-feature MLP emits ``C`` features per token, upsampled bilinearly
+  to the pixels before the fuse: no weights depend on the position inside a patch, so the descriptors cannot
+  encode it (with the pixel-shuffled MLP a small-motion pair is matched by "same position inside the patch", a
+  shortcut that the first demo-pix run fell into: its descriptors repeated with a 16 px period, independent of
+  the image).
 - :class:`DPTFuse` (one per head, with ``pixel_branch_dpt``): a 1x1 convolution of the stem features added to the
   DPT's four raw output channels (xyz, confidence logit); zero-initialised, so it starts as the plain DPT.
 
@@ -39,11 +44,15 @@ class PixelStem(nn.Module):
 
 
 class LocalFuse(nn.Module):
-    """``cat(local [B, n_out, H, W], pixels [B, width, H, W])`` -> 1x1, ReLU, 1x1 -> ``[B, n_out, H, W]``."""
+    """``cat(local [B, n_local, H, W], pixels [B, width, H, W])`` -> 1x1, ReLU, 1x1 -> ``[B, n_out, H, W]``.
 
-    def __init__(self, n_out: int, width: int) -> None:
+    ``n_local`` defaults to ``n_out`` (the pixel-shuffled descriptor channels); with ``desc_upsample="bilinear"``
+    it is the per-token feature width upsampled to the pixels.
+    """
+
+    def __init__(self, n_out: int, width: int, *, n_local: int | None = None) -> None:
         super().__init__()
-        self.hidden = nn.Conv2d(n_out + width, width, 1)
+        self.hidden = nn.Conv2d((n_out if n_local is None else n_local) + width, width, 1)
         self.out = nn.Conv2d(width, n_out, 1)
 
     def forward(self, local: Tensor, pixels: Tensor) -> Tensor:

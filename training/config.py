@@ -20,6 +20,10 @@ class TrainConfig:
     init_weights: str | None = None
     """Start from these network weights (e.g. the bundled ``model/weights/demo.safetensors``) with a fresh
     optimizer state; ignored when ``out/last.pt`` exists (then the run resumes exactly)."""
+    init_from: str | None = None
+    """Partial initialisation of a new ``preset`` network: copy every tensor of this checkpoint (``last.pt`` or
+    ``.safetensors``) whose name and shape match, keep the fresh initialisation elsewhere (e.g. a changed head);
+    fresh optimizer state. Ignored when ``out/last.pt`` exists; not together with ``init_weights``."""
     steps: int = 20000
     """Total optimizer steps of the schedule."""
     batch: int = 16
@@ -88,5 +92,7 @@ class TrainConfig:
             problems.append("threads must be positive")
         if self.desc_weight < 0 or self.desc_samples <= 0 or self.temperature <= 0:
             problems.append("desc_weight >= 0, desc_samples > 0 and temperature > 0 are required")
+        if self.init_from and self.init_weights:
+            problems.append("give at most one of init_weights and init_from")
         if problems:
             raise ValueError("invalid training config: " + "; ".join(problems))

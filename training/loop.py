@@ -53,6 +53,23 @@ def build_trainable(cfg: MASt3RConfig, *, seed: int, device: torch.device | str)
     return net.to(device).requires_grad_(True).train()
 
 
+def _checkpoint_tensors(path: str) -> dict[str, torch.Tensor]:
+    """The network tensors of a training checkpoint (``.pt``) or an Online3R ``.safetensors`` file."""
+    if path.endswith(".pt"):
+        return load_train_checkpoint(path)["model"]
+    return read_checkpoint(path)[1]
+
+
+def copy_matching(net: nn.Module, state: dict[str, torch.Tensor]) -> tuple[int, int]:
+    """Copy into ``net`` every entry of ``state`` whose name and shape match; returns (copied, net's entries)."""
+    own = net.state_dict()
+    hits = {k: v for k, v in state.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    with torch.no_grad():
+        for k, v in hits.items():
+            own[k].copy_(v.to(own[k].dtype))
+    return len(hits), len(own)
+
+
 def param_groups(net: nn.Module, weight_decay: float) -> list[dict]:
     """AdamW groups: decay for weight matrices/kernels, none for biases, norms and other 1-D parameters."""
     decay, no_decay = [], []
@@ -121,6 +138,9 @@ def train(cfg: TrainConfig) -> dict:
         else:
             net = build_trainable(train_preset(cfg.preset), seed=cfg.seed, device="cpu")
             origin = f"new {cfg.preset} network (seed {cfg.seed})"
+            if cfg.init_from:
+                copied, total = copy_matching(net, _checkpoint_tensors(cfg.init_from))
+                origin += f", {copied} of {total} tensors copied from {cfg.init_from} (fresh optimizer state)"
         net = net.to(device).requires_grad_(True).train()
         optimizer = torch.optim.AdamW(param_groups(net, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
     if cfg.amp and device.type == "cuda":

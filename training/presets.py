@@ -5,7 +5,9 @@
   slim local-feature MLP; sized so that one pair at 128x96 costs a few tens of milliseconds on one CPU core.
   Its prompt width (``enc_embed_dim``) is 192.
 - ``demo-pix``: ``demo`` plus the demo-only full-resolution pixel branch (``pixel_branch=16``,
-  :mod:`model.pixel_branch`) fused into the descriptors; ``demo-pix-dpt`` also feeds it to the DPT output.
+  :mod:`model.pixel_branch`) fused into the descriptors; ``demo-pix-dpt`` also feeds it to the DPT output;
+  ``demo-pixb`` upsamples the token-level local features bilinearly instead of pixel-shuffling them
+  (``desc_upsample="bilinear"``).
 - ``demo-tiny``: a smaller trunk for smoke tests of the training pipeline (``demo-tiny-pix``: with the branch).
 
 These are plain :class:`model.MASt3RConfig` values (the pixel branch is a config flag of the same model code), so
@@ -31,6 +33,7 @@ TRAIN_PRESETS: dict[str, MASt3RConfig] = {
     "demo": _DEMO,
     "demo-pix": replace(_DEMO, pixel_branch=16),
     "demo-pix-dpt": replace(_DEMO, pixel_branch=16, pixel_branch_dpt=True),
+    "demo-pixb": replace(_DEMO, pixel_branch=16, desc_upsample="bilinear"),
     "demo-tiny": _TINY,
     "demo-tiny-pix": replace(_TINY, pixel_branch=8, pixel_branch_dpt=True),
 }

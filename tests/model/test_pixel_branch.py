@@ -155,3 +155,21 @@ def test_gradients_reach_the_branch_when_training():
     (v1.desc[..., 0].sum() + v2.pts3d.sum()).backward()
     assert net.pixel_stem.conv1.weight.grad is not None and net.pixel_stem.conv1.weight.grad.abs().sum() > 0
     assert net.downstream_head2.dpt_fuse.proj.weight.grad.abs().sum() > 0
+
+
+def test_bilinear_descriptors_cannot_encode_the_position_inside_a_patch():
+    """A constant image: the pixel-shuffled head still paints a 16-px pattern, the bilinear one cannot."""
+    img = torch.full((1, 3, 64, 96), 0.3)
+    shuffle = _net(replace(TINY, pixel_branch=8))
+    bilinear = _net(replace(TINY, pixel_branch=8, desc_upsample="bilinear"))
+    assert bilinear.downstream_head1.head_local_features.fc2.out_features == 8
+    d_s = shuffle.pair(img, img)[0].desc[0]
+    d_b = bilinear.pair(img, img)[0].desc[0]
+    assert d_b.shape == (64, 96, TINY.desc_dim)
+    a, b = (24, 40), (29, 47)  # interior pixels (away from the 9-px stem borders) at other sub-patch positions
+    assert not torch.allclose(d_s[a], d_s[b], atol=1e-3)
+    assert torch.allclose(d_b[a], d_b[b], atol=1e-5)
+    with pytest.raises(ConfigError, match="desc_upsample 'bilinear' needs pixel_branch"):
+        replace(TINY, desc_upsample="bilinear")
+    with pytest.raises(ConfigError, match="desc_upsample 'nearest' must be one of"):
+        replace(TINY, pixel_branch=8, desc_upsample="nearest")

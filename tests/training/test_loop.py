@@ -1,5 +1,6 @@
 import json
 
+import pytest
 import torch
 
 from model.checkpoint import load_checkpoint
@@ -57,3 +58,18 @@ def test_export_round_trips_through_the_model_loader_and_training_restarts_from_
         assert torch.allclose(v, net.state_dict()[k].half().float()), k
     again = train(_cfg(tiny_pool, tmp_path / "e", 1, init_weights=str(w)))
     assert "fresh optimizer" in again["origin"]
+
+
+def test_init_from_copies_the_matching_tensors_into_a_new_preset(tiny_pool, tmp_path):
+    train(_cfg(tiny_pool, tmp_path / "a", 1))
+    src = load_train_checkpoint(tmp_path / "a" / "last.pt")["model"]
+    out = train(TrainConfig(pool=str(tiny_pool), out=str(tmp_path / "b"), preset="demo-tiny-pix", steps=1, batch=2,
+                            warmup=0, lr=1e-12, desc_samples=16, progress=False,
+                            init_from=str(tmp_path / "a" / "last.pt")))
+    assert "tensors copied from" in out["origin"]
+    got = load_train_checkpoint(tmp_path / "b" / "last.pt")["model"]
+    assert any(k.startswith("pixel_stem.") for k in got)
+    key = "enc_blocks.0.attn.qkv.weight"
+    assert torch.allclose(got[key], src[key], atol=1e-6)  # copied (a 1e-12 step leaves it in place)
+    with pytest.raises(ValueError, match="at most one of init_weights and init_from"):
+        TrainConfig(init_weights="a.safetensors", init_from="b.pt")
