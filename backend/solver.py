@@ -18,7 +18,7 @@ solved with a dense Cholesky (torch, small systems) or SciPy's sparse LU in symm
 retraction ``T <- Exp(delta)·T``; during a solve they are kept in float64.
 
 How it is fast (eager PyTorch, no custom kernels), per solve of ~400k correspondences (100 keyframes, 1024 per
-directed edge) on one CPU core: ~90 % of an iteration is the per-correspondence work of :mod:`backend.rows`. Every
+directed edge) on one CPU core: ~80 % of an iteration is the per-correspondence work of :mod:`backend.rows`. Every
 directed edge's correspondences are cut into rows of at most ``segment_pixels`` slots, so all edges batch alike; the
 row layout (and constants derived from the frozen match qualities) is built once per
 :class:`~backend.graph.Correspondences` object and cached on it. Per solve, the pointmap data of every slot is
