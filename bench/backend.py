@@ -53,17 +53,17 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _timed(fn, init, pts, conf, corr, cfg, repeats, dev):  # noqa: ANN001, ANN202
+def _timed(fn, init, pts, conf, corr, cfg, repeats, dev, clock=time.perf_counter):  # noqa: ANN001, ANN202
     """``(result, best seconds, first seconds)`` of ``repeats`` solves."""
     best, cold, r = float("inf"), None, None
     for _ in range(max(repeats, 1)):
         if dev.type == "cuda":
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0 = clock()
         r = fn(poses=init, points=pts, conf=conf, corr=corr, config=cfg)
         if dev.type == "cuda":
             torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
         cold = best if cold is None else cold
     return r, best, cold
 
@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     ap.add_argument("--reference", action="store_true", help="also time the first solver (see above)")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="wall time, or this process's CPU time (steadier on a shared machine with --threads 1)")
     args = ap.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -88,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         print("bench/backend.py: --device cuda but CUDA is not available", file=sys.stderr)
         return 2
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
-    print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32")
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32; "
+          f"{args.clock} clock")
     print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'fresh':>9} "
           f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}"
           + (f" {'ref_ms':>9} {'speedup':>8} {'ref_diff':>9}" if args.reference else ""))
@@ -105,8 +109,8 @@ def main(argv: list[str] | None = None) -> int:
                 cap = None if mp == "all" else int(mp)
                 corr = sg.graph.correspondences(max_per_edge=cap)
                 cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
-                r, best, _ = _timed(solve, init, pts, conf, corr, cfg, args.repeats, dev)
-                _, fresh, _ = _timed(solve, init, pts, conf, replace(corr, cache={}), cfg, 1, dev)
+                r, best, _ = _timed(solve, init, pts, conf, corr, cfg, args.repeats, dev, clock)
+                _, fresh, _ = _timed(solve, init, pts, conf, replace(corr, cache={}), cfg, 1, dev, clock)
                 n_corr = int(corr.k.numel())
                 T = r.poses.double().cpu()
                 err = float(sim3.log(sim3.relative(T, sg.poses_gt.double())).abs().max())
@@ -120,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
                     from tests.backend import reference_solver
 
                     rcfg = replace(cfg, chunk_pixels=131_072, dense_solve_max=1400)
-                    rr, rbest, _ = _timed(reference_solver.solve, init, pts, conf, corr, rcfg, args.repeats, dev)
+                    rr, rbest, _ = _timed(reference_solver.solve, init, pts, conf, corr, rcfg, args.repeats, dev,
+                                          clock)
                     diff = float(sim3.log(sim3.relative(rr.poses.double().cpu(), T)).abs().max())
                     extra = f" {rbest * 1e3:>9.1f} {rbest / best:>7.1f}x {diff:>9.1e}"
                 print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "

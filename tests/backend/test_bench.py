@@ -23,7 +23,7 @@ def bench():
 
 def test_tiny_run_with_reference(bench, capsys):
     rc = bench.main(["--sizes", "16x12", "--keyframes", "6", "--max-pixels", "all", "40", "--iters", "3",
-                     "--repeats", "1", "--threads", "1", "--reference"])
+                     "--repeats", "1", "--threads", "1", "--reference", "--clock", "cpu"])
     out = capsys.readouterr().out.strip().splitlines()
     assert rc == 0
     assert "ms/opt" in out[1] and "ref_ms" in out[1]
