@@ -19,6 +19,7 @@ all-correspondence solve; ``err_gt`` the same against the truth.
     python bench/backend.py --sizes 128x96 --keyframes 50 100 200 --max-pixels 1024 2048 --threads 1
     python bench/backend.py --device cuda --sizes 512x384
     python bench/backend.py --reference --max-pixels 1024 2048   # also the first solver, side by side
+    python bench/backend.py --threads 1 --clock cpu              # CPU time: steadier when others share the CPU
 
 ``--reference`` times the first implementation (``tests/backend/reference_solver.py``, with its own defaults:
 131072-correspondence chunks, dense Cholesky up to 1400 unknowns) on the same problem right after the fast one and
