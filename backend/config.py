@@ -40,7 +40,7 @@ class SolverConfig:
     segment_pixels: int = 1024
     """Each directed edge's correspondences are cut into rows of at most this many (padded); rows are the unit of
     batching, so long and short edges batch alike."""
-    chunk_pixels: int = 16_384
+    chunk_pixels: int = 8192
     """Correspondences (rows x segment) processed at once when building the normal equations; small enough that
     the working buffers stay in the CPU's L2 cache, large enough to amortise per-operation overhead."""
     cache_bytes: int = 1 << 30

@@ -254,14 +254,15 @@ def _ray_calls(sR: torch.Tensor, t: torch.Tensor, st: Static, buf: dict[str, tor
                G7: torch.Tensor, G5: torch.Tensor) -> list[Callable[[], object]]:
     """Calls that write ``G7 = Aw·Aw^T`` and ``G5 = An·An^T`` of ``Rc`` rows (ray + distance residuals)."""
     S = st.Xj.shape[2]
-    P, RD, E, SW, inv, a, ar, nr = (buf[n][:Rc] for n in ("P", "RD", "E", "SW", "inv", "a", "ar", "nr"))
+    P, RD, E, SW, inv = (buf[n][:Rc] for n in ("P", "RD", "E", "SW", "inv"))
+    a, ar = P, E[:, :3]  # aliases (smaller working set): P and E are no longer needed when these are formed
     Aw_full, An_full = buf["Aw"][:Rc], buf["An"][:Rc]
     Aw, An = Aw_full[..., :S], An_full[..., :S]
     d, r = RD[:, 3], RD[:, :3]
     w = SW[:, :3]
     T3, ROT, EROW = Aw[:, 0:3], Aw[:, 3:6], Aw[:, 6]  # [Rc, col, c, S], c = ray component
     Aw2 = Aw_full.view(Rc, 7, -1)
-    m = torch.mul
+    m, neg = torch.mul, torch.Tensor.neg_
     return [
         partial(torch.bmm, sR, st.Xj, out=P), partial(torch.Tensor.add_, P, t),  # P = sR·X_j + t
         partial(m, P[:, 0], P[:, 0], out=d), partial(torch.Tensor.addcmul_, d, P[:, 1], P[:, 1]),
@@ -271,18 +272,20 @@ def _ray_calls(sR: torch.Tensor, t: torch.Tensor, st: Static, buf: dict[str, tor
         partial(torch.sub, RD, st.meas, out=E),  # e = (r - r_i, |P| - |X_i|)
         partial(torch.abs, E, out=SW), partial(torch.maximum, SW, st.ks, out=SW),
         partial(torch.Tensor.rsqrt_, SW), partial(torch.Tensor.mul_, SW, st.c1),  # sqrt(w)
-        # Ray rows, stored negated: -sqrt(w_c)·[(delta_ca - r_c r_a)/|P|, -[r]x row c, e_c].
-        partial(m, E[:, :3], w, out=EROW), partial(torch.Tensor.neg_, EROW),
+        # Residual entries first (then E is free). Ray rows are stored negated:
+        # -sqrt(w_c)·[(delta_ca - r_c r_a)/|P|, -[r]x row c, e_c]; the distance row is sqrt(w_d)·[r^T, 0, |P|, e_d].
+        partial(m, E[:, :3], w, out=EROW), partial(neg, EROW),
+        partial(m, E[:, 3], SW[:, 3], out=An[:, 4]),
         partial(m, w, inv, out=a), partial(m, a, r, out=ar),
         partial(m, r[:, :, None], ar[:, None], out=T3),
         partial(torch.Tensor.sub_, torch.diagonal(T3, dim1=1, dim2=2), a.transpose(1, 2)),
-        partial(torch.neg, r, out=nr),
-        partial(m, nr[:, 2], w[:, 0], out=ROT[:, 1, 0]), partial(m, r[:, 1], w[:, 0], out=ROT[:, 2, 0]),
-        partial(m, r[:, 2], w[:, 1], out=ROT[:, 0, 1]), partial(m, nr[:, 0], w[:, 1], out=ROT[:, 2, 1]),
-        partial(m, nr[:, 1], w[:, 2], out=ROT[:, 0, 2]), partial(m, r[:, 0], w[:, 2], out=ROT[:, 1, 2]),
-        # Distance row: sqrt(w_d)·[r^T, 0, |P|, e_d] over (tau, sigma, e).
+        partial(m, r[:, 2], w[:, 0], out=ROT[:, 1, 0]), partial(neg, ROT[:, 1, 0]),
+        partial(m, r[:, 1], w[:, 0], out=ROT[:, 2, 0]),
+        partial(m, r[:, 2], w[:, 1], out=ROT[:, 0, 1]),
+        partial(m, r[:, 0], w[:, 1], out=ROT[:, 2, 1]), partial(neg, ROT[:, 2, 1]),
+        partial(m, r[:, 1], w[:, 2], out=ROT[:, 0, 2]), partial(neg, ROT[:, 0, 2]),
+        partial(m, r[:, 0], w[:, 2], out=ROT[:, 1, 2]),
         partial(m, r, SW[:, 3:4], out=An[:, 0:3]), partial(m, d, SW[:, 3], out=An[:, 3]),
-        partial(m, E[:, 3], SW[:, 3], out=An[:, 4]),
         partial(torch.bmm, Aw2, Aw2.transpose(1, 2), out=G7),
         partial(torch.bmm, An_full, An_full.transpose(1, 2), out=G5),
     ]
@@ -352,7 +355,7 @@ def _buffers(mode: Mode, rows: int, S: int, dtype: torch.dtype, device: torch.de
            "Aw": torch.zeros(rows, 7, nw, S + PAD, dtype=dtype, device=device),
            "An": torch.zeros(rows, 5, S + PAD, dtype=dtype, device=device)}
     if mode.name == "ray":
-        buf.update(RD=e(4, S), inv=e(1, S), a=e(3, S), ar=e(3, S), nr=e(3, S))
+        buf.update(RD=e(4, S), inv=e(1, S))
     else:
         buf.update(iz=e(1, S), lz=e(1, S), XY=e(2, S), UV=e(2, S), t2=e(2, S), xy=e(1, S),
                    ok=e(1, S, dt=torch.bool), ok2=e(2, S, dt=torch.bool))
