@@ -14,7 +14,8 @@ two candidate scores, or a cost and its acceptance threshold, differ only by flo
 counts the differing matches). A backend that fails to compile (e.g. no C++ compiler for ``inductor``) is reported
 once with :mod:`warnings` and the eager kernel is used instead.
 
-Shapes are dynamic (one compilation per backend and process covers every image size and chunk).
+The first input shape is compiled for that shape (a tracker sees one image size); a second shape makes torch
+recompile once with dynamic shapes, which then covers every size (the dynamic kernel is about half as fast).
 """
 
 from __future__ import annotations
@@ -126,7 +127,8 @@ def projective_step(img: torch.Tensor, t: torch.Tensor, state: torch.Tensor, wid
 
 
 def run_compiled(fn: Callable, backend: str, *args, **kwargs):
-    """Run ``torch.compile(fn, backend=backend, dynamic=True)`` (built once per process and backend).
+    """Run ``torch.compile(fn, backend=backend)`` (built once per process and backend; the first shape is compiled
+    static, a second one triggers one dynamic-shape recompilation: static kernels are ~2x faster here).
 
     On any failure to build or compile (unknown backend, no C++ compiler, ...) warn once, remember it and return
     None: the caller then runs its eager kernel.
@@ -136,7 +138,7 @@ def run_compiled(fn: Callable, backend: str, *args, **kwargs):
         return None
     try:
         if key not in _CACHE:
-            _CACHE[key] = torch.compile(fn, dynamic=True, backend=backend)
+            _CACHE[key] = torch.compile(fn, backend=backend)
         return _CACHE[key](*args, **kwargs)
     except Exception as exc:  # noqa: BLE001 - any compiler/toolchain failure means: use the eager kernel
         _CACHE[key] = None

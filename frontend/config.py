@@ -93,6 +93,10 @@ class TrackingConfig:
     """How new pointmaps are fused into a keyframe's canonical map (see frontend.fusion)."""
     filtering_score: Literal["median", "mean"] = "median"
     """Score of a pointmap's confidence for filtering_mode='best_score'."""
+    subsample: int = 1
+    """Gauss-Newton uses the keyframe pixels on every subsample-th row and column only (subsample² times fewer
+    residuals, a numerics-changing speed option); 1 = all pixels (MASt3R-SLAM). The match-fraction failure test
+    and the keyframe rule still see every pixel."""
 
     def __post_init__(self) -> None:
         if self.filtering_mode not in FILTERING_MODES:
@@ -103,6 +107,8 @@ class TrackingConfig:
                                       f"got {self.filtering_score!r}")
         if self.max_iters < 1:
             raise FrontendConfigError(f"tracking.max_iters must be >= 1, got {self.max_iters}")
+        if self.subsample < 1:
+            raise FrontendConfigError(f"tracking.subsample must be >= 1, got {self.subsample}")
         for name in ("sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber"):
             if getattr(self, name) <= 0:
                 raise FrontendConfigError(f"tracking.{name} must be > 0, got {getattr(self, name)}")

@@ -28,7 +28,7 @@ from frontend.fusion import MapState, fuse, init_map
 from frontend.keyframes import Frame, Keyframe, KeyframeStore, KeyframeStoreLike
 from frontend.matching import match, match_quality
 from frontend.predictor import Prediction, Predictor
-from frontend.tracking import GNResult, TrackStatus, optimize_sim3
+from frontend.tracking import GNResult, TrackStatus, optimize_sim3, subsample_mask
 from geometry import sim3
 from geometry.camera import Intrinsics
 from geometry.rays import constrain_to_rays
@@ -117,6 +117,7 @@ class Tracker:
         self._warm: torch.Tensor | None = None
         self._last: FrameTrack | None = None
         self._reloc: tuple[Frame, MapState] | None = None
+        self._sample: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ public API
     def step(self, frame: Frame) -> FrameResult:
@@ -230,8 +231,13 @@ class Tracker:
         Ck = kf.average_conf()
         valid_opt = valid_match & (Cf > tcfg.C_conf) & (Ck > tcfg.C_conf) & (Qk > tcfg.Q_conf)
         valid_kf = valid_match & (Qk > tcfg.Q_conf)
+        sample = None
+        if tcfg.subsample > 1:
+            if self._sample is None or self._sample.shape[0] != H * W:
+                self._sample = subsample_mask(H, W, tcfg.subsample, device=idx.device)
+            sample = self._sample
         gn = optimize_sim3(Xf, Xk_map, Qk, valid_opt, T_init, config=tcfg,
-                           mode="calib" if cfg.use_calib else "ray", K=self.K)
+                           mode="calib" if cfg.use_calib else "ray", K=self.K, sample=sample)
         seen = torch.zeros(H * W, dtype=torch.bool, device=idx.device)
         seen[idx[valid_match]] = True
         match_frac = float(valid_kf.float().mean())

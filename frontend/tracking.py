@@ -37,6 +37,7 @@ __all__ = [
     "optimize_sim3",
     "ray_dist_residuals",
     "pixel_logdepth_residuals",
+    "subsample_mask",
 ]
 
 
@@ -212,7 +213,8 @@ def _gn_step(r: torch.Tensor, J: torch.Tensor, sqrt_info: torch.Tensor, huber: f
 
 
 def optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: torch.Tensor, T_init: torch.Tensor, *,
-                  config: TrackingConfig | None = None, mode: str = "ray", K: Intrinsics | None = None) -> GNResult:
+                  config: TrackingConfig | None = None, mode: str = "ray", K: Intrinsics | None = None,
+                  sample: torch.Tensor | None = None) -> GNResult:
     """Estimate ``T_kf_frame`` from matched points (see module docstring).
 
     ``Xf [N, 3]`` frame points matched to each keyframe pixel (frame coords), ``Xk [N, 3]`` keyframe points
@@ -220,12 +222,24 @@ def optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: to
     ``Q [N]`` match qualities (information weights), ``valid [N]`` bool gate, ``T_init [8]`` initial guess.
     The normal equations are formed from a channel-major ``[7, R·N]`` weighted Jacobian with one GEMM (the
     straightforward per-row form, ``_optimize_sim3(..., fast=False)``, is kept as the tests' reference).
+    ``sample [N]`` bool (optional) restricts the residuals to those pixels *after* the ``min_match_frac`` test on
+    ``valid`` (see ``TrackingConfig.subsample`` and :func:`subsample_mask`).
     """
-    return _optimize_sim3(Xf, Xk, Q, valid, T_init, config=config, mode=mode, K=K, fast=True)
+    return _optimize_sim3(Xf, Xk, Q, valid, T_init, config=config, mode=mode, K=K, fast=True, sample=sample)
+
+
+def subsample_mask(height: int, width: int, step: int, *, device: torch.device | str | None = None) -> torch.Tensor:
+    """``[H*W]`` bool: True on every ``step``-th row and column (``u % step == 0 and v % step == 0``)."""
+    if step < 1:
+        raise FrontendError(f"tracking: subsample step must be >= 1, got {step}")
+    m = torch.zeros((height, width), dtype=torch.bool, device=device)
+    m[::step, ::step] = True
+    return m.reshape(-1)
 
 
 def _optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: torch.Tensor, T_init: torch.Tensor,
-                   *, config: TrackingConfig | None, mode: str, K: Intrinsics | None, fast: bool) -> GNResult:
+                   *, config: TrackingConfig | None, mode: str, K: Intrinsics | None, fast: bool,
+                   sample: torch.Tensor | None = None) -> GNResult:
     """:func:`optimize_sim3`; ``fast=False`` runs the straightforward reference form of every iteration.
 
     ``Xf [N, 3]`` frame points matched to each keyframe pixel (frame coords), ``Xk [N, 3]`` keyframe points
@@ -247,6 +261,10 @@ def _optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: t
     if N == 0 or valid_frac < cfg.min_match_frac:
         return GNResult(T=T, status=TrackStatus.TOO_FEW_MATCHES, iters=0, converged=False, cost=float("nan"),
                         valid_frac=valid_frac)
+    if sample is not None:
+        if sample.shape != (N,):
+            raise FrontendError(f"tracking: sample must be [N] = [{N}], got {tuple(sample.shape)}")
+        valid = valid & sample
     sq = torch.sqrt(torch.clamp(Q, min=0.0)) * valid.to(Q.dtype)
     if mode == "ray":
         sqrt_info = torch.stack([sq / cfg.sigma_ray] * 3 + [sq / cfg.sigma_dist])

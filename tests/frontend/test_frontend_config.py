@@ -21,6 +21,8 @@ def test_defaults_match_mast3r_slam():
     assert (t.pixel_border, t.depth_eps, t.filtering_mode, t.filtering_score) == \
         (-10.0, 1e-6, "weighted_pointmap", "median")
     assert FrontendConfig().use_calib is False
+    # the speed options are off by default: the default path is MASt3R-SLAM's exact search on every pixel
+    assert (m.refine_compile, m.match_compile, m.refine_precision, t.subsample) == (None, None, "full", 1)
 
 
 def test_every_field_has_a_docstring():
@@ -42,7 +44,7 @@ def test_every_field_has_a_docstring():
 
 
 @pytest.mark.parametrize("kwargs", [dict(max_iters=0), dict(sigma_ray=0.0), dict(min_match_frac=2.0),
-                                    dict(filtering_score="max")])
+                                    dict(filtering_score="max"), dict(subsample=0)])
 def test_bad_tracking_values_raise(kwargs):
     with pytest.raises(FrontendConfigError):
         TrackingConfig(**kwargs)

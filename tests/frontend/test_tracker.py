@@ -118,3 +118,17 @@ def test_frame_size_must_match_intrinsics():
         tr.step(bad)
     with pytest.raises(FrontendError, match="use_calib"):
         Tracker(OraclePredictor(K), config=FrontendConfig(use_calib=True))
+
+
+def test_subsampled_tracking_and_half_precision_refinement_keep_the_synthetic_ate():
+    """The speed options (TrackingConfig.subsample, MatchingConfig.refine_precision) through the whole tracker."""
+    from frontend.config import TrackingConfig
+
+    cfg = FrontendConfig(matching=MatchingConfig(radius=1, dilation_max=2, refine_precision="float16"),
+                         tracking=TrackingConfig(subsample=3))
+    tr = Tracker(OraclePredictor(K, config=REALISTIC), config=cfg, intrinsics=K)
+    results = [tr.step(f) for f in FRAMES]
+    assert all(not r.lost for r in results) and len(tr.keyframes) >= 2
+    assert tr._sample is not None and int(tr._sample.sum()) == 32 * 43
+    ate, length = _ate(tr)
+    assert ate <= 0.01 * length, (ate, length)

@@ -177,3 +177,28 @@ def test_bad_input_raises():
                       sim3.identity(), mode="calib")
     with pytest.raises(FrontendError, match="filtering_mode"):
         TrackingConfig(filtering_mode="median")  # type: ignore[arg-type]
+
+
+def test_subsampled_residuals_still_recover_sim3_and_equal_masking():
+    """``sample`` (TrackingConfig.subsample) = the same problem with the other pixels' information set to zero; the
+    failure test still counts every valid pixel."""
+    from frontend.tracking import subsample_mask
+
+    K, T_true, Xf, Xk = _problem(0.001)
+    N = Xf.shape[0]
+    Q, ok = torch.full((N,), 4.0), torch.ones(N, dtype=torch.bool)
+    mask = subsample_mask(H, W, 2)
+    assert int(mask.sum()) == (H // 2) * (W // 2) and bool(mask[0]) and not bool(mask[1])
+    r = optimize_sim3(Xf, Xk, Q, ok, sim3.identity(dtype=D), sample=mask)
+    assert r.status is TrackStatus.OK and r.valid_frac == 1.0
+    assert _rot_err_deg(r.T, T_true) < 0.1 and float((r.T[:3] - T_true[:3]).norm()) < 1e-3
+    masked = optimize_sim3(Xf, Xk, Q * mask, ok, sim3.identity(dtype=D))
+    torch.testing.assert_close(r.T, masked.T, rtol=0, atol=1e-12)
+    # 1 pixel in 16 usable: a 4x subsample of a 10% valid map would fail the 5% test if it saw only the sample
+    few = torch.zeros(N, dtype=torch.bool)
+    few[::10] = True
+    cfg = TrackingConfig(min_match_frac=0.05)
+    assert optimize_sim3(Xf, Xk, Q, few, sim3.identity(dtype=D), config=cfg,
+                         sample=subsample_mask(H, W, 4)).status is not TrackStatus.TOO_FEW_MATCHES
+    with pytest.raises(FrontendError, match="sample"):
+        optimize_sim3(Xf, Xk, Q, ok, sim3.identity(dtype=D), sample=mask[:-1])
