@@ -141,24 +141,23 @@ def mode_of(cfg: SolverConfig, calibrated: bool) -> Mode:
     return Mode("ray", (cfg.sigma_ray, cfg.sigma_ray, cfg.sigma_ray, cfg.sigma_dist), (0, 1, 2, 6))
 
 
-def _weight_constants(lay: Layout, mode: Mode, k: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(c1, ks) [R, n_res, S]``: ``sqrt(k·s)`` and ``k/s`` (inf where ``s = 0``) of ``s = sqrt(q)/sigma``."""
-    key = ("weights", mode.sigmas, float(k))
-    hit = lay.derived.get(key)
-    if hit is None:
-        # c1 = sqrt(k/sigma)·q^(1/4), ks = k·sigma/sqrt(q): two passes over q, then one product per residual.
-        q = torch.clamp(lay.q, min=0.0)
-        q4 = torch.sqrt(torch.sqrt(q))
-        iq2 = torch.rsqrt(q)  # inf where q = 0 (padding): ks = inf, c1 = 0
-        R, S = q.shape
-        c1 = torch.empty(R, mode.n_res, S, dtype=q.dtype, device=q.device)
-        ks = torch.empty_like(c1)
-        for c, sig in enumerate(mode.sigmas):
-            torch.mul(q4, math.sqrt(k / sig), out=c1[:, c])
-            torch.mul(iq2, k * sig, out=ks[:, c])
-        hit = (c1, ks)
-        lay.derived[key] = hit
-    return hit
+def weight_constants(q: torch.Tensor, mode: Mode, k: float, *, out: tuple[torch.Tensor, torch.Tensor] | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(c1, ks) [R, n_res, S]`` of qualities ``q [R, S]``: ``sqrt(k·s)`` and ``k/s`` (inf where ``s = 0``) of the
+    sqrt-information ``s = sqrt(q)/sigma`` of every scalar residual."""
+    # c1 = sqrt(k/sigma)·q^(1/4), ks = k·sigma/sqrt(q): two passes over q, then one product per residual.
+    q = torch.clamp(q, min=0.0)
+    q4 = torch.sqrt(torch.sqrt(q))
+    iq2 = torch.rsqrt(q)  # inf where q = 0 (padding): ks = inf, c1 = 0
+    R, S = q.shape
+    if out is None:
+        out = (torch.empty(R, mode.n_res, S, dtype=q.dtype, device=q.device),
+               torch.empty(R, mode.n_res, S, dtype=q.dtype, device=q.device))
+    c1, ks = out
+    for c, sig in enumerate(mode.sigmas):
+        torch.mul(q4, math.sqrt(k / sig), out=c1[:, c])
+        torch.mul(iq2, k * sig, out=ks[:, c])
+    return c1, ks
 
 
 @dataclass(frozen=True)
@@ -203,15 +202,17 @@ def _component_index(lay: Layout, which: str, comps: tuple[int, ...]) -> torch.T
     return hit
 
 
-def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig) -> Static:
-    """Gather and derive the data of rows ``[a, b)`` (mast3r_slam.md §7.2 validity rules)."""
+def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig, *, Xj: torch.Tensor, meas: torch.Tensor
+                  ) -> torch.Tensor | None:
+    """Gather the points of rows ``[a, b)`` into ``Xj [Rc, 3, S]`` and derive their measurements into ``meas``
+    (contiguous outputs). Returns the ``[Rc, S]`` validity of the slots (mast3r_slam.md §7.2: measured point of norm
+    0, or depth at most ``depth_eps``; confidence gate), or None when all are valid."""
     lay = prob.layout
     Rc, S = b - a, lay.segment
     flat_pts = prob.points.reshape(-1)
-    Xj = flat_pts.index_select(0, _component_index(lay, "j", (0, 1, 2))[a:b].reshape(-1)).view(Rc, 3, S)
+    torch.index_select(flat_pts, 0, _component_index(lay, "j", (0, 1, 2))[a:b].reshape(-1), out=Xj.view(-1))
     if prob.mode.name == "ray":
         Xi = flat_pts.index_select(0, _component_index(lay, "i", (0, 1, 2))[a:b].reshape(-1)).view(Rc, 3, S)
-        meas = torch.empty(Rc, 4, S, dtype=Xj.dtype, device=Xj.device)
         di = meas[:, 3]
         torch.mul(Xi[:, 0], Xi[:, 0], out=di)
         di.addcmul_(Xi[:, 1], Xi[:, 1]).addcmul_(Xi[:, 2], Xi[:, 2]).sqrt_()
@@ -221,7 +222,6 @@ def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig) -> Static:
     else:
         zi = flat_pts.index_select(0, _component_index(lay, "i", (2,))[a:b].reshape(-1)).view(Rc, S)
         valid = None if (zi.numel() == 0 or bool(zi.min() > cfg.depth_eps)) else zi > cfg.depth_eps
-        meas = torch.empty(Rc, 3, S, dtype=Xj.dtype, device=Xj.device)
         m, W = lay.m[a:b], prob.K.width
         meas[:, 0].copy_(m % W)
         meas[:, 1].copy_(torch.div(m, W, rounding_mode="floor"))
@@ -231,13 +231,14 @@ def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig) -> Static:
         ok_c = ((prob.conf.index_select(0, fi) > cfg.C_conf) & (prob.conf.index_select(0, fj) > cfg.C_conf))
         ok_c = ok_c.reshape(Rc, S)
         valid = ok_c if valid is None else valid & ok_c
-    c1, ks = _weight_constants(lay, prob.mode, cfg.huber)
-    c1, ks = c1[a:b], ks[a:b]
-    if valid is not None and not bool(valid.all()):
-        v = valid[:, None]
-        c1 = torch.where(v, c1, torch.zeros((), dtype=c1.dtype, device=c1.device))
-        ks = torch.where(v, ks, torch.full((), math.inf, dtype=ks.dtype, device=ks.device))
-    return Static(Xj=Xj, meas=meas, c1=c1, ks=ks)
+    return None if valid is None or bool(valid.all()) else valid
+
+
+def _drop(c1: torch.Tensor, ks: torch.Tensor, valid: torch.Tensor) -> None:
+    """Give the invalid slots of ``valid [Rc, S]`` zero weight (``c1 = 0``, ``ks = inf``), in place."""
+    bad = ~valid[:, None].expand_as(c1)
+    c1.masked_fill_(bad, 0.0)
+    ks.masked_fill_(bad, math.inf)
 
 
 def static_bytes(lay: Layout, mode: Mode) -> int:
@@ -366,52 +367,83 @@ WIDE_COLS = (0, 1, 2, 3, 4, 5, 7)
 """Where the wide Gram's rows go in the ``[8, 8]`` block ``[[H, g], [g^T, w e^2]]`` (7 = residual)."""
 
 
-class RowProgram:
-    """Everything one solve runs per iteration on the rows: local poses in, per-row Gram blocks out.
+def program_key(mode: Mode, cfg: SolverConfig, K: Intrinsics | None, dtype: torch.dtype, device: torch.device,
+                cache: bool) -> tuple:
+    """What a :class:`RowProgram` depends on besides the layout (it is cached with the layout under this key)."""
+    return ("program", mode, cfg.huber, cfg.depth_eps, cfg.pixel_border, K, dtype, str(device), cache)
 
-    ``statics`` (one :class:`Static` per chunk) are bound directly; without them (problems above
-    ``SolverConfig.cache_bytes``) each chunk's data is gathered again into a shared buffer every iteration.
+
+class RowProgram:
+    """Everything a solve runs per iteration on the rows: local poses in, per-row Gram blocks out.
+
+    Built once per layout and configuration (binding every call to its buffers costs about as much as gathering
+    the data) and cached with the layout; :meth:`load` gathers a solve's pointmap data into the bound buffers. With
+    ``cache=False`` (problems above ``SolverConfig.cache_bytes``) each chunk's data is gathered again into a shared
+    buffer every iteration instead.
     """
 
-    def __init__(self, prob: Problem, cfg: SolverConfig, *, cache: bool) -> None:
-        lay = prob.layout
-        self.prob, self.cfg = prob, cfg
-        dt, dev = prob.points.dtype, prob.points.device
+    def __init__(self, lay: Layout, mode: Mode, cfg: SolverConfig, K: Intrinsics | None, *, dtype: torch.dtype,
+                 device: torch.device, cache: bool) -> None:
+        self.lay, self.mode, self.cfg, self.cache = lay, mode, cfg, cache
+        self.prob: Problem | None = None
         R, S = lay.n_rows, lay.segment
-        self.sR = torch.empty(R, 3, 3, dtype=dt, device=dev)
-        self.t = torch.empty(R, 3, 1, dtype=dt, device=dev)
-        self.G7 = torch.empty(R, 7, 7, dtype=dt, device=dev)
-        self.G5 = torch.empty(R, 5, 5, dtype=dt, device=dev)
+        nm = 4 if mode.name == "ray" else 3
+
+        def e(*shape: int) -> torch.Tensor:
+            return torch.empty(*shape, dtype=dtype, device=device)
+
+        self.sR, self.t, self.G7, self.G5 = e(R, 3, 3), e(R, 3, 1), e(R, 7, 7), e(R, 5, 5)
         rows = min(lay.rows_per_chunk, max(R, 1))
-        buf = _buffers(prob.mode, rows, S, dt, dev)
+        buf = _buffers(mode, rows, S, dtype, device)
+        if cache:  # the data of every row, and the robust-weight constants (re-derived when slots were dropped)
+            self.data = Static(e(R, 3, S), e(R, nm, S), *weight_constants(lay.q, mode, cfg.huber))
+            self._dropped = False
+        else:
+            shared = Static(e(rows, 3, S), e(rows, nm, S), e(rows, mode.n_res, S), e(rows, mode.n_res, S))
         self.calls: list[Callable[[], object]] = []
         for a, b in lay.chunks():
             if cache:
-                st = gather_static(prob, a, b, cfg)
+                st = Static(*(x[a:b] for x in (self.data.Xj, self.data.meas, self.data.c1, self.data.ks)))
             else:
-                st = self._shared_static(rows, S, dt, dev)
+                st = Static(*(x[: b - a] for x in (shared.Xj, shared.meas, shared.c1, shared.ks)))
                 self.calls.append(partial(self._refill, st, a, b))
-                st = Static(*(x[: b - a] for x in (st.Xj, st.meas, st.c1, st.ks)))
             args = (self.sR[a:b], self.t[a:b], st, buf, b - a, self.G7[a:b], self.G5[a:b])
-            if prob.mode.name == "ray":
+            if mode.name == "ray":
                 self.calls += _ray_calls(*args)
             else:
-                self.calls += _calib_calls(*args, prob.K, cfg)
+                self.calls += _calib_calls(*args, K, cfg)
 
-    def _shared_static(self, rows: int, S: int, dt: torch.dtype, dev: torch.device) -> Static:
-        if not hasattr(self, "_shared"):
-            nr, nm = self.prob.mode.n_res, (4 if self.prob.mode.name == "ray" else 3)
-            self._shared = Static(*(torch.empty(rows, c, S, dtype=dt, device=dev) for c in (3, nm, nr, nr)))
-        return self._shared
+    def load(self, prob: Problem, cfg: SolverConfig) -> None:
+        """Take the pointmap data of this solve (``prob.layout`` must be this program's layout; ``cfg`` may differ
+        from the build's only in what :func:`program_key` leaves out, e.g. ``C_conf``)."""
+        if prob.layout is not self.lay:
+            raise ValueError("RowProgram.load: the problem has another layout")
+        self.prob, self.cfg = prob, cfg
+        if not self.cache:
+            return
+        d = self.data
+        dropped = []
+        for a, b in self.lay.chunks():
+            valid = gather_static(prob, a, b, self.cfg, Xj=d.Xj[a:b], meas=d.meas[a:b])
+            if valid is not None:
+                dropped.append((a, b, valid))
+        if dropped or self._dropped:
+            weight_constants(self.lay.q, self.mode, self.cfg.huber, out=(d.c1, d.ks))
+        for a, b, valid in dropped:
+            _drop(d.c1[a:b], d.ks[a:b], valid)
+        self._dropped = bool(dropped)
 
     def _refill(self, out: Static, a: int, b: int) -> None:
-        st = gather_static(self.prob, a, b, self.cfg)
-        for dst, src in zip((out.Xj, out.meas, out.c1, out.ks), (st.Xj, st.meas, st.c1, st.ks), strict=True):
-            dst[: b - a].copy_(src)
+        valid = gather_static(self.prob, a, b, self.cfg, Xj=out.Xj, meas=out.meas)
+        weight_constants(self.lay.q[a:b], self.mode, self.cfg.huber, out=(out.c1, out.ks))
+        if valid is not None:
+            _drop(out.c1, out.ks, valid)
 
     def run(self, M_edges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-row Grams ``(G7 [R, 7, 7], G5 [R, 5, 5])`` for local poses ``M_edges [E, 4, 4]`` (``T_ij``)."""
-        re = self.prob.layout.row_edge
+        if self.prob is None:
+            raise ValueError("RowProgram.run: load() a problem first")
+        re = self.lay.row_edge
         torch.index_select(M_edges[:, :3, :3].contiguous(), 0, re, out=self.sR)
         torch.index_select(M_edges[:, :3, 3:].contiguous(), 0, re, out=self.t)
         for call in self.calls:

@@ -47,7 +47,7 @@ from backend.config import SolverConfig
 from backend.errors import BackendError
 from backend.graph import Correspondences
 from backend.normal_equations import Pattern, System, assemble, build_pattern, solve_step
-from backend.rows import WIDE_COLS, Problem, RowProgram, build_layout, mode_of, static_bytes
+from backend.rows import WIDE_COLS, Problem, RowProgram, build_layout, mode_of, program_key, static_bytes
 from geometry import sim3
 from geometry.camera import Intrinsics
 
@@ -266,7 +266,13 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     mode = mode_of(config, K is not None)
     prob = Problem(points=pts.reshape(-1, 3), conf=conf.to(device=dev, dtype=dtype).reshape(-1), layout=lay,
                    mode=mode, K=K, uv=uv)
-    program = RowProgram(prob, config, cache=static_bytes(lay, mode) <= config.cache_bytes)
+    cache = static_bytes(lay, mode) <= config.cache_bytes
+    key = program_key(mode, config, K, dtype, dev, cache)
+    program = lay.derived.get(key)
+    if program is None:
+        program = RowProgram(lay, mode, config, K, dtype=dtype, device=dev, cache=cache)
+        lay.derived[key] = program
+    program.load(prob, config)
     return _Setup(prob=prob, program=program, scatter=_scatter_matrix(mode.narrow_cols, dev),
                   ii_np=lay.ii.cpu().numpy(), jj_np=lay.jj.cpu().numpy(),
                   pattern=build_pattern(lay.ii, lay.jj, var_of.to(dev), len(free)),

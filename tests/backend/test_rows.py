@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import pytest
 import torch
 
@@ -64,7 +62,10 @@ def test_cached_and_regathered_programs_give_the_same_grams(rays):
     cfg = SolverConfig(segment_pixels=32, chunk_pixels=96)
     corr = rays.graph.correspondences()
     st = solver._setup(rays.poses_gt, rays.points, rays.conf, corr, cfg, None)
-    regather = rows.RowProgram(st.prob, cfg, cache=False)
+    p = st.prob
+    regather = rows.RowProgram(p.layout, p.mode, cfg, None, dtype=p.points.dtype, device=p.points.device,
+                               cache=False)
+    regather.load(p, cfg)
     M = torch.eye(4, dtype=torch.float64).expand(corr.n_edges, 4, 4).clone()
     M[:, :3, 3] = 0.1
     a7, a5 = (x.clone() for x in st.program.run(M))
@@ -72,17 +73,44 @@ def test_cached_and_regathered_programs_give_the_same_grams(rays):
     assert torch.equal(a7, b7) and torch.equal(a5, b5)
 
 
+def test_program_is_reused_and_restores_dropped_slots(rays):
+    """The bound program is cached with the layout; a solve that drops slots (zero-norm points) must not leave
+    them dropped for the next solve on valid maps."""
+    cfg = SolverConfig(segment_pixels=48, chunk_pixels=100)
+    corr = rays.graph.correspondences()
+    T = perturb(rays.poses_gt, generator=torch.Generator().manual_seed(4), rot=0.03, trans=0.03, log_scale=0.03)
+    first = solver.linearise(poses=T, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
+    (prog,) = [v for k, v in next(iter(corr.cache.values())).derived.items() if k[0] == "program"]
+    bad = rays.points.clone()
+    bad[2, :50] = 0.0
+    dropped = solver.linearise(poses=T, points=bad, conf=rays.conf, corr=corr, config=cfg)
+    again = solver.linearise(poses=T, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
+    (prog2,) = [v for k, v in next(iter(corr.cache.values())).derived.items() if k[0] == "program"]
+    assert prog2 is prog
+    assert not torch.allclose(dropped.H, first.H)
+    assert torch.equal(again.H, first.H) and torch.equal(again.g, first.g)
+    ref_dropped = ref.linearise(poses=T, points=bad, conf=rays.conf, corr=corr, config=cfg)
+    torch.testing.assert_close(dropped.H, ref_dropped.H, rtol=1e-10, atol=1e-12 * float(ref_dropped.H.abs().max()))
+
+
 def test_weight_constants_follow_the_sigmas(rays):
     cfg = SolverConfig()
     corr = rays.graph.correspondences()
     st = solver._setup(rays.poses_gt, rays.points, rays.conf, corr, cfg, None)
     lay = st.prob.layout
-    c1, ks = rows._weight_constants(lay, st.prob.mode, cfg.huber)
+    c1, ks = rows.weight_constants(lay.q, st.prob.mode, cfg.huber)
     s = torch.sqrt(lay.q)[:, None] / torch.tensor([cfg.sigma_ray] * 3 + [cfg.sigma_dist], dtype=lay.q.dtype)[:, None]
     used = lay.q > 0
     torch.testing.assert_close(c1, torch.sqrt(cfg.huber * s))
     torch.testing.assert_close(ks.transpose(1, 2)[used], (cfg.huber / s).transpose(1, 2)[used])
     assert bool(torch.isinf(ks.transpose(1, 2)[~used]).all())
-    assert rows._weight_constants(lay, st.prob.mode, cfg.huber)[0] is c1  # cached with the layout
-    other = rows.mode_of(replace(cfg, sigma_dist=1.0), False)
-    assert rows._weight_constants(lay, other, cfg.huber)[0] is not c1
+    assert bool((c1.transpose(1, 2)[~used] == 0).all())
+
+
+def test_a_reused_program_follows_the_confidence_gate_of_each_solve(rays):
+    corr = rays.graph.correspondences()
+    for c_conf in (0.0, 2.5, 0.0):
+        cfg = SolverConfig(C_conf=c_conf, segment_pixels=48, chunk_pixels=100)
+        a = solver.linearise(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
+        b = ref.linearise(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
+        torch.testing.assert_close(a.H, b.H, rtol=1e-10, atol=1e-12 * float(b.H.abs().max()))
