@@ -2,10 +2,10 @@
 
 The solver (:mod:`backend.solver`) cuts every directed edge's correspondences into rows of at most ``S`` slots
 (padded with quality 0) so that all edges batch alike (:class:`Layout`, built once per
-:class:`~backend.graph.Correspondences` and cached on it). Per solve, the pointmap data of every slot is gathered
-once (:class:`Static`: the predicting point ``X_j``, the measurement from ``X_i`` and the two robust-weight
-constants of every scalar residual); per Gauss-Newton iteration, a :class:`RowProgram` turns the rows' local poses
-into Gram blocks.
+:class:`~backend.graph.Correspondences` and cached on it). A :class:`RowProgram`, also cached with the layout, holds
+the per-slot data of a solve (:class:`Static`: the predicting point ``X_j``, the measurement from ``X_i`` and two
+robust-weight constants per scalar residual), gathered by :meth:`RowProgram.load` at the start of every solve,
+and turns the rows' local poses into Gram blocks at every Gauss-Newton iteration.
 
 The sqrt-weighted rows ``sqrt(w)·[J_local | e]`` of each correspondence fall into two groups with a fixed zero
 pattern (mast3r_slam.md §7.2):
@@ -18,11 +18,12 @@ pattern (mast3r_slam.md §7.2):
 Both Grams are batched matrix products (``bmm``) over the rows of a chunk; the sign of a residual's whole row is
 free (``(-a)(-a)^T = a a^T``), which the ray rows use to skip negations.
 
-How it is fast: each chunk's calls (``torch`` functions with ``out=``) are bound once per solve with
-``functools.partial`` to views of buffers allocated once per solve, so an iteration is a flat loop over prepared
-calls without Python-side tensor bookkeeping; zero entries of the row buffers are never rewritten; the robust
-weight needs 4 passes (``sqrt(w) = c1·rsqrt(max(|e|, ks))`` with ``c1 = sqrt(k·s)``, ``ks = k/s``, ``s`` the
-sqrt-information, constants of the layout); chunks are sized for the CPU's L2 cache.
+How it is fast: each chunk's calls (``torch`` functions with ``out=``) are bound once per layout with
+``functools.partial`` to views of buffers allocated once, so an iteration is a flat loop over prepared calls
+without Python-side tensor bookkeeping; zero entries of the row buffers are never rewritten and dead buffers are
+reused; the robust weight needs 4 passes (``sqrt(w) = c1·rsqrt(max(|e|, ks))`` with ``c1 = sqrt(k·s)``,
+``ks = k/s``, ``s`` the sqrt-information); chunks (``SolverConfig.chunk_pixels``) are sized so that a chunk's
+buffers stay in the L2 cache. Measured on one core of this project's CPU, ~30 ns per slot and iteration.
 
 Shapes: ``R`` rows of ``S`` slots; component-major ``[Rc, c, S]`` per chunk of ``Rc`` rows.
 """
