@@ -34,14 +34,16 @@ class MatchingConfig:
     chunk x candidates x descriptor floats with refine_compile)."""
     refine_compile: str | None = None
     """torch.compile backend (e.g. "inductor", needs a C++ compiler) that fuses each refinement level into one
-    gather-dot-argmax loop (about 5x faster on a CPU; compiled once per process); None = the eager kernel. Matches
-    can differ from the eager ones where two candidate scores tie up to float round-off."""
+    gather-dot-argmax loop (3-4x faster than eager on this project's CPU, bench/frontend.py; compiled on the first
+    call of a process, ~5-20 s); None = the eager kernel. Matches can differ from the eager ones where two candidate
+    scores tie up to float round-off (0.03% of the bench pair's pixels at 512x384)."""
     refine_precision: RefinePrecision = "full"
     """Storage precision of the descriptors in the refinement: "full" (their own), "float16" (as MASt3R-SLAM's CUDA
     kernel) or "bfloat16"; products and sums stay float32. Changes which candidate wins near-ties."""
     match_compile: str | None = None
-    """torch.compile backend (e.g. "inductor") that fuses the projective matcher's LM iterations into one loop per
-    image; None = the eager kernel. Results agree with it to float round-off."""
+    """torch.compile backend (e.g. "inductor") that fuses each LM iteration of the projective matcher into one loop
+    over the pixels (1.5-2x faster than eager for the whole matching stage here); None = the eager kernel. Results
+    agree with it to float round-off."""
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:

@@ -400,6 +400,29 @@ class _TimedPredictor:
         return getattr(self.inner, name)
 
 
+def frontend_config(config: dict, *, use_calib: bool) -> Any:
+    """The tracker's ``frontend.config.FrontendConfig`` for a run config.
+
+    An optional ``config["frontend"] = {"matching": {...}, "tracking": {...}}`` overrides fields of
+    ``MatchingConfig`` / ``TrackingConfig`` (e.g. the speed options ``refine_compile``, ``match_compile``,
+    ``radius``, ``subsample``); absent, MASt3R-SLAM's defaults are used. Unknown fields or bad values raise
+    ``ValueError`` (bad input).
+    """
+    from frontend.config import FrontendConfig, MatchingConfig, TrackingConfig
+
+    fe = config.get("frontend") or {}
+    try:
+        unknown = set(fe) - {"matching", "tracking"}
+        if unknown:
+            raise ValueError(f"unknown section(s) {', '.join(sorted(unknown))}; use 'matching' and 'tracking'")
+        return FrontendConfig(use_calib=use_calib, matching=MatchingConfig(**(fe.get("matching") or {})),
+                              tracking=TrackingConfig(**(fe.get("tracking") or {})))
+    except TypeError as exc:  # an unknown field name
+        raise ValueError(f"frontend config: {exc}") from exc
+    except ValueError as exc:
+        raise ValueError(f"frontend config: {exc}") from exc
+
+
 class FrontendFrameTracker:
     """:class:`FrameTracker` over the frontend's ``frontend.tracker.Tracker`` and a predictor.
 
@@ -417,7 +440,6 @@ class FrontendFrameTracker:
         self.H = self.W = 0
 
     def _build(self, frame: FrameMsg) -> None:
-        from frontend.config import FrontendConfig
         from frontend.network import make_predictor
         from frontend.tracker import Tracker
         from geometry.camera import Intrinsics
@@ -437,7 +459,8 @@ class FrontendFrameTracker:
         calibrated = bool(self.config.get("calibrated", False))
         if calibrated and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
-        self.tracker = Tracker(self.predictor, config=FrontendConfig(use_calib=calibrated), intrinsics=K)
+        self.tracker = Tracker(self.predictor, config=frontend_config(self.config, use_calib=calibrated),
+                               intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
         import torch
