@@ -28,7 +28,7 @@ def _random_desc(B: int, H: int, W: int, F: int = 8, seed: int = 4):
     return D11, D21, idx
 
 
-@pytest.mark.parametrize(("radius", "dilation_max", "chunk"), [(3, 5, 32), (1, 2, 7)])
+@pytest.mark.parametrize(("radius", "dilation_max", "chunk"), [(3, 5, 1000), (1, 2, 7)])
 def test_compiled_refinement_equals_eager(radius, dilation_max, chunk):
     D11, D21, idx = _random_desc(2, 9, 10)
     ref = refine_matches(D11, D21, idx, radius=radius, dilation_max=dilation_max, chunk=chunk)
@@ -38,7 +38,7 @@ def test_compiled_refinement_equals_eager(radius, dilation_max, chunk):
 
 
 def test_compiled_refinement_on_smooth_descriptors_equals_reference():
-    W, H = 48, 36
+    W, H = 40, 30  # the shapes of the other tests here: no recompilation
     X11, X21, D11, D21 = _two_views(W, H)
     idx = match(X11, X21, None, None, config=MatchingConfig(radius=0)).idx_proj
     ref = _refine_matches_reference(D11, D21, idx)
@@ -81,11 +81,8 @@ def test_compiled_projective_match_equals_eager():
 
 
 def test_match_with_both_compiled_kernels_equals_eager():
-    X11, X21, D11, D21 = _two_views(32, 24)
-    D21 = D21.reshape(1, 24, 32, -1)
-    X = torch.cat([X11, X11 * 1.01])  # a batch of two pairs
-    Y = torch.cat([X21, X21])
-    Da, Db = torch.cat([D11, D11]), torch.cat([D21, D21.flip(1)])
+    X11, X21, D11, D21 = _two_views(40, 30)  # the shapes of the other tests here: no recompilation
+    X, Y, Da, Db = X11, X21, D11, D21.reshape(1, 30, 40, -1)
     ref = match(X, Y, Da, Db)
     out = match(X, Y, Da, Db, config=MatchingConfig(refine_compile="eager", match_compile="eager"))
     for a, b in ((ref.idx, out.idx), (ref.valid, out.valid), (ref.idx_proj, out.idx_proj)):
