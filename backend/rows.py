@@ -252,44 +252,57 @@ def static_bytes(lay: Layout, mode: Mode) -> int:
 # Bound programs.
 
 
-def _ray_calls(sR: torch.Tensor, t: torch.Tensor, st: Static, buf: dict[str, torch.Tensor], Rc: int,
-               G7: torch.Tensor, G5: torch.Tensor) -> list[Callable[[], object]]:
-    """Calls that write ``G7 = Aw·Aw^T`` and ``G5 = An·An^T`` of ``Rc`` rows (ray + distance residuals)."""
-    S = st.Xj.shape[2]
+def _ray_views(buf: dict[str, torch.Tensor], Rc: int, S: int) -> dict[str, torch.Tensor]:
+    """Views of the work buffers that the ray calls of a chunk of ``Rc`` rows use (shared by all such chunks)."""
     P, RD, E, SW, inv = (buf[n][:Rc] for n in ("P", "RD", "E", "SW", "inv"))
-    a, ar = P, E[:, :3]  # aliases (smaller working set): P and E are no longer needed when these are formed
     Aw_full, An_full = buf["Aw"][:Rc], buf["An"][:Rc]
     Aw, An = Aw_full[..., :S], An_full[..., :S]
-    d, r = RD[:, 3], RD[:, :3]
-    w = SW[:, :3]
-    T3, ROT, EROW = Aw[:, 0:3], Aw[:, 3:6], Aw[:, 6]  # [Rc, col, c, S], c = ray component
-    Aw2 = Aw_full.view(Rc, 7, -1)
+    T3, ROT = Aw[:, 0:3], Aw[:, 3:6]  # [Rc, col, c, S], c = ray component
+    v = dict(P=P, RD=RD, E=E, SW=SW, inv=inv, Aw2=Aw_full.view(Rc, 7, -1), An_full=An_full, T3=T3, EROW=Aw[:, 6],
+             T3diag=torch.diagonal(T3, dim1=1, dim2=2), Ar=E[:, :3], An_t=An[:, 0:3], An_s=An[:, 3], An_e=An[:, 4])
+    v.update(d=RD[:, 3], d1=RD[:, 3][:, None], r=RD[:, :3], w=SW[:, :3], E3=E[:, 3], SW3=SW[:, 3],
+             SW3c=SW[:, 3:4], Eray=E[:, :3], r_col=RD[:, :3][:, :, None], ar_row=E[:, :3][:, None],
+             aT=P.transpose(1, 2))
+    for i in range(3):
+        v[f"P{i}"], v[f"r{i}"], v[f"w{i}"] = P[:, i], RD[:, i], SW[:, i]
+        for c in range(3):
+            if i != c:
+                v[f"ROT{i}{c}"] = ROT[:, i, c]
+    return v
+
+
+def _ray_calls(sR: torch.Tensor, t: torch.Tensor, st: Static, v: dict[str, torch.Tensor], G7: torch.Tensor,
+               G5: torch.Tensor) -> list[Callable[[], object]]:
+    """Calls that write ``G7 = Aw·Aw^T`` and ``G5 = An·An^T`` of a chunk (ray + distance residuals); ``v`` from
+    :func:`_ray_views`."""
+    P, RD, E, SW, inv, d, r, w = v["P"], v["RD"], v["E"], v["SW"], v["inv"], v["d"], v["r"], v["w"]
+    a, ar = P, v["Ar"]  # aliases (smaller working set): P and E are no longer needed when these are formed
     m, neg = torch.mul, torch.Tensor.neg_
     return [
         partial(torch.bmm, sR, st.Xj, out=P), partial(torch.Tensor.add_, P, t),  # P = sR·X_j + t
-        partial(m, P[:, 0], P[:, 0], out=d), partial(torch.Tensor.addcmul_, d, P[:, 1], P[:, 1]),
-        partial(torch.Tensor.addcmul_, d, P[:, 2], P[:, 2]), partial(torch.Tensor.sqrt_, d),  # d = |P|
-        partial(torch.clamp, d[:, None], min=1e-30, out=inv), partial(torch.Tensor.reciprocal_, inv),
+        partial(m, v["P0"], v["P0"], out=d), partial(torch.Tensor.addcmul_, d, v["P1"], v["P1"]),
+        partial(torch.Tensor.addcmul_, d, v["P2"], v["P2"]), partial(torch.Tensor.sqrt_, d),  # d = |P|
+        partial(torch.clamp, v["d1"], min=1e-30, out=inv), partial(torch.Tensor.reciprocal_, inv),
         partial(m, P, inv, out=r),  # r = P/|P|
         partial(torch.sub, RD, st.meas, out=E),  # e = (r - r_i, |P| - |X_i|)
         partial(torch.abs, E, out=SW), partial(torch.maximum, SW, st.ks, out=SW),
         partial(torch.Tensor.rsqrt_, SW), partial(torch.Tensor.mul_, SW, st.c1),  # sqrt(w)
         # Residual entries first (then E is free). Ray rows are stored negated:
         # -sqrt(w_c)·[(delta_ca - r_c r_a)/|P|, -[r]x row c, e_c]; the distance row is sqrt(w_d)·[r^T, 0, |P|, e_d].
-        partial(m, E[:, :3], w, out=EROW), partial(neg, EROW),
-        partial(m, E[:, 3], SW[:, 3], out=An[:, 4]),
+        partial(m, v["Eray"], w, out=v["EROW"]), partial(neg, v["EROW"]),
+        partial(m, v["E3"], v["SW3"], out=v["An_e"]),
         partial(m, w, inv, out=a), partial(m, a, r, out=ar),
-        partial(m, r[:, :, None], ar[:, None], out=T3),
-        partial(torch.Tensor.sub_, torch.diagonal(T3, dim1=1, dim2=2), a.transpose(1, 2)),
-        partial(m, r[:, 2], w[:, 0], out=ROT[:, 1, 0]), partial(neg, ROT[:, 1, 0]),
-        partial(m, r[:, 1], w[:, 0], out=ROT[:, 2, 0]),
-        partial(m, r[:, 2], w[:, 1], out=ROT[:, 0, 1]),
-        partial(m, r[:, 0], w[:, 1], out=ROT[:, 2, 1]), partial(neg, ROT[:, 2, 1]),
-        partial(m, r[:, 1], w[:, 2], out=ROT[:, 0, 2]), partial(neg, ROT[:, 0, 2]),
-        partial(m, r[:, 0], w[:, 2], out=ROT[:, 1, 2]),
-        partial(m, r, SW[:, 3:4], out=An[:, 0:3]), partial(m, d, SW[:, 3], out=An[:, 3]),
-        partial(torch.bmm, Aw2, Aw2.transpose(1, 2), out=G7),
-        partial(torch.bmm, An_full, An_full.transpose(1, 2), out=G5),
+        partial(m, v["r_col"], v["ar_row"], out=v["T3"]),
+        partial(torch.Tensor.sub_, v["T3diag"], v["aT"]),
+        partial(m, v["r2"], v["w0"], out=v["ROT10"]), partial(neg, v["ROT10"]),
+        partial(m, v["r1"], v["w0"], out=v["ROT20"]),
+        partial(m, v["r2"], v["w1"], out=v["ROT01"]),
+        partial(m, v["r0"], v["w1"], out=v["ROT21"]), partial(neg, v["ROT21"]),
+        partial(m, v["r1"], v["w2"], out=v["ROT02"]), partial(neg, v["ROT02"]),
+        partial(m, v["r0"], v["w2"], out=v["ROT12"]),
+        partial(m, r, v["SW3c"], out=v["An_t"]), partial(m, d, v["SW3"], out=v["An_s"]),
+        partial(torch.bmm, v["Aw2"], v["Aw2"].transpose(1, 2), out=G7),
+        partial(torch.bmm, v["An_full"], v["An_full"].transpose(1, 2), out=G5),
     ]
 
 
@@ -402,17 +415,20 @@ class RowProgram:
         else:
             shared = Static(e(rows, 3, S), e(rows, nm, S), e(rows, mode.n_res, S), e(rows, mode.n_res, S))
         self.calls: list[Callable[[], object]] = []
+        views: dict[int, dict[str, torch.Tensor]] = {}
         for a, b in lay.chunks():
             if cache:
                 st = Static(*(x[a:b] for x in (self.data.Xj, self.data.meas, self.data.c1, self.data.ks)))
             else:
                 st = Static(*(x[: b - a] for x in (shared.Xj, shared.meas, shared.c1, shared.ks)))
                 self.calls.append(partial(self._refill, st, a, b))
-            args = (self.sR[a:b], self.t[a:b], st, buf, b - a, self.G7[a:b], self.G5[a:b])
             if mode.name == "ray":
-                self.calls += _ray_calls(*args)
+                if b - a not in views:
+                    views[b - a] = _ray_views(buf, b - a, S)
+                self.calls += _ray_calls(self.sR[a:b], self.t[a:b], st, views[b - a], self.G7[a:b], self.G5[a:b])
             else:
-                self.calls += _calib_calls(*args, K, cfg)
+                self.calls += _calib_calls(self.sR[a:b], self.t[a:b], st, buf, b - a, self.G7[a:b], self.G5[a:b],
+                                           K, cfg)
 
     def load(self, prob: Problem, cfg: SolverConfig) -> None:
         """Take the pointmap data of this solve (``prob.layout`` must be this program's layout; ``cfg`` may differ
