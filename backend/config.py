@@ -44,8 +44,9 @@ class SolverConfig:
     """Correspondences (rows x segment) processed at once when building the normal equations; small enough that
     the working buffers stay in the CPU's L2 cache, large enough to amortise per-operation overhead."""
     cache_bytes: int = 1 << 30
-    """Keep the gathered pointmap data of one solve in memory (at most 60 bytes per float32 correspondence slot)
-    up to this size; larger problems regather it every iteration."""
+    """Keep the gathered pointmap data of a solve in memory (at most 60 bytes per float32 correspondence slot) up
+    to this size; larger problems regather it every iteration. The data, the row layout and their gather indices
+    (~110 bytes per slot in all) stay cached with the correspondences until the graph changes."""
     dense_solve_max: int = 350
     """Solve the normal equations densely (torch Cholesky) up to this many unknowns (50 keyframes), above with
     SciPy's sparse LU in symmetric mode (measured on one core: equal at ~50 keyframes, 6x faster at 100)."""

@@ -199,6 +199,8 @@ def _component_index(lay: Layout, which: str, comps: tuple[int, ...]) -> torch.T
         flat = lay.flat_j if which == "j" else lay.flat_i
         c = torch.tensor(comps, dtype=flat.dtype, device=flat.device)
         hit = 3 * flat[:, None, :] + c[None, :, None]
+        if hit.numel() == 0 or int(hit.max()) < 2**31 - 1:
+            hit = hit.int()  # half the memory
         lay.derived[key] = hit
     return hit
 
