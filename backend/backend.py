@@ -29,9 +29,9 @@ import torch
 
 from backend.config import BackendConfig
 from backend.errors import BackendError
-from backend.graph import KeyframeGraph, PairMatches, accept_edges
+from backend.graph import Correspondences, KeyframeGraph, PairMatches, accept_edges
 from backend.retrieval import RetrievalHit, RetrievalIndex
-from backend.solver import SolveResult, solve
+from backend.solver import SolveResult, cached_bytes, solve
 from frontend.config import MatchingConfig
 from frontend.fusion import MapState
 from frontend.keyframes import Frame, Keyframe, KeyframeStoreLike
@@ -206,6 +206,7 @@ class Backend:
         """Edges to non-consecutive keyframes (loop closures and other retrieved links)."""
         self.seconds: dict[str, float] = {"edges": 0.0, "solve": 0.0, "reloc": 0.0}
         self.last_solve: SolveResult | None = None
+        self._solved_corr: Correspondences | None = None  # what the last solve ran on (the solver caches on it)
         self._processed: set[int] = set()
         self._maps = _MapCache()
 
@@ -314,6 +315,7 @@ class Backend:
         corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)
         res = solve(poses=poses64.to(self.device, self.dtype), points=points, conf=conf, corr=corr, config=scfg,
                     intrinsics=self.K)
+        self._solved_corr = corr
         if res.optimised:
             ids = res.optimised
             new = res.poses[ids].to("cpu", torch.float64)
@@ -389,11 +391,15 @@ class Backend:
 
     # ------------------------------------------------------------------ reporting
     def memory_report(self) -> dict[str, float]:
-        """Backend-owned memory: graph correspondences and retrieval, in total and per keyframe (bytes)."""
+        """Backend-owned memory: graph correspondences and retrieval, in total and per keyframe, and what the solver
+        keeps cached for the last solved graph (row layout and gathered data, about 110 bytes per correspondence;
+        bytes)."""
         n = max(len(self._processed), 1)
         g, r = self.graph.memory_bytes(), self.retrieval.memory_bytes()
+        corr = self._solved_corr
         return {"graph_bytes": g, "retrieval_bytes": r, "keyframes": len(self._processed),
-                "edges": len(self.graph), "bytes_per_keyframe": (g + r) / n}
+                "edges": len(self.graph), "bytes_per_keyframe": (g + r) / n,
+                "solver_cache_bytes": cached_bytes(corr) if corr is not None else 0}
 
     def summary(self) -> dict[str, object]:
         """Counts and seconds for ``summary.json``."""

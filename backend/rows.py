@@ -68,6 +68,13 @@ class Layout:
     derived: dict = field(default_factory=dict, compare=False, repr=False)
     """Per-config constants derived from ``q`` (robust-weight constants), cached with the layout."""
 
+    def tensors(self) -> list[torch.Tensor]:
+        """Every tensor held by the layout and what is cached with it (for memory accounting)."""
+        out = [self.ii, self.jj, self.row_edge, self.flat_j, self.flat_i, self.m, self.q]
+        for v in self.derived.values():
+            out += v.tensors() if isinstance(v, RowProgram) else [v] if isinstance(v, torch.Tensor) else []
+        return out
+
     @property
     def n_rows(self) -> int:
         """Number of rows ``R``."""
@@ -414,8 +421,12 @@ class RowProgram:
         if cache:  # the data of every row, and the robust-weight constants (re-derived when slots were dropped)
             self.data = Static(e(R, 3, S), e(R, nm, S), *weight_constants(lay.q, mode, cfg.huber))
             self._dropped = False
+            st_all = self.data
         else:
             shared = Static(e(rows, 3, S), e(rows, nm, S), e(rows, mode.n_res, S), e(rows, mode.n_res, S))
+            st_all = shared
+        self._owned = [self.sR, self.t, self.G7, self.G5, *buf.values(), st_all.Xj, st_all.meas, st_all.c1,
+                       st_all.ks]
         self.calls: list[Callable[[], object]] = []
         views: dict[int, dict[str, torch.Tensor]] = {}
         for a, b in lay.chunks():
@@ -431,6 +442,10 @@ class RowProgram:
             else:
                 self.calls += _calib_calls(self.sR[a:b], self.t[a:b], st, buf, b - a, self.G7[a:b], self.G5[a:b],
                                            K, cfg)
+
+    def tensors(self) -> list[torch.Tensor]:
+        """The buffers this program owns."""
+        return list(self._owned)
 
     def load(self, prob: Problem, cfg: SolverConfig) -> None:
         """Take the pointmap data of this solve (``prob.layout`` must be this program's layout; ``cfg`` may differ

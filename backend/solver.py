@@ -342,6 +342,17 @@ def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
                            pixel_border=config.pixel_border, depth_eps=config.depth_eps)
 
 
+def cached_bytes(corr: Correspondences) -> int:
+    """Bytes of the tensors the solver keeps cached on ``corr`` (row layout, gather indices, bound buffers and the
+    last solve's gathered data); they are freed with ``corr`` when the graph hands out a new one."""
+    seen: dict[int, int] = {}
+    for lay in corr.cache.values():
+        for t in lay.tensors():
+            st = t.untyped_storage()
+            seen[st.data_ptr()] = st.nbytes()
+    return sum(seen.values())
+
+
 def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
           config: SolverConfig | None = None, intrinsics: Intrinsics | None = None) -> SolveResult:
     """Optimise the poses of every keyframe touched by ``corr`` (see the module docstring for shapes).
