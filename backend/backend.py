@@ -16,7 +16,8 @@ Edge matching uses the predictor twice per pair (``pair(i, j)`` and ``pair(j, i)
 frontend's dense matcher. The keyframe store is shared with the tracker (``frontend.keyframes.KeyframeStoreLike``);
 it grows without a preallocated cap. Backend memory per keyframe: about ``12 bytes x usable pixels x 2 x
 edges-per-keyframe`` for the frozen correspondences (:mod:`backend.graph`) plus ``8·D`` bytes of retrieval
-descriptor; :meth:`Backend.memory_report` states the current figures.
+descriptor; the solver keeps ~110 bytes per (capped) correspondence cached for the last solved graph.
+:meth:`Backend.memory_report` states the current figures.
 """
 
 from __future__ import annotations
