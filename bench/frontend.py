@@ -21,8 +21,8 @@ implementations that the tests compare the fast kernels against (``frontend.matc
 fast ones, and prints the speed-up of each stage.
 
 Speed options (``--refine-compile``, ``--match-compile``, ``--refine-precision``, ``--radius``/``--dilation-max``,
-``--track-subsample``: the ``MatchingConfig``/``TrackingConfig`` fields of the same names) are timed in the same
-process right after the default path, and their effect is printed: the fraction of pixels whose final match
+``--max-iter``, ``--track-subsample``: the ``MatchingConfig``/``TrackingConfig`` fields of the same names) are timed
+in the same process right after the default path, and their effect is printed: the fraction of pixels whose final match
 (``idx``) and projective match equal the default path's, and the tracking pose difference. ``torch.compile``
 backends compile on the first (untimed) call; the compile time is printed.
 
@@ -112,6 +112,8 @@ class Options:
     """MatchingConfig.dilation_max (None = default)."""
     track_subsample: int = 1
     """TrackingConfig.subsample."""
+    max_iter: int | None = None
+    """MatchingConfig.max_iter (None = default, 10)."""
 
     def any(self) -> bool:
         """True if any option differs from the default path."""
@@ -125,6 +127,9 @@ class Options:
             m.radius = self.radius
         if self.dilation_max is not None:
             m.dilation_max = self.dilation_max
+        if self.max_iter is not None:
+            m.max_iter = self.max_iter
+        m.__post_init__()
         return m, TrackingConfig(subsample=self.track_subsample)
 
     def describe(self) -> str:
@@ -361,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=int, default=None, help="option: refinement radius (default path: 3)")
     p.add_argument("--dilation-max", type=int, default=None, help="option: refinement levels (default path: 5)")
     p.add_argument("--track-subsample", type=int, default=1, help="option: Gauss-Newton on every k-th row/column")
+    p.add_argument("--max-iter", type=int, default=None, help="option: projective LM iterations (default path: 10)")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="wall time, or this process's CPU time (user+sys; steadier when other jobs share the CPU)")
     p.add_argument("--tracker", action="store_true",
@@ -396,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         options = Options(refine_compile=args.refine_compile, match_compile=args.match_compile,
                           refine_precision=args.refine_precision, radius=args.radius,
-                          dilation_max=args.dilation_max, track_subsample=args.track_subsample)
+                          dilation_max=args.dilation_max, track_subsample=args.track_subsample,
+                          max_iter=args.max_iter)
         options.configs()
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -8,6 +8,13 @@ per-pixel unit descriptors. For every view-2 pixel ``n`` we find the view-1 pixe
 Steps: projective matching (§5.2, a 2-D Levenberg-Marquardt per pixel, fixed iteration count), the 3-D consistency
 / occlusion test (§5.3, decided on the projective match), descriptor refinement over dilated windows (§5.4, chunked to
 bound memory). No per-pixel Python and no data-dependent control flow: every pixel runs every iteration.
+
+Speed (``bench/frontend.py``): the default eager kernels are MASt3R-SLAM's exact search; on this project's 2-core CPU
+the refinement (245 candidates per pixel) is most of a frame and already at its eager floor (a gather, a multiply and a
+reduction per candidate). Opt-in ``MatchingConfig`` fields trade that for speed: ``refine_compile`` /
+``match_compile`` (``torch.compile``-fused kernels, :mod:`frontend.compiled`; same search up to float round-off),
+``refine_precision`` (fp16/bf16 descriptor tables; no faster on this CPU) and smaller windows (``radius``,
+``dilation_max``, ``max_iter``), which change the search.
 """
 
 from __future__ import annotations
