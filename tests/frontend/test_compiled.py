@@ -70,10 +70,10 @@ def test_compiled_projective_match_equals_eager():
     (``inductor`` may contract multiply-adds: agreement to round-off, counted by ``bench/frontend.py``)."""
     W, H = 40, 30
     X11, X21, _, _ = _two_views(W, H)
-    rays9 = ray_image(X11)
-    tg, _ = safe_normalize(X21.reshape(1, -1, 3))
+    rays9 = ray_image(torch.cat([X11, X11.flip(2)]))  # a batch of two images (compiled one image at a time)
+    tg, _ = safe_normalize(torch.cat([X21, X21]).reshape(2, -1, 3))
     g = torch.Generator().manual_seed(2)
-    uv0 = (torch.rand(1, H * W, 2, generator=g) * torch.tensor([W + 4.0, H + 4.0]) - 2)
+    uv0 = (torch.rand(2, H * W, 2, generator=g) * torch.tensor([W + 4.0, H + 4.0]) - 2)
     for it in (1, 10):
         uv_a, conv_a = projective_match(rays9, tg, uv0, max_iter=it)
         uv_b, conv_b = projective_match(rays9, tg, uv0, max_iter=it, compile_backend="eager")
