@@ -187,6 +187,36 @@ class OutputConfig:
 
 
 @dataclass
+class FrontendOptions:
+    """Overrides of the tracker's frontend settings; empty = MASt3R-SLAM's defaults (``frontend/config.py``).
+
+    Keys are field names of ``frontend.config.MatchingConfig`` and ``TrackingConfig``. The CPU speed options
+    (README "Speed") are set here, e.g. in a ``--config`` YAML file::
+
+        frontend:
+          matching: {refine_compile: inductor, match_compile: inductor, radius: 1}
+          tracking: {subsample: 2}
+    """
+
+    matching: dict[str, Any] = field(default_factory=dict)
+    """``MatchingConfig`` fields (matching and descriptor refinement), e.g. ``radius``, ``refine_compile``."""
+    tracking: dict[str, Any] = field(default_factory=dict)
+    """``TrackingConfig`` fields (Gauss-Newton tracking), e.g. ``subsample``."""
+
+    def validate(self) -> None:
+        """Build both frontend configs once; an unknown field or a bad value raises :class:`ConfigError`."""
+        from frontend.config import MatchingConfig, TrackingConfig
+        from frontend.errors import FrontendConfigError
+
+        for name, cls, values in (("matching", MatchingConfig, self.matching),
+                                  ("tracking", TrackingConfig, self.tracking)):
+            try:
+                cls(**values)
+            except (TypeError, ValueError, FrontendConfigError) as exc:
+                raise ConfigError(f"frontend.{name}: {exc}") from None
+
+
+@dataclass
 class RunConfig:
     """Everything one ``online3r-app`` run needs."""
 
@@ -202,6 +232,8 @@ class RunConfig:
     """Processes and transport."""
     output: OutputConfig = field(default_factory=OutputConfig)
     """Outputs."""
+    frontend: FrontendOptions = field(default_factory=FrontendOptions)
+    """Frontend overrides (matching, tracking); empty = MASt3R-SLAM's defaults."""
     calibrated: bool = False
     """Calibrated mode: use the source's (or ``--calib``) intrinsics in tracking and the backend."""
     log_level: str = "INFO"
@@ -259,6 +291,7 @@ class RunConfig:
             raise ConfigError(f"tuning.max_backlog must be >= 1, got {t.max_backlog}")
         if self.output.conf_threshold < 0:
             raise ConfigError(f"conf_threshold must be >= 0, got {self.output.conf_threshold}")
+        self.frontend.validate()
         if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
             raise ConfigError(f"log_level must be DEBUG, INFO, WARNING or ERROR, got {self.log_level!r}")
         return self

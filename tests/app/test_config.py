@@ -75,3 +75,24 @@ def test_help_explains_every_flag(capsys):
                  "--single-process", "--max-frames", "--stride", "--device", "--config", "--realtime",
                  "exit codes"):
         assert flag in text, flag
+
+
+def test_frontend_overrides_from_yaml_reach_the_tracker_config(tmp_path):
+    from frontend.worker import frontend_config
+
+    (tmp_path / "c.yaml").write_text("source: {video: a.mp4}\nfrontend:\n  matching: {radius: 1}\n"
+                                     "  tracking: {subsample: 2}\n")
+    cfg = load_config(tmp_path / "c.yaml").validate()
+    fe = frontend_config(cfg.to_dict(), use_calib=False)
+    assert fe.matching.radius == 1 and fe.tracking.subsample == 2
+    assert frontend_config(RunConfig().to_dict(), use_calib=False).matching.radius == 3  # MASt3R-SLAM's default
+
+
+@pytest.mark.parametrize("section,values,needle", [
+    ("matching", {"radious": 1}, "frontend.matching"),
+    ("tracking", {"subsample": 0}, "frontend.tracking"),
+])
+def test_bad_frontend_overrides_are_config_errors(section, values, needle):
+    cfg = config_from_dict({"source": {"video": "a.mp4"}, "frontend": {section: values}})
+    with pytest.raises(ConfigError, match=needle):
+        cfg.validate()
