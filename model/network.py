@@ -125,7 +125,7 @@ class MASt3R(nn.Module):
             tokens = self._encode_tokens(img, prompt)
         pixels = None
         if self.config.pixel_branch:
-            with self._grad_context(None), self._no_autocast():
+            with self._grad_context(prompt), self._no_autocast():  # plain tensors when a prompt is tuned
                 pixels = self.pixel_stem(img.contiguous(memory_format=torch.channels_last))
         return Features(tokens=tokens, grid=(img.shape[-2] // ps, img.shape[-1] // ps), patch_size=ps,
                         prompt=prompt_tag(prompt, prompt_version), pixels=pixels)

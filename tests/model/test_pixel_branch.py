@@ -173,3 +173,15 @@ def test_bilinear_descriptors_cannot_encode_the_position_inside_a_patch():
         replace(TINY, desc_upsample="bilinear")
     with pytest.raises(ConfigError, match="desc_upsample 'nearest' must be one of"):
         replace(TINY, pixel_branch=8, desc_upsample="nearest")
+
+
+def test_a_tuned_prompt_gets_gradients_through_a_frozen_pixel_branch_network():
+    net = _net(replace(TINY, pixel_branch=8, pixel_branch_dpt=True, desc_upsample="bilinear"))
+    net.requires_grad_(False)
+    img1, img2 = _images()
+    prompt = net.new_prompt(4).requires_grad_(True)
+    f1, f2 = net.encode(img1, prompt=prompt, prompt_version=1), net.encode(img2, prompt=prompt, prompt_version=1)
+    v1, v2 = net.decode(f1, f2)
+    pts, conf = net.pointmap1(f1, f2)
+    (v1.desc.sum() + v2.pts3d.sum() + pts.sum() + conf.sum()).backward()
+    assert prompt.grad is not None and float(prompt.grad.abs().sum()) > 0
