@@ -2,7 +2,7 @@
 
 Subcommands::
 
-    online3r-train-demo pool   --out runs/pool_train --capacity 12000 [--family train] [--seed 1]
+    online3r-train-demo pool   --out runs/pool_train --capacity 9600 [--family apartment,office,workshop] [--seed 1]
     online3r-train-demo train  --pool runs/pool_train --out runs/demo [--eval-pool runs/pool_val] ...
     online3r-train-demo eval   --weights runs/demo/last.pt --pool runs/pool_val [--json FILE]
     online3r-train-demo export --run runs/demo --out model/weights/demo.safetensors
@@ -24,8 +24,6 @@ from typing import Annotated
 import tyro
 
 from training.config import TrainConfig
-from training.pairs import PairConfig
-from training.scenes import SceneConfig
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SEQUENCE = REPO / "app" / "demo_sequence"
@@ -36,27 +34,31 @@ DEMO_WEIGHTS = REPO / "model" / "weights" / "demo.safetensors"
 
 @dataclass
 class PoolCommand:
-    """Render a pool of training pairs (resumable: run again to continue)."""
+    """Render a pool of training pairs from ``synth`` camera paths (resumable: run again to continue)."""
 
     out: str
     """Pool folder to create or continue."""
-    capacity: int = 12000
+    capacity: int = 9600
     """Number of pairs."""
-    family: str = "train"
-    """Scene family: train, stripes or lowtex (box rooms); with ``--source synth`` a synth family (apartment,
-    office, workshop; held out: neon, lowtex)."""
-    source: str = "boxes"
-    """Where pairs come from: ``boxes`` (training/render.py) or ``synth`` (frame pairs of synth camera paths)."""
+    family: str = "apartment,office,workshop"
+    """``synth`` scene family, or several joined by commas (training: apartment, office, workshop; held out:
+    neon, lowtex)."""
     max_gap: int = 20
-    """With ``--source synth``: largest frame gap of a pair (30 frames/s paths)."""
+    """Largest frame gap of a pair (30 frames/s paths)."""
     seed: int = 1
     """Base seed (use different seeds for training and held-out pools)."""
     threads: int = 1
     """CPU threads for torch."""
     workers: int = 1
     """Rendering processes (use the machine's cores on a GPU machine; the pool is identical either way)."""
-    pairs: PairConfig = PairConfig()
-    """Image size and camera motion."""
+    width: int = 128
+    """Image width, pixels (a multiple of 16)."""
+    height: int = 96
+    """Image height, pixels (a multiple of 16)."""
+    noise: float = 0.01
+    """Pixel noise standard deviation (intensity in [0, 1])."""
+    min_overlap: float = 0.3
+    """Drop pairs where fewer view-2 pixels than this fraction have a ground-truth correspondence."""
 
 
 @dataclass
@@ -168,22 +170,13 @@ def _run_pool(cmd: PoolCommand) -> int:
     from training.synth_pairs import SynthSource, synth_pair_config
 
     torch.set_num_threads(cmd.threads)
-    if cmd.source not in ("boxes", "synth"):
-        raise BadInput(f"--source must be boxes or synth, got {cmd.source!r}")
-    synth = None
-    pairs = cmd.pairs
     try:
-        if cmd.source == "synth":
-            synth = SynthSource(family=cmd.family, max_gap=cmd.max_gap)
-            synth.check()
-            pairs = synth_pair_config(cmd.pairs.width, cmd.pairs.height, noise=cmd.pairs.noise,
-                                      min_overlap=cmd.pairs.min_overlap)
-            scene = SceneConfig()
-        else:
-            scene = SceneConfig(family=cmd.family)
+        synth = SynthSource(family=cmd.family, max_gap=cmd.max_gap)
+        synth.check()
+        pairs = synth_pair_config(cmd.width, cmd.height, noise=cmd.noise, min_overlap=cmd.min_overlap)
     except (ValueError, KeyError) as exc:
         raise BadInput(str(exc)) from None
-    n = generate_pool(cmd.out, capacity=cmd.capacity, scene=scene, pairs=pairs, seed=cmd.seed, progress=True,
+    n = generate_pool(cmd.out, capacity=cmd.capacity, pairs=pairs, seed=cmd.seed, progress=True,
                       workers=cmd.workers, synth=synth)
     print(f"pool {cmd.out}: {n} pairs")
     return 0
@@ -234,9 +227,8 @@ def _run_export(cmd: ExportCommand) -> int:
         pool = json.loads(pool_meta.read_text())
         pairs = pool["pairs"]
         extra["input"] = {"width": pairs["width"], "height": pairs["height"], "focal_px": pairs["focal"]}
-        synth = pool.get("synth")
-        extra["data"] = ({"source": "synth", "family": synth["family"], "max_gap": synth["max_gap"]} if synth
-                         else {"source": "boxes", "family": pool["scene"].get("family")})
+        synth = pool["synth"]
+        extra["data"] = {"source": "synth", "family": synth["family"], "max_gap": synth["max_gap"]}
     w, m = export_weights(net, cmd.out, half=not cmd.full_precision, extra=extra)
     print(f"wrote {w} ({w.stat().st_size / 1e6:.1f} MB) and {m}")
     return 0

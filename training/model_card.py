@@ -82,7 +82,8 @@ def _data_line(data: dict | None) -> str:
         return (f"- Training data: the project's synthetic scenes (`synth/`, `online3r-synth`), families "
                 f"{data.get('family')}: pairs of frames of one camera path at 30 frames/s, 1 to {data.get('max_gap')} "
                 "frames apart; exact ground-truth pointmaps and pixel correspondences.")
-    return ("- Training data: procedural box rooms rendered by `training/render.py` (3-6 m rooms, 3-8 boxes, tileable "
+    return ("- Training data: procedural box rooms of session 1's private renderer (since removed in favour of "
+            "`synth/`; 3-6 m rooms, 3-8 boxes, tileable "
             "noise/stripe/checker/blob textures, Lambertian point light, pixel noise 0.01); pairs with camera 2 "
             "moved 0-30 cm and turned 0-15 degrees; exact ground-truth pointmaps and pixel correspondences.")
 
@@ -117,6 +118,9 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
                    "3x3 convolutions on the full-resolution image whose features are fused into the descriptors "
                    "and their confidence by a two-layer 1x1 projection"
                    + (" and added to the DPT output" if cfg.get("pixel_branch_dpt") else "")
+                   + ("; the local-feature MLP emits that many features per token, upsampled bilinearly "
+                      "(`desc_upsample='bilinear'`) instead of pixel-shuffled"
+                      if cfg.get("desc_upsample") == "bilinear" else "")
                    + "; off in the official preset and in every other checkpoint.")
     if tcfg:
         cur = tcfg.get("curriculum", {})
@@ -165,8 +169,9 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
     out += _curve(train_rows, ("step", "pairs", "wall_s", "limit", "loss", "regr", "conf", "nce", "acc",
                                "pairs_per_s"), 16)
     out += ["", "Validation rows (held-out pairs):", ""]
-    out += _curve(val_rows, ("step", "pairs", "view1_err", "view2_err", "rot_err_mean", "rot_identity_mean",
-                             "err_high_conf", "err_low_conf"), 12)
+    out += _curve(val_rows, ("step", "pairs", "view1_err", "plane_view1_err", "view2_err", "rot_err_mean",
+                             "rot_identity_mean", "trans_dir_err_median", "err_high_conf", "err_low_conf",
+                             "desc_top1"), 12)
     if notes:
         out += ["", notes.strip()]
     if commands:

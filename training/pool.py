@@ -3,14 +3,16 @@
 Layout of a pool folder::
 
     meta.json        {"format": "online3r-pair-pool", "version": 1, "capacity": N, "count": n, "seed": s,
-                      "scene": {...SceneConfig}, "pairs": {...PairConfig}, "synth": null | {...SynthSource}}
+                      "pairs": {...PairConfig}, "synth": {...SynthSource}}
     rgb.npy          [N, 2, H, W, 3] uint8
     depth.npy        [N, 2, H, W]    float32, metres
     pose.npy         [N, 4, 4]       float32, T_c1_c2
     difficulty.npy   [N]             float32 in [0, 1]
 
 Only the first ``count`` entries are valid; ``count`` is rewritten after every chunk, so generation stopped at
-any point resumes where it ended (pair ``i`` always comes from the sampler seeded by ``seed + i // chunk``).
+any point resumes where it ended (chunk ``c`` of pairs always comes from the scene and path seeded by
+``seed * 1000003 + c``). Pools of session 1 (``synth: null``, pairs of the since-removed box-room renderer) are
+refused with a message.
 """
 
 from __future__ import annotations
@@ -22,8 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.pairs import PairConfig, PairSampler
-from training.scenes import SceneConfig
+from training.pairs import PairConfig
 from training.synth_pairs import SynthSource, render_synth_chunk
 
 FORMAT = "online3r-pair-pool"
@@ -51,27 +52,17 @@ def read_meta(folder: str | Path) -> dict:
     return meta
 
 
-def _render_chunk(args: tuple[SceneConfig, PairConfig, int, int, int, SynthSource | None]) -> dict[str, np.ndarray]:
-    """Render pairs ``[start, stop)`` of a pool (pair ``i`` from the sampler of chunk ``i // CHUNK``)."""
-    scene, pairs, seed, start, stop, synth = args
-    if synth is not None:
-        return render_synth_chunk(synth, pairs, seed=seed * 1_000_003 + start // CHUNK, n=stop - start)
-    sampler = PairSampler(scene, pairs, seed=seed * 1_000_003 + start // CHUNK)
-    out: dict[str, list] = {"rgb": [], "depth": [], "pose": [], "difficulty": []}
-    for _ in range(start, stop):
-        p = sampler.sample()
-        out["rgb"].append(np.stack((p.rgb1.numpy(), p.rgb2.numpy())))
-        out["depth"].append(np.stack((p.depth1.numpy(), p.depth2.numpy())))
-        out["pose"].append(p.T_c1_c2.numpy())
-        out["difficulty"].append(np.float32(p.difficulty))
-    return {k: np.stack(v) for k, v in out.items()}
+def _render_chunk(args: tuple[SynthSource, PairConfig, int, int, int]) -> dict[str, np.ndarray]:
+    """Render pairs ``[start, stop)`` of a pool (chunk ``start // CHUNK`` from its own scene and camera path)."""
+    source, pairs, seed, start, stop = args
+    return render_synth_chunk(source, pairs, seed=seed * 1_000_003 + start // CHUNK, n=stop - start)
 
 
-def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pairs: PairConfig, seed: int,
-                  progress: bool = False, workers: int = 1, synth: SynthSource | None = None) -> int:
+def generate_pool(folder: str | Path, *, capacity: int, pairs: PairConfig, seed: int, synth: SynthSource,
+                  progress: bool = False, workers: int = 1) -> int:
     """Fill ``folder`` up to ``capacity`` pairs, resuming an existing pool with the same settings.
 
-    Pairs come from the box-room renderer (``scene``) or, with ``synth``, from ``synth`` camera paths.
+    Pairs are frames of ``synth`` camera paths (``synth``: families and largest frame gap).
 
     ``workers > 1`` renders chunks in that many processes (the result is identical to one process). Returns the
     number of valid pairs. Raises :class:`PoolError` if the folder holds a pool made with other settings.
@@ -82,11 +73,12 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
     folder.mkdir(parents=True, exist_ok=True)
     h, w = pairs.height, pairs.width
     meta = {"format": FORMAT, "version": VERSION, "capacity": int(capacity), "count": 0, "seed": int(seed),
-            "scene": asdict(scene), "pairs": asdict(pairs), "synth": asdict(synth) if synth else None}
+            "pairs": asdict(pairs), "synth": asdict(synth)}
     if _meta_path(folder).is_file():
         old = read_meta(folder)
+        old = {**old, "pairs": asdict(PairConfig.from_meta(old.get("pairs", {})))}
         same = all(json.dumps(old.get(k)) == json.dumps(meta[k])
-                   for k in ("capacity", "seed", "scene", "pairs", "synth"))
+                   for k in ("capacity", "seed", "pairs", "synth"))
         if not same:
             raise PoolError(f"{folder} holds a pool made with other settings; use a new folder")
         meta["count"] = int(old["count"])
@@ -102,7 +94,7 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=capacity, initial=start, desc="pool", unit="pair")
-    jobs = [(scene, pairs, seed, c, min(c + CHUNK, capacity), synth) for c in range(start, capacity, CHUNK)]
+    jobs = [(synth, pairs, seed, c, min(c + CHUNK, capacity)) for c in range(start, capacity, CHUNK)]
     if workers > 1:
         import multiprocessing as mp
 
@@ -113,7 +105,7 @@ def generate_pool(folder: str | Path, *, capacity: int, scene: SceneConfig, pair
         executor = None
         results = map(_render_chunk, jobs)
     try:
-        for (_, _, _, chunk_start, stop, _), chunk in zip(jobs, results, strict=True):
+        for (_, _, _, chunk_start, stop), chunk in zip(jobs, results, strict=True):
             for name, a in arrays.items():
                 a[chunk_start:stop] = chunk[name]
                 a.flush()
@@ -137,9 +129,10 @@ class PairPool:
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
         self.meta = read_meta(self.folder)
-        self.scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                    for k, v in self.meta["scene"].items()})
-        self.pairs = PairConfig(**self.meta["pairs"])
+        if not self.meta.get("synth"):
+            raise PoolError(f"{self.folder} is a box-room pool of the removed training/render.py; make a new pool "
+                            "with `online3r-train-demo pool`")
+        self.pairs = PairConfig.from_meta(self.meta["pairs"])
         self.refresh()
 
     def refresh(self) -> None:

@@ -37,11 +37,14 @@ def test_card_names_the_synth_data_and_the_pixel_branch():
             "training": {"data": {"source": "synth", "family": "apartment,office,workshop", "max_gap": 20}}}
     text = render_card(weights_json=meta, weights_mb=18.0, evals={"train": {**GOOD, "desc_top1": 0.42}},
                        log_rows=[], hardware="cpu")
-    assert "families apartment,office,workshop" in text and "training/render.py" not in text
-    assert "`pixel_branch=16`" in text and "added to the DPT output" not in text
+    assert "families apartment,office,workshop" in text and "box rooms" not in text
+    assert "`pixel_branch=16`" in text and "added to the DPT output" not in text and "bilinearly" not in text
+    meta["config"]["desc_upsample"] = "bilinear"
+    assert "upsampled bilinearly" in render_card(weights_json=meta, weights_mb=18.0, evals={}, log_rows=[],
+                                                 hardware="cpu")
     assert "| descriptor top-1 (InfoNCE candidates) | 0.420 |" in text
     lines = text.splitlines()
     assert lines.index(next(x for x in lines if "pixel_branch=16" in x)) < lines.index("## Recipe")
     old = render_card(weights_json={"config": {**meta["config"], "pixel_branch": 0}}, weights_mb=18.0, evals={},
                       log_rows=[], hardware="cpu")
-    assert "training/render.py" in old and "pixel_branch=" not in old
+    assert "box rooms" in old and "pixel_branch=" not in old

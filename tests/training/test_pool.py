@@ -5,9 +5,11 @@ import pytest
 import torch
 
 from training.data import AugmentConfig, CurriculumConfig, make_batch, select_indices
-from training.pairs import PairConfig
 from training.pool import PairPool, PoolError, generate_pool
-from training.scenes import SceneConfig
+from training.synth_pairs import SynthSource, synth_pair_config
+
+SRC = SynthSource(max_gap=10)
+"""The tiny pool's source (see tests/training/conftest.py)."""
 
 
 def test_pool_reads_back_and_refuses_other_settings(tiny_pool, tmp_path):
@@ -17,7 +19,7 @@ def test_pool_reads_back_and_refuses_other_settings(tiny_pool, tmp_path):
     assert b["rgb"].shape == (2, 2, 96, 128, 3) and b["rgb"].dtype == torch.uint8
     assert b["depth"].shape == (2, 2, 96, 128) and float(b["depth"].min()) > 0.2
     with pytest.raises(PoolError, match="other settings"):
-        generate_pool(tiny_pool, capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=8)
+        generate_pool(tiny_pool, capacity=6, pairs=synth_pair_config(), seed=8, synth=SRC)
     with pytest.raises(PoolError, match="out of range"):
         pool.batch(np.array([6]))
     with pytest.raises(PoolError, match="not a pair pool"):
@@ -26,17 +28,17 @@ def test_pool_reads_back_and_refuses_other_settings(tiny_pool, tmp_path):
 
 def test_interrupted_pool_generation_resumes_identically(tiny_pool, tmp_path):
     folder = tmp_path / "p"
-    generate_pool(folder, capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=7)
+    generate_pool(folder, capacity=6, pairs=synth_pair_config(), seed=7, synth=SRC)
     meta = json.loads((folder / "meta.json").read_text())
     meta["count"] = 0  # as if stopped before the first chunk finished
     (folder / "meta.json").write_text(json.dumps(meta))
     np.load(folder / "rgb.npy", mmap_mode="r+")[:] = 0
-    generate_pool(folder, capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=7)
+    generate_pool(folder, capacity=6, pairs=synth_pair_config(), seed=7, synth=SRC)
     assert np.array_equal(np.load(folder / "rgb.npy"), np.load(tiny_pool / "rgb.npy"))
 
 
 def test_parallel_rendering_gives_the_same_pool(tiny_pool, tmp_path):
-    generate_pool(tmp_path / "par", capacity=6, scene=SceneConfig(), pairs=PairConfig(), seed=7, workers=2)
+    generate_pool(tmp_path / "par", capacity=6, pairs=synth_pair_config(), seed=7, synth=SRC, workers=2)
     for name in ("rgb", "depth", "pose", "difficulty"):
         assert np.array_equal(np.load(tmp_path / "par" / f"{name}.npy"), np.load(tiny_pool / f"{name}.npy")), name
 
@@ -76,11 +78,9 @@ def test_curriculum_limits_difficulty():
 
 
 def test_synth_pool_pairs_have_consistent_ground_truth(tmp_path):
-    from training.synth_pairs import SynthSource, synth_pair_config
-
     folder = tmp_path / "synth"
-    generate_pool(folder, capacity=3, scene=SceneConfig(), pairs=synth_pair_config(), seed=5,
-                  synth=SynthSource(family="apartment", max_gap=10))
+    generate_pool(folder, capacity=3, pairs=synth_pair_config(), seed=5, synth=SynthSource(family="apartment",
+                                                                                          max_gap=10))
     pool = PairPool(folder)
     assert pool.meta["synth"]["family"] == "apartment" and len(pool) == 3
     assert abs(pool.pairs.focal - 100.46) < 0.01  # synth's 65-degree camera at 128 px
@@ -97,8 +97,6 @@ def test_synth_pool_pairs_have_consistent_ground_truth(tmp_path):
 
 
 def test_synth_source_with_several_families_cycles_them_per_chunk():
-    from training.synth_pairs import SynthSource
-
     src = SynthSource(family="apartment, office,workshop")
     src.check()
     assert src.families == ("apartment", "office", "workshop")
@@ -106,3 +104,19 @@ def test_synth_source_with_several_families_cycles_them_per_chunk():
     assert SynthSource(family="neon").families == ("neon",)
     with pytest.raises(ValueError, match="unknown scene family 'kitchen'"):
         SynthSource(family="apartment,kitchen").check()
+
+
+def test_pools_of_the_removed_box_renderer_are_refused_and_old_pair_keys_ignored(tiny_pool, tmp_path):
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_pool, old)
+    meta = json.loads((old / "meta.json").read_text())
+    meta["pairs"].update(max_baseline=0.3, max_angle_deg=15.0, pairs_per_scene=4)  # session-1 keys
+    (old / "meta.json").write_text(json.dumps(meta))
+    assert PairPool(old).pairs == PairPool(tiny_pool).pairs
+    assert generate_pool(old, capacity=6, pairs=synth_pair_config(), seed=7, synth=SRC) == 6  # same settings
+    meta["synth"] = None
+    (old / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(PoolError, match="box-room pool"):
+        PairPool(old)
