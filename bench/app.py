@@ -74,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--single-process", action="store_true")
     p.add_argument("--cases", nargs="+", default=["off/noviewer", "full/noviewer", "off/viewer", "full/viewer"],
                    help="tuning/viewer cases to run, e.g. off/noviewer full/viewer")
+    p.add_argument("--tracker-threads", type=int, default=None,
+                   help="torch threads of the tracker (default: the app's, 0 = every core)")
     p.add_argument("--rounds", type=int, default=2, help="runs of every case (alternating); medians are shown")
     p.add_argument("--no-browser", dest="browser", action="store_false",
                    help="viewer cases without a connected browser")
@@ -112,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg.viewer.enabled = viewer == "viewer"
         cfg.viewer.port = _free_port() if cfg.viewer.enabled else 0
         cfg.runtime.single_process = args.single_process
+        if args.tracker_threads is not None:
+            cfg.runtime.tracker_threads = args.tracker_threads
         cfg.output.out = str(out_root / f"{case.replace('/', '_')}_r{rnd}")
         browser, opener, stop = None, None, threading.Event()
         if cfg.viewer.enabled and args.browser:

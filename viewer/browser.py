@@ -72,7 +72,8 @@ class Browser:
                  start_timeout_s: float = 30.0, nice: int = 0) -> None:
         """Start the browser (``width x height`` CSS pixels, device scale 1); raises ``ViewerError`` on failure.
 
-        ``nice`` > 0 runs the browser at a lower CPU priority (for benchmarks that share the machine with it).
+        ``nice`` > 0 runs the browser at a lower CPU priority (for benchmarks that share the machine with it); as
+        root it also drops CAP_SYS_NICE (``setpriv``), so Chromium cannot raise its own processes above it.
         """
         exe = chromium or find_chromium()
         if exe is None:
@@ -83,6 +84,10 @@ class Browser:
                "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1", "about:blank"]
         if nice:
             cmd = ["nice", "-n", str(int(nice)), *cmd]
+            if os.geteuid() == 0 and shutil.which("setpriv"):
+                # as root, Chromium raises its GPU process to nice -8 (CAP_SYS_NICE), undoing ``nice``; without
+                # that capability it runs as it would for a normal user, who cannot raise priorities
+                cmd = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", *cmd]
         # its own process group (so close() can stop all of it) but the same session: a new session would put it
         # in its own scheduler autogroup, where ``nice`` no longer yields to our other processes
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, process_group=0)
