@@ -46,6 +46,10 @@ class TrainConfig:
     """Weight of the log mean-distance term that keeps the prediction near metric scale."""
     desc_weight: float = 1.0
     """Weight of the descriptor (InfoNCE + descriptor-confidence) loss; 0 trains pointmaps only."""
+    q_weight: float = 1.0
+    """Weight of the descriptor-confidence loss inside the descriptor loss. Its gradient reaches the layers that
+    the descriptors share with ``Q``; on a 2-pair overfit probe it collapsed fresh descriptors to a constant
+    (InfoNCE stuck at chance), while InfoNCE alone learned at once. 0 trains the descriptors alone."""
     desc_samples: int = 256
     """Correspondences sampled per pair for InfoNCE."""
     temperature: float = 0.07
@@ -90,8 +94,8 @@ class TrainConfig:
             problems.append("alpha must be positive")
         if self.threads <= 0:
             problems.append("threads must be positive")
-        if self.desc_weight < 0 or self.desc_samples <= 0 or self.temperature <= 0:
-            problems.append("desc_weight >= 0, desc_samples > 0 and temperature > 0 are required")
+        if self.desc_weight < 0 or self.desc_samples <= 0 or self.temperature <= 0 or self.q_weight < 0:
+            problems.append("desc_weight >= 0, q_weight >= 0, desc_samples > 0 and temperature > 0 are required")
         if self.init_from and self.init_weights:
             problems.append("give at most one of init_weights and init_from")
         if problems:

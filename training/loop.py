@@ -181,7 +181,8 @@ def train(cfg: TrainConfig) -> dict:
                                             alpha=cfg.alpha, scale_weight=cfg.scale_weight)
             if cfg.desc_weight > 0:
                 dl, dm = descriptor_loss(v1.desc, v2.desc, v1.desc_conf, v2.desc_conf, batch["corr"].to(device),
-                                         n_samples=cfg.desc_samples, temperature=cfg.temperature, gen=gen)
+                                         n_samples=cfg.desc_samples, temperature=cfg.temperature,
+                                         q_weight=cfg.q_weight, gen=gen)
                 loss = loss + cfg.desc_weight * dl
                 metrics.update(dm)
             if not torch.isfinite(loss):

@@ -108,7 +108,7 @@ def _direction_ce(src: Tensor, dst: Tensor, rows_src: Tensor, rows_dst: Tensor, 
 
 
 def descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor, corr: Tensor, *,
-                    n_samples: int = 256, temperature: float = 0.07, radius: int = 4,
+                    n_samples: int = 256, temperature: float = 0.07, radius: int = 4, q_weight: float = 1.0,
                     gen: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """InfoNCE over ground-truth correspondences, both directions, plus the descriptor-confidence loss.
 
@@ -119,6 +119,8 @@ def descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor
         n_samples: view-2 pixels with a correspondence drawn per pair (both directions use the same pairs).
         temperature: InfoNCE temperature.
         radius: half-width of the window of local negatives around each true match (pixels).
+        q_weight: weight of the descriptor-confidence term (0 trains the descriptors alone: the term's gradient
+            reaches the layers the descriptors share with ``Q`` and can collapse untrained descriptors).
 
     Negatives of a sample are the pixels of the other view within ``radius`` of its true match and the true
     matches of the other samples of the pair (see :func:`_direction_ce`). Returns the loss and detached metrics:
@@ -144,4 +146,4 @@ def descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor
     q_loss = ((qa2 * ce21.detach() - torch.log(qa2) + qa1 * ce12.detach() - torch.log(qa1)) * okf).sum() / (2 * n)
     acc = (((hit21 & ok).float() + (hit12 & ok).float()).sum() / (2 * n))
     metrics = {"nce": nce.detach(), "acc": acc.detach(), "qconf": ((qa2 * okf).sum() / n).detach()}
-    return nce + q_loss, metrics
+    return nce + q_weight * q_loss, metrics

@@ -61,3 +61,20 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
     assert abs(lr_at(60, **kw) - 0.55e-3) < 1e-9
     assert abs(lr_at(110, **kw) - 1e-4) < 1e-12 and abs(lr_at(500, **kw) - 1e-4) < 1e-12
     assert all(lr_at(s, **kw) >= lr_at(s + 1, **kw) for s in range(10, 120))
+
+
+def test_q_weight_zero_trains_the_descriptors_alone():
+    b, h, w, f = 2, 6, 8, 24
+    g = torch.Generator().manual_seed(2)
+    d1 = F.normalize(torch.randn(b, h, w, f, generator=g), dim=-1)
+    d2 = F.normalize(torch.randn(b, h, w, f, generator=g), dim=-1)
+    corr = torch.arange(h * w).expand(b, -1).clone()
+    q1 = torch.full((b, h, w), 2.0, requires_grad=True)
+    q2 = torch.full((b, h, w), 2.0, requires_grad=True)
+    loss0, m0 = descriptor_loss(d1, d2, q1, q2, corr, n_samples=16, q_weight=0.0,
+                                gen=torch.Generator().manual_seed(0))
+    assert torch.allclose(loss0, m0["nce"])
+    loss0.backward()
+    assert q1.grad is None or float(q1.grad.abs().max()) == 0.0
+    loss1, m1 = descriptor_loss(d1, d2, q1, q2, corr, n_samples=16, gen=torch.Generator().manual_seed(0))
+    assert torch.allclose(m1["nce"], m0["nce"]) and float(loss1) != float(loss0)
