@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from geometry.align import umeyama
+from geometry.camera import camera_rays
 from training.data import AugmentConfig, make_batch
 from training.losses import descriptor_loss
 from training.pool import PairPool
@@ -129,7 +130,7 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
         e2 = (s * p2 - g2).norm(dim=-1) / g2.norm(dim=-1)
         put("view1_err", e1.median(dim=1).values)
         put("view2_err", e2.median(dim=1).values)
-        plane = pool.pairs.camera().rays().to(device).reshape(1, -1, 3).double().expand(b, -1, -1)
+        plane = camera_rays(pool.pairs.camera(), device=device).reshape(1, -1, 3).double().expand(b, -1, -1)
         sp = _median_scale(torch.cat((plane, plane), 1), torch.cat((g1, g2), 1))[:, None, None]
         put("plane_view1_err", ((sp * plane - g1).norm(dim=-1) / g1.norm(dim=-1)).median(dim=1).values)
         put("plane_view2_err", ((sp * plane - g2).norm(dim=-1) / g2.norm(dim=-1)).median(dim=1).values)

@@ -1,4 +1,5 @@
-"""Training-pair geometry: camera, pair settings, exact ground-truth pointmaps and pixel correspondences.
+"""Training-pair geometry: pair settings and camera (``geometry.camera.Intrinsics``), exact ground-truth
+pointmaps and pixel correspondences.
 
 For a pair (view 1, view 2) with relative pose ``T_c1_c2`` (maps camera-2 coordinates into camera 1):
 
@@ -17,34 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-
-@dataclass(frozen=True)
-class PinholeCamera:
-    """Ideal pinhole intrinsics of a ``width x height`` image (pixels)."""
-
-    fx: float
-    """Focal length along u, pixels."""
-    fy: float
-    """Focal length along v, pixels."""
-    cx: float
-    """Principal point u, pixels."""
-    cy: float
-    """Principal point v, pixels."""
-    width: int
-    """Image width, pixels."""
-    height: int
-    """Image height, pixels."""
-
-    @classmethod
-    def centred(cls, *, width: int, height: int, focal: float) -> PinholeCamera:
-        """Square pixels, principal point at the image centre ``((W-1)/2, (H-1)/2)``."""
-        return cls(focal, focal, (width - 1) / 2, (height - 1) / 2, width, height)
-
-    def rays(self) -> Tensor:
-        """``[H, W, 3]`` camera-frame ray directions with z = 1 (so ``depth * ray`` is the 3-D point)."""
-        v, u = torch.meshgrid(torch.arange(self.height, dtype=torch.float32),
-                              torch.arange(self.width, dtype=torch.float32), indexing="ij")
-        return torch.stack(((u - self.cx) / self.fx, (v - self.cy) / self.fy, torch.ones_like(u)), dim=-1)
+from geometry.camera import Intrinsics, camera_rays
 
 
 @dataclass(frozen=True)
@@ -75,12 +49,13 @@ class PairConfig:
         known = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in data.items() if k in known})
 
-    def camera(self) -> PinholeCamera:
-        """The pinhole camera of both views."""
-        return PinholeCamera.centred(width=self.width, height=self.height, focal=self.focal)
+    def camera(self) -> Intrinsics:
+        """The pinhole camera of both views: square pixels, principal point at the image centre."""
+        return Intrinsics(self.focal, self.focal, (self.width - 1) / 2, (self.height - 1) / 2, self.width,
+                          self.height)
 
 
-def correspondences(depth1: Tensor, pts2_in1: Tensor, cam: PinholeCamera, *, rel_tol: float = 0.03) -> Tensor:
+def correspondences(depth1: Tensor, pts2_in1: Tensor, cam: Intrinsics, *, rel_tol: float = 0.03) -> Tensor:
     """``[..., H*W]`` int64 view-1 pixel index of every view-2 pixel (``-1``: outside view 1 or occluded).
 
     Args:
@@ -103,7 +78,7 @@ def correspondences(depth1: Tensor, pts2_in1: Tensor, cam: PinholeCamera, *, rel
     return torch.where(visible, idx_f, torch.full_like(idx_f, -1))
 
 
-def pair_geometry(depth1: Tensor, depth2: Tensor, T_c1_c2: Tensor, cam: PinholeCamera) -> dict[str, Tensor]:
+def pair_geometry(depth1: Tensor, depth2: Tensor, T_c1_c2: Tensor, cam: Intrinsics) -> dict[str, Tensor]:
     """Ground-truth pointmaps and correspondences of (batched) pairs.
 
     Args:
@@ -115,7 +90,7 @@ def pair_geometry(depth1: Tensor, depth2: Tensor, T_c1_c2: Tensor, cam: PinholeC
         ``pts1``, ``pts2`` (view 2 in camera 1), ``pts2_own`` (view 2 in camera 2), each ``[..., H, W, 3]``,
         and ``corr [..., H*W]`` (see :func:`correspondences`).
     """
-    rays = cam.rays().to(depth1)  # dtype and device of the depths
+    rays = camera_rays(cam, device=depth1.device).to(depth1)  # dtype of the depths
     pts1 = depth1[..., None] * rays
     pts2_own = depth2[..., None] * rays
     R = T_c1_c2[..., None, None, :3, :3]

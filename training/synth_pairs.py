@@ -62,9 +62,6 @@ def render_synth_chunk(source: SynthSource, pairs: PairConfig, *, seed: int, n: 
     from synth.scene import build_scene
 
     cam = pairs.camera()
-    from geometry.camera import Intrinsics
-
-    K = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
     rng = np.random.default_rng(seed)
     family = source.family_of_chunk(seed)
     out: dict[str, list] = {"rgb": [], "depth": [], "pose": [], "difficulty": []}
@@ -80,7 +77,7 @@ def render_synth_chunk(source: SynthSource, pairs: PairConfig, *, seed: int, n: 
         ok = (j >= 0) & (j < source.path_frames)
         i, j, gap = i[ok], j[ok], gap[ok]
         frames = np.unique(np.concatenate((i, j)))
-        r = render(scene, T_world_cam=path[frames], intrinsics=K, noise=pairs.noise, noise_seed=seed)
+        r = render(scene, T_world_cam=path[frames], intrinsics=cam, noise=pairs.noise, noise_seed=seed)
         where = {int(f): k for k, f in enumerate(frames)}
         for a, b, g in zip(i, j, gap, strict=True):
             if len(out["pose"]) >= n:

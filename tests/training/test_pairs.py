@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
+from geometry.camera import camera_rays
 from training.evaluate import pose_from_pointmaps, rotation_angle_deg
-from training.pairs import PairConfig, PinholeCamera, pair_geometry
+from training.pairs import PairConfig, pair_geometry
 from training.synth_pairs import SynthSource, render_synth_chunk, synth_pair_config
 
 
@@ -45,8 +46,8 @@ def test_umeyama_on_ground_truth_recovers_the_relative_pose(chunk):
 
 
 def test_camera_and_config_checks():
-    cam = PinholeCamera.centred(width=32, height=16, focal=20.0)
-    rays = cam.rays()
+    cam = PairConfig(width=32, height=16, focal=20.0).camera()
+    rays = camera_rays(cam)
     assert rays.shape == (16, 32, 3) and torch.allclose(rays[..., 2], torch.ones(16, 32))
     assert float(rays[..., 0].mean().abs()) < 1e-6 and float(rays[..., 1].mean().abs()) < 1e-6
     with pytest.raises(ValueError, match="multiples of 16"):
