@@ -26,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,14 +52,15 @@ def _free_port() -> int:
 
 def _open_when_up(browser, port: int, stop: threading.Event) -> None:
     """Point ``browser`` at the viewer as soon as its port accepts connections (the page then stays open)."""
+    url = f"http://127.0.0.1:{port}"
     while not stop.is_set():
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+        try:  # an HTTP request, not a bare connect: viser logs a bare connect as a bad websocket handshake
+            with urllib.request.urlopen(url, timeout=1.0):
                 break
         except OSError:
             time.sleep(0.1)
     if not stop.is_set():
-        browser.open(f"http://127.0.0.1:{port}")
+        browser.open(url)
 
 
 def main(argv: list[str] | None = None) -> int:
