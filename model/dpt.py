@@ -3,9 +3,11 @@
 Layout and names follow the official state dict (``act_postprocess``, ``scratch.layer{1..4}_rn`` with the alias
 list ``scratch.layer_rn``, ``scratch.refinenet{1..4}``, ``head``). Widths come from :class:`MASt3RConfig`.
 
-One exact rewrite for speed: a fusion block's 1x1 ``out_conv`` is applied *before* its bilinear x2 upsampling
+Exact rewrites for speed: a fusion block's 1x1 ``out_conv`` is applied *before* its bilinear x2 upsampling
 instead of after. Both are linear, one mixes channels and the other pixels, and bilinear weights sum to one, so
-the result is the same up to rounding at a quarter of the cost.
+the result is the same up to rounding at a quarter of the cost. For CPU inference, the last fusion block's
+upsampling and the head's first convolution run as one :func:`model.dpt_kernels.upsample_conv3x3`, and the
+deepest layer's small stride-2 conv as a GEMM (:mod:`model.dpt_kernels`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from model.dpt_kernels import small_conv3x3, small_output, upsample_conv3x3, use_fast_path
 
 
 def upsample2x(x: Tensor) -> Tensor:
@@ -43,10 +47,12 @@ class FusionBlock(nn.Module):
         self.resConfUnit1 = ResidualConvUnit(width)
         self.resConfUnit2 = ResidualConvUnit(width)
 
-    def forward(self, a: Tensor, b: Tensor | None = None) -> Tensor:
+    def forward(self, a: Tensor, b: Tensor | None = None, *, upsample: bool = True) -> Tensor:
+        """The fused map, upsampled x2 unless ``upsample=False`` (the caller then upsamples)."""
         if b is not None:
             a = a + self.resConfUnit1(b)
-        return upsample2x(self.out_conv(self.resConfUnit2(a)))
+        out = self.out_conv(self.resConfUnit2(a))
+        return upsample2x(out) if upsample else out
 
 
 class _Scratch(nn.Module):
@@ -104,14 +110,28 @@ class DPT(nn.Module):
         maps = [t.transpose(1, 2).reshape(t.shape[0], t.shape[2], ht, wt) for t in tokens]
         if self.channels_last and maps[0].dtype != torch.float64:  # oneDNN/cuDNN convs prefer NHWC
             maps = [channels_last(m) for m in maps]
-        l1, l2, l3, l4 = (post(m) for post, m in zip(self.act_postprocess, maps, strict=True))
+        l1, l2, l3 = (post(m) for post, m in zip(self.act_postprocess[:3], maps[:3], strict=True))
+        l4 = self._reassemble_deepest(maps[3])
         s = self.scratch
         l1, l2, l3, l4 = s.layer1_rn(l1), s.layer2_rn(l2), s.layer3_rn(l3), s.layer4_rn(l4)
         path = s.refinenet4(l4)[:, :, : l3.shape[2], : l3.shape[3]]
         path = s.refinenet3(path, l3)
         path = s.refinenet2(path, l2)
-        path = s.refinenet1(path, l1)
-        return self.head(path)
+        path = s.refinenet1(path, l1, upsample=False)  # [B, F, H/4, W/4]; upsampled with the head's first conv
+        conv1 = self.head[0]
+        if use_fast_path(path, in_channels=conv1.in_channels):
+            x = upsample_conv3x3(path, conv1.weight, conv1.bias)
+        else:
+            x = conv1(upsample2x(path))
+        return self.head[1:](x)
+
+    def _reassemble_deepest(self, m: Tensor) -> Tensor:
+        """The deepest layer's reassemble: 1x1 conv, then the stride-2 3x3 conv (a GEMM when small)."""
+        proj, down = self.act_postprocess[3]
+        m = proj(m)
+        if use_fast_path(m, in_channels=down.in_channels, min_channels=256) and small_output(m, stride=2):
+            return small_conv3x3(m, down.weight, down.bias, stride=2)
+        return down(m)
 
 
 def channels_last(x: Tensor) -> Tensor:

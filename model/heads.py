@@ -47,7 +47,7 @@ def reg_dense_conf(x: Tensor, mode: tuple[str, float, float]) -> Tensor:
 
 def postprocess(raw: Tensor, cfg: MASt3RConfig) -> dict[str, Tensor]:
     """``[B, 4 + desc_dim + two_confs, H, W]`` raw channels -> pts3d ``[B,H,W,3]``, conf, desc, desc_conf."""
-    fmap = raw.permute(0, 2, 3, 1)
+    fmap = raw.permute(0, 2, 3, 1).contiguous()  # [B, H, W, C]: per-pixel reductions on contiguous rows
     pts3d = reg_dense_depth(fmap[..., 0:3], cfg.depth_mode)
     conf = reg_dense_conf(fmap[..., 3], cfg.conf_mode)
     desc = fmap[..., 4 : 4 + cfg.desc_dim]
