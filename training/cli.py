@@ -73,6 +73,9 @@ class EvalCommand:
     """Evaluate only the first N pairs (default: all)."""
     match: bool = True
     """Also run the frontend matcher (matching criterion)."""
+    decompose: bool = False
+    """Also decompose the matching figure: ground-truth pointmaps with the network's descriptors, and projective
+    matching alone (no descriptor refinement) with predicted and ground-truth pointmaps (needs matching on)."""
     json: str | None = None
     """Also write the result to this JSON file."""
     threads: int = 1
@@ -203,10 +206,13 @@ def _run_eval(cmd: EvalCommand) -> int:
     from training.evaluate import evaluate_pairs
     from training.pool import PairPool
 
+    if cmd.decompose and not cmd.match:
+        raise BadInput("--decompose needs the matcher: drop --no-match")
     torch.set_num_threads(cmd.threads)
     net, _ = load_network(cmd.weights)
     net = net.to(cmd.device)
-    res = evaluate_pairs(net, PairPool(cmd.pool), n_pairs=cmd.pairs, match=cmd.match, device=cmd.device)
+    res = evaluate_pairs(net, PairPool(cmd.pool), n_pairs=cmd.pairs, match=cmd.match, decompose=cmd.decompose,
+                         device=cmd.device)
     text = json.dumps({"weights": cmd.weights, "pool": cmd.pool, **res.as_dict()}, indent=1)
     print(text)
     if cmd.json:

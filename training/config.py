@@ -66,6 +66,11 @@ class TrainConfig:
     """CPU threads for torch (keep 1 on a shared machine)."""
     amp: bool = False
     """bf16 autocast for the trunk on CUDA (heads stay fp32)."""
+    bf16: bool = False
+    """bf16 autocast of the whole forward pass (trunk, heads, pixel branch) on the CPU or CUDA; weights, optimizer
+    state and checkpoints stay fp32 and the losses are computed in fp32 from the outputs cast back. Measured on
+    this project's 2-core Xeon (AMX), ``demo-pixb``, batch 8, 1 thread: 6.6 pairs/s against 6.5 in fp32 (the
+    step is bound by many small operations, not by matrix products), so it is off by default."""
     ckpt_every: int = 200
     """Write ``last.pt`` every this many steps (and at the end or on Ctrl-C)."""
     log_every: int = 20
@@ -96,6 +101,8 @@ class TrainConfig:
             problems.append("threads must be positive")
         if self.desc_weight < 0 or self.desc_samples <= 0 or self.temperature <= 0 or self.q_weight < 0:
             problems.append("desc_weight >= 0, q_weight >= 0, desc_samples > 0 and temperature > 0 are required")
+        if self.amp and self.bf16:
+            problems.append("give at most one of amp (trunk-only, CUDA) and bf16 (whole forward)")
         if self.init_from and self.init_weights:
             problems.append("give at most one of init_weights and init_from")
         if problems:

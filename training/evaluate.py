@@ -15,6 +15,11 @@ Per pair (view 1, view 2; ground truth from :func:`training.pairs.pair_geometry`
   true match plus the other samples' matches) is the true match, both directions. Chance is about 0.003.
 - **Matching**: :func:`frontend.matching.match` on the predicted pointmaps and descriptors; the fraction of view-2
   pixels with a ground-truth correspondence whose matched view-1 pixel is within 2 px of the true one.
+- **Matching decomposition** (``decompose=True``): the same fraction for (a) the network's pointmaps and
+  descriptors (the matching figure), (b) the ground-truth pointmaps with the network's descriptors, (c) the
+  network's pointmaps, projective matching only (no descriptor refinement) and (d) the ground-truth pointmaps,
+  projective only (the matcher itself). (c) against (a) says whether the descriptor refinement helps or hurts;
+  (b) against (a) how much the predicted geometry costs.
 """
 
 from __future__ import annotations
@@ -69,6 +74,12 @@ class EvalResult:
     """Fraction of pixels with a ground-truth correspondence that the matcher flags valid."""
     qconf_mean: float
     """Mean descriptor confidence."""
+    match_proj_within2px: float = math.nan
+    """Decomposition (c): within 2 px with the network's pointmaps, projective matching only (no refinement)."""
+    match_gtpts_within2px: float = math.nan
+    """Decomposition (b): within 2 px with the ground-truth pointmaps and the network's descriptors."""
+    match_gtpts_proj_within2px: float = math.nan
+    """Decomposition (d): within 2 px with the ground-truth pointmaps, projective matching only."""
     desc_top1: float = math.nan
     """Descriptor top-1 accuracy of the InfoNCE candidates (see the module docstring)."""
     plane_view1_err: float = math.nan
@@ -98,10 +109,23 @@ def _median_scale(pred: Tensor, gt: Tensor) -> Tensor:
     return (gt.norm(dim=-1) / pred.norm(dim=-1).clamp(min=1e-8)).median(dim=1).values
 
 
+def within_2px(found: Tensor, corr: Tensor, *, width: int) -> Tensor:
+    """``[B, N]`` bool: view-2 pixels with a ground-truth match (``corr >= 0``) whose found view-1 pixel is within
+    2 px (Euclidean) of it; ``found, corr [B, N]`` linear view-1 indices on a grid ``width`` pixels wide."""
+    du = (found % width - corr.clamp(min=0) % width).abs()
+    dv = (found // width - corr.clamp(min=0) // width).abs()
+    return (du * du + dv * dv <= 4) & (corr >= 0)
+
+
 @torch.no_grad()
 def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: int = 8, match: bool = True,
-                   device: torch.device | str = "cpu") -> EvalResult:
-    """Evaluate ``net`` (a :class:`model.MASt3R`) on the first ``n_pairs`` pairs of ``pool`` (no augmentation)."""
+                   decompose: bool = False, device: torch.device | str = "cpu") -> EvalResult:
+    """Evaluate ``net`` (a :class:`model.MASt3R`) on the first ``n_pairs`` pairs of ``pool`` (no augmentation).
+
+    ``decompose`` (needs ``match``) also runs the matcher on the ground-truth pointmaps and reports the
+    projective-only fractions (the ``match_*_within2px`` decomposition fields; NaN otherwise)."""
+    if decompose and not match:
+        raise ValueError("evaluate_pairs: decompose needs match=True")
     from frontend.matching import match as dense_match
 
     was_training = net.training
@@ -156,12 +180,15 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
         put("qconf_mean", torch.cat((v1.desc_conf.reshape(b, -1), v2.desc_conf.reshape(b, -1)), 1).mean(1))
         if match:
             res = dense_match(v1.pts3d.float(), v2.pts3d.float(), v1.desc.float(), v2.desc.float())
-            corr = data["corr"]
+            corr = data["corr"].to(res.idx.device)
             has = corr >= 0
-            du = (res.idx % w - corr.clamp(min=0) % w).abs()
-            dv = (res.idx // w - corr.clamp(min=0) // w).abs()
-            good = (du <= 2) & (dv <= 2) & ((du * du + dv * dv) <= 4) & has
+            good = within_2px(res.idx, corr, width=w)
             put("match_within2px", good.sum(1) / has.sum(1).clamp(min=1))
+            if decompose:
+                gt = dense_match(data["pts1"].float(), data["pts2"].float(), v1.desc.float(), v2.desc.float())
+                for key, found in (("match_proj_within2px", res.idx_proj), ("match_gtpts_within2px", gt.idx),
+                                   ("match_gtpts_proj_within2px", gt.idx_proj)):
+                    put(key, within_2px(found, corr, width=w).sum(1) / has.sum(1).clamp(min=1))
             vh = res.valid & has
             put("match_valid_within2px", (good & res.valid).sum(1) / vh.sum(1).clamp(min=1))
             put("match_valid_frac", vh.sum(1) / has.sum(1).clamp(min=1))
@@ -180,5 +207,8 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
                       conf_mean=mean("conf_mean"), match_within2px=mean("match_within2px"),
                       match_valid_within2px=mean("match_valid_within2px"), match_valid_frac=mean("match_valid_frac"),
                       qconf_mean=mean("qconf_mean"), desc_top1=mean("desc_top1"),
+                      match_proj_within2px=mean("match_proj_within2px"),
+                      match_gtpts_within2px=mean("match_gtpts_within2px"),
+                      match_gtpts_proj_within2px=mean("match_gtpts_proj_within2px"),
                       plane_view1_err=mean("plane_view1_err"),
                       plane_view2_err=mean("plane_view2_err"))

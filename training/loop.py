@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict
 from pathlib import Path
 
@@ -98,6 +99,19 @@ class _Smoother:
         return out
 
 
+def forward_context(cfg: TrainConfig, device: torch.device) -> AbstractContextManager:
+    """The autocast context of the training forward pass: bf16 on ``device`` with ``cfg.bf16``, else none."""
+    if cfg.bf16:
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def fp32_view(view):
+    """The training outputs of a :class:`model.views.View` as float32 (``pts3d``, ``conf``, ``desc``,
+    ``desc_conf``), so that the losses run in fp32 whatever the forward precision."""
+    return {k: getattr(view, k).float() for k in ("pts3d", "conf", "desc", "desc_conf")}
+
+
 def _config_dict(cfg: TrainConfig) -> dict:
     return json.loads(json.dumps(asdict(cfg)))
 
@@ -176,11 +190,14 @@ def train(cfg: TrainConfig) -> dict:
             limit = cfg.curriculum.limit(step, cfg.steps)
             idx = select_indices(pool.difficulty, limit, cfg.batch, gen)
             batch = make_batch(pool.batch(idx), pool, augment=cfg.augment, gen=gen, device=device)
-            v1, v2 = net.pair(batch["img1"], batch["img2"])
-            loss, metrics = regression_loss(v1.pts3d, v2.pts3d, v1.conf, v2.conf, batch["pts1"], batch["pts2"],
-                                            alpha=cfg.alpha, scale_weight=cfg.scale_weight)
+            with forward_context(cfg, device):
+                o1, o2 = net.pair(batch["img1"], batch["img2"])
+            v1, v2 = fp32_view(o1), fp32_view(o2)
+            loss, metrics = regression_loss(v1["pts3d"], v2["pts3d"], v1["conf"], v2["conf"], batch["pts1"],
+                                            batch["pts2"], alpha=cfg.alpha, scale_weight=cfg.scale_weight)
             if cfg.desc_weight > 0:
-                dl, dm = descriptor_loss(v1.desc, v2.desc, v1.desc_conf, v2.desc_conf, batch["corr"].to(device),
+                dl, dm = descriptor_loss(v1["desc"], v2["desc"], v1["desc_conf"], v2["desc_conf"],
+                                         batch["corr"].to(device),
                                          n_samples=cfg.desc_samples, temperature=cfg.temperature,
                                          q_weight=cfg.q_weight, gen=gen)
                 loss = loss + cfg.desc_weight * dl

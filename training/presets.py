@@ -7,8 +7,9 @@
 - ``demo-pix``: ``demo`` plus the demo-only full-resolution pixel branch (``pixel_branch=16``,
   :mod:`model.pixel_branch`) fused into the descriptors; ``demo-pix-dpt`` also feeds it to the DPT output;
   ``demo-pixb`` upsamples the token-level local features bilinearly instead of pixel-shuffling them
-  (``desc_upsample="bilinear"``).
-- ``demo-tiny``: a smaller trunk for smoke tests of the training pipeline (``demo-tiny-pix``: with the branch).
+  (``desc_upsample="bilinear"``); ``demo-pixb32`` is ``demo-pixb`` with a 32-channel branch.
+- ``demo-tiny``: a smaller trunk for smoke tests of the training pipeline (``demo-tiny-pix``: with the branch;
+  ``demo-tiny-pixb``: with the branch and bilinear local features, as ``demo-pixb``).
 
 These are plain :class:`model.MASt3RConfig` values (the pixel branch is a config flag of the same model code), so
 the weights load with :func:`model.load_checkpoint` like any other Online3R checkpoint.
@@ -34,8 +35,10 @@ TRAIN_PRESETS: dict[str, MASt3RConfig] = {
     "demo-pix": replace(_DEMO, pixel_branch=16),
     "demo-pix-dpt": replace(_DEMO, pixel_branch=16, pixel_branch_dpt=True),
     "demo-pixb": replace(_DEMO, pixel_branch=16, desc_upsample="bilinear"),
+    "demo-pixb32": replace(_DEMO, pixel_branch=32, desc_upsample="bilinear"),
     "demo-tiny": _TINY,
     "demo-tiny-pix": replace(_TINY, pixel_branch=8, pixel_branch_dpt=True),
+    "demo-tiny-pixb": replace(_TINY, pixel_branch=8, desc_upsample="bilinear"),
 }
 
 

@@ -1,4 +1,5 @@
 import json
+import math
 
 import pytest
 import torch
@@ -7,7 +8,7 @@ from model.checkpoint import load_checkpoint
 from training.checkpoint import export_weights, load_train_checkpoint
 from training.config import TrainConfig
 from training.data import CurriculumConfig
-from training.loop import train
+from training.loop import forward_context, fp32_view, train
 from training.presets import TRAIN_PRESETS
 
 
@@ -73,3 +74,43 @@ def test_init_from_copies_the_matching_tensors_into_a_new_preset(tiny_pool, tmp_
     assert torch.allclose(got[key], src[key], atol=1e-6)  # copied (a 1e-12 step leaves it in place)
     with pytest.raises(ValueError, match="at most one of init_weights and init_from"):
         TrainConfig(init_weights="a.safetensors", init_from="b.pt")
+
+
+def test_bf16_training_has_finite_fp32_losses_fp32_state_and_is_recorded(tiny_pool, tmp_path):
+    fp32 = train(_cfg(tiny_pool, tmp_path / "f32", 3))
+    bf16 = train(_cfg(tiny_pool, tmp_path / "bf16", 3, bf16=True))
+    state = load_train_checkpoint(tmp_path / "bf16" / "last.pt")
+    assert state["train_config"]["bf16"] is True
+    assert load_train_checkpoint(tmp_path / "f32" / "last.pt")["train_config"]["bf16"] is False
+    assert all(v.dtype == torch.float32 for v in state["model"].values() if v.is_floating_point())
+    rows = state["history"]
+    assert len(rows) == 3 and all(math.isfinite(r[k]) for r in rows for k in ("loss", "regr", "nce"))
+    # the same first batch and initialisation: bf16 changes the loss by round-off only, but it does change it
+    first32, first16 = fp32["last"], bf16["last"]
+    assert first16["loss"] != first32["loss"]
+    assert abs(first16["loss"] - first32["loss"]) < 0.05 * abs(first32["loss"])
+    resumed = train(_cfg(tiny_pool, tmp_path / "bf16", 4, bf16=True))  # a bf16 run resumes like any other
+    assert resumed["origin"].startswith("resumed") and resumed["step"] == 4
+    with pytest.raises(ValueError, match="at most one of amp"):
+        TrainConfig(amp=True, bf16=True)
+
+
+def test_forward_context_and_fp32_view():
+    cfg = TrainConfig(bf16=True)
+    lin = torch.nn.Linear(4, 4)
+    with forward_context(cfg, torch.device("cpu")):
+        y = lin(torch.randn(2, 4))
+    assert y.dtype == torch.bfloat16
+    with forward_context(TrainConfig(), torch.device("cpu")):
+        assert lin(torch.randn(2, 4)).dtype == torch.float32
+
+    class _View:
+        pts3d = torch.zeros(1, 2, 2, 3, dtype=torch.bfloat16)
+        conf = torch.ones(1, 2, 2, dtype=torch.bfloat16)
+        desc = torch.zeros(1, 2, 2, 8, dtype=torch.bfloat16)
+        desc_conf = torch.ones(1, 2, 2)
+
+    out = fp32_view(_View())
+    assert set(out) == {"pts3d", "conf", "desc", "desc_conf"}
+    assert all(v.dtype == torch.float32 for v in out.values())
+    assert out["desc_conf"] is _View.desc_conf  # fp32 tensors pass through untouched (the fp32 path is unchanged)

@@ -1,3 +1,6 @@
+import math
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -78,3 +81,41 @@ def test_q_weight_zero_trains_the_descriptors_alone():
     assert q1.grad is None or float(q1.grad.abs().max()) == 0.0
     loss1, m1 = descriptor_loss(d1, d2, q1, q2, corr, n_samples=16, gen=torch.Generator().manual_seed(0))
     assert torch.allclose(m1["nce"], m0["nce"]) and float(loss1) != float(loss0)
+
+
+def _overfit_two_pairs(pool_dir, *, q_weight: float, steps: int = 40) -> tuple[float, float, float]:
+    """Train a fresh ``demo-tiny-pixb`` net on the descriptor loss of two fixed pairs (no augmentation).
+
+    Returns (InfoNCE at step 0, mean InfoNCE of the last 5 steps, per-pixel descriptor std at the end)."""
+    from training.data import AugmentConfig, make_batch
+    from training.loop import build_trainable, param_groups
+    from training.pool import PairPool
+    from training.presets import train_preset
+
+    torch.set_num_threads(1)
+    pool = PairPool(pool_dir)
+    batch = make_batch(pool.batch(np.array([0, 1])), pool, augment=AugmentConfig(swap=False, flip=False, jitter=0.0),
+                       gen=torch.Generator().manual_seed(0))
+    net = build_trainable(train_preset("demo-tiny-pixb"), seed=0, device="cpu")
+    opt = torch.optim.AdamW(param_groups(net, 0.0), lr=3e-3)
+    nces = []
+    for step in range(steps):
+        v1, v2 = net.pair(batch["img1"], batch["img2"])
+        loss, m = descriptor_loss(v1.desc, v2.desc, v1.desc_conf, v2.desc_conf, batch["corr"], n_samples=128,
+                                  q_weight=q_weight, gen=torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        nces.append(float(m["nce"]))
+    std = float(v1.desc.detach().reshape(2, -1, v1.desc.shape[-1]).std(dim=1).mean())
+    return nces[0], sum(nces[-5:]) / 5, std
+
+
+def test_two_pair_overfit_learns_descriptors_without_the_q_loss(tiny_pool):
+    """InfoNCE on two fixed pairs must fall well below chance: it does not when the descriptors collapse (as the
+    descriptor-confidence loss made fresh descriptors do: std 0.0007, InfoNCE flat at chance)."""
+    chance = math.log(9 * 9 + 128 - 1)  # the window of local negatives + the other samples' matches
+    first, last, std = _overfit_two_pairs(tiny_pool, q_weight=0.0)
+    assert abs(first - chance) < 0.1  # a fresh net is at chance
+    assert last < chance - 0.4, (first, last)  # measured: 4.75 against 5.34 (the Q loss on: 5.33)
+    assert std > 0.05, std  # not collapsed (measured 0.12; the Q loss on: 0.0007)
