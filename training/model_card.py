@@ -51,6 +51,23 @@ def _curve(rows: list[dict], keys: tuple[str, ...], max_rows: int) -> list[str]:
     return lines
 
 
+def _has(ev: dict, key: str) -> bool:
+    v = ev.get(key)
+    return isinstance(v, float) and not math.isnan(v)
+
+
+def _phases(log_rows: list[dict]) -> list[str]:
+    """One phrase per ``start`` event of a run log: the step it (re)started at and its loss settings."""
+    out = []
+    for r in log_rows:
+        if r.get("event") != "start":
+            continue
+        c = r.get("config", {})
+        out.append(f"from step {r.get('step')}: q_weight {c.get('q_weight', 1.0)}, lr {c.get('lr')}, steps "
+                   f"{c.get('steps')}, {'bf16' if c.get('bf16') else 'fp32'}")
+    return out
+
+
 def _stage2(tracks: dict[str, dict]) -> list[str]:
     out = ["## Stage 2: tracking (frontend tracker, no backend)", "",
            "ATE RMSE after Sim(3) alignment over the frames tracked before the first failure, as a percentage of the "
@@ -128,15 +145,20 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
                 f"time {_f(tr.get('wall_s', float('nan')) / 60, 1)} min on {hardware}.",
                 f"- AdamW lr {tcfg.get('lr')} (betas {tcfg.get('betas')}, weight decay {tcfg.get('weight_decay')}), "
                 f"{tcfg.get('warmup')} warm-up steps, cosine to {tcfg.get('min_lr_ratio')} x lr over "
-                f"{tcfg.get('steps')} steps, gradient clip {tcfg.get('clip')}, fp32.",
+                f"{tcfg.get('steps')} steps, gradient clip {tcfg.get('clip')}, "
+                + ("bf16 autocast forward, fp32 weights, optimizer state and losses." if tcfg.get("bf16") else "fp32."),
                 f"- Losses: DUSt3R confidence-aware regression of both pointmaps (alpha {tcfg.get('alpha')}, each side "
                 f"normalised by its mean distance) + {tcfg.get('scale_weight')} x |log scale ratio| + "
                 f"{tcfg.get('desc_weight')} x MASt3R InfoNCE over ground-truth correspondences (temperature "
                 f"{tcfg.get('temperature')}, {tcfg.get('desc_samples')} samples per pair, negatives: a 9 x 9 window "
-                "around the true match + the other samples' matches) + descriptor-confidence loss (Q -> 1/CE).",
+                "around the true match + the other samples' matches) + "
+                f"{tcfg.get('q_weight', 1.0)} x descriptor-confidence loss (Q -> 1/CE) in the last phase.",
                 f"- Baseline curriculum: difficulty limit {cur.get('start')} -> 1 over the first "
                 f"{cur.get('full_at')} of the steps. Augmentation: view swap, horizontal flip, brightness/contrast.",
                 f"- Pool: `{tcfg.get('pool')}`; seed {tcfg.get('seed')}."]
+        phases = _phases(log_rows)
+        if phases:
+            out.append("- Phases (the `start` events of the run's log): " + "; ".join(phases) + ".")
     out += ["", "## Measured accuracy (held-out pairs)", "",
             "Scale: one median scale per pair over both views. Rotation: Umeyama Sim(3) between the swapped pass's "
             "view-2 map and view 2 in camera 1, on the pixel grid. Matching: `frontend.matching.match` on the "
@@ -151,6 +173,11 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
             ("match_valid_frac", "matcher-valid fraction"), ("qconf_mean", "mean descriptor confidence"),
             ("pairs", "pairs")]
     names = list(evals)
+    if any(_has(evals[n], "match_gtpts_proj_within2px") for n in names):  # eval --decompose results
+        at = keys.index(("match_within2px", "matched within 2 px")) + 1
+        keys[at:at] = [("match_proj_within2px", "  predicted pointmaps, projective only"),
+                       ("match_gtpts_within2px", "  ground-truth pointmaps + network descriptors"),
+                       ("match_gtpts_proj_within2px", "  ground-truth pointmaps, projective only")]
     out += ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for k, label in keys:
         out.append(f"| {label} | " + " | ".join(_f(float(evals[n].get(k, math.nan)), 3) if k != "pairs"
