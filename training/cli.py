@@ -108,6 +108,8 @@ class TrackCommand:
     """Use the frontend's oracle predictor (ground-truth depth and poses) instead of a network."""
     max_frames: int | None = None
     """Track at most this many frames."""
+    q_conf: float | None = None
+    """Diagnostic: override the tracker's match-quality gate sqrt(Q1 Q2) > 1.5 (stage-2 figures use the default)."""
     json: str | None = None
     """Also write the result to this JSON file."""
     threads: int = 1
@@ -255,9 +257,11 @@ def _run_track(cmd: TrackCommand) -> int:
     else:
         net, _ = load_network(cmd.weights)
         predictor = NetworkPredictor(net)
-    res = track_sequence(predictor, cmd.sequence, max_frames=cmd.max_frames)
-    text = json.dumps({"sequence": cmd.sequence, "weights": cmd.weights, "oracle": cmd.oracle, **res.as_dict()},
-                      indent=1)
+    if cmd.q_conf is not None and cmd.q_conf < 0:
+        raise BadInput(f"--q-conf must be >= 0, got {cmd.q_conf}")
+    res = track_sequence(predictor, cmd.sequence, max_frames=cmd.max_frames, q_conf=cmd.q_conf)
+    text = json.dumps({"sequence": cmd.sequence, "weights": cmd.weights, "oracle": cmd.oracle,
+                       "q_conf": cmd.q_conf, **res.as_dict()}, indent=1)
     print(text)
     if cmd.json:
         Path(cmd.json).parent.mkdir(parents=True, exist_ok=True)

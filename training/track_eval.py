@@ -88,15 +88,24 @@ class TrackResult:
 
 
 def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None,
-                   intrinsics: Intrinsics | None = None) -> TrackResult:
-    """Track the TUM-layout sequence at ``path`` (frames used at their stored resolution)."""
+                   intrinsics: Intrinsics | None = None, q_conf: float | None = None) -> TrackResult:
+    """Track the TUM-layout sequence at ``path`` (frames used at their stored resolution).
+
+    ``q_conf`` overrides the tracker's match-quality gate (``TrackingConfig.Q_conf``, default 1.5): a diagnostic
+    only (does the gate alone stop a network whose descriptor confidence is low?); stage-2 figures use the default.
+    """
     import time
+    from dataclasses import replace
 
     from evaluation.trajectory import evaluate_arrays
+    from frontend.config import FrontendConfig
     from frontend.sources import open_source
 
     src = open_source(path)
-    tracker = Tracker(predictor, intrinsics=intrinsics)
+    config = FrontendConfig()
+    if q_conf is not None:
+        config = replace(config, tracking=replace(config.tracking, Q_conf=q_conf))
+    tracker = Tracker(predictor, intrinsics=intrinsics, config=config)
     gt_t, gt_T = [], []
     n = 0
     t0 = time.monotonic()

@@ -30,3 +30,12 @@ def test_track_command_rejects_bad_input(tmp_path, capsys):
     assert main(["track", "--sequence", str(tmp_path)]) == 2
     assert main(["track", "--oracle", "--weights", "x.pt"]) == 2
     capsys.readouterr()
+
+
+def test_q_conf_override_reaches_the_tracker_gate(tmp_path, capsys):
+    from training.track_eval import oracle_predictor
+
+    gated = track_sequence(oracle_predictor(DEMO_SEQUENCE), DEMO_SEQUENCE, max_frames=4, q_conf=1e9)
+    assert gated.tracked < 4  # no match passes an impossible gate: lost (the oracle tracks all 4 by default)
+    assert main(["track", "--oracle", "--max-frames", "2", "--q-conf", "-1"]) == 2
+    capsys.readouterr()
