@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--no-viewer", action="store_true", default=None, help="run headless (default: viewer on)")
     view.add_argument("--viewer-host", default=None, help="viewer interface (default 127.0.0.1; 0.0.0.0 = network)")
     view.add_argument("--viewer-port", type=int, default=None, help="viewer port (default 8080; next free if busy)")
+    view.add_argument("--viewer-wait", type=float, default=None, metavar="SECONDS",
+                      help="hold the start until a browser opens the viewer, at most SECONDS (default 0: no wait)")
     run = p.add_argument_group("run")
     run.add_argument("--out", metavar="DIR", help="output folder (default: a new ./online3r-runs/<timestamp>/)")
     run.add_argument("--single-process", action="store_true", default=None,
@@ -89,7 +91,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                   "prompt": args.prompt, "image_size": args.image_size},
         "tuning": {"mode": args.tuning},
         "viewer": {"enabled": None if args.no_viewer is None else not args.no_viewer, "host": args.viewer_host,
-                   "port": args.viewer_port},
+                   "port": args.viewer_port, "wait_for_browser_s": args.viewer_wait},
         "runtime": {"single_process": args.single_process, "bus": args.bus, "bus_host": args.bus_host,
                     "bus_port": args.bus_port, "remote_roles": args.remote},
         "output": {"out": args.out},

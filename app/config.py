@@ -127,6 +127,11 @@ class ViewerConfig:
     """Interface the viewer binds to (0.0.0.0 exposes it to the network)."""
     port: int = 8080
     """Viewer port (the next free one is used when busy)."""
+    wait_for_browser_s: float = 0.0
+    """Hold the start of the run until a browser has the viewer page open, at most this many seconds (0 = start
+    at once). Open the printed URL while it waits to watch a run from its first frame (``--viewer-wait``)."""
+    max_update_hz: float = 10.0
+    """At most this many viewer refreshes per second (newer state replaces older state not drawn yet)."""
 
 
 @dataclass
@@ -261,6 +266,10 @@ class RunConfig:
             raise ConfigError(f"--bus-port must be in 1..65534, got {r.bus_port}")
         if not 0 <= self.viewer.port < 65536:
             raise ConfigError(f"--viewer-port must be in 0..65535, got {self.viewer.port}")
+        if not self.viewer.wait_for_browser_s >= 0:
+            raise ConfigError(f"--viewer-wait must be >= 0 seconds, got {self.viewer.wait_for_browser_s}")
+        if not self.viewer.max_update_hz > 0:
+            raise ConfigError(f"viewer.max_update_hz must be > 0, got {self.viewer.max_update_hz}")
         bad = [x for x in r.remote_roles if x not in ("tuner", "viewer")]
         if bad:
             raise ConfigError(f"--remote accepts tuner and viewer only, got {bad}")

@@ -6,7 +6,8 @@ Sequence of a run (``run_multiprocess``):
 2. spawn one process per role (``app.lifecycle.ROLE_MODULES``; roles whose module does not exist are skipped with a
    warning, except the tracker and ingestion); ingestion starts paused;
 3. readiness handshake: publish ``Hello`` until every worker answered ``Ready`` (a worker that exits first, or
-   ``startup_timeout_s``, ends the run); then ``Control(paused=False)`` lets frames flow;
+   ``startup_timeout_s``, ends the run); with ``viewer.wait_for_browser_s`` the app then waits for the viewer to
+   report a browser (or that many seconds); then ``Control(paused=False)`` lets frames flow;
 4. monitor: record bus messages, show progress, watch process sentinels and heartbeats. The tracker forwards
    ``EndOfStream`` on the bus at the end of the input. A dead tuner or viewer is a warning (tracking goes on with the
    last prompt); a dead tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
@@ -119,6 +120,9 @@ def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyfr
                   f"--connect {endpoints.bus_in.replace('0.0.0.0', '<this-host>')}", flush=True)
         outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=float(rt["startup_timeout_s"]), info=info,
                              config=cfg if rt.get("remote_roles") else {})
+        wait_s = float((cfg.get("viewer") or {}).get("wait_for_browser_s") or 0.0)
+        if outcome is None and wait_s > 0 and "viewer" in workers:
+            outcome = _wait_for_browser(bus, workers, rec, stop, timeout_s=wait_s)
         if outcome is None:
             bus.publish(Control(paused=False))
             outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
@@ -231,6 +235,32 @@ def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: Run
         out = _dead(workers, rec)
         if out is not None:
             return out
+    return None
+
+
+def _wait_for_browser(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, *,
+                      timeout_s: float) -> tuple[int, str] | None:
+    """Hold the start until the viewer reports a browser (its ``Control(paused=False)``) or ``timeout_s`` passes.
+
+    Returns None to go on, or an (exit code, reason) pair when the run must end (interrupt, a dead worker)."""
+    print(f"online3r: waiting up to {timeout_s:.0f} s for a browser to open the viewer (--viewer-wait)", flush=True)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if stop.requested:
+            return EXIT_INTERRUPTED, f"interrupted ({stop.signal_name}) while waiting for a browser"
+        msg = bus.recv(0.05)
+        if isinstance(msg, Control) and msg.paused is False:
+            log.info("a browser opened the viewer: starting")
+            return None
+        if msg is not None:
+            _note(rec, workers, msg)
+            bad = _fatal_error(msg)
+            if bad is not None:
+                return bad
+        out = _dead(workers, rec)
+        if out is not None:
+            return out
+    print("online3r: no browser came; starting anyway", flush=True)
     return None
 
 

@@ -10,9 +10,12 @@ times (alternating, so a change in the machine's load hits every case alike); th
 rounds and the ratio to the first case, and "viewer on / off" pairs each ``X/viewer`` case with ``X/noviewer``.
 
 In the viewer cases one headless Chromium (``viewer.browser``; Debian's ``chromium``) has the viewer page open for
-the whole run, as a user watching would; it is started before the run (its start-up is not timed) at ``nice``
-``--browser-nice``, since on a machine that also renders the page in software the browser would otherwise take the
-tracker's cores. ``--no-browser`` measures the viewer process alone. Results also go to ``--out/bench_app.json``.
+the whole run, as a user watching would; it is started before the run and the run waits until it has the page
+open (``--browser-wait``, the app's ``--viewer-wait``), so neither its start-up nor the page load is timed. It runs
+at ``nice`` ``--browser-nice``, since on a machine that also renders the page in software the browser would
+otherwise take the tracker's cores; the CPU seconds the browser used during each run are shown beside the
+figures. ``--no-browser`` measures the viewer process alone, ``--viewer-hz`` sets the viewer's refresh cap.
+Results also go to ``--out/bench_app.json``.
 """
 
 from __future__ import annotations
@@ -63,6 +66,11 @@ def _open_when_up(browser, port: int, stop: threading.Event) -> None:
         browser.open(url)
 
 
+def _median_or_dash(rows: list[dict], key: str) -> str:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return f"{statistics.median(vals):.1f}" if vals else "-"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", type=Path, help="sequence folder (default: demo, else the shared 7-Scenes excerpt)")
@@ -82,6 +90,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-browser", dest="browser", action="store_false",
                    help="viewer cases without a connected browser")
     p.add_argument("--browser-nice", type=int, default=10, help="nice level of the headless Chromium")
+    p.add_argument("--browser-wait", type=float, default=60.0,
+                   help="viewer cases with a browser start tracking once it has the page open, waiting at most this "
+                        "many seconds (the app's --viewer-wait); 0 = start at once (the page load is then timed)")
+    p.add_argument("--viewer-hz", type=float, default=None,
+                   help="viewer max_update_hz (default: the viewer's own default)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
 
@@ -115,21 +128,28 @@ def main(argv: list[str] | None = None) -> int:
         cfg.tuning.mode = tuning
         cfg.viewer.enabled = viewer == "viewer"
         cfg.viewer.port = _free_port() if cfg.viewer.enabled else 0
+        if args.viewer_hz is not None:
+            cfg.viewer.max_update_hz = args.viewer_hz
         cfg.runtime.single_process = args.single_process
         if args.tracker_threads is not None:
             cfg.runtime.tracker_threads = args.tracker_threads
         cfg.output.out = str(out_root / f"{case.replace('/', '_')}_r{rnd}")
         browser, opener, stop = None, None, threading.Event()
         if cfg.viewer.enabled and args.browser:
+            cfg.viewer.wait_for_browser_s = args.browser_wait
             from viewer.browser import Browser
 
             browser = Browser(nice=args.browser_nice)
             opener = threading.Thread(target=_open_when_up, args=(browser, cfg.viewer.port, stop), daemon=True)
             opener.start()
+        browser_cpu = None
         try:
+            cpu0 = browser.cpu_seconds() if browser is not None else 0.0  # start-up excluded
             t0 = time.perf_counter()
             code = run(cfg)
             wall = time.perf_counter() - t0
+            if browser is not None:
+                browser_cpu = browser.cpu_seconds() - cpu0
         finally:
             stop.set()
             if opener is not None:
@@ -142,9 +162,11 @@ def main(argv: list[str] | None = None) -> int:
                      "browser": browser is not None,
                      "browsers_seen": (s.get("workers", {}).get("viewer") or {}).get("clients_max"),
                      "ms_per_frame": s["stage_ms_per_frame"], "device": s["device"],
-                     "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse")})
+                     "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse"),
+                     "browser_cpu_s": None if browser_cpu is None else round(browser_cpu, 2)})
         print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}"
-              + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else ""),
+              + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else "")
+              + (f", browser CPU {browser_cpu:.1f} s in {wall:.1f} s" if browser_cpu is not None else ""),
               flush=True)
         if browser is not None and not runs[-1]["browsers_seen"]:
             print(f"bench/app.py: the browser never reached the viewer in {case} (round {rnd})", file=sys.stderr)
@@ -156,15 +178,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.image_size} px, {'single-process' if args.single_process else 'multiprocess'}, "
           f"device {runs[0]['device']}, {args.rounds} round(s), browser "
           f"{browser_note})")
-    print("| case | frames/s (median) | per round | ratio | frames | keyframes | tuning steps | wall s | workers |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| case | frames/s (median) | per round | ratio | frames | keyframes | tuning steps | wall s | "
+          "browser CPU s | workers |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for c in args.cases:
         rs = [r for r in runs if r["case"] == c]
         ratio = fps[c] / base if base == base and base > 0 else float("nan")
         per_round = " ".join(f"{r['fps']:.2f}" for r in rs)
         print(f"| {c} | {fps[c]:.2f} | {per_round} | {ratio:.2f} | "
               f"{rs[-1]['frames']} | {rs[-1]['keyframes']} | {rs[-1]['tuning_steps']} | "
-              f"{statistics.median(r['wall_s'] for r in rs):.1f} | {'+'.join(rs[-1]['roles'])} |")
+              f"{statistics.median(r['wall_s'] for r in rs):.1f} | {_median_or_dash(rs, 'browser_cpu_s')} | "
+              f"{'+'.join(rs[-1]['roles'])} |")
     pairs = [(c, c.replace("/viewer", "/noviewer")) for c in args.cases
              if c.endswith("/viewer") and c.replace("/viewer", "/noviewer") in fps]
     for on, off in pairs:

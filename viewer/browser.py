@@ -110,6 +110,20 @@ class Browser:
 
     # ------------------------------------------------------------------------------------------- protocol
 
+    def cpu_seconds(self) -> float:
+        """CPU time (user + system, seconds) used so far by the browser's live processes (Linux ``/proc``; the
+        browser runs in its own process group, so its renderer and GPU helpers are counted too)."""
+        tick = os.sysconf("SC_CLK_TCK")
+        total = 0
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:  # the process exited meanwhile
+                continue
+            if int(fields[2]) == self._proc.pid:  # fields[2] = process group (field 5 of proc(5))
+                total += int(fields[11]) + int(fields[12])  # utime, stime
+        return total / tick
+
     def _wait_port(self, timeout_s: float) -> int:
         f = Path(self._profile.name) / "DevToolsActivePort"
         deadline = time.monotonic() + timeout_s

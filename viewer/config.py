@@ -36,6 +36,9 @@ class ViewerConfig:
     """Start with the browser camera following the current camera."""
     max_update_hz: float = 10.0
     """At most this many scene refreshes per second; newer state replaces older state that was not drawn yet."""
+    wait_for_browser_s: float = 0.0
+    """When > 0 the app holds the run's start until a browser connects (at most this long); the viewer then asks
+    for the start (``Control(paused=False)``) as soon as the first browser has the page open."""
     nice: int = 10
     """Niceness added to the viewer process (0..19): the OS then gives the tracker the CPU first, so the viewer
     cannot slow it down even on a machine with few cores."""
@@ -62,6 +65,8 @@ class ViewerConfig:
             raise ViewerError("thumbnail_side and panel_image_side must be at least 8 pixels")
         if not 0 <= self.nice <= 19:
             raise ViewerError(f"nice must be in 0..19, got {self.nice}")
+        if not self.wait_for_browser_s >= 0:
+            raise ViewerError(f"wait_for_browser_s must be >= 0, got {self.wait_for_browser_s}")
         if self.max_update_hz <= 0:
             raise ViewerError(f"max_update_hz must be > 0, got {self.max_update_hz}")
         return self

@@ -147,6 +147,7 @@ class LiveViewer:
         self._stats = RunStats()
         self._stats_dirty = True
         self._rate: collections.deque[tuple[float, int]] = collections.deque(maxlen=30)
+        self._start_sent = False
         self._outbox: collections.deque[Control] = collections.deque()
         self._outbox_lock = threading.Lock()
 
@@ -184,10 +185,18 @@ class LiveViewer:
         return []
 
     def step(self) -> list[Message]:
-        """Draw what is pending if due; return the ``Control`` messages browsers asked for since the last step."""
-        self.counters.clients_max = max(self.counters.clients_max, self.viewer.n_clients())
+        """Draw what is pending if due; return the ``Control`` messages browsers asked for since the last step.
+
+        With ``wait_for_browser_s`` > 0 the first step that sees a browser also returns ``Control(paused=False)``,
+        which starts a run the app is holding for a browser (a run already going ignores it)."""
+        clients = self.viewer.n_clients()
+        self.counters.clients_max = max(self.counters.clients_max, clients)
+        start = []
+        if clients and not self._start_sent and self.viewer.config.wait_for_browser_s > 0:
+            self._start_sent = True
+            start = [Control(paused=False)]
         self.draw()
-        return list(self.take_controls())
+        return start + list(self.take_controls())
 
     def summary(self) -> dict:
         """Counts of messages handled and updates drawn, and the viewer's URL."""

@@ -197,3 +197,14 @@ def test_backend_pose_received_before_the_keyframe_wins(make_viewer):
     clock.t += 1
     live.step()
     np.testing.assert_allclose(live.viewer.scene.keyframe_pose(0), T)
+
+
+@pytest.mark.parametrize("wait_s", [0.0, 30.0])
+def test_first_browser_asks_for_the_start_only_when_the_run_waits_for_one(make_viewer, wait_s):
+    live = LiveViewer(make_viewer(wait_for_browser_s=wait_s))
+    assert live.step() == []  # no browser yet
+    live.viewer.n_clients = lambda: 1  # a browser has the page open
+    first, second = live.step(), live.step()
+    assert first == ([Control(paused=False)] if wait_s else [])
+    assert second == []  # asked once; a later pause from the browser is never overridden
+    assert live.counters.clients_max == 1

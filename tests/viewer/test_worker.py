@@ -22,13 +22,14 @@ def _entry(spec: WorkerSpec) -> None:
 
 
 @pytest.fixture
-def viewer_process(tmp_path):
+def viewer_process(tmp_path, request):
     eps = Endpoints.ipc(make_runtime_dir(tmp_path))
     broker = Broker(eps)
     app = BusClient(eps, subscribe=[Ready, Control, Finished, WorkerError])
+    options = {"enabled": True, "host": "127.0.0.1", "port": 0, "max_update_hz": 20.0, "conf_percentile": 0.0,
+               "point_size": 0.03, **getattr(request, "param", {})}
     spec = WorkerSpec(role="viewer", run_id="v1", endpoints=eps, heartbeat_s=0.2, handshake_timeout_s=60,
-                      config={"viewer": {"enabled": True, "host": "127.0.0.1", "port": 0, "max_update_hz": 20.0,
-                                         "conf_percentile": 0.0, "point_size": 0.03}})
+                      config={"viewer": options})
     proc = mp.get_context("spawn").Process(target=_entry, args=(spec,))
     proc.start()
     ready = None
@@ -103,6 +104,20 @@ def test_live_page_shows_the_map_and_pause_reaches_the_bus(viewer_process, chrom
         assert b.click_button("Pause"), "no enabled Pause button on the live page"
         ctl = wait_for(app, [Control], timeout_s=20, predicate=lambda m: m.paused is True)
         assert ctl is not None, "clicking Pause in the browser sent no Control(paused=True)"
+    assert _shutdown(app, proc)["clients_max"] == 1
+
+
+@pytest.mark.browser
+@pytest.mark.parametrize("viewer_process", [{"wait_for_browser_s": 60.0}], indirect=True)
+def test_a_run_waiting_for_a_browser_is_started_when_one_opens_the_page(viewer_process, chromium):
+    from viewer.browser import Browser
+
+    app, proc, url = viewer_process
+    assert wait_for(app, [Control], timeout_s=1.5) is None  # nobody looking yet: no start
+    with Browser(width=640, height=480, chromium=chromium) as b:
+        b.open(url)
+        ctl = wait_for(app, [Control], timeout_s=60, predicate=lambda m: m.paused is False)
+        assert ctl is not None, "the viewer did not ask for the start when a browser opened the page"
     assert _shutdown(app, proc)["clients_max"] == 1
 
 
