@@ -33,9 +33,45 @@ online3r-train-demo card --weights model/weights/demo.safetensors --evals synth=
     --commands training/card_commands.sh --hardware "a shared 2-core Intel Xeon CPU (torch 2.13 CPU, 1 thread, nice 19, load average 1-5)"
 online3r-synth --out app/demo_sequence --seed 4242 --frames 150 --width 128 --height 96 --family apartment --no-cloud
 
-# Prepared GPU run (one command; makes its own data on the machine's CPU cores, then trains on CUDA, ~10 min):
+# session 3. probe_q0 (the lead, end of session 2): the session-2 bundled net, 400 steps without the Q loss
+online3r-train-demo train --pool runs/pool_synth --out runs/probe_q0 --init-weights model/weights/demo.safetensors \
+    --steps 400 --batch 8 --lr 2e-4 --warmup 20 --q-weight 0 --ckpt-every 25 --log-every 10 --max-minutes 16 \
+    --no-progress --threads 1
+# decomposition of the matching figure (ground-truth pointmaps; projective matching alone)
+online3r-train-demo eval --weights model/weights/demo.safetensors --pool runs/pool_val_synth --pairs 96 --decompose \
+    --json runs/eval3_bundled_synth.json
+# the long run (runs/long3): from probe_q0's weights, fresh optimizer, no curriculum; first process with --steps 2400,
+# resumed at step 369 with --steps 2000 and at step 621 with --steps 2700 (re-planned for the measured load);
+# phase 1 without the Q loss to step 2300, phase 2 with it to the end (runs/long3c.sh ran both, with --max-minutes
+# computed so that phase 1 ended by 20:20 UTC and phase 2 by 20:37 at the latest)
+COMMON="--pool runs/pool_synth --out runs/long3 --preset demo-pixb --init-from runs/probe_q0/last.pt --steps 2700 \
+ --batch 8 --lr 3e-4 --warmup 30 --curriculum.start 1.0 --eval-pool runs/pool_val_synth --eval-every 300 \
+ --eval-pairs 16 --ckpt-every 20 --log-every 20 --no-progress --threads 1"
+nice -n 19 online3r-train-demo train $COMMON --q-weight 0 --stop-at 2300
+nice -n 19 online3r-train-demo train $COMMON --q-weight 1
+online3r-train-demo export --run runs/long3 --out model/weights/demo.safetensors
+for pool in synth:96 neon:64 lowtex:64; do
+  online3r-train-demo eval --weights model/weights/demo.safetensors --pool runs/pool_val_${pool%:*} --pairs ${pool#*:} --decompose \
+      --json runs/eval3_export_${pool%:*}.json
+done
+online3r-train-demo track --weights model/weights/demo.safetensors --sequence app/demo_sequence --json runs/track3_export.json
+online3r-train-demo track --weights model/weights/demo.safetensors --sequence app/demo_sequence --q-conf 0 \
+    --json runs/track3_export_q0.json
+online3r-train-demo card --weights model/weights/demo.safetensors --evals synth=runs/eval3_export_synth.json \
+    neon=runs/eval3_export_neon.json lowtex=runs/eval3_export_lowtex.json --log runs/long3/log.jsonl \
+    --tracks demo-network=runs/track3_export.json demo-network-gate-off-diagnostic=runs/track3_export_q0.json \
+    oracle=runs/track_oracle_v2.json --notes training/card_notes.md --commands training/card_commands.sh \
+    --hardware "a shared 2-core Intel Xeon CPU (Sapphire Rapids; torch 2.13 CPU, 1 thread, nice 19, load average 1-7)"
+# bf16 speed (side by side, 1 thread, demo-pixb, batch 8): a one-off script timing interleaved steps of two copies
+# of the same network, fp32 and under torch.autocast("cpu", dtype=torch.bfloat16) (see the notes)
+
+# Prepared GPU run (one command; makes its own data on the machine's CPU cores, then trains on CUDA, ~10 min;
+# the Q loss only for the last 15 % of the steps, as on the CPU; not run: no GPU was lent to this task):
 online3r-train-demo pool --out runs/pool_gpu --capacity 30000 --workers 15 --seed 11 \
  && online3r-train-demo pool --out runs/pool_val_synth --capacity 192 --seed 22 \
  && online3r-train-demo train --pool runs/pool_gpu --out runs/demo_gpu --preset demo-pixb --device cuda --amp \
     --threads 4 --batch 64 --steps 4000 --lr 5e-4 --warmup 200 --eval-pool runs/pool_val_synth --eval-every 500 \
-    --max-minutes 8 --no-progress
+    --q-weight 0 --stop-at 3400 --max-minutes 7 --no-progress \
+ && online3r-train-demo train --pool runs/pool_gpu --out runs/demo_gpu --preset demo-pixb --device cuda --amp \
+    --threads 4 --batch 64 --steps 4000 --lr 5e-4 --warmup 200 --eval-pool runs/pool_val_synth --eval-every 500 \
+    --q-weight 1 --max-minutes 2 --no-progress

@@ -153,8 +153,10 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
                 f"{tcfg.get('temperature')}, {tcfg.get('desc_samples')} samples per pair, negatives: a 9 x 9 window "
                 "around the true match + the other samples' matches) + "
                 f"{tcfg.get('q_weight', 1.0)} x descriptor-confidence loss (Q -> 1/CE) in the last phase.",
-                f"- Baseline curriculum: difficulty limit {cur.get('start')} -> 1 over the first "
-                f"{cur.get('full_at')} of the steps. Augmentation: view swap, horizontal flip, brightness/contrast.",
+                ("- Baseline curriculum: none (every pair from the first step)." if cur.get("start", 0.0) >= 1.0
+                 else f"- Baseline curriculum: difficulty limit {cur.get('start')} -> 1 over the first "
+                 f"{cur.get('full_at')} of the steps.")
+                + " Augmentation: view swap, horizontal flip, brightness/contrast.",
                 f"- Pool: `{tcfg.get('pool')}`; seed {tcfg.get('seed')}."]
         phases = _phases(log_rows)
         if phases:

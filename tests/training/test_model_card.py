@@ -55,14 +55,15 @@ def test_card_lists_the_run_phases_precision_and_the_matching_decomposition():
                        "dec_embed_dim": 128, "dec_depth": 6, "dec_num_heads": 2, "dpt_layer_dims": [32, 64, 96, 128],
                        "dpt_feature_dim": 32, "desc_dim": 24},
             "training": {"step": 10, "pairs_seen": 80, "wall_s": 60.0,
-                         "train_config": {"q_weight": 1.0, "bf16": True, "steps": 10, "lr": 3e-4}}}
+                         "train_config": {"q_weight": 1.0, "bf16": True, "steps": 10, "lr": 3e-4,
+                                          "curriculum": {"start": 1.0, "full_at": 0.4}}}}
     log = [{"event": "start", "step": 0, "config": {"q_weight": 0.0, "lr": 3e-4, "steps": 10}},
            {"step": 5, "loss": 1.0},
            {"event": "start", "step": 8, "config": {"q_weight": 1.0, "lr": 3e-4, "steps": 10, "bf16": True}}]
     dec = {**GOOD, "match_proj_within2px": 0.3, "match_gtpts_within2px": 0.1, "match_gtpts_proj_within2px": 1.0}
     text = render_card(weights_json=meta, weights_mb=18.0, evals={"synth": dec}, log_rows=log, hardware="cpu")
     assert "from step 0: q_weight 0.0, lr 0.0003, steps 10, fp32; from step 8: q_weight 1.0" in text
-    assert "bf16 autocast forward" in text
+    assert "bf16 autocast forward" in text and "Baseline curriculum: none" in text
     assert "ground-truth pointmaps, projective only | 1.000 |" in text
     assert "projective only" not in render_card(weights_json=meta, weights_mb=18.0, evals={"synth": GOOD},
                                                 log_rows=log, hardware="cpu")
