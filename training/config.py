@@ -69,8 +69,9 @@ class TrainConfig:
     bf16: bool = False
     """bf16 autocast of the whole forward pass (trunk, heads, pixel branch) on the CPU or CUDA; weights, optimizer
     state and checkpoints stay fp32 and the losses are computed in fp32 from the outputs cast back. Measured on
-    this project's 2-core Xeon (AMX), ``demo-pixb``, batch 8, 1 thread: 6.6 pairs/s against 6.5 in fp32 (the
-    step is bound by many small operations, not by matrix products), so it is off by default."""
+    this project's 2-core Xeon (AMX), ``demo-pixb``, batch 8, 1 thread, side by side: 6.59 against 6.54 pairs/s
+    in fp32 on a quiet machine, 3.12 against 3.00 under load (matrix products and convolutions are under 40 % of
+    a step; the rest are small operations that bf16 does not speed up), so it is off by default."""
     ckpt_every: int = 200
     """Write ``last.pt`` every this many steps (and at the end or on Ctrl-C)."""
     log_every: int = 20

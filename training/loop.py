@@ -21,6 +21,7 @@ from torch import nn
 from model.checkpoint import read_checkpoint
 from model.config import MASt3RConfig
 from model.network import MASt3R
+from model.views import View
 from training.checkpoint import load_train_checkpoint, save_train_checkpoint
 from training.config import TrainConfig
 from training.data import make_batch, select_indices
@@ -106,7 +107,7 @@ def forward_context(cfg: TrainConfig, device: torch.device) -> AbstractContextMa
     return nullcontext()
 
 
-def fp32_view(view):
+def fp32_view(view: View) -> dict[str, torch.Tensor]:
     """The training outputs of a :class:`model.views.View` as float32 (``pts3d``, ``conf``, ``desc``,
     ``desc_conf``), so that the losses run in fp32 whatever the forward precision."""
     return {k: getattr(view, k).float() for k in ("pts3d", "conf", "desc", "desc_conf")}
