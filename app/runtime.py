@@ -227,15 +227,21 @@ def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: Run
             log.info("%s ready (pid %d)", msg.role, msg.pid)
             if msg.info.get("url"):
                 print(f"online3r: viewer at {msg.info['url']}", flush=True)
-        elif msg is not None:
-            _note(rec, workers, msg)
-            bad = _fatal_error(msg)
-            if bad is not None:
-                return bad
-        out = _dead(workers, rec)
+            msg = None  # handled here, not recorded
+        out = _note_and_check(msg, workers, rec)
         if out is not None:
             return out
     return None
+
+
+def _note_and_check(msg: Any, workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | None:
+    """Record ``msg`` (None: nothing came) and return an (exit code, reason) when it or a dead worker ends the run."""
+    if msg is not None:
+        _note(rec, workers, msg)
+        bad = _fatal_error(msg)
+        if bad is not None:
+            return bad
+    return _dead(workers, rec)
 
 
 def _wait_for_browser(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, *,
@@ -252,12 +258,7 @@ def _wait_for_browser(bus: BusClient, workers: dict[str, Worker], rec: RunRecord
         if isinstance(msg, Control) and msg.paused is False:
             log.info("a browser opened the viewer: starting")
             return None
-        if msg is not None:
-            _note(rec, workers, msg)
-            bad = _fatal_error(msg)
-            if bad is not None:
-                return bad
-        out = _dead(workers, rec)
+        out = _note_and_check(msg, workers, rec)
         if out is not None:
             return out
     print("online3r: no browser came; starting anyway", flush=True)
