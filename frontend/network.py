@@ -19,7 +19,22 @@ import torch
 from frontend.errors import FrontendError
 from frontend.predictor import Prediction, ViewLike
 
-__all__ = ["NetworkPredictor", "load_network", "make_predictor", "view_to_prediction"]
+__all__ = ["NetworkPredictor", "load_network", "make_predictor", "matching_for_network", "view_to_prediction"]
+
+
+def matching_for_network(matching: Any, net_config: Any, *, explicit: Any = ()) -> Any:
+    """``matching`` (a ``frontend.config.MatchingConfig``) with the refinement settings the network was trained
+    for (``net_config.refine_radius`` / ``refine_dilation_max`` of a ``model.MASt3RConfig``, None = keep), except
+    the fields named in ``explicit`` (the run config set them: they win). The official checkpoint stores none, so
+    it keeps MASt3R-SLAM's defaults."""
+    from dataclasses import replace
+
+    changes = {}
+    for field, key in (("radius", "refine_radius"), ("dilation_max", "refine_dilation_max")):
+        value = getattr(net_config, key, None)
+        if value is not None and field not in explicit:
+            changes[field] = int(value)
+    return replace(matching, **changes) if changes else matching
 
 
 def view_to_prediction(view: object, b: int = 0) -> Prediction:

@@ -459,8 +459,16 @@ class FrontendFrameTracker:
         calibrated = bool(self.config.get("calibrated", False))
         if calibrated and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
-        self.tracker = Tracker(self.predictor, config=frontend_config(self.config, use_calib=calibrated),
-                               intrinsics=K)
+        fcfg = frontend_config(self.config, use_calib=calibrated)
+        net = getattr(inner, "net", None)
+        if net is not None:  # the refinement settings the network was trained for, unless the run sets them
+            from dataclasses import replace
+
+            from frontend.network import matching_for_network
+
+            explicit = ((self.config.get("frontend") or {}).get("matching") or {}).keys()
+            fcfg = replace(fcfg, matching=matching_for_network(fcfg.matching, net.config, explicit=explicit))
+        self.tracker = Tracker(self.predictor, config=fcfg, intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
         import torch

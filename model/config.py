@@ -22,6 +22,7 @@ CONF_MODES = ("exp", "sigmoid")
 DESC_MODES = ("norm", "linear")
 HEAD_TYPES = ("catmlp+dpt",)
 DESC_UPSAMPLE = ("shuffle", "bilinear")
+DESC_CONF_HEADS = ("shared", "detached")
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,24 @@ class MASt3RConfig:
     per token, pixel-shuffled) or, demo-only with ``pixel_branch > 0``, ``bilinear`` (the MLP emits
     ``pixel_branch`` features per token, upsampled bilinearly; no per-sub-pixel weights, so the descriptors
     cannot encode the position inside a patch)."""
+    desc_patch: int = 0
+    """Demo-only (0 in every official config): side ``k`` of a linear full-resolution patch path, a ``k x k``
+    convolution ``3 -> desc_dim`` on the input image (:class:`model.pixel_branch.PatchDescriptor`, initialised
+    from principal components of training patches) whose output is added to the token path's descriptor before
+    the L2 norm; 0 = off. Must be odd."""
+    desc_token_scale: float = 1.0
+    """With ``desc_patch``: factor on the token path's descriptor before it is added to the patch path (chosen
+    when the patch path is initialised so that neither drowns the other)."""
+    desc_conf_head: str = "shared"
+    """Where the descriptor confidence comes from: ``shared`` (official: a channel of the local-feature output,
+    sharing its layers with the descriptors) or, demo-only, ``detached`` (a small head on detached copies of the
+    local features, so that its loss can never move the descriptors; :class:`model.pixel_branch.DescConfHead`)."""
+    refine_radius: int | None = None
+    """How the tracker should search this network's descriptors: the refinement half-width
+    (``frontend.config.MatchingConfig.radius``) that the network was trained for; None = MASt3R-SLAM's default
+    (the official checkpoint). A run's explicit ``frontend.matching.radius`` still wins."""
+    refine_dilation_max: int | None = None
+    """Likewise the refinement's first dilation (``MatchingConfig.dilation_max``); None = MASt3R-SLAM's."""
     prompt_mode: str = "vpt"
     """How visual prompts enter the encoder: ``vpt`` (paper Eq. 1, prompt i before block i) or ``t3r``
     (Test3R's published code, off by one; kept for comparison)."""
@@ -128,6 +147,23 @@ class MASt3RConfig:
             problems.append(f"desc_upsample {self.desc_upsample!r} must be one of {DESC_UPSAMPLE}")
         elif self.desc_upsample == "bilinear" and not self.pixel_branch:
             problems.append("desc_upsample 'bilinear' needs pixel_branch > 0 (the branch supplies pixel detail)")
+        if not isinstance(self.desc_patch, int) or isinstance(self.desc_patch, bool) or self.desc_patch < 0 \
+                or (self.desc_patch and self.desc_patch % 2 == 0):
+            problems.append(f"desc_patch must be 0 (off) or an odd kernel side, got {self.desc_patch!r}")
+        elif self.desc_patch and not self.pixel_branch:
+            problems.append("desc_patch needs pixel_branch > 0 (the patch path travels with the branch's features)")
+        if not self.desc_token_scale >= 0:
+            problems.append(f"desc_token_scale must be >= 0, got {self.desc_token_scale!r}")
+        if self.desc_conf_head not in DESC_CONF_HEADS:
+            problems.append(f"desc_conf_head {self.desc_conf_head!r} must be one of {DESC_CONF_HEADS}")
+        elif self.desc_conf_head == "detached" and not self.two_confs:
+            problems.append("desc_conf_head 'detached' needs two_confs (a separate descriptor confidence)")
+        elif self.desc_conf_head == "detached" and not self.pixel_branch:
+            problems.append("desc_conf_head 'detached' needs pixel_branch > 0 (it reads the branch's features)")
+        for name in ("refine_radius", "refine_dilation_max"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+                problems.append(f"{name} must be None or a positive integer, got {value!r}")
         if self.mlp_ratio <= 0 or self.local_mlp_ratio <= 0 or self.norm_eps <= 0 or self.rope_base <= 0:
             problems.append("mlp_ratio, local_mlp_ratio, norm_eps and rope_base must be positive")
         if problems:

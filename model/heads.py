@@ -22,7 +22,7 @@ from model.blocks import Mlp
 from model.config import MASt3RConfig
 from model.dpt import DPT
 from model.errors import ModelInputError
-from model.pixel_branch import DPTFuse, LocalFuse
+from model.pixel_branch import DescConfHead, DPTFuse, LocalFuse
 
 
 def reg_dense_depth(xyz: Tensor, mode: tuple[str, float, float]) -> Tensor:
@@ -75,6 +75,9 @@ class CatMLPDPTHead(nn.Module):
             self.local_fuse = LocalFuse(n_desc, cfg.pixel_branch, n_local=cfg.pixel_branch if bilinear else n_desc)
             if cfg.pixel_branch_dpt:
                 self.dpt_fuse = DPTFuse(cfg.pixel_branch)
+            if cfg.desc_conf_head == "detached":
+                n_patch = cfg.desc_dim + 1 if cfg.desc_patch else 0
+                self.desc_conf_head = DescConfHead(n_desc + cfg.pixel_branch + n_patch, cfg.pixel_branch)
 
     def _check_pixels(self, pixels: Tensor | None) -> None:
         if self.cfg.pixel_branch and pixels is None:
@@ -87,7 +90,7 @@ class CatMLPDPTHead(nn.Module):
         raw = self.dpt([decout[h] for h in hooks], grid=grid)
         if self.cfg.pixel_branch_dpt:
             self._check_pixels(pixels)
-            raw = self.dpt_fuse(raw, pixels)
+            raw = self.dpt_fuse(raw, pixels[:, :self.cfg.pixel_branch])
         return raw
 
     def raw_local(self, decout: list[Tensor], *, grid: tuple[int, int], pixels: Tensor | None = None) -> Tensor:
@@ -100,10 +103,21 @@ class CatMLPDPTHead(nn.Module):
             local = F.interpolate(feats, scale_factor=self.cfg.patch_size, mode="bilinear", align_corners=False)
         else:
             local = F.pixel_shuffle(feats, self.cfg.patch_size)
-        if self.cfg.pixel_branch:
-            self._check_pixels(pixels)
-            local = self.local_fuse(local, pixels)
-        return local
+        cfg = self.cfg
+        if not cfg.pixel_branch:
+            return local
+        self._check_pixels(pixels)
+        stem = pixels[:, :cfg.pixel_branch]
+        local = self.local_fuse(local, stem)
+        desc, qlogit = local[:, :cfg.desc_dim], local[:, cfg.desc_dim:]
+        extra: tuple[Tensor, ...] = ()
+        if cfg.desc_patch:  # the linear patch path, summed before the norm (model.pixel_branch.PatchDescriptor)
+            patch = pixels[:, cfg.pixel_branch:]
+            desc = cfg.desc_token_scale * desc + patch
+            extra = (patch, patch.norm(dim=1, keepdim=True))
+        if cfg.desc_conf_head == "detached":
+            qlogit = self.desc_conf_head(local, stem, *extra)
+        return torch.cat((desc, qlogit), dim=1)
 
     def forward(self, decout: list[Tensor], *, grid: tuple[int, int],
                 pixels: Tensor | None = None) -> dict[str, Tensor]:

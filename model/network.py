@@ -25,7 +25,7 @@ from model.decoder import decode_tokens
 from model.encoder import PatchEmbed, encode_tokens
 from model.errors import ModelInputError
 from model.heads import CatMLPDPTHead, reg_dense_conf, reg_dense_depth
-from model.pixel_branch import PixelStem
+from model.pixel_branch import PatchDescriptor, PixelStem
 from model.prompts import check_prompt, prompt_tag, zeros_prompt
 from model.views import Features, View
 
@@ -54,6 +54,8 @@ class MASt3R(nn.Module):
         self.downstream_head2 = CatMLPDPTHead(cfg)
         if cfg.pixel_branch:  # demo-only full-resolution conv branch (model.pixel_branch); off = official layout
             self.pixel_stem = PixelStem(cfg.pixel_branch)
+        if cfg.desc_patch:  # demo-only linear patch descriptor path (model.pixel_branch.PatchDescriptor)
+            self.patch_desc = PatchDescriptor(cfg.desc_dim, cfg.desc_patch)
         self.autocast_dtype: torch.dtype | None = None
         self.requires_grad_(False)
         self.eval()
@@ -126,7 +128,10 @@ class MASt3R(nn.Module):
         pixels = None
         if self.config.pixel_branch:
             with self._grad_context(prompt), self._no_autocast():  # plain tensors when a prompt is tuned
-                pixels = self.pixel_stem(img.contiguous(memory_format=torch.channels_last))
+                x = img.contiguous(memory_format=torch.channels_last)
+                pixels = self.pixel_stem(x)
+                if self.config.desc_patch:
+                    pixels = torch.cat((pixels, self.patch_desc(x)), dim=1)
         return Features(tokens=tokens, grid=(img.shape[-2] // ps, img.shape[-1] // ps), patch_size=ps,
                         prompt=prompt_tag(prompt, prompt_version), pixels=pixels)
 

@@ -47,7 +47,9 @@ class Features:
     prompt: tuple | None = None
     """Prompt identity (see :func:`model.prompts.prompt_tag`)."""
     pixels: Tensor | None = None
-    """``[B, C, H, W]`` full-resolution pixel-branch features (demo-only ``pixel_branch`` networks), else None."""
+    """``[B, C (+ D), H, W]`` full-resolution pixel-branch features (demo-only ``pixel_branch`` networks), else
+    None: the stem's ``C = pixel_branch`` channels, then (with ``desc_patch``) the ``D = desc_dim`` patch
+    descriptors (:mod:`model.pixel_branch`)."""
 
     @property
     def image_shape(self) -> tuple[int, int]:

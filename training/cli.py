@@ -7,6 +7,7 @@ Subcommands::
     online3r-train-demo eval   --weights runs/demo/last.pt --pool runs/pool_val [--json FILE]
     online3r-train-demo export --run runs/demo --out model/weights/demo.safetensors
     online3r-train-demo track  --weights model/weights/demo.safetensors --sequence app/demo_sequence
+    online3r-train-demo descpath --weights model/weights/demo.safetensors --pool runs/pool_ft --out NEW.safetensors
     online3r-train-demo card   --weights model/weights/demo.safetensors --evals train=E1.json stripes=E2.json ...
 
 Exit codes: 0 ok, 1 internal error, 2 bad input, 130 interrupted. ``train`` resumes from ``OUT/last.pt`` when it
@@ -17,13 +18,14 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import tyro
 
 from training.config import TrainConfig
+from training.desc_finetune import DescPathConfig
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SEQUENCE = REPO / "app" / "demo_sequence"
@@ -110,6 +112,8 @@ class TrackCommand:
     """Track at most this many frames."""
     q_conf: float | None = None
     """Diagnostic: override the tracker's match-quality gate sqrt(Q1 Q2) > 1.5 (stage-2 figures use the default)."""
+    calibrated: bool = False
+    """Track in calibrated mode (pixel + log-depth residuals) with the sequence's ``calibration.yaml``."""
     json: str | None = None
     """Also write the result to this JSON file."""
     threads: int = 1
@@ -138,11 +142,33 @@ class CardCommand:
     """Output path."""
 
 
+@dataclass
+class DescPathCommand:
+    """Add the linear patch descriptor path and the detached confidence head to a trained network, then
+    fine-tune only its descriptor path and confidence (trunk and pointmaps frozen); writes a new checkpoint."""
+
+    weights: str
+    """The trained network to start from (``.safetensors`` or ``last.pt``)."""
+    pool: str
+    """Pair pool for the principal components and the fine-tune."""
+    out: str
+    """Output ``.safetensors`` (float16, its ``.json`` beside it)."""
+    settings: DescPathConfig = field(default_factory=DescPathConfig)
+    """Patch path, refinement and fine-tune settings."""
+    eval_pool: str | None = None
+    """Held-out pool evaluated after the fine-tune (printed as JSON)."""
+    log: str | None = None
+    """Append the fine-tune's logged rows (JSON lines) to this file."""
+    full_precision: bool = False
+    """Store float32 instead of float16 (for a checkpoint that training continues from)."""
+
+
 Command = (Annotated[PoolCommand, tyro.conf.subcommand("pool")]
            | Annotated[TrainConfig, tyro.conf.subcommand("train")]
            | Annotated[EvalCommand, tyro.conf.subcommand("eval")]
            | Annotated[ExportCommand, tyro.conf.subcommand("export")]
            | Annotated[TrackCommand, tyro.conf.subcommand("track")]
+           | Annotated[DescPathCommand, tyro.conf.subcommand("descpath")]
            | Annotated[CardCommand, tyro.conf.subcommand("card")])
 
 
@@ -223,6 +249,32 @@ def _run_eval(cmd: EvalCommand) -> int:
     return 0
 
 
+def _run_descpath(cmd: DescPathCommand) -> int:
+    import torch
+
+    from training.checkpoint import export_weights
+    from training.desc_finetune import add_patch_path, finetune
+    from training.evaluate import evaluate_pairs
+    from training.pool import PairPool
+
+    torch.set_num_threads(cmd.settings.threads)
+    net, _ = load_network(cmd.weights)
+    pool = PairPool(cmd.pool)
+    new = add_patch_path(net, pool, config=cmd.settings)
+    rows = finetune(new, pool, config=cmd.settings, log_path=cmd.log) if cmd.settings.steps else []
+    meta = json.loads(Path(cmd.weights).with_suffix(".json").read_text()) if cmd.weights.endswith(
+        ".safetensors") else {}
+    extra = {**meta.get("training", {}), "descpath": {"from": cmd.weights, "pool": cmd.pool,
+                                                      "settings": asdict(cmd.settings),
+                                                      "last": rows[-1] if rows else None}}
+    w, m = export_weights(new, cmd.out, half=not cmd.full_precision, extra=extra)
+    print(f"wrote {w} and {m} (desc_token_scale {new.config.desc_token_scale:.4f})")
+    if cmd.eval_pool:
+        res = evaluate_pairs(new, PairPool(cmd.eval_pool), n_pairs=96)
+        print(json.dumps({"weights": cmd.out, "pool": cmd.eval_pool, **res.as_dict()}, indent=1))
+    return 0
+
+
 def _run_export(cmd: ExportCommand) -> int:
     from training.checkpoint import export_weights
 
@@ -259,9 +311,10 @@ def _run_track(cmd: TrackCommand) -> int:
         predictor = NetworkPredictor(net)
     if cmd.q_conf is not None and cmd.q_conf < 0:
         raise BadInput(f"--q-conf must be >= 0, got {cmd.q_conf}")
-    res = track_sequence(predictor, cmd.sequence, max_frames=cmd.max_frames, q_conf=cmd.q_conf)
+    res = track_sequence(predictor, cmd.sequence, max_frames=cmd.max_frames, q_conf=cmd.q_conf,
+                         calibrated=cmd.calibrated)
     text = json.dumps({"sequence": cmd.sequence, "weights": cmd.weights, "oracle": cmd.oracle,
-                       "q_conf": cmd.q_conf, **res.as_dict()}, indent=1)
+                       "q_conf": cmd.q_conf, "calibrated": cmd.calibrated, **res.as_dict()}, indent=1)
     print(text)
     if cmd.json:
         Path(cmd.json).parent.mkdir(parents=True, exist_ok=True)
@@ -316,6 +369,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run_track(cmd)
         if isinstance(cmd, CardCommand):
             return _run_card(cmd)
+        if isinstance(cmd, DescPathCommand):
+            return _run_descpath(cmd)
         return _run_export(cmd)
     except KeyboardInterrupt:
         print("online3r-train-demo: interrupted (checkpoint written where training ran)", file=sys.stderr)

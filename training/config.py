@@ -54,6 +54,11 @@ class TrainConfig:
     """Correspondences sampled per pair for InfoNCE."""
     temperature: float = 0.07
     """InfoNCE temperature."""
+    prompt_prob: float = 0.0
+    """Fraction of the steps whose pairs run with the network's zero visual prompt (``MASt3R.new_prompt()``, 32
+    tokens per encoder layer, not trained here). The app always runs the network with its prompt, starting from
+    zero; a small network trained without it loses accuracy when 32 zero tokens join its 48 patch tokens (the
+    demo sequence: 5.3 % ATE without, 9.5 % with), so the demo network is taught to expect it."""
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     """Baseline curriculum."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -100,6 +105,8 @@ class TrainConfig:
             problems.append("alpha must be positive")
         if self.threads <= 0:
             problems.append("threads must be positive")
+        if not 0.0 <= self.prompt_prob <= 1.0:
+            problems.append(f"prompt_prob must lie in [0, 1], got {self.prompt_prob}")
         if self.desc_weight < 0 or self.desc_samples <= 0 or self.temperature <= 0 or self.q_weight < 0:
             problems.append("desc_weight >= 0, q_weight >= 0, desc_samples > 0 and temperature > 0 are required")
         if self.amp and self.bf16:

@@ -86,6 +86,11 @@ class EvalResult:
     """Baseline without learning: view 1 as a constant-depth plane, same alignment and metric."""
     plane_view2_err: float = math.nan
     """Baseline: view 2 as the same plane with the identity pose."""
+    match_gated_frac: float = math.nan
+    """Fraction of pixels with a ground-truth correspondence whose match is valid and passes the tracker's
+    match-quality gate ``sqrt(Q1 Q2) > 1.5`` (``frontend.config.TrackingConfig.Q_conf``): what tracking uses."""
+    match_gated_within2px: float = math.nan
+    """Precision among those gated matches: the fraction within 2 px of the truth."""
 
     def as_dict(self) -> dict[str, float]:
         """A JSON-ready dict."""
@@ -126,7 +131,13 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
     projective-only fractions (the ``match_*_within2px`` decomposition fields; NaN otherwise)."""
     if decompose and not match:
         raise ValueError("evaluate_pairs: decompose needs match=True")
+    from frontend.config import MatchingConfig, TrackingConfig
     from frontend.matching import match as dense_match
+    from frontend.matching import match_quality
+    from frontend.network import matching_for_network
+
+    mcfg = matching_for_network(MatchingConfig(), net.config)  # the refinement the tracker runs for this network
+    q_gate = TrackingConfig().Q_conf
 
     was_training = net.training
     net.eval()
@@ -179,19 +190,24 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
         put("desc_top1", dm["acc"].reshape(1).repeat(b))  # one value per batch, weighted by its pairs
         put("qconf_mean", torch.cat((v1.desc_conf.reshape(b, -1), v2.desc_conf.reshape(b, -1)), 1).mean(1))
         if match:
-            res = dense_match(v1.pts3d.float(), v2.pts3d.float(), v1.desc.float(), v2.desc.float())
+            res = dense_match(v1.pts3d.float(), v2.pts3d.float(), v1.desc.float(), v2.desc.float(), config=mcfg)
             corr = data["corr"].to(res.idx.device)
             has = corr >= 0
             good = within_2px(res.idx, corr, width=w)
             put("match_within2px", good.sum(1) / has.sum(1).clamp(min=1))
             if decompose:
-                gt = dense_match(data["pts1"].float(), data["pts2"].float(), v1.desc.float(), v2.desc.float())
+                gt = dense_match(data["pts1"].float(), data["pts2"].float(), v1.desc.float(), v2.desc.float(),
+                                 config=mcfg)
                 for key, found in (("match_proj_within2px", res.idx_proj), ("match_gtpts_within2px", gt.idx),
                                    ("match_gtpts_proj_within2px", gt.idx_proj)):
                     put(key, within_2px(found, corr, width=w).sum(1) / has.sum(1).clamp(min=1))
             vh = res.valid & has
             put("match_valid_within2px", (good & res.valid).sum(1) / vh.sum(1).clamp(min=1))
             put("match_valid_frac", vh.sum(1) / has.sum(1).clamp(min=1))
+            gq = match_quality(v1.desc_conf.float().reshape(b, -1), v2.desc_conf.float().reshape(b, -1), res.idx)
+            gated = vh & (gq > q_gate)
+            put("match_gated_frac", gated.sum(1) / has.sum(1).clamp(min=1))
+            put("match_gated_within2px", (good & gated).sum(1) / gated.sum(1).clamp(min=1))
     net.train(was_training)
     cat = {k: np.concatenate(v) for k, v in acc.items()}
 
@@ -211,4 +227,6 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
                       match_gtpts_within2px=mean("match_gtpts_within2px"),
                       match_gtpts_proj_within2px=mean("match_gtpts_proj_within2px"),
                       plane_view1_err=mean("plane_view1_err"),
-                      plane_view2_err=mean("plane_view2_err"))
+                      plane_view2_err=mean("plane_view2_err"),
+                      match_gated_frac=mean("match_gated_frac"),
+                      match_gated_within2px=mean("match_gated_within2px"))

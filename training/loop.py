@@ -191,8 +191,11 @@ def train(cfg: TrainConfig) -> dict:
             limit = cfg.curriculum.limit(step, cfg.steps)
             idx = select_indices(pool.difficulty, limit, cfg.batch, gen)
             batch = make_batch(pool.batch(idx), pool, augment=cfg.augment, gen=gen, device=device)
+            prompt = None
+            if cfg.prompt_prob > 0 and float(torch.rand((), generator=gen)) < cfg.prompt_prob:
+                prompt = net.new_prompt()  # the zero prompt the app starts from (frozen here)
             with forward_context(cfg, device):
-                o1, o2 = net.pair(batch["img1"], batch["img2"])
+                o1, o2 = net.pair(batch["img1"], batch["img2"], prompt=prompt)
             v1, v2 = fp32_view(o1), fp32_view(o2)
             loss, metrics = regression_loss(v1["pts3d"], v2["pts3d"], v1["conf"], v2["conf"], batch["pts1"],
                                             batch["pts2"], alpha=cfg.alpha, scale_weight=cfg.scale_weight)

@@ -3,9 +3,10 @@
 - :func:`regression_loss`: DUSt3R's confidence-aware, scale-normalised pointmap regression over both views
   (view 1 in camera 1, view 2 in camera 1), plus a small log-scale term that keeps predictions near metric.
 - :func:`descriptor_loss`: MASt3R's InfoNCE matching loss over ground-truth correspondences (each sampled pixel
-  competes against a window of pixels around its true match and the other samples' matches), plus a loss that
-  teaches the descriptor confidence ``Q = exp(x)`` to be ``1 / CE`` (high for distinctive pixels, low for
-  ambiguous ones; tracking keeps ``sqrt(Q1 Q2) > 1.5``).
+  competes against a window of pixels around its true match and the other samples' matches), plus the official
+  descriptor-confidence loss (:func:`official_q_loss`: naver/mast3r's ``ConfMatchingLoss(alpha=10,
+  confmode='mean')``), which drives ``Q = exp(x)`` towards ``alpha / CE`` (high for distinctive pixels, low for
+  ambiguous ones; MASt3R-SLAM's tracker keeps ``sqrt(Q1 Q2) > 1.5``).
 """
 
 from __future__ import annotations
@@ -107,9 +108,30 @@ def _direction_ce(src: Tensor, dst: Tensor, rows_src: Tensor, rows_dst: Tensor, 
     return ce, hit
 
 
+def official_q_loss(ce: Tensor, q1: Tensor, q2: Tensor, *, alpha: float = 10.0,
+                    weight: Tensor | None = None) -> Tensor:
+    """MASt3R's confidence-weighted matching loss, as a loss on the descriptor confidences only.
+
+    Args:
+        ce: ``[...]`` per-correspondence InfoNCE cross-entropy (detached here: this loss never moves the
+            descriptors).
+        q1, q2: ``[...]`` descriptor confidences ``Q > 0`` of the two pixels of each correspondence.
+        alpha: weight of the ``-log Q`` term (official: 10).
+        weight: optional ``[...]`` 0/1 mask of the correspondences that count.
+
+    The official criterion ``ConfMatchingLoss(confmode='mean')`` is ``mean(CE * Q - alpha * log Q)`` with ``Q``
+    the mean of the two views' confidences; per correspondence it is minimal at ``Q = alpha / CE``.
+    """
+    q = 0.5 * (q1 + q2)
+    per = ce.detach() * q - alpha * torch.log(q)
+    if weight is None:
+        return per.mean()
+    return (per * weight).sum() / weight.sum().clamp(min=1)
+
+
 def descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor, corr: Tensor, *,
                     n_samples: int = 256, temperature: float = 0.07, radius: int = 4, q_weight: float = 1.0,
-                    gen: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+                    q_alpha: float = 10.0, gen: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """InfoNCE over ground-truth correspondences, both directions, plus the descriptor-confidence loss.
 
     Args:
@@ -119,8 +141,10 @@ def descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor
         n_samples: view-2 pixels with a correspondence drawn per pair (both directions use the same pairs).
         temperature: InfoNCE temperature.
         radius: half-width of the window of local negatives around each true match (pixels).
-        q_weight: weight of the descriptor-confidence term (0 trains the descriptors alone: the term's gradient
-            reaches the layers the descriptors share with ``Q`` and can collapse untrained descriptors).
+        q_weight: weight of the descriptor-confidence term (0 trains the descriptors alone: with
+            ``desc_conf_head="shared"`` the term's gradient reaches the layers the descriptors share with ``Q`` and
+            can collapse untrained descriptors; a ``detached`` head cannot).
+        q_alpha: ``alpha`` of :func:`official_q_loss` (official: 10).
 
     Negatives of a sample are the pixels of the other view within ``radius`` of its true match and the true
     matches of the other samples of the pair (see :func:`_direction_ce`). Returns the loss and detached metrics:
@@ -143,7 +167,87 @@ def descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor
     nce = ((ce21 + ce12) * okf).sum() / (2 * n)
     qa2 = q2.gather(1, rows2)
     qa1 = q1.gather(1, rows1)
-    q_loss = ((qa2 * ce21.detach() - torch.log(qa2) + qa1 * ce12.detach() - torch.log(qa1)) * okf).sum() / (2 * n)
+    ce_pair = 0.5 * (ce21 + ce12)  # one CE per correspondence, as the official symmetric InfoNCE
+    q_loss = official_q_loss(ce_pair, qa1, qa2, alpha=q_alpha, weight=okf)
     acc = (((hit21 & ok).float() + (hit12 & ok).float()).sum() / (2 * n))
     metrics = {"nce": nce.detach(), "acc": acc.detach(), "qconf": ((qa2 * okf).sum() / n).detach()}
     return nce + q_weight * q_loss, metrics
+
+
+def window_ce(src: Tensor, dst: Tensor, rows_src: Tensor, rows_dst: Tensor, *, height: int, width: int,
+              radius: int, dilation: int, sigma: float, temperature: float) -> Tensor:
+    """Per-sample soft-target cross-entropy ``[B, K]`` over exactly the candidates the matcher's refinement
+    searches at one dilation level: the ``(2 radius + 1)^2`` pixels of ``dst`` at offsets ``dilation * (i, j)``
+    around the true match (``frontend.matching``), pixels outside the image masked.
+
+    The target is a Gaussian of ``sigma`` pixels on the candidates' distance to the true match (soft targets of
+    about a pixel at dilation 1; at a coarse dilation it gives the search a basin). ``src, dst [B, N, F]`` unit
+    descriptors, ``rows_src, rows_dst [B, K]`` linear pixel indices of the correspondences.
+    """
+    q = _gather(src, rows_src) / temperature  # [B, K, F]
+    r = torch.arange(-radius, radius + 1, device=src.device) * dilation
+    dv, du = torch.meshgrid(r, r, indexing="ij")
+    du, dv = du.reshape(-1), dv.reshape(-1)
+    u, v = rows_dst % width, rows_dst // width
+    cu, cv = u[..., None] + du, v[..., None] + dv
+    inside = (cu >= 0) & (cu < width) & (cv >= 0) & (cv < height)
+    cand = cv.clamp(0, height - 1) * width + cu.clamp(0, width - 1)
+    logits = torch.einsum("bkf,bkcf->bkc", q, _gather(dst, cand)).masked_fill(~inside, float("-inf"))
+    d2 = (du.square() + dv.square()).to(src.dtype)
+    target = torch.softmax((-d2 / (2 * sigma * sigma)).expand_as(logits).masked_fill(~inside, float("-inf")), -1)
+    logp = torch.log_softmax(logits, dim=-1).masked_fill(~inside, 0.0)
+    return -(target * logp).sum(-1)
+
+
+def matcher_descriptor_loss(desc1: Tensor, desc2: Tensor, qconf1: Tensor, qconf2: Tensor, corr: Tensor, *,
+                            radius: int, dilation_max: int, n_samples: int = 256, q_samples: int = 1024,
+                            temperature: float = 0.05, sigma: float = 0.5, coarse_weight: float = 0.5,
+                            q_weight: float = 1.0, q_alpha: float = 10.0,
+                            gen: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+    """The descriptor fine-tuning loss of the demo network: training that matches use.
+
+    - ``fine``: :func:`window_ce` at dilation 1 with soft targets of ``sigma`` pixels (what decides the final
+      match of the refinement), both directions;
+    - ``coarse``: the same at ``dilation_max`` with ``sigma * dilation_max`` (the first refinement level: a basin
+      around the true match), weighted by ``coarse_weight``;
+    - ``q``: :func:`official_q_loss` (alpha ``q_alpha``) on the official InfoNCE at temperature ``temperature``
+      over ``q_samples`` correspondences per pair (each against every other one, MASt3R's 'proper' mode, plus
+      the local window), so that ``Q`` keeps the meaning MASt3R-SLAM's gate ``sqrt(Q1 Q2) > 1.5`` assumes.
+
+    ``desc1, desc2 [B, H, W, F]`` unit descriptors, ``qconf1, qconf2 [B, H, W]``, ``corr [B, H*W]`` (view-1
+    pixel of every view-2 pixel, -1 none). Returns the loss and detached metrics ``fine``, ``coarse``, ``nce``
+    (the official CE), ``qconf`` (mean Q of the sampled pixels), ``acc`` (top-1 of the dilation-1 window).
+    """
+    b, h, w, f = desc1.shape
+    d1, d2 = desc1.reshape(b, h * w, f), desc2.reshape(b, h * w, f)
+    rows2 = _sample_rows(corr >= 0, n_samples, gen)
+    ok = (rows2 >= 0).float()
+    rows2 = rows2.clamp(min=0)
+    rows1 = corr.gather(1, rows2).clamp(min=0)
+    n = ok.sum().clamp(min=1)
+
+    def both(dil: int, sig: float) -> Tensor:
+        a = window_ce(d2, d1, rows2, rows1, height=h, width=w, radius=radius, dilation=dil, sigma=sig,
+                      temperature=temperature)
+        c = window_ce(d1, d2, rows1, rows2, height=h, width=w, radius=radius, dilation=dil, sigma=sig,
+                      temperature=temperature)
+        return ((a + c) * ok).sum() / (2 * n)
+
+    fine = both(1, sigma)
+    coarse = both(dilation_max, sigma * dilation_max) if dilation_max > 1 and coarse_weight > 0 else fine * 0
+    qrows2 = _sample_rows(corr >= 0, q_samples, gen)
+    qok = (qrows2 >= 0).float()
+    qrows2 = qrows2.clamp(min=0)
+    qrows1 = corr.gather(1, qrows2).clamp(min=0)
+    with torch.no_grad():
+        ce21, hit = _direction_ce(d2, d1, qrows2, qrows1, height=h, width=w, radius=radius, temperature=temperature)
+        ce12, _ = _direction_ce(d1, d2, qrows1, qrows2, height=h, width=w, radius=radius, temperature=temperature)
+        ce = 0.5 * (ce21 + ce12)
+    q1 = qconf1.reshape(b, h * w).gather(1, qrows1)
+    q2 = qconf2.reshape(b, h * w).gather(1, qrows2)
+    q_loss = official_q_loss(ce, q1, q2, alpha=q_alpha, weight=qok)
+    qn = qok.sum().clamp(min=1)
+    metrics = {"fine": fine.detach(), "coarse": coarse.detach(), "nce": ((ce * qok).sum() / qn).detach(),
+               "qconf": ((0.5 * (q1 + q2) * qok).sum() / qn).detach(),
+               "acc": ((hit.float() * qok).sum() / qn).detach()}
+    return fine + coarse_weight * coarse + q_weight * q_loss, metrics

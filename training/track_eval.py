@@ -88,21 +88,31 @@ class TrackResult:
 
 
 def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None,
-                   intrinsics: Intrinsics | None = None, q_conf: float | None = None) -> TrackResult:
+                   intrinsics: Intrinsics | None = None, q_conf: float | None = None,
+                   calibrated: bool = False) -> TrackResult:
     """Track the TUM-layout sequence at ``path`` (frames used at their stored resolution).
 
     ``q_conf`` overrides the tracker's match-quality gate (``TrackingConfig.Q_conf``, default 1.5): a diagnostic
     only (does the gate alone stop a network whose descriptor confidence is low?); stage-2 figures use the default.
+    ``calibrated`` tracks with the sequence's intrinsics (``intrinsics``, else its ``calibration.yaml``). A network
+    predictor's refinement settings (``refine_radius`` / ``refine_dilation_max`` of its config) are used, as the
+    app's tracker does.
     """
     import time
     from dataclasses import replace
 
     from evaluation.trajectory import evaluate_arrays
     from frontend.config import FrontendConfig
+    from frontend.network import matching_for_network
     from frontend.sources import open_source
 
     src = open_source(path)
-    config = FrontendConfig()
+    if calibrated and intrinsics is None:
+        intrinsics = sequence_intrinsics(path)
+    config = FrontendConfig(use_calib=calibrated)
+    net = getattr(predictor, "net", None)
+    if net is not None:
+        config = replace(config, matching=matching_for_network(config.matching, net.config))
     if q_conf is not None:
         config = replace(config, tracking=replace(config.tracking, Q_conf=q_conf))
     tracker = Tracker(predictor, intrinsics=intrinsics, config=config)
@@ -143,11 +153,15 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
                        ate_pct=100 * ate / length if length > 0 else float("nan"), seconds=seconds)
 
 
-def oracle_predictor(path: str | Path) -> OraclePredictor:
-    """The frontend's oracle predictor for a sequence (intrinsics from its ``calibration.yaml``)."""
+def sequence_intrinsics(path: str | Path) -> Intrinsics:
+    """The intrinsics of a synthetic sequence (its ``calibration.yaml``)."""
     import yaml
 
     cal = yaml.safe_load((Path(path) / "calibration.yaml").read_text())
-    K = Intrinsics(float(cal["fx"]), float(cal["fy"]), float(cal["cx"]), float(cal["cy"]), int(cal["width"]),
-                   int(cal["height"]))
-    return OraclePredictor(K)
+    return Intrinsics(float(cal["fx"]), float(cal["fy"]), float(cal["cx"]), float(cal["cy"]), int(cal["width"]),
+                      int(cal["height"]))
+
+
+def oracle_predictor(path: str | Path) -> OraclePredictor:
+    """The frontend's oracle predictor for a sequence (intrinsics from its ``calibration.yaml``)."""
+    return OraclePredictor(sequence_intrinsics(path))

@@ -60,3 +60,21 @@ def test_tracker_runs_on_the_network(net):
 def test_bad_cache_size():
     with pytest.raises(FrontendError, match="cache_size"):
         NetworkPredictor(torch.nn.Linear(1, 1), cache_size=1)
+
+
+def test_refinement_settings_come_from_the_network_unless_the_run_sets_them():
+    from dataclasses import replace
+
+    from frontend.config import MatchingConfig
+    from frontend.network import matching_for_network
+    from model.config import MASt3RConfig
+
+    base = MatchingConfig()
+    official = MASt3RConfig()  # stores none: MASt3R-SLAM's defaults stay
+    assert matching_for_network(base, official) == base
+    demo = replace(MASt3RConfig(), refine_radius=2, refine_dilation_max=3)
+    got = matching_for_network(base, demo)
+    assert (got.radius, got.dilation_max) == (2, 3)
+    run_set = replace(base, radius=1)  # the run config names radius: it wins, dilation still follows the network
+    got = matching_for_network(run_set, demo, explicit={"radius"})
+    assert (got.radius, got.dilation_max) == (1, 3)

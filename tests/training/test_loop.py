@@ -114,3 +114,23 @@ def test_forward_context_and_fp32_view():
     assert set(out) == {"pts3d", "conf", "desc", "desc_conf"}
     assert all(v.dtype == torch.float32 for v in out.values())
     assert out["desc_conf"] is _View.desc_conf  # fp32 tensors pass through untouched (the fp32 path is unchanged)
+
+
+def test_prompt_prob_runs_steps_with_the_zero_prompt(tiny_pool, tmp_path, monkeypatch):
+    from model.network import MASt3R
+
+    seen = []
+    real = MASt3R.pair
+
+    def spy(self, img1, img2, *, prompt=None, prompt_version=None):
+        seen.append(prompt is not None and bool((prompt == 0).all()))
+        return real(self, img1, img2, prompt=prompt, prompt_version=prompt_version)
+
+    monkeypatch.setattr(MASt3R, "pair", spy)
+    train(_cfg(tiny_pool, tmp_path / "p", 12, prompt_prob=0.5))
+    assert 0 < sum(seen) < len(seen) == 12  # some steps with the zero prompt, some without
+    seen.clear()
+    train(_cfg(tiny_pool, tmp_path / "q", 3))
+    assert seen == [False] * 3
+    with pytest.raises(ValueError, match="prompt_prob"):
+        _cfg(tiny_pool, tmp_path / "r", 1, prompt_prob=1.5)
