@@ -68,6 +68,10 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
     return notes
 
 
+_NO_INTRINSICS = ("--calibrated needs the camera intrinsics and {what} has none; pass --calib FILE (a YAML with fx, "
+                  "fy, cx, cy) or run uncalibrated (without --calibrated)")
+
+
 def _device(name: str) -> str:
     if name != "auto":
         return name
@@ -155,9 +159,14 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
     live = cfg.source.live
     expected = None
     ground_truth = None
+    if cfg.calibrated and cfg.source.camera is not None and cfg.source.calib is None:
+        raise BadInput(_NO_INTRINSICS.format(what=f"camera {cfg.source.camera}"))
     if cfg.source.camera is None:
         try:
             probe = open_run_source(cfg.to_dict())
+            if cfg.calibrated and not getattr(probe, "has_intrinsics", True):
+                probe.close()
+                raise BadInput(_NO_INTRINSICS.format(what=cfg.source.video or cfg.source.dataset))
             expected = len(probe)
             ground_truth = probe.ground_truth()
             probe.close()

@@ -206,10 +206,18 @@ class Backend:
         self.loop_edges: list[tuple[int, int]] = []
         """Edges to non-consecutive keyframes (loop closures and other retrieved links)."""
         self.seconds: dict[str, float] = {"edges": 0.0, "solve": 0.0, "reloc": 0.0}
+        self.solves_by_residuals: dict[str, int] = {}
+        """Global solves run, by residual kind (:attr:`residuals`)."""
         self.last_solve: SolveResult | None = None
         self._solved_corr: Correspondences | None = None  # what the last solve ran on (the solver caches on it)
         self._processed: set[int] = set()
         self._maps = _MapCache()
+
+    @property
+    def residuals(self) -> str:
+        """The residuals the global solve (and so relocalisation) uses: ``pixel+log-depth`` (calibrated,
+        ``solver.use_calib`` with intrinsics) or ``ray+distance`` (uncalibrated)."""
+        return "pixel+log-depth" if self.config.solver.use_calib and self.K is not None else "ray+distance"
 
     # ------------------------------------------------------------------ edges
     def match_pairs(self, ii: list[int], jj: list[int], *, views: dict[int, ViewLike] | None = None) -> PairMatches:
@@ -324,6 +332,7 @@ class Backend:
                 raise BackendError("optimise: the solve produced non-finite poses (degenerate pointmaps?)")
             self.keyframes.set_poses(ids, new)
         self.n_solves += 1
+        self.solves_by_residuals[self.residuals] = self.solves_by_residuals.get(self.residuals, 0) + 1
         self.last_solve = res
         self.seconds["solve"] += time.perf_counter() - t0
         return res
@@ -405,6 +414,7 @@ class Backend:
     def summary(self) -> dict[str, object]:
         """Counts and seconds for ``summary.json``."""
         return {"keyframes": len(self._processed), "edges": len(self.graph), "loop_edges": len(self.loop_edges),
-                "solves": self.n_solves, "relocalisations": self.n_relocs,
+                "solves": self.n_solves, "residuals": self.residuals,
+                "solves_by_residuals": dict(self.solves_by_residuals), "relocalisations": self.n_relocs,
                 "reloc_failures": self.n_reloc_failures,
                 "seconds": {k: round(v, 4) for k, v in self.seconds.items()}, **self.memory_report()}

@@ -20,6 +20,7 @@ stops the run).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import deque
 from collections.abc import Sequence
@@ -30,6 +31,7 @@ import torch
 
 from backend.backend import Backend, TokenSource
 from backend.config import BackendConfig, SolverConfig
+from backend.errors import BackendError
 from frontend.fusion import MapState, init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
 from frontend.predictor import Predictor
@@ -132,10 +134,9 @@ class BackendNode:
             log.warning("backend disabled: %s; keyframe poses are not optimised globally", self.disabled_reason)
             return
         cfg = self.config
-        if cfg.solver.use_calib and K is None:
-            from dataclasses import replace
-
-            cfg = replace(cfg, solver=replace(cfg.solver, use_calib=False))
+        if cfg.solver.use_calib and K is None:  # the app refuses such runs at the start; never solve uncalibrated
+            raise BackendError(f"keyframe {msg.kf_id}: the calibrated backend (--calibrated) needs intrinsics, and "
+                               "this keyframe message has none; pass --calib FILE or run without --calibrated")
         tokens: TokenSource | None = self.make_tokens(self.predictor) if self.make_tokens is not None else None
         self.backend = Backend(predictor=self.predictor, keyframes=self.store, config=cfg, intrinsics=K,
                                tokens=tokens, device=self.device)
@@ -312,10 +313,13 @@ def make_node(spec: Any) -> BackendNode:
     # On a CPU the solve uses at most CPU_PIXELS_PER_EDGE correspondences per directed edge (bench/backend.py);
     # on a GPU every correspondence, as MASt3R-SLAM.
     cap = None if str(device).startswith("cuda") else CPU_PIXELS_PER_EDGE
-    bcfg = BackendConfig(solver=SolverConfig(max_pixels_per_edge=cap))
+    bcfg = BackendConfig(solver=SolverConfig(max_pixels_per_edge=cap, use_calib=bool(cfg.get("calibrated"))))
     node = BackendNode(make_predictor=_predictor_factory(cfg), config=bcfg, keyframe_dir=spec.keyframe_dir,
                        device=device, tokens=_tokens_for)
     node.oracle = cfg.get("model", {}).get("predictor", "network") == "oracle"
+    node.info = {"config": dataclasses.asdict(bcfg), "device": str(device)}
+    log.info("backend: %s global solve (%s residuals)", "calibrated" if bcfg.solver.use_calib else "uncalibrated",
+             "pixel + log-depth" if bcfg.solver.use_calib else "ray + distance")
     return node
 
 
@@ -324,4 +328,5 @@ def run_worker(spec: Any) -> int:
     from ipc.worker_link import run_node
 
     torch.set_grad_enabled(False)
-    return run_node(spec, make_node(spec))
+    node = make_node(spec)
+    return run_node(spec, node, info=node.info)

@@ -9,6 +9,7 @@ tracking, fusion, keyframe decisions) is done by a :class:`FrameTracker`, the fr
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import signal
 import time
@@ -435,6 +436,8 @@ class FrontendFrameTracker:
         self.config = config
         self.network = network
         """``(net, prompt, version)`` already loaded for ``network`` runs (else ``make_predictor`` loads it)."""
+        self.frontend = frontend_config(config, use_calib=bool(config.get("calibrated", False)))
+        """The frontend's effective config (``use_calib`` from the run's ``calibrated``)."""
         self.tracker: Any = None
         self.predictor: _TimedPredictor | None = None
         self.H = self.W = 0
@@ -456,11 +459,9 @@ class FrontendFrameTracker:
                              "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
         inner = make_predictor(self.config, K, network=self.network)
         self.predictor = _TimedPredictor(inner)
-        calibrated = bool(self.config.get("calibrated", False))
-        if calibrated and K is None:
+        if self.frontend.use_calib and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
-        self.tracker = Tracker(self.predictor, config=frontend_config(self.config, use_calib=calibrated),
-                               intrinsics=K)
+        self.tracker = Tracker(self.predictor, config=self.frontend, intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
         import torch
@@ -559,7 +560,9 @@ def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
         net, prompt, version = network
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
-    return FrontendFrameTracker(config, network=network), info
+    fft = FrontendFrameTracker(config, network=network)
+    info["config"] = dataclasses.asdict(fft.frontend)
+    return fft, info
 
 
 def make_node(spec: Any) -> TrackerNode:

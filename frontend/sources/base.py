@@ -190,6 +190,11 @@ class FrameSource:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @property
+    def has_intrinsics(self) -> bool:
+        """True when frames come with intrinsics (the dataset's own or a calibration file's)."""
+        return self.native_intrinsics is not None or self._calibration is not None
+
     def intrinsics_for(self, width: int, height: int) -> Intrinsics | None:
         """Intrinsics of the delivered images of size ``width x height``: calibration override, else native."""
         base = self.native_intrinsics
