@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from app.config import TUNING_MODES, ConfigError, RunConfig, load_config
+from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, load_config
 from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OK, BadInput
 
 TUM_FR1 = tuple(f"rgbd_dataset_freiburg1_{s}" for s in ("360", "desk", "desk2", "floor", "plant", "room", "rpy",
@@ -135,6 +135,19 @@ def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: lis
     return results
 
 
+def _given(d: dict) -> dict:
+    """``d`` without the None values (flags not given) and the sections left empty."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = _given(v)
+            if not v:
+                continue
+        if v is not None:
+            out[k] = v
+    return out
+
+
 def load_config_copy(base: RunConfig) -> RunConfig:
     """A deep copy of ``base`` (each sequence changes its own copy)."""
     from app.config import config_from_dict
@@ -205,15 +218,12 @@ def main(argv: list[str] | None = None) -> int:
         if not args.root.is_dir():
             raise BadInput(f"benchmark root {args.root} is not a folder")
         base = load_config(args.config) if args.config else RunConfig()
-        base.calibrated = bool(args.calibrated) or base.calibrated
-        for attr, value in (("tuning.mode", args.tuning), ("model.checkpoint", args.checkpoint),
-                            ("model.predictor", args.predictor), ("model.device", args.device),
-                            ("source.max_frames", args.max_frames)):
-            if value is not None:
-                sect, key = attr.split(".")
-                setattr(getattr(base, sect), key, value)
-        if args.single_process:
-            base.runtime.single_process = True
+        flags: dict = {"tuning": {"mode": args.tuning},
+                       "model": {"checkpoint": args.checkpoint, "predictor": args.predictor, "device": args.device},
+                       "source": {"max_frames": args.max_frames},
+                       "runtime": {"single_process": True if args.single_process else None},
+                       "calibrated": True if args.calibrated else None}
+        base = config_from_dict(_given(flags), base=base)
         suite = SUITES[args.suite]
         out = args.out or Path("online3r-bench") / suite.name
         results = run_suite(suite, args.root, out=out, base=base, only=args.sequences)

@@ -9,7 +9,7 @@ import argparse
 import logging
 import sys
 
-from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, load_config
+from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, config_yaml, load_config
 from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, BadInput
 
 EPILOG = """\
@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="do not start these workers (tuner, viewer): they join from another machine with "
                      "python -m app.remote (needs --bus tcp)")
     run.add_argument("--config", metavar="FILE", help="YAML run config (app.config.RunConfig); flags override it")
+    run.add_argument("--print-config", action="store_true", help="print the effective run config (--config and "
+                     "the flags applied) as YAML that --config accepts, and exit")
     run.add_argument("--log-level", default=None, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                      help="log level of run.log (default INFO)")
     return p
@@ -115,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(args)
+        if args.print_config:
+            sys.stdout.write(config_yaml(cfg))
+            return 0
         return run(cfg)
     except (BadInput, ConfigError, OutputError, SourceError) as exc:
         print(f"online3r-app: error: {exc}", file=sys.stderr)

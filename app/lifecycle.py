@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ipc.config import RuntimeConfig
+
 EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
@@ -91,12 +93,11 @@ def load_role(role: str, overrides: dict[str, str] | None = None) -> Any | None:
         raise
 
 
-def set_worker_threads(role: str, config: dict | None) -> int:
-    """Set this process's torch CPU thread count for ``role`` from the run config (``runtime.<role>_threads``;
-    see ``app.config.RuntimeConfig``) and return it. Called once at worker start, before any torch work."""
-    from app.config import resolve_threads
-
-    n = resolve_threads((config or {}).get("runtime") or {}, role)
+def set_worker_threads(role: str, runtime: RuntimeConfig) -> int:
+    """Set this process's torch CPU thread count for ``role`` from the run's runtime section
+    (``runtime.<role>_threads``, ``ipc.config.RuntimeConfig``) and return it. Called once at worker start, before any
+    torch work."""
+    n = runtime.threads_for(role)
     import torch
 
     torch.set_num_threads(n)
@@ -116,7 +117,7 @@ def worker_main(module_name: str, spec: Any) -> None:
     SIGTERM_GRACE.install(grace_s=2.0)
     setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
     log = logging.getLogger(f"online3r.{spec.role}")
-    threads = set_worker_threads(spec.role, spec.config)
+    threads = set_worker_threads(spec.role, spec.config.runtime)
     log.debug("%s: %d torch threads", spec.role, threads)
     try:
         module = importlib.import_module(module_name)

@@ -13,6 +13,7 @@ import argparse
 import sys
 import time
 
+from app.config import ConfigError, config_from_dict
 from app.lifecycle import EXIT_BAD_INPUT, load_role, setup_logging
 from ipc.schema import Hello
 from ipc.transport import BusClient, Endpoints, TransportError
@@ -63,15 +64,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"online3r remote: error: no online3r-app waiting for remote workers at {args.connect} within "
               f"{args.timeout:.0f} s", file=sys.stderr)
         return EXIT_BAD_INPUT
-    cfg = hello.config
-    module = load_role(args.role, cfg["runtime"].get("worker_modules"))
+    try:
+        cfg = config_from_dict(hello.config)
+    except ConfigError as exc:
+        print(f"online3r remote: error: the app's run config does not fit this installation: {exc}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    module = load_role(args.role, cfg.runtime.worker_modules)
     if module is None:
         print(f"online3r remote: error: the {args.role} is not installed here", file=sys.stderr)
         return EXIT_BAD_INPUT
-    rt = cfg["runtime"]
+    rt = cfg.runtime
     spec = WorkerSpec(role=args.role, run_id=hello.run_id, endpoints=eps, keyframe_dir=None, config=cfg,
-                      heartbeat_s=float(rt["heartbeat_s"]), handshake_timeout_s=float(rt["startup_timeout_s"]),
-                      log_level=cfg.get("log_level", "INFO"))
+                      heartbeat_s=rt.heartbeat_s, handshake_timeout_s=rt.startup_timeout_s, log_level=cfg.log_level)
     return int(module.run_worker(spec) or 0)
 
 

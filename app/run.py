@@ -23,6 +23,7 @@ from app.lifecycle import (
     setup_logging,
 )
 from app.outdir import OutputError, prepare_out_dir
+from model.run_config import resolve_device
 
 log = logging.getLogger("online3r.app")
 
@@ -70,14 +71,6 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
 
 _NO_INTRINSICS = ("--calibrated needs the camera intrinsics and {what} has none; pass --calib FILE (a YAML with fx, "
                   "fy, cx, cy) or run uncalibrated (without --calibrated)")
-
-
-def _device(name: str) -> str:
-    if name != "auto":
-        return name
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def _probe_ports(host: str, port: int) -> None:
@@ -134,7 +127,7 @@ def run(cfg: RunConfig) -> int:
     out_dir = prepare_out_dir(cfg.output.out)
     if cfg.runtime.bus == "tcp" and not cfg.runtime.single_process:
         _probe_ports(cfg.runtime.bus_host, cfg.runtime.bus_port)
-    cfg.model.device = _device(cfg.model.device)
+    cfg.model.device = resolve_device(cfg.model.device)
     log_file = out_dir / "run.log"
     restore_logging = setup_logging(log_file, level=cfg.log_level)
     try:
@@ -163,7 +156,7 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
         raise BadInput(_NO_INTRINSICS.format(what=f"camera {cfg.source.camera}"))
     if cfg.source.camera is None:
         try:
-            probe = open_run_source(cfg.to_dict())
+            probe = open_run_source(cfg.source)
             if cfg.calibrated and not getattr(probe, "has_intrinsics", True):
                 probe.close()
                 raise BadInput(_NO_INTRINSICS.format(what=cfg.source.video or cfg.source.dataset))
@@ -181,7 +174,6 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
 
     runtime_dir = make_runtime_dir()
     keyframe_dir = default_buffer_dir()
-    plain = cfg.to_dict()
     stop = StopFlag().install()
     outcome: Any = None
     code = EXIT_INTERNAL
@@ -189,7 +181,7 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
         if cfg.runtime.single_process:
             from app.single import run_single_process
 
-            outcome = run_single_process(plain, roles=roles, keyframe_dir=str(keyframe_dir), stop=stop,
+            outcome = run_single_process(cfg, roles=roles, keyframe_dir=str(keyframe_dir), stop=stop,
                                          expected_frames=expected)
         else:
             from app.runtime import run_multiprocess
@@ -200,7 +192,7 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
             else:
                 eps = Endpoints.ipc(runtime_dir)
             try:
-                outcome = run_multiprocess(plain, roles=roles, endpoints=eps, keyframe_dir=keyframe_dir,
+                outcome = run_multiprocess(cfg, roles=roles, endpoints=eps, keyframe_dir=keyframe_dir,
                                            log_file=log_file, stop=stop, expected_frames=expected, live=live)
             except TransportError as exc:
                 raise BadInput(str(exc)) from exc

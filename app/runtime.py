@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.config import RunConfig
 from app.lifecycle import (
     ESSENTIAL_ROLES,
     EXIT_BAD_INPUT,
@@ -86,15 +87,15 @@ class RunOutcome:
     """Facts from the workers' Ready messages by role (viewer URL, device, ...)."""
 
 
-def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyframe_dir: Path, log_file: Path,
+def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, keyframe_dir: Path, log_file: Path,
                      stop: StopFlag, expected_frames: int | None, live: bool) -> RunOutcome:
     """Run ``roles`` as processes on ``endpoints`` until the input ends, a stop is requested, or a worker fails.
 
-    ``cfg`` is the run config as plain data (given to every worker). Raises ``ipc.transport.TransportError`` when
-    the bus cannot be bound (the caller turns that into exit code 2).
+    ``cfg`` is the run's config tree (given to every worker in its ``WorkerSpec``). Raises
+    ``ipc.transport.TransportError`` when the bus cannot be bound (the caller turns that into exit code 2).
     """
-    rt = cfg["runtime"]
-    overrides = rt.get("worker_modules") or {}
+    rt = cfg.runtime
+    overrides = rt.worker_modules
     run_id = uuid.uuid4().hex[:12]
     broker = Broker(endpoints)
     bus = BusClient(endpoints)
@@ -105,29 +106,29 @@ def run_multiprocess(cfg: dict, *, roles: list[str], endpoints: Endpoints, keyfr
     try:
         for role in roles:
             spec = WorkerSpec(role=role, run_id=run_id, endpoints=endpoints, keyframe_dir=str(keyframe_dir),
-                              config=cfg, heartbeat_s=float(rt["heartbeat_s"]),
-                              handshake_timeout_s=float(rt["startup_timeout_s"]), log_file=str(log_file),
-                              log_level=cfg.get("log_level", "INFO"))
+                              config=cfg, heartbeat_s=rt.heartbeat_s,
+                              handshake_timeout_s=rt.startup_timeout_s, log_file=str(log_file),
+                              log_level=cfg.log_level)
             from app.lifecycle import worker_main
 
             proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
                                daemon=False)
             proc.start()
             workers[role] = Worker(role, proc)
-        for role in rt.get("remote_roles") or []:
+        for role in rt.remote_roles:
             workers[role] = Worker(role, None)
             print(f"online3r: waiting for the remote {role}: on its machine run  python -m app.remote --role {role} "
                   f"--connect {endpoints.bus_in.replace('0.0.0.0', '<this-host>')}", flush=True)
-        outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=float(rt["startup_timeout_s"]), info=info,
-                             config=cfg if rt.get("remote_roles") else {})
-        wait_s = float((cfg.get("viewer") or {}).get("wait_for_browser_s") or 0.0)
+        outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=rt.startup_timeout_s, info=info,
+                             config=cfg.to_dict() if rt.remote_roles else {})
+        wait_s = cfg.viewer.wait_for_browser_s
         if outcome is None and wait_s > 0 and "viewer" in workers:
             outcome = _wait_for_browser(bus, workers, rec, stop, timeout_s=wait_s)
         if outcome is None:
             bus.publish(Control(paused=False))
             outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
         _stop(bus, workers, rec, drain=outcome[0] == EXIT_OK, reason=outcome[1],
-              timeout_s=float(rt["stop_timeout_s"]))
+              timeout_s=rt.stop_timeout_s)
         return RunOutcome(outcome[0], outcome[1], rec, info)
     finally:
         for w in workers.values():
@@ -265,9 +266,9 @@ def _wait_for_browser(bus: BusClient, workers: dict[str, Worker], rec: RunRecord
     return None
 
 
-def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, cfg: dict, *,
+def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, cfg: RunConfig, *,
              expected_frames: int | None, live: bool) -> tuple[int, str]:
-    timeout = float(cfg["runtime"]["worker_timeout_s"])
+    timeout = cfg.runtime.worker_timeout_s
     progress = Progress(total=expected_frames, live=live)
     try:
         last_check = 0.0

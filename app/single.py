@@ -16,6 +16,7 @@ from collections import deque
 from collections.abc import Iterable
 from typing import Any
 
+from app.config import RunConfig
 from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_role, set_worker_threads
 from app.progress import Progress
 from app.recorder import RunRecorder
@@ -64,13 +65,13 @@ class Router:
         return worked
 
 
-def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
+def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
                        expected_frames: int | None, max_settle_steps: int = 10000) -> RunOutcome:
     """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
     from frontend.ingest import Ingestor, open_run_source
 
-    set_worker_threads("tracker", cfg)  # one process: the tracker's share (by default every core)
-    overrides = cfg["runtime"].get("worker_modules") or {}
+    set_worker_threads("tracker", cfg.runtime)  # one process: the tracker's share (by default every core)
+    overrides = cfg.runtime.worker_modules
     rec = RunRecorder()
     placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")
     nodes: list[Any] = []
@@ -84,7 +85,7 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
             rec.note_failure(role, f"{role} not available in single-process mode", fatal=False)
             continue
         spec = WorkerSpec(role=role, run_id="single", endpoints=placeholder, keyframe_dir=keyframe_dir, config=cfg,
-                          log_level=cfg.get("log_level", "INFO"))
+                          log_level=cfg.log_level)
         try:
             node = module.make_node(spec)
         except ValueError as exc:  # project errors for bad input are ValueErrors
@@ -100,9 +101,9 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
     tracker = nodes[0]
     progress = Progress(total=expected_frames, live=False)
     router = Router(nodes, rec, progress)
-    source = open_run_source(cfg)
-    ing = Ingestor(source, image_size=int(cfg["model"]["image_size"]),
-                   with_ground_truth=cfg["model"]["predictor"] == "oracle")
+    source = open_run_source(cfg.source)
+    ing = Ingestor(source, image_size=int(cfg.model.image_size),
+                   with_ground_truth=cfg.model.predictor == "oracle")
     code, reason = EXIT_OK, "end of input"
     try:
         for msg in ing.messages():

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 
 @dataclass(frozen=True)
@@ -10,7 +10,8 @@ class SolverConfig:
     """Global Gauss-Newton over keyframe Sim(3) poses."""
 
     use_calib: bool = False
-    """Pixel + log-depth residuals with known intrinsics (True) or ray + distance residuals (False)."""
+    """Pixel + log-depth residuals with known intrinsics (True) or ray + distance residuals (False). In a run config
+    it follows the run's ``calibrated`` (``--calibrated``) and cannot be set on its own."""
     max_iters: int = 10
     """Maximum Gauss-Newton iterations per optimisation."""
     delta_norm: float = 1e-8
@@ -51,6 +52,14 @@ class SolverConfig:
     """Solve the normal equations densely (torch Cholesky) up to this many unknowns (50 keyframes), above with
     SciPy's sparse LU in symmetric mode (measured on one core: equal at ~50 keyframes, 6x faster at 100)."""
 
+    def __post_init__(self) -> None:
+        _positive(self, "max_iters", "sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber",
+                  "segment_pixels", "chunk_pixels")
+        if self.n_fixed < 1:
+            raise ValueError(f"solver.n_fixed must be >= 1 (it fixes the gauge), got {self.n_fixed}")
+        if self.max_pixels_per_edge is not None and self.max_pixels_per_edge < 1:
+            raise ValueError(f"solver.max_pixels_per_edge must be >= 1 or None (all), got {self.max_pixels_per_edge}")
+
 
 @dataclass(frozen=True)
 class GraphConfig:
@@ -62,6 +71,11 @@ class GraphConfig:
     """An edge needs at least this fraction of valid (match and Q) pixels in both directions."""
     Q_conf: float = 1.5
     """Match-quality gate used for the match fraction."""
+
+    def __post_init__(self) -> None:
+        if self.n_consec < 0 or not 0.0 <= self.min_match_frac <= 1.0:
+            raise ValueError(f"graph.n_consec must be >= 0 and graph.min_match_frac in [0, 1], got "
+                             f"{self.n_consec}, {self.min_match_frac}")
 
 
 @dataclass(frozen=True)
@@ -77,6 +91,11 @@ class RetrievalConfig:
     exclude_recent: int = 0
     """Keyframes this close (in id) to the query are not returned (0 keeps all, as MASt3R-SLAM)."""
 
+    def __post_init__(self) -> None:
+        if self.k < 1 or self.shrinkage < 0 or self.exclude_recent < 0:
+            raise ValueError(f"retrieval.k must be >= 1, shrinkage and exclude_recent >= 0, got {self.k}, "
+                             f"{self.shrinkage}, {self.exclude_recent}")
+
 
 @dataclass(frozen=True)
 class RelocConfig:
@@ -87,6 +106,10 @@ class RelocConfig:
     strict: bool = False
     """Every candidate must pass (True, MASt3R-SLAM's default) or at least one (False, its ETH3D setting); the
     frame then adopts the pose of the best-scoring candidate that passed."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_match_frac <= 1.0:
+            raise ValueError(f"reloc.min_match_frac must lie in [0, 1], got {self.min_match_frac}")
 
 
 @dataclass(frozen=True)
@@ -101,3 +124,24 @@ class BackendConfig:
     """Loop-closure retrieval."""
     reloc: RelocConfig = field(default_factory=RelocConfig)
     """Relocalisation."""
+    cpu_max_pixels_per_edge: int | None = 1024
+    """Read by the backend worker (``backend/worker.py``), not by ``Backend``: on a CPU device, when
+    ``solver.max_pixels_per_edge`` is None, the solve uses at most this many correspondences per directed edge
+    (None: all, as on a GPU). Chosen with ``bench/backend.py`` (100 keyframes, 128x96, 1 % pointmap noise): 1024 is
+    as accurate as 2048 (pose error to the truth 1.7e-3 vs 2.0e-3) at half the cost; 512 is clearly worse."""
+
+    def __post_init__(self) -> None:
+        if self.cpu_max_pixels_per_edge is not None and self.cpu_max_pixels_per_edge < 1:
+            raise ValueError(f"cpu_max_pixels_per_edge must be >= 1 or None (all), got {self.cpu_max_pixels_per_edge}")
+
+    def for_device(self, device: str) -> BackendConfig:
+        """This config with the CPU correspondence cap applied when ``device`` is not a GPU."""
+        if str(device).startswith("cuda") or self.solver.max_pixels_per_edge is not None:
+            return self
+        return replace(self, solver=replace(self.solver, max_pixels_per_edge=self.cpu_max_pixels_per_edge))
+
+
+def _positive(obj: object, *names: str) -> None:
+    for n in names:
+        if not getattr(obj, n) > 0:
+            raise ValueError(f"{n} must be > 0, got {getattr(obj, n)}")

@@ -30,20 +30,20 @@ import numpy as np
 import torch
 
 from backend.backend import Backend, TokenSource
-from backend.config import BackendConfig, SolverConfig
+from backend.config import BackendConfig
 from backend.errors import BackendError
 from frontend.fusion import MapState, init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
 from frontend.predictor import Predictor
 from geometry.camera import Intrinsics
 from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
+from model.run_config import ModelConfig, resolve_device
 
 log = logging.getLogger("online3r.backend")
 
-CPU_PIXELS_PER_EDGE = 1024
-"""Correspondences per directed edge the solve uses when the backend runs on a CPU. Chosen with ``bench/backend.py``
-(100 keyframes, 128x96, 1 % pointmap noise): 1024 is as accurate as 2048 (pose error to the truth 1.7e-3 vs 2.0e-3,
-difference to the all-correspondence solve 1.3e-3 vs 1.5e-3) at half the cost; 512 is clearly worse (4.7e-3)."""
+CPU_PIXELS_PER_EDGE = BackendConfig().cpu_max_pixels_per_edge
+"""Default correspondences per directed edge the solve uses when the backend runs on a CPU
+(``BackendConfig.cpu_max_pixels_per_edge``)."""
 
 
 class NodeKeyframeStore:
@@ -282,13 +282,13 @@ def _oracle_inputs(msg: Message) -> tuple[torch.Tensor | None, torch.Tensor | No
     return d, g
 
 
-def _predictor_factory(config: dict) -> Any:
-    """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run config (the same builder the
-    tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
+def _predictor_factory(m: ModelConfig) -> Any:
+    """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run's model section (the same
+    builder the tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
     from frontend.network import make_predictor
 
     def make(K: Intrinsics | None) -> Predictor | None:
-        return make_predictor(config, K)
+        return make_predictor(m, K)
 
     return make
 
@@ -305,18 +305,16 @@ def _tokens_for(predictor: Any) -> TokenSource:
 
 
 def make_node(spec: Any) -> BackendNode:
-    """The backend node for a worker spec (single-process mode uses it directly)."""
-    cfg = spec.config or {}
-    device = cfg.get("model", {}).get("device", "cpu")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    # On a CPU the solve uses at most CPU_PIXELS_PER_EDGE correspondences per directed edge (bench/backend.py);
+    """The backend node for a worker spec (single-process mode uses it directly): the run's ``backend`` section
+    (``solver.use_calib`` follows the run's ``calibrated``) and ``model`` section."""
+    m: ModelConfig = spec.config.model
+    device = resolve_device(m.device)
+    # On a CPU the solve uses at most cpu_max_pixels_per_edge correspondences per directed edge (bench/backend.py);
     # on a GPU every correspondence, as MASt3R-SLAM.
-    cap = None if str(device).startswith("cuda") else CPU_PIXELS_PER_EDGE
-    bcfg = BackendConfig(solver=SolverConfig(max_pixels_per_edge=cap, use_calib=bool(cfg.get("calibrated"))))
-    node = BackendNode(make_predictor=_predictor_factory(cfg), config=bcfg, keyframe_dir=spec.keyframe_dir,
+    bcfg: BackendConfig = spec.config.backend.for_device(device)
+    node = BackendNode(make_predictor=_predictor_factory(m), config=bcfg, keyframe_dir=spec.keyframe_dir,
                        device=device, tokens=_tokens_for)
-    node.oracle = cfg.get("model", {}).get("predictor", "network") == "oracle"
+    node.oracle = m.predictor == "oracle"
     node.info = {"config": dataclasses.asdict(bcfg), "device": str(device)}
     log.info("backend: %s global solve (%s residuals)", "calibrated" if bcfg.solver.use_calib else "uncalibrated",
              "pixel + log-depth" if bcfg.solver.use_calib else "ray + distance")

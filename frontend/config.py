@@ -1,4 +1,5 @@
-"""Typed configs of the SLAM frontend, with MASt3R-SLAM's defaults (mast3r_slam.md Appendix A, config/base.yaml)."""
+"""Typed configs of the SLAM frontend, with MASt3R-SLAM's defaults (mast3r_slam.md Appendix A, config/base.yaml),
+and of the run's frame source (``SourceConfig``, read by ingestion)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from frontend.errors import FrontendConfigError
+from ipc.config import ConfigError
 
 RefinePrecision = Literal["full", "float16", "bfloat16"]
 FilteringMode = Literal["weighted_pointmap", "weighted_spherical", "first", "recent", "best_score", "indep_conf"]
@@ -123,8 +125,64 @@ class FrontendConfig:
     """Everything the per-frame tracker needs."""
 
     use_calib: bool = False
-    """Calibrated mode: pixel + log-depth residuals and ray-constrained pointmaps (needs intrinsics)."""
+    """Calibrated mode: pixel + log-depth residuals and ray-constrained pointmaps (needs intrinsics). In a run config
+    it follows the run's ``calibrated`` (``--calibrated``) and cannot be set on its own."""
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     """Dense matching parameters."""
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     """Tracking, fusion and keyframe-selection parameters."""
+
+
+DATASET_FORMATS = ("auto", "tum", "7scenes", "nrgbd", "euroc", "folder")
+
+
+@dataclass
+class SourceConfig:
+    """Where frames come from (exactly one of video, dataset, camera, demo); read by ingestion."""
+
+    video: str | None = None
+    """Video file to run on (replay mode)."""
+    dataset: str | None = None
+    """Dataset sequence folder (TUM RGB-D, 7-Scenes, NRGBD, EuRoC, or a folder of images)."""
+    dataset_format: Literal["auto", "tum", "7scenes", "nrgbd", "euroc", "folder"] = "auto"
+    """Format of ``dataset``: auto, tum, 7scenes, nrgbd, euroc, folder."""
+    camera: int | None = None
+    """Live camera device index (live mode: frames are dropped when the tracker lags)."""
+    demo: bool = False
+    """Run on the bundled demo sequence (``app.demo``)."""
+    calib: str | None = None
+    """Calibration YAML (fx, fy, cx, cy[, distortion]) overriding the source's intrinsics."""
+    max_frames: int | None = None
+    """Stop after this many frames (after striding)."""
+    stride: int = 1
+    """Use every N-th frame of the source."""
+    realtime: bool = False
+    """Pace a video or dataset at its frame rate and drop frames when the tracker lags (live mode without a camera)."""
+    fps: float = 30.0
+    """Frame rate for ``realtime`` pacing when the source does not state one."""
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"source.stride must be >= 1 (--stride), got {self.stride}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ConfigError(f"source.max_frames must be >= 1 (--max-frames), got {self.max_frames}")
+        if not self.fps > 0:
+            raise ConfigError(f"source.fps must be > 0, got {self.fps}")
+        if self.dataset_format not in DATASET_FORMATS:
+            raise ConfigError(f"source.dataset_format must be one of {', '.join(DATASET_FORMATS)}, "
+                              f"got {self.dataset_format!r}")
+
+    def kind(self) -> str:
+        """Which input is selected: ``video``, ``dataset``, ``camera`` or ``demo``."""
+        chosen = [k for k, v in (("video", self.video), ("dataset", self.dataset), ("camera", self.camera),
+                                 ("demo", self.demo or None)) if v is not None]
+        if len(chosen) != 1:
+            got = ", ".join(chosen) if chosen else "none"
+            raise ConfigError(f"give exactly one input: --video FILE, --dataset DIR, --camera INDEX or --demo "
+                              f"(got {got})")
+        return chosen[0]
+
+    @property
+    def live(self) -> bool:
+        """True for a camera or ``realtime`` pacing (frames may be dropped)."""
+        return self.camera is not None or self.realtime

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from frontend.config import SourceConfig
 from geometry.camera import Intrinsics
 from ipc.schema import Control, EndOfStream, FrameMsg, Shutdown
 
@@ -156,19 +157,17 @@ class Ingestor:
         yield EndOfStream(n_frames=index, n_dropped=self.stats.dropped, error=self.stats.error)
 
 
-def open_run_source(config: dict) -> Any:
-    """Open the frame source a run config (``RunConfig.to_dict()`` with ``source.dataset`` resolved) names."""
+def open_run_source(src: SourceConfig) -> Any:
+    """Open the frame source a run's source section names (``source.dataset`` resolved for ``--demo``)."""
     from frontend.sources import open_source
 
-    src = config["source"]
-    if src.get("camera") is not None:
-        path, kind = f"camera:{src['camera']}", "camera"
-    elif src.get("video"):
-        path, kind = src["video"], "video"
+    if src.camera is not None:
+        path, kind = f"camera:{src.camera}", "camera"
+    elif src.video:
+        path, kind = src.video, "video"
     else:
-        path, kind = src["dataset"], src.get("dataset_format") or "auto"
-    return open_source(path, kind=kind, stride=int(src.get("stride", 1)), max_frames=src.get("max_frames"),
-                       calibration=src.get("calib"))
+        path, kind = src.dataset, src.dataset_format or "auto"
+    return open_source(path, kind=kind, stride=src.stride, max_frames=src.max_frames, calibration=src.calib)
 
 
 def _source_fps(source: Any, default: float) -> float:
@@ -185,23 +184,23 @@ def run_worker(spec: Any) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = spec.config
     link = WorkerLink(spec, subscribe=[Control, Shutdown])
-    sender = FrameSender(spec.endpoints.frames, queue_size=int(cfg["runtime"]["queue_size"]))
-    live = bool(cfg["source"].get("camera") is not None or cfg["source"].get("realtime"))
+    sender = FrameSender(spec.endpoints.frames, queue_size=cfg.runtime.queue_size)
+    live = cfg.source.live
     try:
-        source = open_run_source(cfg)
+        source = open_run_source(cfg.source)
     except SourceError as exc:
         link.error(str(exc), bad_input=True)
         link.finish(summary={})
         sender.close(linger_s=0)
         return 2
-    ing = Ingestor(source, image_size=int(cfg["model"]["image_size"]),
-                   with_ground_truth=cfg["model"]["predictor"] == "oracle")
+    ing = Ingestor(source, image_size=int(cfg.model.image_size),
+                   with_ground_truth=cfg.model.predictor == "oracle")
     code = 0
     try:
         if not link.handshake(info={"expected_frames": ing.expected_frames()}):
             return 0 if link.stopping else 1
         paused = True
-        period = 1.0 / _source_fps(source, cfg["source"].get("fps", 30.0)) if cfg["source"].get("realtime") else 0.0
+        period = 1.0 / _source_fps(source, cfg.source.fps) if cfg.source.realtime else 0.0
         t_start: float | None = None
         for msg in ing.messages():
             while True:  # control: pause / resume / shutdown

@@ -4,8 +4,8 @@ Encoder features are cached per frame id (a keyframe reuses the features compute
 and tied to the prompt version: :meth:`NetworkPredictor.set_prompt` drops the cache, because features made with an
 older prompt must not be decoded against new ones. Every call runs under ``torch.inference_mode``.
 
-:func:`make_predictor` is the one place that turns a run config (``app.config.RunConfig.to_dict()``) into a predictor:
-the oracle (``model.predictor: oracle``) or this adapter around the network of ``model.checkpoint``
+:func:`make_predictor` is the one place that turns the run's model section (``model.run_config.ModelConfig``) into a
+predictor: the oracle (``predictor: oracle``) or this adapter around the network of ``checkpoint``
 (:func:`load_network`). The tracker worker and the backend worker both call it.
 """
 
@@ -18,6 +18,7 @@ import torch
 
 from frontend.errors import FrontendError
 from frontend.predictor import Prediction, ViewLike
+from model.run_config import ModelConfig, resolve_device
 
 __all__ = ["NetworkPredictor", "load_network", "make_predictor", "view_to_prediction"]
 
@@ -86,44 +87,36 @@ class NetworkPredictor:
         return view_to_prediction(v1), view_to_prediction(v2)
 
 
-def resolve_device(name: str | None) -> str:
-    """``auto`` (or None) -> ``cuda`` when available, else ``cpu``; any other name unchanged."""
-    if name in (None, "", "auto"):
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return str(name)
-
-
-def load_network(config: dict) -> tuple[Any, torch.Tensor, int]:
-    """The network of a run config (``model.checkpoint`` on ``model.device``, float32, eval mode) and its initial
-    prompt ``[n_enc_layers, n_tokens, dim]``: the ``model.prompt`` file when given (with its saved version), else
+def load_network(m: ModelConfig) -> tuple[Any, torch.Tensor, int]:
+    """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode) and its initial
+    prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved version), else
     the network's zero prompt (version 0). Raises ``model.errors.CheckpointError`` / ``tuner.config.TunerError``
     (a ``ValueError``) for a bad checkpoint or prompt file."""
     import model
 
-    m = config.get("model") or {}
-    if not m.get("checkpoint"):
+    if not m.checkpoint:
         raise FrontendError("the network predictor needs model.checkpoint (--checkpoint FILE); "
                             "or run with --predictor oracle")
-    net = model.load_checkpoint(m["checkpoint"], device=resolve_device(m.get("device")), dtype=torch.float32)
+    net = model.load_checkpoint(m.checkpoint, device=resolve_device(m.device), dtype=torch.float32)
     net.eval()
     zero = net.new_prompt()
-    if m.get("prompt"):
+    if m.prompt:
         from tuner.prompt_io import load_prompt
 
-        pv = load_prompt(m["prompt"], like=zero)
+        pv = load_prompt(m.prompt, like=zero)
         return net, pv.prompt, int(pv.version)
     return net, zero, 0
 
 
-def make_predictor(config: dict, K: Any = None, *, network: tuple[Any, torch.Tensor, int] | None = None) -> Any:
-    """The predictor a run config asks for (``model.predictor``).
+def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.Tensor, int] | None = None) -> Any:
+    """The predictor the run's model section asks for (``predictor``).
 
     * ``oracle``: ``frontend.predictor.OraclePredictor(K)``; needs the working-resolution intrinsics ``K``
       (``geometry.camera.Intrinsics``) and, per view, depth and ground-truth pose.
     * ``network``: :class:`NetworkPredictor` around ``network`` = ``(net, prompt, version)`` when given (a caller
-      that already loaded it, e.g. to report its size), else around :func:`load_network` ``(config)``.
+      that already loaded it, e.g. to report its size), else around :func:`load_network` ``(m)``.
     """
-    kind = (config.get("model") or {}).get("predictor", "network")
+    kind = m.predictor
     if kind == "oracle":
         if K is None:
             raise FrontendError("the oracle predictor needs the working-resolution intrinsics; use a source with "
@@ -133,5 +126,5 @@ def make_predictor(config: dict, K: Any = None, *, network: tuple[Any, torch.Ten
         return OraclePredictor(K)
     if kind != "network":
         raise FrontendError(f"model.predictor must be 'network' or 'oracle', got {kind!r}")
-    net, prompt, version = network if network is not None else load_network(config)
+    net, prompt, version = network if network is not None else load_network(m)
     return NetworkPredictor(net, prompt=prompt, prompt_version=version)

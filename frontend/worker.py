@@ -18,6 +18,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from frontend.config import FrontendConfig
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
     Control,
@@ -33,6 +34,7 @@ from ipc.schema import (
     Shutdown,
     TrackingState,
 )
+from model.run_config import ModelConfig
 
 log = logging.getLogger("online3r.tracker")
 
@@ -326,7 +328,7 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
     from ipc.worker_link import WorkerLink
 
     link = WorkerLink(spec, subscribe=[*node.SUBSCRIBE, Shutdown])
-    rx = FrameReceiver(spec.endpoints.frames, queue_size=int(spec.config["runtime"]["queue_size"]))
+    rx = FrameReceiver(spec.endpoints.frames, queue_size=spec.config.runtime.queue_size)
     code = 0
     try:
         if not link.handshake(info=info):
@@ -401,29 +403,6 @@ class _TimedPredictor:
         return getattr(self.inner, name)
 
 
-def frontend_config(config: dict, *, use_calib: bool) -> Any:
-    """The tracker's ``frontend.config.FrontendConfig`` for a run config.
-
-    An optional ``config["frontend"] = {"matching": {...}, "tracking": {...}}`` overrides fields of
-    ``MatchingConfig`` / ``TrackingConfig`` (e.g. the speed options ``refine_compile``, ``match_compile``,
-    ``radius``, ``subsample``); absent, MASt3R-SLAM's defaults are used. Unknown fields or bad values raise
-    ``ValueError`` (bad input).
-    """
-    from frontend.config import FrontendConfig, MatchingConfig, TrackingConfig
-
-    fe = config.get("frontend") or {}
-    try:
-        unknown = set(fe) - {"matching", "tracking"}
-        if unknown:
-            raise ValueError(f"unknown section(s) {', '.join(sorted(unknown))}; use 'matching' and 'tracking'")
-        return FrontendConfig(use_calib=use_calib, matching=MatchingConfig(**(fe.get("matching") or {})),
-                              tracking=TrackingConfig(**(fe.get("tracking") or {})))
-    except TypeError as exc:  # an unknown field name
-        raise ValueError(f"frontend config: {exc}") from exc
-    except ValueError as exc:
-        raise ValueError(f"frontend config: {exc}") from exc
-
-
 class FrontendFrameTracker:
     """:class:`FrameTracker` over the frontend's ``frontend.tracker.Tracker`` and a predictor.
 
@@ -432,12 +411,14 @@ class FrontendFrameTracker:
     both through ``frontend.network.make_predictor``.
     """
 
-    def __init__(self, config: dict, *, network: tuple[Any, Any, int] | None = None) -> None:
-        self.config = config
+    def __init__(self, *, model: ModelConfig, frontend: FrontendConfig,
+                 network: tuple[Any, Any, int] | None = None) -> None:
+        self.model = model
+        """The run's model section (predictor, checkpoint, device)."""
+        self.frontend = frontend
+        """The frontend's config (matching, tracking, ``use_calib``)."""
         self.network = network
         """``(net, prompt, version)`` already loaded for ``network`` runs (else ``make_predictor`` loads it)."""
-        self.frontend = frontend_config(config, use_calib=bool(config.get("calibrated", False)))
-        """The frontend's effective config (``use_calib`` from the run's ``calibrated``)."""
         self.tracker: Any = None
         self.predictor: _TimedPredictor | None = None
         self.H = self.W = 0
@@ -453,11 +434,11 @@ class FrontendFrameTracker:
         if frame.intrinsics is not None:
             fx, fy, cx, cy = frame.intrinsics
             K = Intrinsics(fx, fy, cx, cy, w, h)
-        if self.config["model"]["predictor"] == "oracle" and (
+        if self.model.predictor == "oracle" and (
                 K is None or frame.depth is None or frame.T_world_cam_gt is None):
             raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
                              "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
-        inner = make_predictor(self.config, K, network=self.network)
+        inner = make_predictor(self.model, K, network=self.network)
         self.predictor = _TimedPredictor(inner)
         if self.frontend.use_calib and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
@@ -544,23 +525,26 @@ class FrontendFrameTracker:
                              intrinsics=None if K is None else [K.fx, K.fy, K.cx, K.cy])
 
 
-def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
-    """The frontend tracker for a run config (predictor ``network`` or ``oracle``), and facts for the log."""
+def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
+    """The frontend tracker for a run's config tree (``app.config.RunConfig``: its ``model`` and ``frontend``
+    sections; predictor ``network`` or ``oracle``), and facts for the log and the Ready message (``config``: the
+    frontend's effective config)."""
     try:
         import frontend.tracker  # noqa: F401
     except ModuleNotFoundError as exc:
         raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
-    info: dict[str, Any] = {"predictor": config["model"]["predictor"], "device": config["model"]["device"]}
+    m: ModelConfig = config.model
+    info: dict[str, Any] = {"predictor": m.predictor, "device": m.device}
     network = None
-    if config["model"]["predictor"] == "network":
+    if m.predictor == "network":
         from frontend.network import load_network
 
-        network = load_network(config)
+        network = load_network(m)
         net, prompt, version = network
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
-    fft = FrontendFrameTracker(config, network=network)
+    fft = FrontendFrameTracker(model=m, frontend=config.frontend, network=network)
     info["config"] = dataclasses.asdict(fft.frontend)
     return fft, info
 

@@ -30,7 +30,7 @@ import signal
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 from ipc.schema import Finished, Heartbeat, Hello, Message, Ready, Shutdown, WorkerError
@@ -49,8 +49,9 @@ class WorkerSpec:
     """Bus and frame-pipe endpoints."""
     keyframe_dir: str | None = None
     """Directory of the shared keyframe buffer (``ipc.keyframe_buffer``); None for a remote worker."""
-    config: dict = field(default_factory=dict)
-    """The run config as plain data (``app.config.RunConfig`` via ``dataclasses.asdict``)."""
+    config: Any = None
+    """The run's config tree, typed (``app.config.RunConfig``: the components' config dataclasses, picklable; never a
+    dict). Each worker reads its own sections (``spec.config.backend``, ``spec.config.runtime``, ...)."""
     heartbeat_s: float = 0.5
     """Seconds between heartbeats."""
     handshake_timeout_s: float = 120.0

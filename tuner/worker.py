@@ -14,6 +14,7 @@ blocks the tracker: it only reads the buffer, and the tracker swaps prompts betw
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
+from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.tuner import PromptTuner, StepStats
 
@@ -158,28 +160,13 @@ def stats_message(s: StepStats, *, step: int) -> TuningStats:
 
 
 # ------------------------------------------------------------------------------------------------- building
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
-def tuning_config_from_run(config: dict) -> TuningConfig:
-    """The tuner's config from the run config's ``tuning`` section (its fields that ``TuningConfig`` knows)."""
-    section = dict(config.get("tuning") or {})
-    known = set(TuningConfig.__dataclass_fields__)
-    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items() if k in known}
-    return TuningConfig(**kwargs)
-
-
-def build_tuner(config: dict) -> PromptTuner:
-    """The tuner of a run: its own copy of the frozen network (``model.checkpoint`` or the bundled demo network)
-    and the starting prompt (``model.prompt`` file or zeros)."""
+def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTuner:
+    """The tuner of a run from its ``model`` and ``tuning`` sections: its own copy of the frozen network
+    (``checkpoint`` or the bundled demo network) and the starting prompt (``prompt`` file or zeros)."""
     import model
     from tuner.prompt_io import load_prompt
 
-    mcfg = config.get("model") or {}
-    ckpt = mcfg.get("checkpoint")
+    ckpt = model_config.checkpoint
     if ckpt is None:
         from app.demo import demo_checkpoint
 
@@ -187,17 +174,19 @@ def build_tuner(config: dict) -> PromptTuner:
         if ckpt is None:
             raise TunerError("no --checkpoint given and the bundled demo network is not installed; pass "
                              "--checkpoint FILE or run with --tuning off")
-    net = model.load_checkpoint(ckpt, device=_device(str(mcfg.get("device", "auto"))))
-    cfg = tuning_config_from_run(config)
+    net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
     initial = None
-    if mcfg.get("prompt"):
-        initial = load_prompt(mcfg["prompt"], like=net.new_prompt(cfg.n_tokens))
-    return PromptTuner(net, config=cfg, initial=initial)
+    if model_config.prompt:
+        initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))
+    return PromptTuner(net, config=tuning, initial=initial)
 
 
 def make_node(spec: Any) -> TunerNode:
     """Single-process entry: the node for a ``WorkerSpec``."""
-    return TunerNode(build_tuner(spec.config), keyframe_dir=spec.keyframe_dir)
+    node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning),
+                     keyframe_dir=spec.keyframe_dir)
+    node.info["config"] = dataclasses.asdict(node.tuner.config)
+    return node
 
 
 def run_worker(spec: Any) -> int:
@@ -216,5 +205,6 @@ def run_worker(spec: Any) -> int:
         link.error(str(exc), bad_input=True)
         link.finish(summary={})
         return 2
-    log.info("tuner ready in %.1f s (%s)", time.perf_counter() - t0, node.info)
+    log.info("tuner ready in %.1f s (tuning %s, prompt %s)", time.perf_counter() - t0, node.info["tuning"],
+             node.info["prompt_shape"])
     return run_node(spec, node, info=node.info)

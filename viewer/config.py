@@ -8,8 +8,10 @@ from typing import Literal
 
 @dataclass
 class ViewerConfig:
-    """Options of the viser viewer: where it listens and how much it draws."""
+    """Options of the viser viewer: where it listens and how much it draws (the run's ``viewer`` section)."""
 
+    enabled: bool = True
+    """Start the viewer with the run (``--no-viewer`` to run headless); ``online3r-view`` ignores it."""
     host: str = "127.0.0.1"
     """Address to listen on. Keep 127.0.0.1 and use SSH port forwarding to reach it from another machine; pass
     0.0.0.0 only on a trusted network."""
@@ -44,6 +46,9 @@ class ViewerConfig:
     cannot slow it down even on a machine with few cores."""
     seed: int = 0
     """Seed of the per-keyframe random order used to thin clouds (the view is reproducible)."""
+
+    def __post_init__(self) -> None:
+        self.validate()
 
     def validate(self) -> ViewerConfig:
         """Return self, or raise ``ViewerError`` naming the first bad option."""

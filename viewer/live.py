@@ -204,8 +204,9 @@ class LiveViewer:
 
     @property
     def info(self) -> dict:
-        """Facts for the app's log and console (the viewer's URL and port)."""
-        return {"url": self.viewer.url, "port": self.viewer.port}
+        """Facts for the app's log and console (the viewer's URL and port) and its effective config."""
+        return {"url": self.viewer.url, "port": self.viewer.port,
+                "config": dataclasses.asdict(self.viewer.config)}
 
     def _record(self, msg: Message) -> None:
         self.counters.received += 1

@@ -18,12 +18,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from ipc.schema import Hello, KeyframeAdded, PosesUpdated, Ready, Shutdown, TrackingState
 from ipc.transport import Broker, BusClient, Endpoints, make_runtime_dir
 from ipc.worker_link import WorkerSpec
+from viewer.config import ViewerConfig
 
 
 def _tracker(endpoints: Endpoints, seconds: float, work: int, kf_every: int, size: tuple[int, int],
@@ -94,7 +96,7 @@ def _round(*, viewer: bool, args, tmp: str) -> tuple[float, float, float]:
     try:
         if viewer:
             spec = WorkerSpec(role="viewer", run_id="bench", endpoints=eps, handshake_timeout_s=60,
-                              config={"viewer": {"port": 0, "nice": args.viewer_nice}})
+                              config=SimpleNamespace(viewer=ViewerConfig(port=0, nice=args.viewer_nice)))
             proc = ctx.Process(target=_viewer_entry, args=(spec,))
             proc.start()
             url = None

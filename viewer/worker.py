@@ -11,7 +11,6 @@ error, 2 bad input (e.g. bad viewer options), 130 interrupted.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import os
 
@@ -24,32 +23,15 @@ from viewer.server import Viewer
 log = logging.getLogger("online3r.viewer")
 
 
-def viewer_config_from(run_config: dict) -> ViewerConfig:
-    """The ``ViewerConfig`` in a run config given as plain data.
-
-    Reads a nested ``"viewer"`` mapping with ``ViewerConfig`` field names, and the run-level ``viewer_host`` /
-    ``viewer_port`` options when present (they win). Unknown keys are ignored; bad values raise ``ViewerError``.
-    """
-    fields = {f.name for f in dataclasses.fields(ViewerConfig)}
-    nested = run_config.get("viewer") if isinstance(run_config.get("viewer"), dict) else {}
-    kwargs = {k: v for k, v in nested.items() if k in fields}
-    if run_config.get("viewer_host") is not None:
-        kwargs["host"] = str(run_config["viewer_host"])
-    if run_config.get("viewer_port") is not None:
-        kwargs["port"] = int(run_config["viewer_port"])
-    try:
-        return ViewerConfig(**kwargs).validate()
-    except TypeError as e:
-        raise ViewerError(f"bad viewer options: {e}") from e
-
-
 def make_node(spec: WorkerSpec) -> LiveViewer:
-    """Build the viewer component, already serving, for ``spec`` (its run config and keyframe buffer).
+    """Build the viewer component, already serving, for ``spec`` (the run's ``viewer`` section, a
+    ``viewer.config.ViewerConfig``, and the keyframe buffer).
 
     Used by ``run_worker`` and by ``online3r-app --single-process``. Raises ``ViewerError`` for bad viewer options.
     """
     holder: list[LiveViewer] = []
-    viewer = Viewer(config=viewer_config_from(spec.config),
+    vcfg: ViewerConfig = spec.config.viewer
+    viewer = Viewer(config=vcfg.validate(),
                     on_command=lambda c: holder[0].on_command(c) if holder else None)
     node = LiveViewer(viewer, keyframe_buffer=spec.keyframe_dir, owns_viewer=True)
     holder.append(node)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from app.cli import build_parser, config_from_args
@@ -18,7 +20,7 @@ def test_defaults():
 def test_yaml_round_trip(tmp_path):
     cfg = RunConfig()
     cfg.source.video = "a.mp4"
-    cfg.tuning.mode = "local"
+    cfg.tuning = dataclasses.replace(cfg.tuning, mode="local")
     cfg.runtime.queue_size = 3
     save_config(cfg, tmp_path / "c.yaml")
     back = load_config(tmp_path / "c.yaml")
@@ -38,19 +40,17 @@ def test_unknown_and_mistyped_keys_are_errors(tmp_path):
     assert config_from_dict({"runtime": {"heartbeat_s": 1}}).runtime.heartbeat_s == 1.0
 
 
-@pytest.mark.parametrize("change,needle", [
-    (lambda c: None, "exactly one input"),
-    (lambda c: (setattr(c.source, "video", "a"), setattr(c.source, "camera", 0)), "exactly one input"),
-    (lambda c: (setattr(c.source, "video", "a"), setattr(c.tuning, "mode", "x")), "--tuning"),
-    (lambda c: (setattr(c.source, "video", "a"), setattr(c.runtime, "remote_roles", ["tuner"])), "tcp bus"),
-    (lambda c: (setattr(c.source, "video", "a"), setattr(c.runtime, "remote_roles", ["backend"])), "tuner and"),
-    (lambda c: (setattr(c.source, "video", "a"), setattr(c.model, "image_size", 300)), "224 or 512"),
+@pytest.mark.parametrize("data,needle", [
+    ({}, "exactly one input"),
+    ({"source": {"video": "a", "camera": 0}}, "exactly one input"),
+    ({"source": {"video": "a"}, "tuning": {"mode": "x"}}, "'tuning.mode' must be 'off' or"),
+    ({"source": {"video": "a"}, "runtime": {"remote_roles": ["tuner"]}}, "tcp bus"),
+    ({"source": {"video": "a"}, "runtime": {"remote_roles": ["backend"]}}, "tuner and"),
+    ({"source": {"video": "a"}, "model": {"image_size": 300}}, "model.image_size: .*224 or 512"),
 ])
-def test_validation(change, needle):
-    cfg = RunConfig()
-    change(cfg)
+def test_validation(data, needle):
     with pytest.raises(ConfigError, match=needle):
-        cfg.validate()
+        config_from_dict(data).validate()
 
 
 def test_flags_override_yaml(tmp_path):
@@ -78,14 +78,13 @@ def test_help_explains_every_flag(capsys):
 
 
 def test_frontend_overrides_from_yaml_reach_the_tracker_config(tmp_path):
-    from frontend.worker import frontend_config
-
     (tmp_path / "c.yaml").write_text("source: {video: a.mp4}\nfrontend:\n  matching: {radius: 1}\n"
-                                     "  tracking: {subsample: 2}\n")
+                                     "  tracking: {subsample: 2}\ncalibrated: true\n")
     cfg = load_config(tmp_path / "c.yaml").validate()
-    fe = frontend_config(cfg.to_dict(), use_calib=False)
-    assert fe.matching.radius == 1 and fe.tracking.subsample == 2
-    assert frontend_config(RunConfig().to_dict(), use_calib=False).matching.radius == 3  # MASt3R-SLAM's default
+    fe = cfg.frontend
+    assert fe.matching.radius == 1 and fe.tracking.subsample == 2 and fe.use_calib
+    assert cfg.backend.solver.use_calib
+    assert RunConfig().frontend.matching.radius == 3  # MASt3R-SLAM's default
 
 
 @pytest.mark.parametrize("section,values,needle", [
@@ -93,6 +92,5 @@ def test_frontend_overrides_from_yaml_reach_the_tracker_config(tmp_path):
     ("tracking", {"subsample": 0}, "frontend.tracking"),
 ])
 def test_bad_frontend_overrides_are_config_errors(section, values, needle):
-    cfg = config_from_dict({"source": {"video": "a.mp4"}, "frontend": {section: values}})
     with pytest.raises(ConfigError, match=needle):
-        cfg.validate()
+        config_from_dict({"source": {"video": "a.mp4"}, "frontend": {section: values}})

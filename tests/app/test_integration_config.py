@@ -10,32 +10,29 @@ import pytest
 import torch
 
 from app import demo
-from app.config import ConfigError, RunConfig, config_from_dict, resolve_threads
+from app.config import ConfigError, RunConfig, RuntimeConfig, config_from_dict
 from app.lifecycle import set_worker_threads
 from app.run import choose_roles, resolve_inputs
+from frontend.config import FrontendConfig
 from frontend.ingest import plan_resize
+from model.run_config import ModelConfig
 
 
 def test_tuning_fields_from_yaml_reach_the_tuner_config():
-    from tuner.worker import tuning_config_from_run
-
     cfg = config_from_dict({"source": {"demo": True}, "tuning": {"mode": "local", "lam": 0.25, "lr": 3e-4,
                                                                  "iters_per_keyframe": 5, "backlog": "fifo",
                                                                  "max_backlog": 2}}).validate()
-    t = tuning_config_from_run(cfg.to_dict())
+    t = cfg.tuning  # the tuner's own TuningConfig: one class, one set of defaults
     assert (t.mode, t.lam, t.lr, t.iters_per_keyframe, t.backlog, t.max_backlog) == ("local", 0.25, 3e-4, 5,
                                                                                         "fifo", 2)
-    default = tuning_config_from_run(RunConfig().to_dict())
     from tuner.config import TuningConfig
 
-    paper = TuningConfig()
-    assert (default.lam, default.lr, default.iters_per_keyframe, default.backlog, default.max_backlog) == (
-        paper.lam, paper.lr, paper.iters_per_keyframe, paper.backlog, paper.max_backlog)
+    assert type(t) is TuningConfig and RunConfig().tuning == TuningConfig()
 
 
 @pytest.mark.parametrize(("section", "needle"), [
     ({"lam": 1.5}, "tuning.lam"), ({"lr": 0.0}, "tuning.lr"), ({"iters_per_keyframe": 0}, "iters_per_keyframe"),
-    ({"backlog": "lifo"}, "newest or fifo"), ({"max_backlog": 0}, "max_backlog")])
+    ({"backlog": "lifo"}, "'tuning.backlog' must be 'newest' or 'fifo'"), ({"max_backlog": 0}, "max_backlog")])
 def test_bad_tuning_fields_are_config_errors(section, needle):
     with pytest.raises(ConfigError, match=needle):
         config_from_dict({"source": {"demo": True}, "tuning": section}).validate()
@@ -46,8 +43,8 @@ def test_thread_defaults_and_resolution():
     cores = max(1, os.cpu_count() or 1)
     assert r.threads_for("tracker") == cores
     assert r.threads_for("backend") == r.threads_for("tuner") == r.threads_for("viewer") == 1
-    assert resolve_threads({"tuner_threads": 3}, "tuner") == 3
-    assert resolve_threads({}, "unknown-role") == 1
+    assert RuntimeConfig(tuner_threads=3).threads_for("tuner") == 3
+    assert r.threads_for("unknown-role") == 1
     with pytest.raises(ConfigError, match="backend_threads"):
         config_from_dict({"source": {"demo": True}, "runtime": {"backend_threads": -1}}).validate()
 
@@ -55,9 +52,9 @@ def test_thread_defaults_and_resolution():
 def test_set_worker_threads_applies_the_config():
     before = torch.get_num_threads()
     try:
-        assert set_worker_threads("tuner", {"runtime": {"tuner_threads": 1}}) == 1
+        assert set_worker_threads("tuner", RuntimeConfig(tuner_threads=1)) == 1
         assert torch.get_num_threads() == 1
-        assert set_worker_threads("backend", {"runtime": {"backend_threads": 2}}) == 2
+        assert set_worker_threads("backend", RuntimeConfig(backend_threads=2)) == 2
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
@@ -102,14 +99,14 @@ def test_make_predictor_builds_the_oracle_and_the_network():
     from geometry.camera import Intrinsics
 
     K = Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)
-    assert isinstance(make_predictor({"model": {"predictor": "oracle"}}, K), OraclePredictor)
+    assert isinstance(make_predictor(ModelConfig(predictor="oracle"), K), OraclePredictor)
     with pytest.raises(ValueError, match="intrinsics"):
-        make_predictor({"model": {"predictor": "oracle"}}, None)
+        make_predictor(ModelConfig(predictor="oracle"), None)
     with pytest.raises(ValueError, match="checkpoint"):
-        make_predictor({"model": {"predictor": "network", "checkpoint": None}}, K)
+        make_predictor(ModelConfig(predictor="network", checkpoint=None), K)
     if demo.demo_checkpoint() is None:
         pytest.skip("bundled demo network not installed")
-    cfg = {"model": {"predictor": "network", "checkpoint": str(demo.demo_checkpoint()), "device": "cpu"}}
+    cfg = ModelConfig(predictor="network", checkpoint=str(demo.demo_checkpoint()), device="cpu")
     p = make_predictor(cfg, K)
     assert isinstance(p, NetworkPredictor) and p.prompt_version == 0
     assert p.prompt.shape == p.net.new_prompt().shape and float(p.prompt.abs().sum()) == 0.0
@@ -120,7 +117,7 @@ def test_backend_worker_uses_the_shared_builder():
     from frontend.predictor import OraclePredictor
     from geometry.camera import Intrinsics
 
-    make = _predictor_factory({"model": {"predictor": "oracle"}})
+    make = _predictor_factory(ModelConfig(predictor="oracle"))
     assert isinstance(make(Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)), OraclePredictor)
 
 
@@ -130,9 +127,9 @@ def test_prompt_swap_drops_the_network_feature_cache():
     from frontend.network import load_network, make_predictor
     from frontend.worker import FrontendFrameTracker, _TimedPredictor
 
-    cfg = {"model": {"predictor": "network", "checkpoint": str(demo.demo_checkpoint()), "device": "cpu"}}
+    cfg = ModelConfig(predictor="network", checkpoint=str(demo.demo_checkpoint()), device="cpu")
     network = load_network(cfg)
-    fft = FrontendFrameTracker(cfg, network=network)
+    fft = FrontendFrameTracker(model=cfg, frontend=FrontendConfig(), network=network)
     fft.predictor = _TimedPredictor(make_predictor(cfg, None, network=network))
     inner = fft.predictor.inner
     inner._cache[7] = object()  # features of frame 7 under prompt version 0

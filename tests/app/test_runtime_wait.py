@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.config import ConfigError, RunConfig
+from app.config import ConfigError, config_from_dict
 from app.lifecycle import EXIT_INTERRUPTED, StopFlag
 from app.recorder import RunRecorder
 from app.runtime import _wait_for_browser
@@ -41,15 +41,12 @@ def test_an_interrupt_while_waiting_ends_the_run():
 
 
 def test_viewer_wait_and_refresh_cap_are_validated():
-    cfg = RunConfig()
-    cfg.source.video = "v.mp4"
-    cfg.viewer.wait_for_browser_s = -1.0
-    with pytest.raises(ConfigError, match="--viewer-wait"):
-        cfg.validate()
-    cfg.viewer.wait_for_browser_s, cfg.viewer.max_update_hz = 5.0, 0.0
-    with pytest.raises(ConfigError, match="max_update_hz"):
-        cfg.validate()
-    cfg.viewer.max_update_hz = 4.0
-    cfg.validate()
-    assert cfg.to_dict()["viewer"] == {"enabled": True, "host": "127.0.0.1", "port": 8080,
-                                       "wait_for_browser_s": 5.0, "max_update_hz": 4.0}
+    src = {"video": "v.mp4"}
+    with pytest.raises(ConfigError, match="viewer.wait_for_browser_s: "):
+        config_from_dict({"source": src, "viewer": {"wait_for_browser_s": -1.0}})
+    with pytest.raises(ConfigError, match="viewer.max_update_hz: "):
+        config_from_dict({"source": src, "viewer": {"wait_for_browser_s": 5.0, "max_update_hz": 0.0}})
+    cfg = config_from_dict({"source": src, "viewer": {"wait_for_browser_s": 5.0, "max_update_hz": 4.0}}).validate()
+    v = cfg.to_dict()["viewer"]
+    assert (v["enabled"], v["host"], v["port"], v["wait_for_browser_s"], v["max_update_hz"]) == (
+        True, "127.0.0.1", 8080, 5.0, 4.0)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import torch
 
+from backend.config import BackendConfig
 from backend.worker import BackendNode, make_node
 from frontend.keyframes import KeyframeStore
 from frontend.predictor import OracleConfig, OraclePredictor
@@ -12,6 +15,7 @@ from frontend.synthetic import default_intrinsics
 from frontend.tracker import Tracker
 from ipc.schema import KeyframeAdded, KeyframeUpdated, PosesUpdated, RelocRequest, RelocResult
 from ipc.worker_link import Node
+from model.run_config import ModelConfig
 from tests.backend.scenario import OracleTokens, circle_poses, make_frames
 
 
@@ -100,8 +104,10 @@ def test_node_without_predictor_keeps_tracked_poses():
     from ipc.worker_link import WorkerSpec
 
     spec = WorkerSpec(role="backend", run_id="t", endpoints=Endpoints("inproc://a", "inproc://b", "inproc://c"),
-                      config={"model": {"predictor": "oracle", "device": "cpu"}})
+                      config=SimpleNamespace(model=ModelConfig(predictor="oracle", device="cpu"),
+                                             backend=BackendConfig()))
     node = make_node(spec)
+    assert node.info["config"]["solver"]["max_pixels_per_edge"] == 1024  # the CPU cap
     rgb = np.zeros((32, 48, 3), np.uint8)
     msg = KeyframeAdded(kf_id=0, frame_index=0, timestamp=0.0, T_world_cam=np.array([0, 0, 0, 0, 0, 0, 1, 1.0]),
                         rgb=rgb, pointmap=np.ones((32, 48, 3), np.float32), conf=np.ones((32, 48), np.float32),

@@ -1,27 +1,30 @@
-"""frontend.worker.frontend_config: the run config's optional frontend overrides (speed options)."""
+"""The frontend's section of a run config (``frontend.config.FrontendConfig``) under the one config policy
+(``ipc.config.from_plain``): overrides such as the speed options reach the typed configs, bad ones name their path."""
 
 from __future__ import annotations
 
 import pytest
 
 from frontend.config import FrontendConfig
-from frontend.worker import frontend_config
+from ipc.config import ConfigError, from_plain
 
 
 def test_no_frontend_section_gives_the_defaults():
-    assert frontend_config({}, use_calib=False) == FrontendConfig()
-    assert frontend_config({"frontend": None}, use_calib=True) == FrontendConfig(use_calib=True)
+    assert from_plain(FrontendConfig, {}) == FrontendConfig()
+    assert from_plain(FrontendConfig, None) == FrontendConfig()
 
 
 def test_overrides_reach_the_configs():
-    cfg = frontend_config({"frontend": {"matching": {"refine_compile": "inductor", "radius": 1},
-                                        "tracking": {"subsample": 2}}}, use_calib=False)
+    cfg = from_plain(FrontendConfig, {"matching": {"refine_compile": "inductor", "radius": 1},
+                                      "tracking": {"subsample": 2}}, path="frontend")
     assert (cfg.matching.refine_compile, cfg.matching.radius, cfg.matching.dilation_max) == ("inductor", 1, 5)
     assert cfg.tracking.subsample == 2 and cfg.tracking.Q_conf == 1.5
 
 
-@pytest.mark.parametrize(("fe", "msg"), [({"matchin": {}}, "unknown section"), ({"matching": {"radiu": 1}}, "radiu"),
-                                         ({"tracking": {"subsample": 0}}, "subsample")])
-def test_bad_overrides_are_bad_input(fe, msg):
-    with pytest.raises(ValueError, match=msg):
-        frontend_config({"frontend": fe}, use_calib=False)
+@pytest.mark.parametrize(("fe", "msg"), [({"matchin": {}}, "unknown config key 'frontend.matchin'"),
+                                         ({"matching": {"radiu": 1}}, "'frontend.matching.radiu'"),
+                                         ({"tracking": {"subsample": 0}}, "frontend.tracking.subsample: "),
+                                         ({"tracking": {"filtering_mode": "x"}}, "frontend.tracking.filtering_mode")])
+def test_bad_overrides_are_config_errors_with_their_path(fe, msg):
+    with pytest.raises(ConfigError, match=msg):
+        from_plain(FrontendConfig, fe, path="frontend")

@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from ipc.config import ConfigError, from_plain
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, PromptVersion, TuningStats, decode, encode
+from model.run_config import ModelConfig
 from tests.tuner.tuner_toynet import ToyNet
 from tuner.config import TunerError, TuningConfig
 from tuner.swap import PromptVersion as Version
 from tuner.swap import TrackerPrompt
 from tuner.tuner import PromptTuner
-from tuner.worker import TunerNode, rgb_to_input, tuning_config_from_run
+from tuner.worker import TunerNode, rgb_to_input
 
 H = W = 32
 
@@ -109,10 +112,14 @@ def test_bad_inputs() -> None:
         node.handle(_kf(0, with_arrays=False))
     with pytest.raises(TunerError, match="uint8"):
         rgb_to_input(np.zeros((H, W, 3), np.float32))
-    cfg = tuning_config_from_run({"tuning": {"mode": "local", "iters_per_keyframe": 8, "unknown": 1}})
-    assert cfg.mode == "local" and cfg.iters_per_keyframe == 8
-    with pytest.raises(TunerError, match="off\\|local"):
-        tuning_config_from_run({"tuning": {"mode": "sometimes"}})
+    cfg = from_plain(TuningConfig, {"mode": "local", "iters_per_keyframe": 8, "betas": [0.8, 0.9]}, path="tuning")
+    assert cfg.mode == "local" and cfg.iters_per_keyframe == 8 and cfg.betas == (0.8, 0.9)
+    with pytest.raises(ConfigError, match="unknown config key 'tuning.unknown'"):  # refused, as everywhere
+        from_plain(TuningConfig, {"unknown": 1}, path="tuning")
+    with pytest.raises(ConfigError, match="'tuning.mode' must be 'off' or"):
+        from_plain(TuningConfig, {"mode": "sometimes"}, path="tuning")
+    with pytest.raises(ConfigError, match="tuning.lam: lam must lie in"):
+        from_plain(TuningConfig, {"lam": 2.0}, path="tuning")
 
 
 def test_build_tuner_from_a_run_config(shared_dir: Path, tmp_path: Path) -> None:
@@ -120,16 +127,16 @@ def test_build_tuner_from_a_run_config(shared_dir: Path, tmp_path: Path) -> None
     from tuner.worker import build_tuner
 
     ckpt = shared_dir / "fixtures" / "mast3r_tiny" / "checkpoint.pth"
-    cfg = {"model": {"checkpoint": str(ckpt), "device": "cpu", "prompt": None},
-           "tuning": {"mode": "local", "n_tokens": 8}}
-    tuner = build_tuner(cfg)
+    m = ModelConfig(checkpoint=str(ckpt), device="cpu")
+    tuning = TuningConfig(mode="local", n_tokens=8)
+    tuner = build_tuner(model_config=m, tuning=tuning)
     assert tuner.config.mode == "local" and tuple(tuner.latest.prompt.shape) == (4, 8, 64)
     saved = save_prompt(tmp_path / "prompt.safetensors", Version.snapshot(torch.full((4, 8, 64), 0.5), version=7))
-    again = build_tuner({**cfg, "model": {**cfg["model"], "prompt": str(saved)}})
+    again = build_tuner(model_config=dataclasses.replace(m, prompt=str(saved)), tuning=tuning)
     assert again.version == 7 and float(again.latest.prompt.mean()) == 0.5
     wrong = save_prompt(tmp_path / "wrong.safetensors", Version.snapshot(torch.zeros(4, 32, 64), version=1))
     with pytest.raises(TunerError, match="another model"):
-        build_tuner({**cfg, "model": {**cfg["model"], "prompt": str(wrong)}})
+        build_tuner(model_config=dataclasses.replace(m, prompt=str(wrong)), tuning=tuning)
 
 
 def test_out_of_order_keyframes_are_ignored_not_fatal(caplog: pytest.LogCaptureFixture) -> None:

@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from ipc.config import ConfigError, from_plain
 from ipc.schema import Control, Finished, Hello, KeyframeAdded, Ready, Shutdown, TrackingState, TuningStats, WorkerError
 from ipc.transport import Broker, BusClient, Endpoints, make_runtime_dir, wait_for
 from ipc.worker_link import WorkerSpec
 from tests.viewer.conftest import PALETTE, synthetic_keyframe
 from tests.viewer.pixels import count_colour, load_rgb
+from viewer.config import ViewerConfig
 from viewer.errors import ViewerError
-from viewer.worker import run_worker, viewer_config_from
+from viewer.worker import run_worker
 
 
 def _entry(spec: WorkerSpec) -> None:
@@ -29,7 +32,7 @@ def viewer_process(tmp_path, request):
     options = {"enabled": True, "host": "127.0.0.1", "port": 0, "max_update_hz": 20.0, "conf_percentile": 0.0,
                "point_size": 0.03, **getattr(request, "param", {})}
     spec = WorkerSpec(role="viewer", run_id="v1", endpoints=eps, heartbeat_s=0.2, handshake_timeout_s=60,
-                      config={"viewer": options})
+                      config=SimpleNamespace(viewer=ViewerConfig(**options)))
     proc = mp.get_context("spawn").Process(target=_entry, args=(spec,))
     proc.start()
     ready = None
@@ -121,9 +124,14 @@ def test_a_run_waiting_for_a_browser_is_started_when_one_opens_the_page(viewer_p
     assert _shutdown(app, proc)["clients_max"] == 1
 
 
-def test_viewer_config_from_run_config():
-    cfg = viewer_config_from({"viewer": {"enabled": True, "host": "0.0.0.0", "port": 9000, "max_points": 5}})
+def test_viewer_section_of_a_run_config():
+    cfg = from_plain(ViewerConfig, {"enabled": True, "host": "0.0.0.0", "port": 9000, "max_points": 5},
+                     path="viewer")
     assert (cfg.host, cfg.port, cfg.max_points) == ("0.0.0.0", 9000, 5)
-    assert viewer_config_from({}).host == "127.0.0.1"
-    with pytest.raises(ViewerError, match="port"):
-        viewer_config_from({"viewer": {"port": 70000}})
+    assert from_plain(ViewerConfig, {}).host == "127.0.0.1"
+    with pytest.raises(ConfigError, match="viewer.port: viewer port must be"):
+        from_plain(ViewerConfig, {"port": 70000}, path="viewer")
+    with pytest.raises(ConfigError, match="unknown config key 'viewer.viewer_port'"):  # no such key anywhere
+        from_plain(ViewerConfig, {"viewer_port": 9000}, path="viewer")
+    with pytest.raises(ViewerError):
+        ViewerConfig(port=70000)

@@ -1,0 +1,237 @@
+"""The one policy for configuration trees, and the runtime section every process reads.
+
+Every component owns its ``@dataclass`` config (a docstring under every field) in its own package; ``app.config``
+composes them into the run's tree (``RunConfig``). This module, below every component, holds what they share:
+
+* :func:`from_plain` builds (or updates) a config dataclass from nested plain data (a YAML mapping, command-line
+  flags): unknown keys, values of the wrong type and values a component's own validation refuses all raise
+  :class:`ConfigError` naming the key's full dotted path (``tuning.lam: ...``);
+* :func:`to_plain` is the inverse (plain data that ``yaml.safe_dump`` writes and :func:`from_plain` reads back);
+* :class:`RuntimeConfig`, the processes and transport section (bus, queue, heartbeats, timeouts, torch threads).
+
+Values are checked against the fields' annotations (``int``, ``float`` (ints accepted), ``bool``, ``str``,
+``X | None``, ``Literal[...]``, ``tuple[...]``, ``list[X]``, ``dict[K, V]``, nested dataclasses); a component's
+``__post_init__`` checks the rest and raises a ``ValueError`` whose message becomes the ConfigError's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """The run configuration is invalid; the message names the setting (dotted path) and what to do."""
+
+
+# ------------------------------------------------------------------------------------------------- the policy
+
+def from_plain(base: Any, data: Any, *, path: str = "", derived: dict[str, str] | None = None) -> Any:
+    """``base`` (a config dataclass instance, or a dataclass type for its defaults) with ``data`` applied.
+
+    ``data`` is a mapping of field names to values (nested mappings for nested dataclasses). Returns a new instance
+    (``base`` is not changed). ``derived`` maps dotted paths that may not be set (they follow another setting) to
+    the setting they follow. Raises :class:`ConfigError` naming the dotted path of the first bad key.
+    """
+    obj = base() if isinstance(base, type) else base
+    if data is None:
+        return obj
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or 'config'}: expected a mapping of settings, got {type(data).__name__} {data!r}")
+    hints = typing.get_type_hints(type(obj))
+    known = [f.name for f in dataclasses.fields(obj) if f.init]
+    for key, value in data.items():
+        where = f"{path}.{key}" if path else str(key)
+        if key not in known:
+            raise ConfigError(f"unknown config key {where!r}; known keys{' of ' + path if path else ''}: "
+                              f"{', '.join(known)}")
+        if derived and where in derived:
+            raise ConfigError(f"config key {where!r} cannot be set: it follows {derived[where]!r}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current) and not isinstance(current, type):
+            new = from_plain(current, value, path=where, derived=derived)
+        else:
+            new = _coerce(value, hints[key], where)
+        try:
+            obj = dataclasses.replace(obj, **{key: new})
+        except ConfigError:
+            raise
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    return obj
+
+
+def to_plain(obj: Any) -> Any:
+    """Nested plain data (dicts, lists, scalars) of a config dataclass; tuples become lists."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_plain(v) for k, v in obj.items()}
+    return obj
+
+
+def leaves(obj: Any, *, path: str = "") -> dict[str, Any]:
+    """Every leaf of a config tree by dotted path (``{"tuning.lam": 0.5, ...}``)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        where = f"{path}.{f.name}" if path else f.name
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            out.update(leaves(v, path=where))
+        else:
+            out[where] = to_plain(v)
+    return out
+
+
+def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is Literal:
+        return " or ".join(repr(a) for a in typing.get_args(tp))
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """``value`` checked (and converted: int -> float, list -> tuple) against the annotation ``tp``."""
+    bad = ConfigError(f"config key {where!r} must be {_type_name(tp)}, got {value!r}")
+    if tp is Any:
+        return value
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            if type(None) in args:
+                return None
+            raise bad
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError:
+                continue
+        raise bad
+    if origin is Literal:
+        if value in args and not isinstance(value, bool):
+            return value
+        raise bad
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise bad
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise bad
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise bad
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    if origin is tuple or tp is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise bad
+        if args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise bad
+            return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+        return tuple(_coerce(v, args[0], f"{where}[{i}]") if args else v for i, v in enumerate(value))
+    if origin is list or tp is list:
+        if not isinstance(value, (list, tuple)):
+            raise bad
+        return [_coerce(v, args[0], f"{where}[{i}]") if args else v for i, v in enumerate(value)]
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise bad
+        if args:
+            return {_coerce(k, args[0], where): _coerce(v, args[1], f"{where}.{k}") for k, v in value.items()}
+        return dict(value)
+    if isinstance(tp, type) and isinstance(value, tp):
+        return value
+    raise bad
+
+
+# ------------------------------------------------------------------------------------------------- runtime
+
+THREAD_ROLES = ("tracker", "backend", "tuner", "viewer", "ingest")
+"""Processes that get an explicit torch thread count (``runtime.<role>_threads``)."""
+
+ROLES = ("ingest", "tracker", "backend", "tuner", "viewer")
+"""Worker roles of a run."""
+
+
+@dataclass
+class RuntimeConfig:
+    """Processes and transport (read by the app and by every worker process)."""
+
+    single_process: bool = False
+    """Run every component in this process, deterministically (tests, benchmarks)."""
+    bus: Literal["ipc", "tcp"] = "ipc"
+    """``ipc`` (private runtime directory) or ``tcp`` (so that a tuner or viewer can run on another machine)."""
+    bus_host: str = "127.0.0.1"
+    """Interface the tcp bus binds to."""
+    bus_port: int = 5750
+    """First tcp port of the bus (the second is ``bus_port + 1``)."""
+    queue_size: int = 8
+    """Frames queued between ingestion and the tracker."""
+    heartbeat_s: float = 0.5
+    """Seconds between worker heartbeats."""
+    worker_timeout_s: float = 300.0
+    """A live worker process silent for this long is considered hung and killed (a dead process is noticed at once
+    through its sentinel; workers beat between steps, and one network step on a CPU can take a minute)."""
+    startup_timeout_s: float = 180.0
+    """How long the workers may take to become ready (loading the network included)."""
+    stop_timeout_s: float = 60.0
+    """How long the workers may take to finish after the end of the stream (or an interrupt)."""
+    remote_roles: list[str] = field(default_factory=list)
+    """Roles (``tuner``, ``viewer``) not started here but joined from another machine with ``python -m app.remote``
+    (needs ``bus: tcp``); the app waits for them in the handshake."""
+    worker_modules: dict[str, str] = field(default_factory=dict)
+    """Advanced: replace a role's module (``{"tuner": "my.module"}``; it must define ``run_worker`` / ``make_node``)."""
+    tracker_threads: int = 0
+    """Torch CPU threads of the tracker process (0 = every core of the machine); also used by ``--single-process``,
+    where all components share one process."""
+    backend_threads: int = 1
+    """Torch CPU threads of the backend process (0 = every core)."""
+    tuner_threads: int = 1
+    """Torch CPU threads of the tuner process (0 = every core)."""
+    viewer_threads: int = 1
+    """Torch CPU threads of the viewer process (0 = every core)."""
+    ingest_threads: int = 1
+    """Torch CPU threads of the ingestion process (0 = every core)."""
+
+    def __post_init__(self) -> None:
+        if self.bus not in ("ipc", "tcp"):
+            raise ConfigError(f"runtime.bus must be ipc or tcp (--bus), got {self.bus!r}")
+        if not 0 < self.bus_port < 65535:
+            raise ConfigError(f"runtime.bus_port must be in 1..65534 (--bus-port), got {self.bus_port}")
+        if self.queue_size < 1:
+            raise ConfigError(f"runtime.queue_size must be >= 1, got {self.queue_size}")
+        for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"runtime.{name} must be > 0, got {getattr(self, name)}")
+        for role in THREAD_ROLES:
+            if getattr(self, f"{role}_threads") < 0:
+                raise ConfigError(f"runtime.{role}_threads must be >= 0 (0 = every core), got "
+                                  f"{getattr(self, f'{role}_threads')}")
+        bad = [x for x in self.remote_roles if x not in ("tuner", "viewer")]
+        if bad:
+            raise ConfigError(f"runtime.remote_roles (--remote) accepts tuner and viewer only, got {bad}")
+        unknown = [r for r in self.worker_modules if r not in ROLES]
+        if unknown:
+            raise ConfigError(f"runtime.worker_modules: unknown role(s) {unknown}; roles: {', '.join(ROLES)}")
+
+    def threads_for(self, role: str) -> int:
+        """Torch CPU threads for ``role`` (``tracker``, ``backend``, ``tuner``, ``viewer``, ``ingest``), >= 1; 0 in
+        the config means every core (``os.cpu_count()``); roles without a field get 1."""
+        n = int(getattr(self, f"{role}_threads")) if role in THREAD_ROLES else 1
+        return max(1, os.cpu_count() or 1) if n == 0 else max(1, n)
+
+
+__all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "from_plain", "leaves", "to_plain"]
