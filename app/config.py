@@ -104,6 +104,9 @@ class RunConfig:
         r = self.runtime
         if r.remote_roles and r.single_process:
             raise ConfigError("--remote workers cannot join a --single-process run")
+        if self.source.realtime and r.single_process:
+            raise ConfigError("--realtime paces the input and drops frames; --single-process runs deterministically "
+                              "without pacing: use one of them")
         if r.remote_roles and r.bus != "tcp":
             raise ConfigError("remote workers need the tcp bus: add --bus tcp (and --bus-host 0.0.0.0 to accept "
                               "other machines)")

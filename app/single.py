@@ -23,7 +23,7 @@ from app.recorder import RunRecorder
 from app.runtime import RunOutcome
 from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
 from ipc.transport import Endpoints
-from ipc.worker_link import WorkerSpec
+from ipc.worker_link import WorkerSpec, process_info
 
 log = logging.getLogger("online3r.app")
 
@@ -68,7 +68,7 @@ class Router:
 def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
                        expected_frames: int | None, max_settle_steps: int = 10000) -> RunOutcome:
     """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
-    from frontend.ingest import Ingestor, open_run_source
+    from frontend.ingest import Ingestor, ingest_report, open_run_source
 
     set_worker_threads("tracker", cfg.runtime)  # one process: the tracker's share (by default every core)
     overrides = cfg.runtime.worker_modules
@@ -94,7 +94,7 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
             if type(exc).__name__ == "CheckpointError":  # model.errors.CheckpointError: a bad checkpoint file
                 raise BadInput(str(exc)) from exc
             raise
-        info[role] = dict(getattr(node, "info", {}) or {})
+        info[role] = {**process_info(spec), **(getattr(node, "info", {}) or {})}
         if info[role].get("url"):
             print(f"online3r: viewer at {info[role]['url']}", flush=True)
         nodes.append(node)
@@ -102,6 +102,8 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     progress = Progress(total=expected_frames, live=False)
     router = Router(nodes, rec, progress)
     source = open_run_source(cfg.source)
+    info["ingest"] = {**process_info(WorkerSpec(role="ingest", run_id="single", endpoints=placeholder,
+                                                log_level=cfg.log_level)), "config": ingest_report(cfg)}
     ing = Ingestor(source, image_size=int(cfg.model.image_size),
                    with_ground_truth=cfg.model.predictor == "oracle")
     code, reason = EXIT_OK, "end of input"

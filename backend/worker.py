@@ -20,7 +20,6 @@ stops the run).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections import deque
 from collections.abc import Sequence
@@ -36,6 +35,7 @@ from frontend.fusion import MapState, init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
 from frontend.predictor import Predictor
 from geometry.camera import Intrinsics
+from ipc.config import report
 from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
 from model.run_config import ModelConfig, resolve_device
 
@@ -315,7 +315,7 @@ def make_node(spec: Any) -> BackendNode:
     node = BackendNode(make_predictor=_predictor_factory(m), config=bcfg, keyframe_dir=spec.keyframe_dir,
                        device=device, tokens=_tokens_for)
     node.oracle = m.predictor == "oracle"
-    node.info = {"config": dataclasses.asdict(bcfg), "device": str(device)}
+    node.info = {"config": report(spec.config, "model", "runtime", backend=bcfg), "device": str(device)}
     log.info("backend: %s global solve (%s residuals)", "calibrated" if bcfg.solver.use_calib else "uncalibrated",
              "pixel + log-depth" if bcfg.solver.use_calib else "ray + distance")
     return node

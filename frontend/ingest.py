@@ -24,6 +24,7 @@ import numpy as np
 
 from frontend.config import SourceConfig
 from geometry.camera import Intrinsics
+from ipc.config import report
 from ipc.schema import Control, EndOfStream, FrameMsg, Shutdown
 
 log = logging.getLogger("online3r.ingest")
@@ -170,6 +171,11 @@ def open_run_source(src: SourceConfig) -> Any:
     return open_source(path, kind=kind, stride=src.stride, max_frames=src.max_frames, calibration=src.calib)
 
 
+def ingest_report(cfg: Any) -> dict[str, Any]:
+    """The sections ingestion reads (``source``, ``model``, ``runtime``) as it tells the app (Ready info)."""
+    return report(cfg, "source", "model", "runtime")
+
+
 def _source_fps(source: Any, default: float) -> float:
     fps = getattr(source, "fps", None)
     return float(fps) if fps else float(default)
@@ -197,7 +203,7 @@ def run_worker(spec: Any) -> int:
                    with_ground_truth=cfg.model.predictor == "oracle")
     code = 0
     try:
-        if not link.handshake(info={"expected_frames": ing.expected_frames()}):
+        if not link.handshake(info={"expected_frames": ing.expected_frames(), "config": ingest_report(cfg)}):
             return 0 if link.stopping else 1
         paused = True
         period = 1.0 / _source_fps(source, cfg.source.fps) if cfg.source.realtime else 0.0

@@ -9,7 +9,6 @@ tracking, fusion, keyframe decisions) is done by a :class:`FrameTracker`, the fr
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import signal
 import time
@@ -19,6 +18,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 from frontend.config import FrontendConfig
+from ipc.config import report
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
     Control,
@@ -545,7 +545,7 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
     fft = FrontendFrameTracker(model=m, frontend=config.frontend, network=network)
-    info["config"] = dataclasses.asdict(fft.frontend)
+    info["config"] = report(config, "model", "runtime", frontend=fft.frontend)
     return fft, info
 
 

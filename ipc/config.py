@@ -89,6 +89,15 @@ def leaves(obj: Any, *, path: str = "") -> dict[str, Any]:
     return out
 
 
+def report(tree: Any, *sections: str, **effective: Any) -> dict[str, Any]:
+    """What a worker tells the app it runs with (the ``config`` of its Ready info, in ``summary.json``
+    ``worker_info``): the plain data of the run's ``sections`` it reads from ``tree``, and of the ``effective``
+    sections as it derived them (e.g. ``backend=`` the backend config with the CPU cap applied)."""
+    out = {name: to_plain(getattr(tree, name)) for name in sections if hasattr(tree, name)}
+    out.update({name: to_plain(value) for name, value in effective.items()})
+    return out
+
+
 def _type_name(tp: Any) -> str:
     if typing.get_origin(tp) is Literal:
         return " or ".join(repr(a) for a in typing.get_args(tp))
@@ -234,4 +243,4 @@ class RuntimeConfig:
         return max(1, os.cpu_count() or 1) if n == 0 else max(1, n)
 
 
-__all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "from_plain", "leaves", "to_plain"]
+__all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "from_plain", "leaves", "report", "to_plain"]

@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterable
@@ -125,13 +126,15 @@ class WorkerLink:
         self._ready_sent = False
 
     def handshake(self, *, info: dict[str, Any] | None = None) -> bool:
-        """Wait for the app's Hello and answer Ready; False if none came within ``spec.handshake_timeout_s``."""
+        """Wait for the app's Hello and answer Ready; False if none came within ``spec.handshake_timeout_s``.
+
+        The Ready info is ``info`` plus :func:`process_info` (log level, heartbeat, torch threads)."""
         deadline = time.monotonic() + self.spec.handshake_timeout_s
         while time.monotonic() < deadline:
             msg = self.bus.recv(0.05)
             if isinstance(msg, Hello) and msg.run_id == self.spec.run_id:
                 self.bus.publish(Ready(run_id=self.spec.run_id, role=self.spec.role, pid=os.getpid(),
-                                       info=dict(info or {})))
+                                       info={**process_info(self.spec), **(info or {})}))
                 self._ready_sent = True
                 return True
             if isinstance(msg, Shutdown):
@@ -190,6 +193,16 @@ class WorkerLink:
     def close(self) -> None:
         """Close the bus connection (pending messages are flushed)."""
         self.bus.close()
+
+
+def process_info(spec: WorkerSpec) -> dict[str, Any]:
+    """Facts of this process for the app: its log level, heartbeat period and torch CPU threads (when torch is
+    loaded)."""
+    out: dict[str, Any] = {"log_level": spec.log_level, "heartbeat_s": spec.heartbeat_s}
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        out["threads"] = int(torch.get_num_threads())
+    return out
 
 
 def _with_timeout(spec: WorkerSpec, timeout: float) -> WorkerSpec:

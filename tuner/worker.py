@@ -14,7 +14,6 @@ blocks the tracker: it only reads the buffer, and the tracker swaps prompts betw
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -23,6 +22,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from ipc.config import report
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
 from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
@@ -185,7 +185,7 @@ def make_node(spec: Any) -> TunerNode:
     """Single-process entry: the node for a ``WorkerSpec``."""
     node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning),
                      keyframe_dir=spec.keyframe_dir)
-    node.info["config"] = dataclasses.asdict(node.tuner.config)
+    node.info["config"] = report(spec.config, "model", "runtime", tuning=node.tuner.config)
     return node
 
 

@@ -130,6 +130,8 @@ class LiveViewer:
         ``owns_viewer`` :meth:`close` also stops the viewer's web server."""
         self._owns_viewer = owns_viewer
         self.viewer = viewer
+        self.config_report: dict = {}
+        """Run-config sections the worker read besides the viewer's own (``ipc.config.report``), for :attr:`info`."""
         self.counters = LiveCounters()
         self._source = _KeyframeSource(keyframe_buffer)
         self._clock = clock
@@ -206,7 +208,7 @@ class LiveViewer:
     def info(self) -> dict:
         """Facts for the app's log and console (the viewer's URL and port) and its effective config."""
         return {"url": self.viewer.url, "port": self.viewer.port,
-                "config": dataclasses.asdict(self.viewer.config)}
+                "config": {**self.config_report, "viewer": dataclasses.asdict(self.viewer.config)}}
 
     def _record(self, msg: Message) -> None:
         self.counters.received += 1

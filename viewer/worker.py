@@ -14,6 +14,7 @@ import contextlib
 import logging
 import os
 
+from ipc.config import report
 from ipc.worker_link import WorkerLink, WorkerSpec, run_node
 from viewer.config import ViewerConfig
 from viewer.errors import ViewerError
@@ -34,6 +35,7 @@ def make_node(spec: WorkerSpec) -> LiveViewer:
     viewer = Viewer(config=vcfg.validate(),
                     on_command=lambda c: holder[0].on_command(c) if holder else None)
     node = LiveViewer(viewer, keyframe_buffer=spec.keyframe_dir, owns_viewer=True)
+    node.config_report = report(spec.config, "runtime")
     holder.append(node)
     return node
 

@@ -18,8 +18,10 @@ import torch
 
 from frontend.worker import NewKeyframe, TrackerNode, TrackResult, run_tracker_loop
 from geometry import sim3
-from ipc.schema import KeyframeAdded, Message, PosesUpdated, PromptVersion, TuningStats
+from ipc.config import report
+from ipc.schema import KeyframeAdded, Message, PosesUpdated, PromptVersion, TrackingState, TuningStats
 from ipc.worker_link import run_node
+from model.run_config import resolve_device
 
 KF_EVERY = 5
 
@@ -69,20 +71,56 @@ class GroundTruthTracker:
 
 
 def make_node(spec) -> Any:
+    """The double of ``spec.role``; its ``info`` reports the run-config sections the real worker reads, typed as the
+    real one derives them (``ipc.config.report``), for the leaf test (``tests/app/test_config_leaves.py``)."""
+    cfg = spec.config
     if spec.role == "tracker":
         delay = float(os.environ.get("ONLINE3R_TEST_SLOW", "0"))
-        return TrackerNode(GroundTruthTracker(delay), keyframe_dir=spec.keyframe_dir)
-    if spec.role == "backend":
-        return EchoBackend()
-    if spec.role == "tuner":
-        return CountingTuner()
-    raise ValueError(spec.role)
+        node: Any = TrackerNode(GroundTruthTracker(delay), keyframe_dir=spec.keyframe_dir)
+        node.info = {"config": report(cfg, "model", "runtime", "frontend")}
+    elif spec.role == "backend":
+        node = EchoBackend()
+        node.info = {"config": report(cfg, "model", "runtime",
+                                      backend=cfg.backend.for_device(resolve_device(cfg.model.device)))}
+    elif spec.role == "tuner":
+        node = CountingTuner()
+        node.info = {"config": report(cfg, "model", "runtime", "tuning")}
+    elif spec.role == "viewer":
+        node = ViewerDouble()
+        node.info = {"config": report(cfg, "runtime", "viewer")}
+    else:
+        raise ValueError(spec.role)
+    return node
 
 
 def run_worker(spec) -> int:
+    node = make_node(spec)
     if spec.role == "tracker":
-        return run_tracker_loop(spec, make_node(spec))
-    return run_node(spec, make_node(spec))
+        return run_tracker_loop(spec, node, info=node.info)
+    return run_node(spec, node, info=node.info)
+
+
+class ViewerDouble:
+    """Counts what it would draw."""
+
+    ROLE: ClassVar[str] = "viewer"
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (TrackingState, KeyframeAdded)
+
+    def __init__(self) -> None:
+        self.seen = 0
+
+    def handle(self, msg: Message) -> list[Message]:
+        self.seen += 1
+        return []
+
+    def step(self) -> list[Message]:
+        return []
+
+    def summary(self) -> dict:
+        return {"seen": self.seen}
+
+    def close(self) -> None:
+        pass
 
 
 class EchoBackend:

@@ -42,8 +42,8 @@ def test_calibrated_run_solves_the_backend_with_pixel_and_log_depth_residuals(tm
     assert backend["solves"] >= 1
     assert backend["residuals"] == "pixel+log-depth"
     assert backend["solves_by_residuals"] == {"pixel+log-depth": backend["solves"]}
-    assert s["worker_info"]["backend"]["config"]["solver"]["use_calib"] is True
-    assert s["worker_info"]["tracker"]["config"]["use_calib"] is True
+    assert s["worker_info"]["backend"]["config"]["backend"]["solver"]["use_calib"] is True
+    assert s["worker_info"]["tracker"]["config"]["frontend"]["use_calib"] is True
 
 
 @pytest.mark.slow
