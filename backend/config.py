@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from backend.errors import BackendError
+
 
 @dataclass(frozen=True)
 class SolverConfig:
@@ -56,9 +58,9 @@ class SolverConfig:
         _positive(self, "max_iters", "sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber",
                   "segment_pixels", "chunk_pixels")
         if self.n_fixed < 1:
-            raise ValueError(f"solver.n_fixed must be >= 1 (it fixes the gauge), got {self.n_fixed}")
+            raise BackendError(f"solver.n_fixed must be >= 1 (it fixes the gauge), got {self.n_fixed}")
         if self.max_pixels_per_edge is not None and self.max_pixels_per_edge < 1:
-            raise ValueError(f"solver.max_pixels_per_edge must be >= 1 or None (all), got {self.max_pixels_per_edge}")
+            raise BackendError(f"solver.max_pixels_per_edge must be >= 1 or None (all), got {self.max_pixels_per_edge}")
 
 
 @dataclass(frozen=True)
@@ -74,7 +76,7 @@ class GraphConfig:
 
     def __post_init__(self) -> None:
         if self.n_consec < 0 or not 0.0 <= self.min_match_frac <= 1.0:
-            raise ValueError(f"graph.n_consec must be >= 0 and graph.min_match_frac in [0, 1], got "
+            raise BackendError(f"graph.n_consec must be >= 0 and graph.min_match_frac in [0, 1], got "
                              f"{self.n_consec}, {self.min_match_frac}")
 
 
@@ -93,7 +95,7 @@ class RetrievalConfig:
 
     def __post_init__(self) -> None:
         if self.k < 1 or self.shrinkage < 0 or self.exclude_recent < 0:
-            raise ValueError(f"retrieval.k must be >= 1, shrinkage and exclude_recent >= 0, got {self.k}, "
+            raise BackendError(f"retrieval.k must be >= 1, shrinkage and exclude_recent >= 0, got {self.k}, "
                              f"{self.shrinkage}, {self.exclude_recent}")
 
 
@@ -109,7 +111,7 @@ class RelocConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_match_frac <= 1.0:
-            raise ValueError(f"reloc.min_match_frac must lie in [0, 1], got {self.min_match_frac}")
+            raise BackendError(f"reloc.min_match_frac must lie in [0, 1], got {self.min_match_frac}")
 
 
 @dataclass(frozen=True)
@@ -132,7 +134,8 @@ class BackendConfig:
 
     def __post_init__(self) -> None:
         if self.cpu_max_pixels_per_edge is not None and self.cpu_max_pixels_per_edge < 1:
-            raise ValueError(f"cpu_max_pixels_per_edge must be >= 1 or None (all), got {self.cpu_max_pixels_per_edge}")
+            raise BackendError(f"cpu_max_pixels_per_edge must be >= 1 or None (all), got "
+                               f"{self.cpu_max_pixels_per_edge}")
 
     def for_device(self, device: str) -> BackendConfig:
         """This config with the CPU correspondence cap applied when ``device`` is not a GPU."""
@@ -144,4 +147,4 @@ class BackendConfig:
 def _positive(obj: object, *names: str) -> None:
     for n in names:
         if not getattr(obj, n) > 0:
-            raise ValueError(f"{n} must be > 0, got {getattr(obj, n)}")
+            raise BackendError(f"{n} must be > 0, got {getattr(obj, n)}")

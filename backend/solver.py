@@ -50,6 +50,8 @@ from backend.normal_equations import Pattern, System, assemble, build_pattern, s
 from backend.rows import WIDE_COLS, Problem, RowProgram, build_layout, mode_of, program_key, static_bytes
 from geometry import sim3
 from geometry.camera import Intrinsics
+from geometry.rays import constrain_to_rays, pixel_grid
+from geometry.robust import huber_weight
 
 
 @dataclass(frozen=True)
@@ -119,29 +121,7 @@ def calib_residuals(P: torch.Tensor, target_uv: torch.Tensor, target_z: torch.Te
 
 def huber_weights(e: torch.Tensor, sqrt_info: torch.Tensor, *, k: float) -> torch.Tensor:
     """IRLS weights ``info · min(1, k/|x|)`` with ``x = sqrt_info·e`` (same shape as ``e``)."""
-    x = (sqrt_info * e).abs()
-    rob = torch.where(x < k, torch.ones_like(x), k / torch.clamp(x, min=1e-30))
-    return sqrt_info * sqrt_info * rob
-
-
-def constrain_to_rays(points: torch.Tensor, *, K: Intrinsics) -> torch.Tensor:
-    """Replace each pixel's point by ``z·((u - cx)/fx, (v - cy)/fy, 1)``: ``[..., H·W, 3]`` -> same shape."""
-    hw = points.shape[-2]
-    if hw != K.width * K.height:
-        raise BackendError(f"constrain_to_rays: pointmaps have {hw} pixels but the intrinsics are "
-                           f"{K.width}x{K.height}; pass intrinsics of the network-resolution image")
-    uv = pixel_grid(K.width, K.height, dtype=points.dtype, device=points.device)
-    zz = points[..., 2:3]
-    rays = torch.stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, torch.ones_like(uv[:, 0])], dim=-1)
-    return zz * rays
-
-
-def pixel_grid(width: int, height: int, *, dtype: torch.dtype = torch.float32,
-               device: torch.device | str | None = None) -> torch.Tensor:
-    """``[H·W, 2]`` pixel coordinates ``(u, v)`` in linear order ``u + W·v``."""
-    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
-                          torch.arange(width, dtype=dtype, device=device), indexing="ij")
-    return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
+    return sqrt_info * sqrt_info * huber_weight(sqrt_info * e, k)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -253,8 +233,8 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     K = intrinsics if config.use_calib else None
     uv = None
     if K is not None:
-        pts = constrain_to_rays(pts, K=K)
-        uv = pixel_grid(K.width, K.height, dtype=dtype, device=dev)
+        pts = constrain_to_rays(pts, K)
+        uv = pixel_grid(width=K.width, height=K.height, dtype=dtype, device=dev)
     cs = subsample(corr, max_per_edge=config.max_pixels_per_edge)
     key = ("layout", hw, config.segment_pixels, config.chunk_pixels, dtype, str(dev))
     lay = cs.cache.get(key)
@@ -322,7 +302,7 @@ def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     pts = points.to(device=dev, dtype=dtype)
     K = intrinsics if config.use_calib else None
     if K is not None:
-        pts = constrain_to_rays(pts, K=K)
+        pts = constrain_to_rays(pts, K)
     pts = pts.reshape(-1, 3)
     cf = conf.to(device=dev, dtype=dtype).reshape(-1)
     edge = corr.edge_of().to(dev)
@@ -337,7 +317,7 @@ def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
         q = torch.where((cf[fi] > config.C_conf) & (cf[fj] > config.C_conf), q, torch.zeros_like(q))
     if K is None:
         return ray_residuals(P, Xi, q, sigma_ray=config.sigma_ray, sigma_dist=config.sigma_dist)
-    uv = pixel_grid(K.width, K.height, dtype=dtype, device=dev)[m]
+    uv = pixel_grid(width=K.width, height=K.height, dtype=dtype, device=dev)[m]
     return calib_residuals(P, uv, Xi[..., 2], q, K=K, sigma_pixel=config.sigma_pixel, sigma_depth=config.sigma_depth,
                            pixel_border=config.pixel_border, depth_eps=config.depth_eps)
 

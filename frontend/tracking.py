@@ -29,6 +29,7 @@ from geometry import sim3
 from geometry.camera import Intrinsics
 from geometry.projection import project
 from geometry.rays import pixel_grid, safe_normalize
+from geometry.robust import huber_weight
 
 __all__ = [
     "GNResult",
@@ -73,11 +74,6 @@ class GNResult:
     """``½ Σ`` robust whitened squared residuals at the last linearisation point."""
     valid_frac: float
     """Fraction of keyframe pixels that passed the match / confidence gates."""
-
-
-def huber_weight(x: torch.Tensor, k: float) -> torch.Tensor:
-    """IRLS Huber weights: 1 where ``|x| < k``, else ``k/|x|`` (``x`` = whitened residual)."""
-    return torch.div(k, x.abs().clamp_min_(k))  # k/k == 1 exactly; NaN stays NaN (as k/|x| would)
 
 
 def ray_dist_residuals(T: torch.Tensor, Xf: torch.Tensor, Xk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -273,7 +269,7 @@ def _optimize_sim3(Xf: torch.Tensor, Xk: torch.Tensor, Q: torch.Tensor, valid: t
         assert K is not None
         zk = Xk[:, 2]
         valid_meas = zk > cfg.depth_eps
-        uv = pixel_grid(K.height, K.width, dtype=Xk.dtype, device=Xk.device)
+        uv = pixel_grid(width=K.width, height=K.height, dtype=Xk.dtype, device=Xk.device)
         logz = torch.log(torch.where(valid_meas, zk, torch.ones_like(zk)))
         full = torch.cat([uv, logz[:, None]], dim=-1)
         meas = torch.where(valid_meas[:, None], full, torch.zeros_like(full))

@@ -66,11 +66,16 @@ class Intrinsics:
 # ----- pure projection functions (torch) -----------------------------------------------------------------------------
 # These ignore ``distortion`` (they model the ideal pinhole); undistort images first when it matters.
 
-def image_pixel_grid(width: int, height: int, *, dtype: torch.dtype | None = None,
+def image_pixel_grid(*, width: int, height: int, dtype: torch.dtype | None = None,
                      device: torch.device | str | None = None) -> torch.Tensor:
-    """Pixel coordinates ``[H, W, 2]`` = ``(u, v)`` (column, row) at integer pixel centres, as a torch tensor."""
+    """Pixel coordinates ``[H, W, 2]`` = ``(u, v)`` (column, row) at integer pixel centres, as a torch tensor.
+
+    The one pixel grid of the project (``geometry.rays.pixel_grid`` is its flat form); keyword-only, so that width
+    and height cannot be swapped."""
     import torch
 
+    if height <= 0 or width <= 0:
+        raise ValueError(f"pixel grid: image size must be positive, got {width}x{height}")
     v, u = torch.meshgrid(torch.arange(height, dtype=dtype or torch.float32, device=device),
                           torch.arange(width, dtype=dtype or torch.float32, device=device), indexing="ij")
     return torch.stack([u, v], dim=-1)
@@ -81,7 +86,7 @@ def camera_rays(intrinsics: Intrinsics, *, dtype: torch.dtype | None = None,
     """Per-pixel ray directions ``[H, W, 3]`` in the camera frame with ``z = 1``: ``((u - cx)/fx, (v - cy)/fy, 1)``."""
     import torch
 
-    g = image_pixel_grid(intrinsics.width, intrinsics.height, dtype=dtype, device=device)
+    g = image_pixel_grid(width=intrinsics.width, height=intrinsics.height, dtype=dtype, device=device)
     x = (g[..., 0] - intrinsics.cx) / intrinsics.fx
     y = (g[..., 1] - intrinsics.cy) / intrinsics.fy
     return torch.stack([x, y, torch.ones_like(x)], dim=-1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from geometry.camera import Intrinsics, camera_rays, depth_to_points
+from geometry.camera import Intrinsics, camera_rays, depth_to_points, image_pixel_grid
 
 __all__ = [
     "backproject_depth",
@@ -20,14 +20,11 @@ __all__ = [
 ]
 
 
-def pixel_grid(height: int, width: int, *, dtype: torch.dtype = torch.float32,
+def pixel_grid(*, width: int, height: int, dtype: torch.dtype = torch.float32,
                device: torch.device | str | None = None) -> torch.Tensor:
-    """Pixel coordinates ``[H*W, 2]`` = ``(u, v)``, row-major (``n = u + W·v``)."""
-    if height <= 0 or width <= 0:
-        raise ValueError(f"pixel_grid: image size must be positive, got {width}x{height}")
-    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
-                          torch.arange(width, dtype=dtype, device=device), indexing="ij")
-    return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
+    """Pixel coordinates ``[H*W, 2]`` = ``(u, v)``, row-major (``n = u + W·v``): ``geometry.camera.image_pixel_grid``
+    flattened (keyword-only, so that width and height cannot be swapped)."""
+    return image_pixel_grid(width=width, height=height, dtype=dtype, device=device).reshape(-1, 2)
 
 
 def safe_normalize(X: torch.Tensor, *, eps: float = 1e-12) -> tuple[torch.Tensor, torch.Tensor]:

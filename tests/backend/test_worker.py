@@ -107,7 +107,7 @@ def test_node_without_predictor_keeps_tracked_poses():
                       config=SimpleNamespace(model=ModelConfig(predictor="oracle", device="cpu"),
                                              backend=BackendConfig()))
     node = make_node(spec)
-    assert node.info["config"]["solver"]["max_pixels_per_edge"] == 1024  # the CPU cap
+    assert node.info["config"]["backend"]["solver"]["max_pixels_per_edge"] == 1024  # the CPU cap
     rgb = np.zeros((32, 48, 3), np.uint8)
     msg = KeyframeAdded(kf_id=0, frame_index=0, timestamp=0.0, T_world_cam=np.array([0, 0, 0, 0, 0, 0, 1, 1.0]),
                         rgb=rgb, pointmap=np.ones((32, 48, 3), np.float32), conf=np.ones((32, 48), np.float32),

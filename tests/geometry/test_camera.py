@@ -12,7 +12,7 @@ K = Intrinsics(100.0, 110.0, 31.5, 23.5, 64, 48)
 
 
 def test_pixel_grid_convention():
-    g = image_pixel_grid(4, 3)
+    g = image_pixel_grid(width=4, height=3)
     assert g.shape == (3, 4, 2)
     assert g[2, 1].tolist() == [1.0, 2.0]  # (u, v) = (column, row)
 
@@ -24,7 +24,7 @@ def test_backproject_then_project_round_trip():
     torch.testing.assert_close(pts[..., 2], depth)
     uv, z, valid = points_to_pixels(pts, K)
     assert bool(valid.all())
-    torch.testing.assert_close(uv, image_pixel_grid(64, 48, dtype=torch.float64))
+    torch.testing.assert_close(uv, image_pixel_grid(width=64, height=48, dtype=torch.float64))
     torch.testing.assert_close(z, depth)
 
 

@@ -12,12 +12,12 @@ K = Intrinsics(fx=50.0, fy=60.0, cx=3.5, cy=2.0, width=8, height=5)
 
 
 def test_pixel_grid_is_row_major():
-    g = pixel_grid(5, 8)
+    g = pixel_grid(height=5, width=8)
     assert g.shape == (40, 2)
     n = 3 + 8 * 2  # u = 3, v = 2
     assert g[n].tolist() == [3.0, 2.0]
     with pytest.raises(ValueError, match="positive"):
-        pixel_grid(0, 3)
+        pixel_grid(height=0, width=3)
 
 
 def test_safe_normalize_zero_point():
@@ -34,7 +34,7 @@ def test_backproject_and_constrain():
     X = backproject_depth(depth, K)
     assert X.shape == (40, 3)
     torch.testing.assert_close(X[:, 2], depth.reshape(-1))
-    uv = pixel_grid(5, 8, dtype=torch.float64)
+    uv = pixel_grid(height=5, width=8, dtype=torch.float64)
     torch.testing.assert_close(K.fx * X[:, 0] / X[:, 2] + K.cx, uv[:, 0])
     torch.testing.assert_close(K.fy * X[:, 1] / X[:, 2] + K.cy, uv[:, 1])
     # Perturbing points off their rays and constraining them back keeps only depth.
