@@ -18,15 +18,9 @@ import torch
 from frontend.errors import FrontendError
 from frontend.fusion import MapState
 from geometry import sim3
+from model.preprocess import rgb_to_input
 
 __all__ = ["Frame", "Keyframe", "KeyframeStore", "KeyframeStoreLike", "rgb_to_input"]
-
-
-def rgb_to_input(rgb: torch.Tensor) -> torch.Tensor:
-    """Network input ``[3, H, W]`` float32 in ``[-1, 1]`` from ``rgb uint8 [H, W, 3]``."""
-    if rgb.dtype != torch.uint8 or rgb.dim() != 3 or rgb.shape[-1] != 3:
-        raise FrontendError(f"expected rgb uint8 [H, W, 3], got {rgb.dtype} {tuple(rgb.shape)}")
-    return rgb.permute(2, 0, 1).float() / 127.5 - 1.0
 
 
 @dataclass

@@ -42,6 +42,18 @@ class PreprocessedImage:
     """Intrinsics of the output image, or None when none were given."""
 
 
+def rgb_to_input(rgb: np.ndarray | Tensor, *, dtype: torch.dtype = torch.float32) -> Tensor:
+    """The network input ``[3, H, W]`` in ``[-1, 1]`` (``x/127.5 - 1``) of one RGB uint8 image ``[H, W, 3]`` at
+    network size (a numpy array or a torch tensor; copied). In float32 it equals MASt3R's ``ToTensor`` +
+    ``Normalize(0.5, 0.5)`` (:func:`normalize_rgb`) for every uint8 value. The one conversion the tracker, the
+    backend and the tuner use, so that they all feed the network the same image."""
+    t = torch.from_numpy(np.array(rgb, copy=True)) if isinstance(rgb, np.ndarray) else rgb
+    if not isinstance(t, Tensor) or t.dtype != torch.uint8 or t.dim() != 3 or t.shape[-1] != 3:
+        raise ModelInputError(f"expected an RGB uint8 image [H, W, 3], got {getattr(rgb, 'dtype', type(rgb))} "
+                              f"{tuple(getattr(rgb, 'shape', ()))}")
+    return (t.to(dtype) / 127.5 - 1.0).permute(2, 0, 1).contiguous()
+
+
 def normalize_rgb(rgb: np.ndarray) -> Tensor:
     """RGB uint8 ``[H, W, 3]`` (or ``[B, H, W, 3]``) -> float32 ``[B, 3, H, W]`` in ``[-1, 1]``."""
     if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim not in (3, 4) or rgb.shape[-1] != 3:

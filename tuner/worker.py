@@ -24,20 +24,12 @@ import torch
 
 from ipc.config import report
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
+from model.preprocess import rgb_to_input
 from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.tuner import PromptTuner, StepStats
 
 log = logging.getLogger("online3r.tuner")
-
-
-def rgb_to_input(rgb: np.ndarray, *, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """RGB uint8 ``[H, W, 3]`` (network size) -> ``[3, H, W]`` in [-1, 1]."""
-    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3:
-        raise TunerError(f"keyframe image must be RGB uint8 [H, W, 3], got {getattr(rgb, 'dtype', type(rgb))} "
-                         f"{getattr(rgb, 'shape', '')}")
-    x = torch.from_numpy(np.array(rgb, copy=True)).to(dtype)
-    return (x / 127.5 - 1.0).permute(2, 0, 1).contiguous()
 
 
 class TunerNode:

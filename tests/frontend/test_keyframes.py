@@ -22,7 +22,7 @@ def test_rgb_to_input_range():
     x = rgb_to_input(rgb)
     assert x.shape == (3, 1, 1)
     torch.testing.assert_close(x[:, 0, 0], torch.tensor([-1.0, 1.0, 128 / 127.5 - 1]))
-    with pytest.raises(FrontendError, match="uint8"):
+    with pytest.raises(ValueError, match="uint8"):  # model.errors.ModelInputError: the one conversion is model's
         rgb_to_input(torch.zeros(2, 2, 3))
 
 

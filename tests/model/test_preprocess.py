@@ -70,3 +70,19 @@ def test_preprocess_keeps_patch_multiple_image():
     rgb = np.random.default_rng(1).integers(0, 256, size=(384, 512, 3), dtype=np.uint8)
     pre = model.preprocess_image(rgb)
     assert np.array_equal(pre.rgb, rgb)
+
+
+def test_rgb_to_input_is_the_official_normalisation_for_numpy_and_torch():
+    import numpy as np
+    import torch
+
+    from model.preprocess import normalize_rgb, rgb_to_input
+
+    rgb = np.arange(256 * 3, dtype=np.int64).reshape(16, 16, 3).astype(np.uint8)
+    x = rgb_to_input(rgb)
+    assert x.shape == (3, 16, 16) and x.dtype == torch.float32 and x.is_contiguous()
+    assert torch.equal(x, normalize_rgb(rgb)[0])  # bitwise, for every uint8 value
+    assert torch.equal(rgb_to_input(torch.from_numpy(rgb)), x)
+    assert rgb_to_input(rgb, dtype=torch.float64).dtype == torch.float64
+    with pytest.raises(ValueError, match="uint8"):
+        rgb_to_input(rgb.astype(np.float32))

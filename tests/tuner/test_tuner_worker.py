@@ -110,7 +110,7 @@ def test_bad_inputs() -> None:
     node = _node()
     with pytest.raises(TunerError, match="without an image"):
         node.handle(_kf(0, with_arrays=False))
-    with pytest.raises(TunerError, match="uint8"):
+    with pytest.raises(ValueError, match="uint8"):
         rgb_to_input(np.zeros((H, W, 3), np.float32))
     cfg = from_plain(TuningConfig, {"mode": "local", "iters_per_keyframe": 8, "betas": [0.8, 0.9]}, path="tuning")
     assert cfg.mode == "local" and cfg.iters_per_keyframe == 8 and cfg.betas == (0.8, 0.9)
