@@ -14,9 +14,10 @@ viewer      ``viewer.worker``           browser viewer (viser)
 ==========  ==========================  =====================================================================
 
 Every worker builds its predictor with ``frontend.network.make_predictor`` (network or oracle) and sets its torch
-CPU threads at start from ``runtime.<role>_threads`` (``app.config.RuntimeConfig``; default: the tracker every
+CPU threads at start from ``runtime.<role>_threads`` (``ipc.config.RuntimeConfig``; default: the tracker every
 core, backend / tuner / viewer / ingestion one each; ``--single-process`` uses the tracker's count). The tracker
-takes prompt versions only through ``tuner.swap.TrackerPrompt`` (validated, whole versions, swapped between frames).
+takes prompt versions only through ``model.prompt_version.TrackerPrompt`` (validated, whole versions, swapped
+between frames).
 
 Messages: ``ipc.schema`` (who sends what on which socket). Lifecycle and exit codes: ``app.lifecycle``
 (0 ok, 1 internal error or a dead tracker / backend / ingestion, 2 bad input, 130 interrupted). Outputs:

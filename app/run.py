@@ -66,6 +66,8 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
         model.checkpoint = str(check_checkpoint(model.checkpoint))
     elif model.checkpoint is not None:  # oracle run: the checkpoint is the tuner's network
         model.checkpoint = str(check_checkpoint(model.checkpoint))
+    elif cfg.tuning.mode != "off" and demo.demo_checkpoint() is not None:
+        model.checkpoint = str(demo.demo_checkpoint())  # the tuner's network: resolved here, workers never import app
     return notes
 
 

@@ -90,8 +90,8 @@ class NetworkPredictor:
 def load_network(m: ModelConfig) -> tuple[Any, torch.Tensor, int]:
     """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode) and its initial
     prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved version), else
-    the network's zero prompt (version 0). Raises ``model.errors.CheckpointError`` / ``tuner.config.TunerError``
-    (a ``ValueError``) for a bad checkpoint or prompt file."""
+    the network's zero prompt (version 0). Raises ``model.errors.CheckpointError`` / ``model.errors.PromptError``
+    (``ValueError``s) for a bad checkpoint or prompt file."""
     import model
 
     if not m.checkpoint:
@@ -101,7 +101,7 @@ def load_network(m: ModelConfig) -> tuple[Any, torch.Tensor, int]:
     net.eval()
     zero = net.new_prompt()
     if m.prompt:
-        from tuner.prompt_io import load_prompt
+        from model.prompt_io import load_prompt
 
         pv = load_prompt(m.prompt, like=zero)
         return net, pv.prompt, int(pv.version)

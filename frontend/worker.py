@@ -161,7 +161,7 @@ class TrackerNode:
         """Prompt version the tracker uses (changes only between frames, see :meth:`_swap_prompt`)."""
         self.initial_prompt = initial_prompt
         self.prompt_state: Any = None
-        """``tuner.swap.TrackerPrompt``: validates offered versions and swaps them in between frames."""
+        """``model.prompt_version.TrackerPrompt``: validates offered versions and swaps them in between frames."""
         if initial_prompt is not None:
             self.prompt_state = _tracker_prompt(initial_prompt[0], int(initial_prompt[1]))
             self.prompt_version = int(initial_prompt[1])
@@ -271,8 +271,6 @@ class TrackerNode:
 
     def _offer_prompt(self, msg: PromptVersion) -> None:
         """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
-        from tuner.config import TunerError
-
         prompt = np.array(msg.prompt, np.float32)
         if self.prompt_state is None:  # no initial prompt (oracle runs): the first valid message sets the shape
             if prompt.ndim != 3 or not np.isfinite(prompt).all():
@@ -282,7 +280,7 @@ class TrackerNode:
             self.prompt_state = _tracker_prompt(np.zeros_like(prompt), 0)
         try:
             v = _prompt_version(prompt, int(msg.version))
-        except (TunerError, ValueError) as exc:
+        except ValueError as exc:  # model.errors.PromptError
             self.prompts_refused += 1
             log.warning("tracker: prompt version %s refused: %s", msg.version, exc)
             return
@@ -360,16 +358,16 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
 
 
 def _prompt_version(prompt: np.ndarray, version: int) -> Any:
-    """A validated ``tuner.swap.PromptVersion`` owning a float32 copy of ``prompt``."""
+    """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt``."""
     import torch
 
-    from tuner.swap import PromptVersion as TunerPromptVersion
+    from model.prompt_version import PromptVersion as ModelPromptVersion
 
-    return TunerPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
+    return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
 
 def _tracker_prompt(prompt: np.ndarray, version: int) -> Any:
-    from tuner.swap import TrackerPrompt
+    from model.prompt_version import TrackerPrompt
 
     return TrackerPrompt(_prompt_version(prompt, version))
 

@@ -19,5 +19,9 @@ class ModelInputError(ModelError, ValueError):
     """An input tensor (image, prompt, cached features) has the wrong shape, dtype or device."""
 
 
+class PromptError(ModelInputError):
+    """A visual prompt, a prompt version or a prompt file is unusable (shape, values, version number, file)."""
+
+
 class ConfigError(ModelError, ValueError):
     """A network configuration is inconsistent (e.g. a width not divisible by the number of heads)."""

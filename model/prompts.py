@@ -15,7 +15,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from model.errors import ModelInputError
+from model.errors import ModelInputError, PromptError
 
 
 def zeros_prompt(*, n_layers: int, n_tokens: int, dim: int, device: torch.device | str = "cpu",
@@ -26,17 +26,26 @@ def zeros_prompt(*, n_layers: int, n_tokens: int, dim: int, device: torch.device
     return torch.zeros(n_layers, n_tokens, dim, device=device, dtype=dtype)
 
 
-def check_prompt(prompt: Tensor, *, n_layers: int, dim: int, device: torch.device) -> None:
-    """Raise :class:`ModelInputError` unless ``prompt`` is a float ``[n_layers, P, dim]`` tensor on ``device``."""
+def check_prompt(prompt: Tensor, *, n_layers: int | None = None, dim: int | None = None,
+                 device: torch.device | None = None, like: Tensor | None = None, finite: bool = False) -> None:
+    """Raise :class:`PromptError` (a ``ModelInputError``) unless ``prompt`` is a floating ``[L, P, D]`` tensor with
+    ``P >= 1``, and, when given: ``L == n_layers``, ``D == dim``, on ``device``'s type, of ``like``'s shape; with
+    ``finite`` also every value finite (the check of every prompt hand-over, ``model.prompt_version``)."""
     if not isinstance(prompt, Tensor):
-        raise ModelInputError(f"prompt must be a torch.Tensor, got {type(prompt).__name__}")
-    if prompt.dim() != 3 or prompt.shape[0] != n_layers or prompt.shape[2] != dim or prompt.shape[1] == 0:
-        raise ModelInputError(f"prompt must have shape [n_enc_layers={n_layers}, n_tokens, dim={dim}], got "
-                              f"{list(prompt.shape)}; make one with net.new_prompt(n_tokens)")
-    if not prompt.is_floating_point():
-        raise ModelInputError(f"prompt must be a floating-point tensor, got {prompt.dtype}")
-    if prompt.device.type != device.type:
-        raise ModelInputError(f"prompt is on {prompt.device} but the network is on {device}; move it with .to()")
+        raise PromptError(f"a prompt must be a torch.Tensor, got {type(prompt).__name__}")
+    if prompt.ndim != 3 or not prompt.is_floating_point() or prompt.shape[1] == 0:
+        raise PromptError(f"a prompt must be a floating tensor of shape [n_enc_layers, n_tokens >= 1, dim], got "
+                          f"{prompt.dtype} {tuple(prompt.shape)}")
+    if (n_layers is not None and prompt.shape[0] != n_layers) or (dim is not None and prompt.shape[2] != dim):
+        raise PromptError(f"prompt must have shape [n_enc_layers={n_layers}, n_tokens, dim={dim}], got "
+                          f"{list(prompt.shape)}; make one with net.new_prompt(n_tokens)")
+    if like is not None and prompt.shape != like.shape:
+        raise PromptError(f"prompt shape {tuple(prompt.shape)} does not match the network's {tuple(like.shape)}; "
+                          f"it was saved for another model or token count")
+    if device is not None and prompt.device.type != device.type:
+        raise PromptError(f"prompt is on {prompt.device} but the network is on {device}; move it with .to()")
+    if finite and not bool(torch.isfinite(prompt).all()):
+        raise PromptError("prompt holds non-finite values; refusing it")
 
 
 def prompt_tag(prompt: Tensor | None, version: int | None) -> tuple | None:

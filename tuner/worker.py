@@ -158,14 +158,10 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTun
     import model
     from tuner.prompt_io import load_prompt
 
-    ckpt = model_config.checkpoint
+    ckpt = model_config.checkpoint  # the app resolves the default (the bundled demo network) before any worker starts
     if ckpt is None:
-        from app.demo import demo_checkpoint
-
-        ckpt = demo_checkpoint()
-        if ckpt is None:
-            raise TunerError("no --checkpoint given and the bundled demo network is not installed; pass "
-                             "--checkpoint FILE or run with --tuning off")
+        raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
+                         "--checkpoint FILE or run with --tuning off")
     net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
     initial = None
     if model_config.prompt:

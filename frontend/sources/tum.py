@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluation.tum_io import TrajectoryFileError, read_tum_matrices
 from frontend.sources.association import associate_nearest
 from frontend.sources.base import FrameSource, FrameUnreadable, RawFrame, SourceError, SourceOptions, sort_by_timestamp
 from frontend.sources.calibration import load_calibration
 from frontend.sources.imageio import read_depth, read_rgb
+from frontend.sources.tum_io import TrajectoryFileError, read_tum_matrices
 from geometry.camera import Intrinsics
 
 log = logging.getLogger(__name__)

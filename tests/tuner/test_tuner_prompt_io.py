@@ -8,7 +8,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from tuner.config import TunerError
+from model.errors import PromptError
 from tuner.prompt_io import load_prompt, save_prompt
 from tuner.swap import PromptVersion
 
@@ -26,20 +26,20 @@ def test_round_trip_is_bitwise(tmp_path: Path) -> None:
 
 
 def test_errors_say_what_is_wrong(tmp_path: Path) -> None:
-    with pytest.raises(TunerError, match="does not exist"):
+    with pytest.raises(PromptError, match="does not exist"):
         load_prompt(tmp_path / "missing.safetensors")
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"not a safetensors file at all")
-    with pytest.raises(TunerError, match="cannot read"):
+    with pytest.raises(PromptError, match="cannot read"):
         load_prompt(junk)
     other = tmp_path / "other.safetensors"
     save_file({"weights": torch.zeros(2)}, str(other))
-    with pytest.raises(TunerError, match="no tensor named 'prompt'"):
+    with pytest.raises(PromptError, match="no tensor named 'prompt'"):
         load_prompt(other)
     good = save_prompt(tmp_path / "p.safetensors", PromptVersion.snapshot(torch.zeros(2, 4, 8), version=1))
-    with pytest.raises(TunerError, match="another model"):
+    with pytest.raises(PromptError, match="another model"):
         load_prompt(good, like=torch.zeros(2, 32, 8))
     nan = tmp_path / "nan.safetensors"
     save_file({"prompt": torch.full((2, 4, 8), float("nan"))}, str(nan))
-    with pytest.raises(TunerError, match="non-finite"):
+    with pytest.raises(PromptError, match="non-finite"):
         load_prompt(nan)

@@ -7,7 +7,7 @@ import threading
 import pytest
 import torch
 
-from tuner.config import TunerError
+from model.errors import PromptError
 from tuner.swap import PromptBoard, PromptVersion, TrackerPrompt
 
 
@@ -25,20 +25,20 @@ def test_snapshot_owns_its_tensor() -> None:
 def test_non_finite_and_malformed_versions_are_refused() -> None:
     bad = torch.zeros(2, 3, 4)
     bad[1, 2, 3] = float("nan")
-    with pytest.raises(TunerError, match="non-finite"):
+    with pytest.raises(PromptError, match="non-finite"):
         PromptVersion.snapshot(bad, version=1)
-    with pytest.raises(TunerError, match="n_enc_layers"):
+    with pytest.raises(PromptError, match="n_enc_layers"):
         PromptVersion.snapshot(torch.zeros(3, 4), version=1)
-    with pytest.raises(TunerError, match="non-negative"):
+    with pytest.raises(PromptError, match="non-negative"):
         PromptVersion.snapshot(torch.zeros(1, 1, 1), version=-1)
 
 
 def test_board_refuses_stale_versions_and_shape_changes() -> None:
     board = PromptBoard(_v(0))
     board.publish(_v(1))
-    with pytest.raises(TunerError, match="not newer"):
+    with pytest.raises(PromptError, match="not newer"):
         board.publish(_v(1))
-    with pytest.raises(TunerError, match="does not match"):
+    with pytest.raises(PromptError, match="does not match"):
         board.publish(_v(2, shape=(3, 5, 8)))
     assert board.latest().version == 1
 
@@ -48,7 +48,7 @@ def test_tracker_swaps_only_between_frames_and_only_newer_versions() -> None:
     v = state.begin_frame()
     assert state.offer(_v(2, 1.0))            # offered mid-frame: queued, not applied
     assert state.current is v
-    with pytest.raises(TunerError, match="middle of a frame"):
+    with pytest.raises(PromptError, match="middle of a frame"):
         state.swap()
     state.end_frame()
     assert state.offer(_v(1, 9.0)) is False    # older than the queued one

@@ -7,6 +7,7 @@ import warnings
 import pytest
 import torch
 
+from model.errors import PromptError
 from tests.tuner.tuner_toynet import ToyNet
 from tuner.config import TunerError, TuningConfig
 from tuner.inline import run_inline
@@ -162,7 +163,7 @@ def test_input_errors(toy: ToyNet, kitchen_small: list[torch.Tensor]) -> None:
         tuner.update_pointmap(kf_id=9, pts=torch.zeros(32, 32, 3))
     with pytest.raises(TunerError, match=r"\[H, W, 3\]"):
         tuner.add_keyframe(kf_id=5, image=kitchen_small[1], pts=torch.zeros(32, 32))
-    with pytest.raises(TunerError, match="another model"):
+    with pytest.raises(PromptError, match="another model"):
         PromptTuner(toy, config=_cfg(), initial=PromptVersion.snapshot(torch.zeros(2, 5, 16), version=0))
 
 

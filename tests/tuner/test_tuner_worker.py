@@ -12,6 +12,7 @@ import torch
 from ipc.config import ConfigError, from_plain
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, PromptVersion, TuningStats, decode, encode
+from model.errors import PromptError
 from model.run_config import ModelConfig
 from tests.tuner.tuner_toynet import ToyNet
 from tuner.config import TunerError, TuningConfig
@@ -135,7 +136,7 @@ def test_build_tuner_from_a_run_config(shared_dir: Path, tmp_path: Path) -> None
     again = build_tuner(model_config=dataclasses.replace(m, prompt=str(saved)), tuning=tuning)
     assert again.version == 7 and float(again.latest.prompt.mean()) == 0.5
     wrong = save_prompt(tmp_path / "wrong.safetensors", Version.snapshot(torch.zeros(4, 32, 64), version=1))
-    with pytest.raises(TunerError, match="another model"):
+    with pytest.raises(PromptError, match="another model"):
         build_tuner(model_config=dataclasses.replace(m, prompt=str(wrong)), tuning=tuning)
 
 
