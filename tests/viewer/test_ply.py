@@ -36,7 +36,9 @@ def test_ascii_with_extra_properties_and_faces(tmp_path):
 @pytest.mark.parametrize("content,match", [
     (b"hello", "not a PLY"),
     (b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-     b"property float z\nend_header\n", "unsupported PLY format"),
+     b"property float z\nend_header\n", "truncated"),  # big-endian files are read (the one reader, evaluation.ply)
+    (b"ply\nformat binary_middle_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+     b"property float z\nend_header\n", "unknown PLY format"),
     (b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
      b"property float z\nend_header\n1234", "truncated"),
     (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float a\nend_header\n1\n", "no x, y, z"),
@@ -49,7 +51,7 @@ def test_bad_files_raise_clear_errors(tmp_path, content, match):
 
 
 def test_missing_file(tmp_path):
-    with pytest.raises(ViewerError, match="cannot read"):
+    with pytest.raises(ViewerError, match="does not exist"):
         ply.read_ply(tmp_path / "nope.ply")
 
 
