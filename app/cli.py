@@ -1,5 +1,12 @@
 """``online3r-app``: run Online3R on a video, a dataset, a camera or the bundled demo.
 
+Two kinds of flags: the short ones of the README (``--video``, ``--tuning``, ...), written here as aliases of
+leaves of the run config, and one flag per leaf of the config tree, generated from it (``--tuning.lam 0.3``,
+``--backend.solver.max_iters 5``; help from the field's docstring), so a new config field is a flag without an edit
+here. Values of the generated flags are YAML scalars or flow lists; everything is validated by the one policy of
+``ipc.config.from_plain`` (dotted path in the message, exit 2). Precedence: ``--config`` file < generated flags <
+short flags.
+
 Exit codes: 0 ok, 1 internal error (or the tracker / backend / ingestion died), 2 bad input, 130 interrupted.
 """
 
@@ -8,9 +15,16 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from typing import Any
 
-from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, config_yaml, load_config
+import yaml
+
+from app.config import DERIVED, TUNING_MODES, ConfigError, RunConfig, config_from_dict, config_yaml, load_config
 from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, BadInput
+from ipc.config import accepts_str, leaf_specs
+
+TREE_DEST = "tree:"
+"""Prefix of the argparse destinations of the generated per-leaf flags."""
 
 EPILOG = """\
 outputs (in --out): trajectory.txt (every frame, TUM), keyframes.txt (TUM), map.ply, keyframes/,
@@ -25,9 +39,14 @@ exit codes: 0 ok, 1 internal error (or the tracker/backend died), 2 bad input, 1
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (every flag's help says what it does and its default)."""
-    p = argparse.ArgumentParser(prog="online3r-app", description="Real-time dense monocular SLAM with online "
-                                "visual-prompt tuning. Give one input: --video, --dataset, --camera or --demo.",
-                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="online3r-app",
+        usage="online3r-app (--video FILE | --dataset DIR | --camera INDEX | --demo) [options] "
+              "[--SECTION.FIELD VALUE ...]",
+        description="Real-time dense monocular SLAM with online visual-prompt tuning. Give one input: --video, "
+                    "--dataset, --camera or --demo. Every field of the run config is also a flag "
+                    "(--SECTION.FIELD VALUE, listed after the short flags).",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_argument_group("input (exactly one)")
     src.add_argument("--video", metavar="FILE", help="video file to run on (replay: no frame is dropped)")
     src.add_argument("--dataset", metavar="DIR", help="dataset sequence folder: TUM RGB-D, 7-Scenes, NRGBD, EuRoC "
@@ -79,12 +98,69 @@ def build_parser() -> argparse.ArgumentParser:
                      "the flags applied) as YAML that --config accepts, and exit")
     run.add_argument("--log-level", default=None, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                      help="log level of run.log (default INFO)")
+    add_tree_flags(p)
     return p
+
+
+def tree_flags() -> dict[str, list[str]]:
+    """The generated flags of every settable leaf (``DERIVED`` leaves follow others; top-level leaves with a short
+    flag keep it): dotted path -> option strings (``--tuning.iters_per_keyframe``, ``--tuning.iters-per-keyframe``)."""
+    out = {}
+    for path in leaf_specs(RunConfig):
+        if path in DERIVED or "." not in path:
+            continue
+        opts = [f"--{path}"]
+        if "_" in path:
+            opts.append(f"--{path.replace('_', '-')}")
+        out[path] = opts
+    return out
+
+
+def add_tree_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per leaf of the run config, documented by the field's docstring."""
+    specs = leaf_specs(RunConfig)
+    groups: dict[str, Any] = {}
+    for path, opts in tree_flags().items():
+        section = path.split(".")[0]
+        if section not in groups:
+            groups[section] = p.add_argument_group(
+                f"run config: {section} (every field; VALUE in YAML syntax: 3, 0.5, true, null, [a, b])")
+        _, doc = specs[path]
+        groups[section].add_argument(*opts, dest=TREE_DEST + path, metavar="VALUE", default=None,
+                                     help=doc.replace("%", "%%"))
+
+
+def _leaf_value(path: str, raw: str) -> Any:
+    """A generated flag's value: a YAML scalar or flow list; free-text leaves keep the text as given."""
+    tp = leaf_specs(RunConfig)[path][0]
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--{path}: {raw!r} is not a YAML value ({exc})") from None
+    if accepts_str(tp) and not isinstance(value, str) and value is not None:
+        return raw
+    return value
+
+
+def tree_flag_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The generated flags given, as nested plain data for ``config_from_dict``."""
+    out: dict[str, Any] = {}
+    for dest, raw in vars(args).items():
+        if not dest.startswith(TREE_DEST) or raw is None:
+            continue
+        path = dest[len(TREE_DEST):]
+        *parents, last = path.split(".")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = _leaf_value(path, raw)
+    return out
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """RunConfig from ``--config`` (if any) with the given flags on top."""
     cfg = load_config(args.config) if args.config else RunConfig()
+    cfg = config_from_dict(tree_flag_values(args), base=cfg)
     flags = {
         "source": {"video": args.video, "dataset": args.dataset, "dataset_format": args.dataset_format,
                    "camera": args.camera, "demo": args.demo, "calib": args.calib, "max_frames": args.max_frames,

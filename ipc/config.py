@@ -17,6 +17,7 @@ Values are checked against the fields' annotations (``int``, ``float`` (ints acc
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import types
 import typing
@@ -96,6 +97,52 @@ def report(tree: Any, *sections: str, **effective: Any) -> dict[str, Any]:
     out = {name: to_plain(getattr(tree, name)) for name in sections if hasattr(tree, name)}
     out.update({name: to_plain(value) for name, value in effective.items()})
     return out
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of dataclass ``cls`` (the project's convention), by field name (cached: do not
+    modify the result)."""
+    import ast
+    import inspect
+    import textwrap
+
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for a, b in zip(body, body[1:], strict=False):
+            if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+                    and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)):
+                docs[a.target.id] = " ".join(b.value.value.split())
+    return docs
+
+
+@functools.cache
+def leaf_specs(cls: type, *, path: str = "") -> dict[str, tuple[Any, str]]:
+    """Every leaf of the config dataclass ``cls`` by dotted path: ``(annotation, docstring)`` (cached: do not modify
+    the result)."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    out: dict[str, tuple[Any, str]] = {}
+    for f in dataclasses.fields(cls):
+        where = f"{path}.{f.name}" if path else f.name
+        tp = hints[f.name]
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            out.update(leaf_specs(tp, path=where))
+        else:
+            out[where] = (tp, docs.get(f.name, ""))
+    return out
+
+
+def accepts_str(tp: Any) -> bool:
+    """True when a leaf of annotation ``tp`` takes free text (``str``, ``str | None``)."""
+    return tp is str or (typing.get_origin(tp) in (typing.Union, types.UnionType) and str in typing.get_args(tp))
 
 
 def _type_name(tp: Any) -> str:
@@ -243,4 +290,5 @@ class RuntimeConfig:
         return max(1, os.cpu_count() or 1) if n == 0 else max(1, n)
 
 
-__all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "from_plain", "leaves", "report", "to_plain"]
+__all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "accepts_str", "field_docs", "from_plain",
+           "leaf_specs", "leaves", "report", "to_plain"]

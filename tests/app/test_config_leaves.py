@@ -18,8 +18,9 @@ import pytest
 import yaml
 
 from app import demo
-from app.cli import build_parser, config_from_args
-from app.config import DERIVED, RunConfig, config_from_dict, load_config
+from app.cli import build_parser, config_from_args, tree_flags
+from app.config import DERIVED, ConfigError, RunConfig, config_from_dict, load_config
+from ipc.config import leaf_specs
 from tests.app.helpers import run_app, summary
 
 DOUBLES = {r: "tests.app.app_doubles" for r in ("tracker", "backend", "tuner", "viewer")}
@@ -255,9 +256,39 @@ def test_every_flag_sets_its_leaf(argv, leaf, value):
 
 
 def test_every_flag_of_the_parser_is_in_the_table():
-    flags = {o for a in build_parser()._actions for o in a.option_strings if o.startswith("--")}
+    generated = {o for opts in tree_flags().values() for o in opts}
+    flags = {o for a in build_parser()._actions for o in a.option_strings if o.startswith("--")} - generated
     covered = {f for argv, _, _ in CLI_FLAGS for f in argv if f.startswith("--")}
     assert flags - covered == {"--help", "--config", "--print-config"}
+
+
+def test_every_leaf_has_a_documented_generated_flag_that_sets_it(tmp_path, demo_seq):
+    """The CLI is generated from the tree: one flag per settable leaf (both spellings), help = the field's
+    docstring, the value (YAML syntax) validated like the YAML file's."""
+    flat, _ = _varied_config(tmp_path, demo_seq)
+    flags = tree_flags()
+    specs = leaf_specs(RunConfig)
+    assert set(flags) == {p for p in RunConfig().leaves() if p not in DERIVED and "." in p}
+    for path, (_, doc) in specs.items():
+        assert doc, f"{path} has no docstring"
+    parser = build_parser()
+    for path, opts in flags.items():
+        value = flat.get(path, RunConfig().leaves()[path])
+        text = value if isinstance(value, str) else yaml.safe_dump(value, default_flow_style=True).strip()
+        text = text.removesuffix("\n...").strip()
+        for opt in opts:
+            cfg = config_from_args(parser.parse_args([opt, text]))
+            assert _same(cfg.leaves()[path], value), (opt, text, cfg.leaves()[path])
+    with pytest.raises(ConfigError, match="tuning.lam: "):
+        config_from_args(build_parser().parse_args(["--demo", "--tuning.lam", "3"]))
+    with pytest.raises(ConfigError, match="'backend.solver.max_iters' must be int"):
+        config_from_args(build_parser().parse_args(["--demo", "--backend.solver.max-iters", "many"]))
+    # the short flags win over the generated ones, both over --config
+    (tmp_path / "c.yaml").write_text("tuning: {mode: global, lam: 0.1}\n")
+    cfg = config_from_args(build_parser().parse_args(["--demo", "--config", str(tmp_path / "c.yaml"),
+                                                      "--tuning.lam", "0.2", "--tuning.mode", "local",
+                                                      "--tuning", "off"]))
+    assert (cfg.tuning.lam, cfg.tuning.mode) == (0.2, "off")
 
 
 def test_print_config_is_accepted_back_by_config(tmp_path, demo_seq, capsys):
