@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
 
-    from app.config import RunConfig
+    from app.config import config_from_dict
     from app.demo import demo_checkpoint
     from app.run import run
 
@@ -118,22 +118,17 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:
         tuning, viewer = case.split("/")
-        cfg = RunConfig()
-        cfg.source.dataset = str(dataset)
-        cfg.source.max_frames = args.max_frames
-        cfg.model.predictor = predictor
-        cfg.model.checkpoint = args.checkpoint
-        cfg.model.device = args.device
-        cfg.model.image_size = args.image_size
-        cfg.tuning.mode = tuning
-        cfg.viewer.enabled = viewer == "viewer"
-        cfg.viewer.port = _free_port() if cfg.viewer.enabled else 0
-        if args.viewer_hz is not None:
-            cfg.viewer.max_update_hz = args.viewer_hz
-        cfg.runtime.single_process = args.single_process
-        if args.tracker_threads is not None:
-            cfg.runtime.tracker_threads = args.tracker_threads
-        cfg.output.out = str(out_root / f"{case.replace('/', '_')}_r{rnd}")
+        on = viewer == "viewer"
+        cfg = config_from_dict({
+            "source": {"dataset": str(dataset), "max_frames": args.max_frames},
+            "model": {"predictor": predictor, "checkpoint": args.checkpoint, "device": args.device,
+                      "image_size": args.image_size},
+            "tuning": {"mode": tuning},
+            "viewer": {"enabled": on, "port": _free_port() if on else 0,
+                       **({} if args.viewer_hz is None else {"max_update_hz": float(args.viewer_hz)})},
+            "runtime": {"single_process": bool(args.single_process),
+                        **({} if args.tracker_threads is None else {"tracker_threads": args.tracker_threads})},
+            "output": {"out": str(out_root / f"{case.replace('/', '_')}_r{rnd}")}})
         browser, opener, stop = None, None, threading.Event()
         if cfg.viewer.enabled and args.browser:
             cfg.viewer.wait_for_browser_s = args.browser_wait
