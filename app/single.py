@@ -16,13 +16,14 @@ from collections import deque
 from collections.abc import Iterable
 from typing import Any
 
+from app.config import RunConfig
 from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_role, set_worker_threads
 from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
 from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
 from ipc.transport import Endpoints
-from ipc.worker_link import WorkerSpec
+from ipc.worker_link import WorkerSpec, process_info
 
 log = logging.getLogger("online3r.app")
 
@@ -64,13 +65,13 @@ class Router:
         return worked
 
 
-def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
+def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
                        expected_frames: int | None, max_settle_steps: int = 10000) -> RunOutcome:
     """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
-    from frontend.ingest import Ingestor, open_run_source
+    from frontend.ingest import Ingestor, ingest_report, open_run_source
 
-    set_worker_threads("tracker", cfg)  # one process: the tracker's share (by default every core)
-    overrides = cfg["runtime"].get("worker_modules") or {}
+    set_worker_threads("tracker", cfg.runtime)  # one process: the tracker's share (by default every core)
+    overrides = cfg.runtime.worker_modules
     rec = RunRecorder()
     placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")
     nodes: list[Any] = []
@@ -84,7 +85,7 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
             rec.note_failure(role, f"{role} not available in single-process mode", fatal=False)
             continue
         spec = WorkerSpec(role=role, run_id="single", endpoints=placeholder, keyframe_dir=keyframe_dir, config=cfg,
-                          log_level=cfg.get("log_level", "INFO"))
+                          log_level=cfg.log_level)
         try:
             node = module.make_node(spec)
         except ValueError as exc:  # project errors for bad input are ValueErrors
@@ -93,16 +94,18 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
             if type(exc).__name__ == "CheckpointError":  # model.errors.CheckpointError: a bad checkpoint file
                 raise BadInput(str(exc)) from exc
             raise
-        info[role] = dict(getattr(node, "info", {}) or {})
+        info[role] = {**process_info(spec), **(getattr(node, "info", {}) or {})}
         if info[role].get("url"):
             print(f"online3r: viewer at {info[role]['url']}", flush=True)
         nodes.append(node)
     tracker = nodes[0]
     progress = Progress(total=expected_frames, live=False)
     router = Router(nodes, rec, progress)
-    source = open_run_source(cfg)
-    ing = Ingestor(source, image_size=int(cfg["model"]["image_size"]),
-                   with_ground_truth=cfg["model"]["predictor"] == "oracle")
+    source = open_run_source(cfg.source)
+    info["ingest"] = {**process_info(WorkerSpec(role="ingest", run_id="single", endpoints=placeholder,
+                                                log_level=cfg.log_level)), "config": ingest_report(cfg)}
+    ing = Ingestor(source, image_size=int(cfg.model.image_size),
+                   with_ground_truth=cfg.model.predictor == "oracle")
     code, reason = EXIT_OK, "end of input"
     try:
         for msg in ing.messages():

@@ -130,7 +130,7 @@ class Options:
         if self.max_iter is not None:
             m.max_iter = self.max_iter
         m.__post_init__()
-        return m, TrackingConfig(subsample=self.track_subsample)
+        return m.resolved(), TrackingConfig(subsample=self.track_subsample)
 
     def describe(self) -> str:
         """A one-line description of the options that are set."""
@@ -201,7 +201,7 @@ def bench_size(W: int, H: int, *, repeats: int, device: torch.device, reference:
     """Median milliseconds of each stage at ``W x H`` (with ``reference``: the reference kernels, keys ``ref_*``;
     with ``options``: the options path, keys ``opt_*``, and its agreement with the default path)."""
     X11, X21f, D11, D21, Xk = _pair(W, H, device)
-    mcfg, tcfg = MatchingConfig(), TrackingConfig()
+    mcfg, tcfg = MatchingConfig().resolved(), TrackingConfig()
     base = _stages(X11, X21f, D11, D21, Xk, mcfg, tcfg, repeats=repeats, device=device)
     res, idx, track = base.pop("_res"), base.pop("_idx"), base.pop("_track")
     gn = base.pop("_gn")

@@ -392,7 +392,7 @@ def match(X11: torch.Tensor, X21: torch.Tensor, D11: torch.Tensor | None, D21: t
     ``X11, X21 [B, H, W, 3]`` (both in view 1's frame), ``D11, D21 [B, H, W, F]`` or ``None`` (then no refinement),
     ``idx_init [B, H*W]`` int64 warm start (default: identity, i.e. the same pixel).
     """
-    cfg = config or MatchingConfig()
+    cfg = (config or MatchingConfig()).resolved()  # unset refinement settings: MASt3R-SLAM's
     _check_maps(X11, X21)
     B, H, W, _ = X11.shape
     N = H * W

@@ -12,11 +12,13 @@ from __future__ import annotations
 import logging
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from frontend.config import FrontendConfig
+from ipc.config import report
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
     Control,
@@ -32,6 +34,7 @@ from ipc.schema import (
     Shutdown,
     TrackingState,
 )
+from model.run_config import ModelConfig
 
 log = logging.getLogger("online3r.tracker")
 
@@ -158,7 +161,7 @@ class TrackerNode:
         """Prompt version the tracker uses (changes only between frames, see :meth:`_swap_prompt`)."""
         self.initial_prompt = initial_prompt
         self.prompt_state: Any = None
-        """``tuner.swap.TrackerPrompt``: validates offered versions and swaps them in between frames."""
+        """``model.prompt_version.TrackerPrompt``: validates offered versions and swaps them in between frames."""
         if initial_prompt is not None:
             self.prompt_state = _tracker_prompt(initial_prompt[0], int(initial_prompt[1]))
             self.prompt_version = int(initial_prompt[1])
@@ -268,8 +271,6 @@ class TrackerNode:
 
     def _offer_prompt(self, msg: PromptVersion) -> None:
         """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
-        from tuner.config import TunerError
-
         prompt = np.array(msg.prompt, np.float32)
         if self.prompt_state is None:  # no initial prompt (oracle runs): the first valid message sets the shape
             if prompt.ndim != 3 or not np.isfinite(prompt).all():
@@ -279,7 +280,7 @@ class TrackerNode:
             self.prompt_state = _tracker_prompt(np.zeros_like(prompt), 0)
         try:
             v = _prompt_version(prompt, int(msg.version))
-        except (TunerError, ValueError) as exc:
+        except ValueError as exc:  # model.errors.PromptError
             self.prompts_refused += 1
             log.warning("tracker: prompt version %s refused: %s", msg.version, exc)
             return
@@ -325,7 +326,7 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
     from ipc.worker_link import WorkerLink
 
     link = WorkerLink(spec, subscribe=[*node.SUBSCRIBE, Shutdown])
-    rx = FrameReceiver(spec.endpoints.frames, queue_size=int(spec.config["runtime"]["queue_size"]))
+    rx = FrameReceiver(spec.endpoints.frames, queue_size=spec.config.runtime.queue_size)
     code = 0
     try:
         if not link.handshake(info=info):
@@ -357,16 +358,16 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
 
 
 def _prompt_version(prompt: np.ndarray, version: int) -> Any:
-    """A validated ``tuner.swap.PromptVersion`` owning a float32 copy of ``prompt``."""
+    """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt``."""
     import torch
 
-    from tuner.swap import PromptVersion as TunerPromptVersion
+    from model.prompt_version import PromptVersion as ModelPromptVersion
 
-    return TunerPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
+    return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
 
 def _tracker_prompt(prompt: np.ndarray, version: int) -> Any:
-    from tuner.swap import TrackerPrompt
+    from model.prompt_version import TrackerPrompt
 
     return TrackerPrompt(_prompt_version(prompt, version))
 
@@ -400,29 +401,6 @@ class _TimedPredictor:
         return getattr(self.inner, name)
 
 
-def frontend_config(config: dict, *, use_calib: bool) -> Any:
-    """The tracker's ``frontend.config.FrontendConfig`` for a run config.
-
-    An optional ``config["frontend"] = {"matching": {...}, "tracking": {...}}`` overrides fields of
-    ``MatchingConfig`` / ``TrackingConfig`` (e.g. the speed options ``refine_compile``, ``match_compile``,
-    ``radius``, ``subsample``); absent, MASt3R-SLAM's defaults are used. Unknown fields or bad values raise
-    ``ValueError`` (bad input).
-    """
-    from frontend.config import FrontendConfig, MatchingConfig, TrackingConfig
-
-    fe = config.get("frontend") or {}
-    try:
-        unknown = set(fe) - {"matching", "tracking"}
-        if unknown:
-            raise ValueError(f"unknown section(s) {', '.join(sorted(unknown))}; use 'matching' and 'tracking'")
-        return FrontendConfig(use_calib=use_calib, matching=MatchingConfig(**(fe.get("matching") or {})),
-                              tracking=TrackingConfig(**(fe.get("tracking") or {})))
-    except TypeError as exc:  # an unknown field name
-        raise ValueError(f"frontend config: {exc}") from exc
-    except ValueError as exc:
-        raise ValueError(f"frontend config: {exc}") from exc
-
-
 class FrontendFrameTracker:
     """:class:`FrameTracker` over the frontend's ``frontend.tracker.Tracker`` and a predictor.
 
@@ -431,8 +409,12 @@ class FrontendFrameTracker:
     both through ``frontend.network.make_predictor``.
     """
 
-    def __init__(self, config: dict, *, network: tuple[Any, Any, int] | None = None) -> None:
-        self.config = config
+    def __init__(self, *, model: ModelConfig, frontend: FrontendConfig,
+                 network: tuple[Any, Any, int] | None = None) -> None:
+        self.model = model
+        """The run's model section (predictor, checkpoint, device)."""
+        self.frontend = frontend
+        """The frontend's config (matching, tracking, ``use_calib``)."""
         self.network = network
         """``(net, prompt, version)`` already loaded for ``network`` runs (else ``make_predictor`` loads it)."""
         self.tracker: Any = None
@@ -450,24 +432,18 @@ class FrontendFrameTracker:
         if frame.intrinsics is not None:
             fx, fy, cx, cy = frame.intrinsics
             K = Intrinsics(fx, fy, cx, cy, w, h)
-        if self.config["model"]["predictor"] == "oracle" and (
+        if self.model.predictor == "oracle" and (
                 K is None or frame.depth is None or frame.T_world_cam_gt is None):
             raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
                              "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
-        inner = make_predictor(self.config, K, network=self.network)
+        inner = make_predictor(self.model, K, network=self.network)
         self.predictor = _TimedPredictor(inner)
-        calibrated = bool(self.config.get("calibrated", False))
-        if calibrated and K is None:
+        if self.frontend.use_calib and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
-        fcfg = frontend_config(self.config, use_calib=calibrated)
+        fcfg = self.frontend
         net = getattr(inner, "net", None)
-        if net is not None:  # the refinement settings the network was trained for, unless the run sets them
-            from dataclasses import replace
-
-            from frontend.network import matching_for_network
-
-            explicit = ((self.config.get("frontend") or {}).get("matching") or {}).keys()
-            fcfg = replace(fcfg, matching=matching_for_network(fcfg.matching, net.config, explicit=explicit))
+        if net is not None:  # the refinement the network was trained for, where the run sets none
+            fcfg = replace(fcfg, matching=fcfg.matching.resolved(net.config))
         self.tracker = Tracker(self.predictor, config=fcfg, intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
@@ -551,23 +527,28 @@ class FrontendFrameTracker:
                              intrinsics=None if K is None else [K.fx, K.fy, K.cx, K.cy])
 
 
-def build_frame_tracker(config: dict) -> tuple[FrameTracker, dict[str, Any]]:
-    """The frontend tracker for a run config (predictor ``network`` or ``oracle``), and facts for the log."""
+def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
+    """The frontend tracker for a run's config tree (``app.config.RunConfig``: its ``model`` and ``frontend``
+    sections; predictor ``network`` or ``oracle``), and facts for the log and the Ready message (``config``: the
+    frontend's effective config)."""
     try:
         import frontend.tracker  # noqa: F401
     except ModuleNotFoundError as exc:
         raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
-    info: dict[str, Any] = {"predictor": config["model"]["predictor"], "device": config["model"]["device"]}
+    m: ModelConfig = config.model
+    info: dict[str, Any] = {"predictor": m.predictor, "device": m.device}
     network = None
-    if config["model"]["predictor"] == "network":
+    if m.predictor == "network":
         from frontend.network import load_network
 
-        network = load_network(config)
+        network = load_network(m)
         net, prompt, version = network
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
-    return FrontendFrameTracker(config, network=network), info
+    fft = FrontendFrameTracker(model=m, frontend=config.frontend, network=network)
+    info["config"] = report(config, "model", "runtime", frontend=fft.frontend)
+    return fft, info
 
 
 def make_node(spec: Any) -> TrackerNode:

@@ -134,9 +134,8 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
     from frontend.config import MatchingConfig, TrackingConfig
     from frontend.matching import match as dense_match
     from frontend.matching import match_quality
-    from frontend.network import matching_for_network
 
-    mcfg = matching_for_network(MatchingConfig(), net.config)  # the refinement the tracker runs for this network
+    mcfg = MatchingConfig().resolved(net.config)  # the refinement the tracker runs for this network
     q_gate = TrackingConfig().Q_conf
 
     was_training = net.training

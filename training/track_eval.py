@@ -103,7 +103,6 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
 
     from evaluation.trajectory import evaluate_arrays
     from frontend.config import FrontendConfig
-    from frontend.network import matching_for_network
     from frontend.sources import open_source
 
     src = open_source(path)
@@ -112,7 +111,7 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
     config = FrontendConfig(use_calib=calibrated)
     net = getattr(predictor, "net", None)
     if net is not None:
-        config = replace(config, matching=matching_for_network(config.matching, net.config))
+        config = replace(config, matching=config.matching.resolved(net.config))  # as the app does
     if q_conf is not None:
         config = replace(config, tracking=replace(config.tracking, Q_conf=q_conf))
     tracker = Tracker(predictor, intrinsics=intrinsics, config=config)

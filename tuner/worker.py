@@ -22,20 +22,14 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from ipc.config import report
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
+from model.preprocess import rgb_to_input
+from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.tuner import PromptTuner, StepStats
 
 log = logging.getLogger("online3r.tuner")
-
-
-def rgb_to_input(rgb: np.ndarray, *, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """RGB uint8 ``[H, W, 3]`` (network size) -> ``[3, H, W]`` in [-1, 1]."""
-    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3:
-        raise TunerError(f"keyframe image must be RGB uint8 [H, W, 3], got {getattr(rgb, 'dtype', type(rgb))} "
-                         f"{getattr(rgb, 'shape', '')}")
-    x = torch.from_numpy(np.array(rgb, copy=True)).to(dtype)
-    return (x / 127.5 - 1.0).permute(2, 0, 1).contiguous()
 
 
 class TunerNode:
@@ -158,46 +152,29 @@ def stats_message(s: StepStats, *, step: int) -> TuningStats:
 
 
 # ------------------------------------------------------------------------------------------------- building
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
-def tuning_config_from_run(config: dict) -> TuningConfig:
-    """The tuner's config from the run config's ``tuning`` section (its fields that ``TuningConfig`` knows)."""
-    section = dict(config.get("tuning") or {})
-    known = set(TuningConfig.__dataclass_fields__)
-    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items() if k in known}
-    return TuningConfig(**kwargs)
-
-
-def build_tuner(config: dict) -> PromptTuner:
-    """The tuner of a run: its own copy of the frozen network (``model.checkpoint`` or the bundled demo network)
-    and the starting prompt (``model.prompt`` file or zeros)."""
+def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTuner:
+    """The tuner of a run from its ``model`` and ``tuning`` sections: its own copy of the frozen network
+    (``checkpoint`` or the bundled demo network) and the starting prompt (``prompt`` file or zeros)."""
     import model
     from tuner.prompt_io import load_prompt
 
-    mcfg = config.get("model") or {}
-    ckpt = mcfg.get("checkpoint")
+    ckpt = model_config.checkpoint  # the app resolves the default (the bundled demo network) before any worker starts
     if ckpt is None:
-        from app.demo import demo_checkpoint
-
-        ckpt = demo_checkpoint()
-        if ckpt is None:
-            raise TunerError("no --checkpoint given and the bundled demo network is not installed; pass "
-                             "--checkpoint FILE or run with --tuning off")
-    net = model.load_checkpoint(ckpt, device=_device(str(mcfg.get("device", "auto"))))
-    cfg = tuning_config_from_run(config)
+        raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
+                         "--checkpoint FILE or run with --tuning off")
+    net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
     initial = None
-    if mcfg.get("prompt"):
-        initial = load_prompt(mcfg["prompt"], like=net.new_prompt(cfg.n_tokens))
-    return PromptTuner(net, config=cfg, initial=initial)
+    if model_config.prompt:
+        initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))
+    return PromptTuner(net, config=tuning, initial=initial)
 
 
 def make_node(spec: Any) -> TunerNode:
     """Single-process entry: the node for a ``WorkerSpec``."""
-    return TunerNode(build_tuner(spec.config), keyframe_dir=spec.keyframe_dir)
+    node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning),
+                     keyframe_dir=spec.keyframe_dir)
+    node.info["config"] = report(spec.config, "model", "runtime", tuning=node.tuner.config)
+    return node
 
 
 def run_worker(spec: Any) -> int:
@@ -216,5 +193,6 @@ def run_worker(spec: Any) -> int:
         link.error(str(exc), bad_input=True)
         link.finish(summary={})
         return 2
-    log.info("tuner ready in %.1f s (%s)", time.perf_counter() - t0, node.info)
+    log.info("tuner ready in %.1f s (tuning %s, prompt %s)", time.perf_counter() - t0, node.info["tuning"],
+             node.info["prompt_shape"])
     return run_node(spec, node, info=node.info)

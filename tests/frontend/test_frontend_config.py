@@ -12,7 +12,8 @@ from frontend.errors import FrontendConfigError
 
 def test_defaults_match_mast3r_slam():
     m, t = MatchingConfig(), TrackingConfig()
-    assert (m.max_iter, m.lambda_init, m.convergence_thresh, m.dist_thresh, m.radius, m.dilation_max) == \
+    r = m.resolved()  # refinement settings left to the network, else MASt3R-SLAM's
+    assert (m.max_iter, m.lambda_init, m.convergence_thresh, m.dist_thresh, r.radius, r.dilation_max) == \
         (10, 1e-8, 1e-6, 0.1, 3, 5)
     assert (t.min_match_frac, t.max_iters, t.C_conf, t.Q_conf, t.rel_error, t.delta_norm, t.huber) == \
         (0.05, 50, 0.0, 1.5, 1e-3, 1e-3, 1.345)

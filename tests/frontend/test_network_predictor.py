@@ -66,15 +66,17 @@ def test_refinement_settings_come_from_the_network_unless_the_run_sets_them():
     from dataclasses import replace
 
     from frontend.config import MatchingConfig
-    from frontend.network import matching_for_network
     from model.config import MASt3RConfig
 
     base = MatchingConfig()
-    official = MASt3RConfig()  # stores none: MASt3R-SLAM's defaults stay
-    assert matching_for_network(base, official) == base
+    assert (base.radius, base.dilation_max) == (None, None)  # unset: resolved when the network is known
+    official = MASt3RConfig()  # stores none: MASt3R-SLAM's 3 and 5
+    assert (base.resolved(official).radius, base.resolved(official).dilation_max) == (3, 5)
+    assert (base.resolved().radius, base.resolved().dilation_max) == (3, 5)
     demo = replace(MASt3RConfig(), refine_radius=2, refine_dilation_max=3)
-    got = matching_for_network(base, demo)
+    got = base.resolved(demo)
     assert (got.radius, got.dilation_max) == (2, 3)
-    run_set = replace(base, radius=1)  # the run config names radius: it wins, dilation still follows the network
-    got = matching_for_network(run_set, demo, explicit={"radius"})
+    run_set = replace(base, radius=1)  # the run sets radius: it wins, dilation still follows the network
+    got = run_set.resolved(demo)
     assert (got.radius, got.dilation_max) == (1, 3)
+    assert got.resolved(official) is got  # nothing left to fill in
