@@ -49,7 +49,7 @@ def detect_format(text: str) -> str:
     if list_images(path):
         return "folder"
     raise SourceError(f"{path} is empty or holds no known layout (TUM rgb.txt, 7-Scenes seq-XX, NRGBD images/ + "
-                      "poses.txt, EuRoC mav0/, or image files); pass --format to say which")
+                      "poses.txt, EuRoC mav0/, or image files); pass --dataset-format to say which")
 
 
 def make_source(kind: str, text: str, *, options: SourceOptions) -> FrameSource:

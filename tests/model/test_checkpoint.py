@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -110,6 +111,21 @@ def test_unsafe_pickle_refused(tmp_path):
     torch.save({"model": {}, "args": argparse.Namespace(model=TINY_ARGS), "obj": Path("/")}, p)
     with pytest.raises(model.CheckpointError, match="weights-only load refused"):
         model.load_checkpoint(p)
+
+
+class _RunsCode:
+    """A pickled object whose loading would call a function (here a harmless one): what a malicious file does."""
+
+    def __reduce__(self):
+        return (os.getcwd, ())
+
+
+def test_pickle_that_would_run_code_is_refused_as_such(tmp_path):
+    p = tmp_path / "runs_code.pth"
+    torch.save({"model": {}, "args": _RunsCode()}, p)
+    with pytest.raises(model.CheckpointError, match="refused: loading it would execute code") as info:
+        model.load_checkpoint(p)
+    assert "truncated" not in str(info.value) and "corrupt" not in str(info.value)
 
 
 def test_truncated(tmp_path, tiny_dir):

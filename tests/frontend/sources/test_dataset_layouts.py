@@ -215,3 +215,10 @@ def test_euroc_layout(tmp_path):
     np.testing.assert_allclose(recs[2].T_world_cam[:3, 3], [2.1, 0.0, 0.0])  # body pose composed with T_BS
     assert src.ground_truth()[1].shape == (4, 4, 4)
     assert isinstance(open_source(root / "mav0"), EurocSource)
+
+
+def test_empty_dataset_names_the_real_flag(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SourceError, match="empty or holds no known layout") as info:
+        open_source(tmp_path / "empty")
+    assert "--dataset-format" in str(info.value)
