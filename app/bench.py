@@ -127,7 +127,7 @@ def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: lis
                 if g:
                     row.update(g)
         rows.append(row)
-    results = {"suite": suite.name, "root": str(root), "tuning": base.tuning.mode,
+    results = {"suite": suite.name, "root": str(root), "tuning": base.tuning.mode or "auto",
                "calibrated": base.calibrated, "missing": missing, "rows": rows, "average": _average(rows)}
     (out / "results.json").write_text(json.dumps(results, indent=2))
     md = markdown_table(suite, results)

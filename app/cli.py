@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="network (default) or oracle (ground-truth depth and poses; testing only)")
     mdl.add_argument("--device", default=None, help="torch device: auto (default: cuda if available), cpu, cuda:N")
     mdl.add_argument("--tuning", choices=TUNING_MODES, default=None,
-                     help="online prompt tuning: off, local, global, full (default full)")
+                     help="online prompt tuning: off, local, global, full (default full; off with --predictor oracle)")
     mdl.add_argument("--prompt", metavar="FILE", help="start from this prompt (prompt.safetensors of an earlier run)")
     view = p.add_argument_group("viewer")
     view.add_argument("--no-viewer", action="store_true", default=None, help="run headless (default: viewer on)")

@@ -102,8 +102,9 @@ class ModelConfig:
 class TuningConfig:
     """Online prompt tuning."""
 
-    mode: str = "full"
-    """``off``, ``local`` (local loss only), ``global`` (global loss only) or ``full`` (both)."""
+    mode: str | None = None
+    """``off``, ``local`` (local loss only), ``global`` (global loss only) or ``full`` (both); None = automatic:
+    ``full``, but ``off`` with the oracle predictor (its tracker does not use the prompt). A value given wins."""
     lam: float = 0.5
     """λ in L_total = λ·L_local + (1-λ)·L_global (paper Eq. 6); used in mode ``full``; in [0, 1]."""
     lr: float = 1e-4
@@ -157,6 +158,10 @@ class RuntimeConfig:
     """How long the workers may take to become ready (loading the network included)."""
     stop_timeout_s: float = 60.0
     """How long the workers may take to finish after the end of the stream (or an interrupt)."""
+    stall_timeout_s: float = 10.0
+    """A pipeline that makes no progress for this long is stuck and the run stops with exit code 1 (outputs
+    written): the tracker alive and waiting for frames while ingestion has exited, is blocked on a full queue or
+    waits for the end acknowledgement. The log names which process waits for what."""
     remote_roles: list = field(default_factory=list)
     """Roles (``tuner``, ``viewer``) not started here but joined from another machine with ``python -m app.remote``
     (needs ``bus: tcp``); the app waits for them in the handshake."""
@@ -258,7 +263,7 @@ class RunConfig:
             raise ConfigError(f"--predictor must be one of {', '.join(PREDICTORS)}, got {m.predictor!r}")
         if m.image_size not in (None, 0, 224, 512):
             raise ConfigError(f"image_size must be 224 or 512 (or 0 = native size), got {m.image_size}")
-        if self.tuning.mode not in TUNING_MODES:
+        if self.tuning.mode is not None and self.tuning.mode not in TUNING_MODES:
             raise ConfigError(f"--tuning must be one of {', '.join(TUNING_MODES)}, got {self.tuning.mode!r}")
         if r.bus not in ("ipc", "tcp"):
             raise ConfigError(f"--bus must be ipc or tcp, got {r.bus!r}")
@@ -280,7 +285,7 @@ class RunConfig:
                               "other machines)")
         if r.queue_size < 1:
             raise ConfigError(f"queue_size must be >= 1, got {r.queue_size}")
-        for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s"):
+        for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s", "stall_timeout_s"):
             if getattr(r, name) <= 0:
                 raise ConfigError(f"runtime.{name} must be > 0, got {getattr(r, name)}")
         for role in THREAD_ROLES:

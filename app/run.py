@@ -47,6 +47,11 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
                          "FILE to track with a network")
     if model.image_size is None:
         model.image_size = 0 if demo_run else 512
+    if cfg.tuning.mode is None:  # not given: tuning a prompt the oracle tracker never uses would only burn CPU
+        cfg.tuning.mode = "off" if model.predictor == "oracle" else "full"
+        if model.predictor == "oracle":
+            notes.append("tuning is off by default with the oracle predictor (its tracker does not use the "
+                         "prompt); pass --tuning full to tune the network's prompt on the oracle's maps anyway")
     if src.video is not None:
         check_file(src.video, what="video")
     if src.dataset is not None and not Path(src.dataset).exists():
@@ -144,9 +149,9 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
     from frontend.sources import SourceError
     from ipc.transport import Endpoints, TransportError, make_runtime_dir
 
-    for n in notes:
-        log.warning("%s", n)
-        print(f"online3r: {n}", file=sys.stderr)
+    for n in notes:  # once on the console (the log file gets it too; the console handler shows warnings only)
+        log.info("%s", n)
+        print(f"online3r: {n}", file=sys.stderr, flush=True)
     roles, role_notes = choose_roles(cfg)
     for n in role_notes:
         log.warning("%s", n)
@@ -210,10 +215,20 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
             t_wall: float, roles: list[str], notes: list[str]) -> int:
     from app.outputs import write_outputs
 
-    code = outcome.exit_code
+    code, reason = outcome.exit_code, outcome.reason
+    counts = frame_counts(outcome.recorder)
+    sent, received = counts["frames_sent"], counts["frames_received"]
+    if code == EXIT_OK and sent is not None and received is not None and sent != received:
+        lost = (f"frames lost: ingestion sent {sent} frame(s), the tracker received {received}")
+        if cfg.source.live:
+            log.warning("%s", lost)
+        else:  # a replay delivers every frame: a difference is a bug, never a silent loss
+            log.error("%s; the outputs cover the frames received", lost)
+            code, reason = EXIT_INTERNAL, lost
     extra = {
         "exit_code": code,
-        "end_reason": outcome.reason,
+        "end_reason": reason,
+        **counts,
         "mode": "single-process" if cfg.runtime.single_process else "multiprocess",
         "live": cfg.source.live,
         "roles": roles,
@@ -234,7 +249,7 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
         log.error("writing the outputs to %s failed: %s", out_dir, exc)
         return EXIT_INTERNAL if code == EXIT_OK else code
     msg = (f"online3r: {summary['frames']} frames, {summary['keyframes']} keyframes, {summary['fps']:.2f} frames/s; "
-           f"{outcome.reason}; outputs in {out_dir}")
+           f"{reason}; outputs in {out_dir}")
     print(msg, flush=True)
     log.info("%s", msg)
     if "ate_rmse" in summary:
@@ -249,4 +264,15 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
     return code
 
 
-__all__ = ["BadInput", "OutputError", "choose_roles", "resolve_inputs", "run"]
+def frame_counts(rec: Any) -> dict[str, int | None]:
+    """``frames_sent`` (by ingestion), ``frames_received`` (by the tracker) and ``frames_dropped`` (live mode) of a
+    run, from the EndOfStream the tracker forwarded, else from the workers' Finished summaries (None: unknown)."""
+    end = rec.end_of_stream
+    ingest, tracker = rec.finished.get("ingest") or {}, rec.finished.get("tracker") or {}
+    sent = end.n_frames if end is not None else ingest.get("sent")
+    received = end.n_received if end is not None and end.n_received >= 0 else tracker.get("received")
+    dropped = end.n_dropped if end is not None else ingest.get("dropped")
+    return {"frames_sent": sent, "frames_received": received, "frames_dropped": dropped}
+
+
+__all__ = ["BadInput", "OutputError", "choose_roles", "frame_counts", "resolve_inputs", "run"]

@@ -11,7 +11,9 @@ Sequence of a run (``run_multiprocess``):
 4. monitor: record bus messages, show progress, watch process sentinels and heartbeats. The tracker forwards
    ``EndOfStream`` on the bus at the end of the input. A dead tuner or viewer is a warning (tracking goes on with the
    last prompt); a dead tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
-   exit code 130;
+   exit code 130. A pipeline that makes no progress (the tracker waiting for frames for ``stall_timeout_s`` while
+   ingestion is blocked on a full queue, waits for the end acknowledgement, or has exited) is a stall: the app logs
+   which process waits for what (the heartbeats' ``busy``) and stops the run with exit code 1;
 5. stop: ``Shutdown`` (``drain=True`` at the normal end, so the backend finishes its queue), wait for each worker's
    ``Finished`` and exit (``stop_timeout_s``), then terminate whatever is left.
 """
@@ -38,6 +40,9 @@ from app.lifecycle import (
 from app.progress import Progress
 from app.recorder import RunRecorder
 from ipc.schema import (
+    BUSY_BLOCKED,
+    BUSY_WAITING_FOR_END_ACK,
+    BUSY_WAITING_FOR_FRAMES,
     Control,
     EndOfStream,
     Finished,
@@ -47,6 +52,7 @@ from ipc.schema import (
     Shutdown,
     TrackingState,
     WorkerError,
+    busy_state,
 )
 from ipc.transport import Broker, BusClient, Endpoints
 from ipc.worker_link import WorkerSpec
@@ -70,6 +76,12 @@ class Worker:
     """monotonic time of the last message from it."""
     dead_reported: bool = False
     """Its death was handled."""
+    busy: str = ""
+    """``busy`` of its newest Heartbeat (what it does; ``ipc.schema.BUSY_*``)."""
+    busy_since: float = field(default_factory=time.monotonic)
+    """monotonic time its heartbeats first reported the current state (:func:`ipc.schema.busy_state` of ``busy``)."""
+    last_beat: float = 0.0
+    """monotonic time of its newest Heartbeat (0: none yet)."""
 
 
 @dataclass
@@ -156,9 +168,14 @@ def _context(modules: list[str]) -> Any:
 def _note(rec: RunRecorder, workers: dict[str, Worker], msg: Any) -> None:
     role = getattr(msg, "role", None)
     if role in workers:
-        workers[role].last_heard = time.monotonic()
+        w = workers[role]
+        w.last_heard = time.monotonic()
         if isinstance(msg, Finished):
-            workers[role].finished = True
+            w.finished = True
+        elif isinstance(msg, Heartbeat):
+            if busy_state(msg.busy) != busy_state(w.busy) or not w.last_beat:
+                w.busy_since = w.last_heard
+            w.busy, w.last_beat = msg.busy, w.last_heard
     if not isinstance(msg, Heartbeat):
         rec.handle(msg)
 
@@ -268,6 +285,8 @@ def _wait_for_browser(bus: BusClient, workers: dict[str, Worker], rec: RunRecord
 def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, cfg: dict, *,
              expected_frames: int | None, live: bool) -> tuple[int, str]:
     timeout = float(cfg["runtime"]["worker_timeout_s"])
+    stall_s = float(cfg["runtime"].get("stall_timeout_s", 10.0))
+    beat_s = float(cfg["runtime"]["heartbeat_s"])
     progress = Progress(total=expected_frames, live=live)
     try:
         last_check = 0.0
@@ -296,6 +315,13 @@ def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop:
                 out = _dead(workers, rec)
                 if out is not None:
                     return out
+                stalled = _stalled(workers, now=now, stall_s=stall_s, beat_s=beat_s)
+                if stalled is not None:
+                    log.error("%s; stopping the run and writing the outputs so far", stalled)
+                    for w in workers.values():
+                        log.error("  %s: %s", w.role, _doing(w, now))
+                    rec.note_failure("pipeline", stalled, fatal=True)
+                    return EXIT_INTERNAL, stalled
                 for w in workers.values():
                     if w.dead_reported or w.finished or now - w.last_heard <= timeout:
                         continue
@@ -313,6 +339,38 @@ def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop:
                         rec.note_failure(w.role, what, fatal=False)
     finally:
         progress.close()
+
+
+def _stalled(workers: dict[str, Worker], *, now: float, stall_s: float, beat_s: float) -> str | None:
+    """Why the pipeline is stuck, or None: the tracker, alive and heartbeating, has been waiting for frames for
+    ``stall_s`` while ingestion cannot give it any (it has exited, or for as long it has been blocked on a full
+    queue or waiting for the end acknowledgement: both mean frames are in flight that the tracker never gets).
+    A paused or reading ingestion is not a stall, nor a silent tracker (the worker timeout handles that)."""
+    tr, ing = workers.get("tracker"), workers.get("ingest")
+    if tr is None or ing is None or tr.dead_reported or tr.finished:
+        return None
+    if busy_state(tr.busy) != BUSY_WAITING_FOR_FRAMES or now - tr.busy_since < stall_s:
+        return None
+    if now - tr.last_beat > max(4 * beat_s, 2.0):
+        return None
+    exited = ing.process is not None and ing.process.exitcode is not None
+    if exited:
+        waits = f"ingestion has exited (code {ing.process.exitcode}) without the tracker seeing the end of the stream"
+    elif busy_state(ing.busy) in (BUSY_BLOCKED, BUSY_WAITING_FOR_END_ACK) and now - ing.busy_since >= stall_s:
+        waits = f"ingestion is {ing.busy}"
+    else:
+        return None
+    return (f"the pipeline stalled: for {now - tr.busy_since:.0f} s the tracker has been {tr.busy} while {waits}; "
+            "nothing reaches the tracker")
+
+
+def _doing(w: Worker, now: float) -> str:
+    """One line for the log: what a worker last said it was doing."""
+    if w.process is not None and w.process.exitcode is not None:
+        return f"exited (code {w.process.exitcode})"
+    if not w.last_beat:
+        return "no heartbeat yet"
+    return f"{w.busy or 'busy'} (for {now - w.busy_since:.0f} s; last heartbeat {now - w.last_beat:.1f} s ago)"
 
 
 def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain: bool, reason: str,

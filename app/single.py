@@ -109,6 +109,8 @@ def run_single_process(cfg: dict, *, roles: list[str], keyframe_dir: str, stop: 
             if stop.requested:
                 code, reason = EXIT_INTERRUPTED, f"interrupted ({stop.signal_name})"
                 break
+            if isinstance(msg, FrameMsg):
+                ing.stats.sent += 1
             router.route(tracker.handle_frame(msg))
             router.settle(max_steps=max_settle_steps)
             if isinstance(msg, EndOfStream):

@@ -23,7 +23,16 @@ import cv2
 import numpy as np
 
 from geometry.camera import Intrinsics
-from ipc.schema import Control, EndOfStream, FrameMsg, Shutdown
+from ipc.schema import (
+    BUSY_BLOCKED,
+    BUSY_PAUSED,
+    BUSY_READING,
+    BUSY_WAITING_FOR_END_ACK,
+    Control,
+    EndOfStream,
+    FrameMsg,
+    Shutdown,
+)
 
 log = logging.getLogger("online3r.ingest")
 
@@ -184,7 +193,7 @@ def run_worker(spec: Any) -> int:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = spec.config
-    link = WorkerLink(spec, subscribe=[Control, Shutdown])
+    link = WorkerLink(spec, subscribe=[Control, Shutdown, EndOfStream])
     sender = FrameSender(spec.endpoints.frames, queue_size=int(cfg["runtime"]["queue_size"]))
     live = bool(cfg["source"].get("camera") is not None or cfg["source"].get("realtime"))
     try:
@@ -197,47 +206,12 @@ def run_worker(spec: Any) -> int:
     ing = Ingestor(source, image_size=int(cfg["model"]["image_size"]),
                    with_ground_truth=cfg["model"]["predictor"] == "oracle")
     code = 0
+    ack: EndOfStream | None = None
     try:
         if not link.handshake(info={"expected_frames": ing.expected_frames()}):
             return 0 if link.stopping else 1
-        paused = True
         period = 1.0 / _source_fps(source, cfg["source"].get("fps", 30.0)) if cfg["source"].get("realtime") else 0.0
-        t_start: float | None = None
-        for msg in ing.messages():
-            while True:  # control: pause / resume / shutdown
-                for m in link.poll(timeout_s=0.0 if not paused else 0.02):
-                    if isinstance(m, Control) and m.paused is not None:
-                        paused = m.paused
-                link.heartbeat(busy="paused" if paused else "reading")
-                if link.stopping or not paused:
-                    break
-            if link.stopping:
-                break
-            if isinstance(msg, FrameMsg) and period > 0:
-                if t_start is None:
-                    t_start = time.perf_counter()
-                delay = t_start + msg.index * period - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-            if isinstance(msg, EndOfStream):
-                msg = EndOfStream(n_frames=ing.stats.sent, n_dropped=ing.stats.dropped, error=msg.error)
-                while not sender.send(msg, timeout_s=0.2):
-                    if _stop_requested(link):
-                        break
-                break
-            if live:
-                if sender.send(_renumber(msg, ing.stats.sent), block=False):
-                    ing.stats.sent += 1
-                else:
-                    ing.stats.dropped += 1
-            else:
-                while not sender.send(_renumber(msg, ing.stats.sent), timeout_s=0.2):
-                    if _stop_requested(link):
-                        break
-                else:
-                    ing.stats.sent += 1
-            if link.stopping:
-                break
+        ack = stream(ing, sender, link, live=live, period_s=period)
     except Exception as exc:
         log.exception("ingestion failed")
         link.error(f"ingestion failed: {type(exc).__name__}: {exc}")
@@ -246,11 +220,80 @@ def run_worker(spec: Any) -> int:
         close = getattr(source, "close", None)
         if close is not None:
             close()
-        sender.close(linger_s=0 if link.stopping else 5)
+        sender.close(linger_s=0)  # after the tracker's acknowledgement nothing is in flight; else the run stops
         s = ing.stats
         link.finish(summary={"sent": s.sent, "dropped": s.dropped, "read_s": s.read_s, "resize_s": s.resize_s,
-                             "error": s.error, "pid": os.getpid()})
+                             "error": s.error, "end_acknowledged": ack is not None,
+                             "tracker_received": -1 if ack is None else ack.n_received, "pid": os.getpid()})
     return code
+
+
+def stream(ing: Ingestor, sender: Any, link: Any, *, live: bool, period_s: float = 0.0) -> EndOfStream | None:
+    """Feed every message of ``ing`` into ``sender`` (``ipc.transport.FrameSender``), then wait for the end.
+
+    ``link`` is the process's ``ipc.worker_link.WorkerLink`` subscribed to Control, Shutdown and EndOfStream. The
+    stream starts paused (the app's ``Control(paused=False)`` starts it). Replay (``live=False``) blocks while the
+    tracker's queue is full, so every frame is delivered; live drops a frame the queue cannot take and counts it.
+    ``period_s`` > 0 paces frames (``--realtime``). After the EndOfStream is queued the pipe stays open until the
+    tracker forwards the EndOfStream on the bus: that acknowledgement (returned, with ``n_received``) means every
+    frame arrived, however slow the tracker is; None when a Shutdown came first. Never closes ``sender``.
+    """
+    paused = True
+    t_start: float | None = None
+    for msg in ing.messages():
+        while True:  # control: pause / resume / shutdown
+            for m in link.poll(timeout_s=0.0 if not paused else 0.02):
+                if isinstance(m, Control) and m.paused is not None:
+                    paused = m.paused
+            link.heartbeat(busy=BUSY_PAUSED if paused else f"{BUSY_READING} (sent {ing.stats.sent} frames)")
+            if link.stopping or not paused:
+                break
+        if link.stopping:
+            return None
+        if isinstance(msg, FrameMsg) and period_s > 0:
+            if t_start is None:
+                t_start = time.perf_counter()
+            delay = t_start + msg.index * period_s - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        if isinstance(msg, EndOfStream):
+            end = EndOfStream(n_frames=ing.stats.sent, n_dropped=ing.stats.dropped, error=msg.error)
+            if not _send_blocking(sender, end, link, sent=ing.stats.sent):
+                return None
+            return _await_end_ack(link, sent=ing.stats.sent)
+        if live:
+            if sender.send(_renumber(msg, ing.stats.sent), block=False):
+                ing.stats.sent += 1
+            else:
+                ing.stats.dropped += 1
+        elif _send_blocking(sender, _renumber(msg, ing.stats.sent), link, sent=ing.stats.sent):
+            ing.stats.sent += 1
+        if link.stopping:
+            return None
+    return None  # messages() always ends with an EndOfStream
+
+
+def _send_blocking(sender: Any, msg: Any, link: Any, *, sent: int) -> bool:
+    """Queue ``msg``, waiting while the tracker's queue is full (heartbeating); False when a Shutdown came."""
+    while not sender.send(msg, timeout_s=0.2):
+        link.poll(timeout_s=0.0)
+        link.heartbeat(busy=f"{BUSY_BLOCKED} (sent {sent} frames)")
+        if link.stopping:
+            return False
+    return True
+
+
+def _await_end_ack(link: Any, *, sent: int) -> EndOfStream | None:
+    """Wait for the tracker's forwarded EndOfStream (heartbeating); None when a Shutdown came first."""
+    busy = f"{BUSY_WAITING_FOR_END_ACK} (sent {sent} frames and the end)"
+    while not link.stopping:
+        for m in link.poll(timeout_s=0.05):
+            if isinstance(m, EndOfStream) and m.n_received >= 0:
+                if m.n_received != sent:
+                    log.error("the tracker received %d of the %d frames sent", m.n_received, sent)
+                return m
+        link.heartbeat(busy=busy)
+    return None
 
 
 def _renumber(msg: FrameMsg, index: int) -> FrameMsg:
@@ -258,10 +301,3 @@ def _renumber(msg: FrameMsg, index: int) -> FrameMsg:
         return msg
     return FrameMsg(index=index, source_index=msg.source_index, timestamp=msg.timestamp, rgb=msg.rgb,
                     intrinsics=msg.intrinsics, depth=msg.depth, T_world_cam_gt=msg.T_world_cam_gt, t_read=msg.t_read)
-
-
-def _stop_requested(link: Any) -> bool:
-    link.poll(timeout_s=0.0)
-    link.heartbeat(busy="blocked")
-    return bool(link.stopping)
-

@@ -9,6 +9,7 @@ tracking, fusion, keyframe decisions) is done by a :class:`FrameTracker`, the fr
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import signal
 import time
@@ -19,6 +20,9 @@ import numpy as np
 
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
+    BUSY_END_OF_STREAM,
+    BUSY_TRACKING,
+    BUSY_WAITING_FOR_FRAMES,
     Control,
     EndOfStream,
     FrameMsg,
@@ -165,6 +169,8 @@ class TrackerNode:
         self.prompts_refused = 0
         """Prompt messages refused (stale, non-finite or of another shape)."""
         self.n_frames = 0
+        self.n_received = 0
+        """Frames received from ingestion (counted before tracking; forwarded in the EndOfStream)."""
         self.n_keyframes = 0
         self.n_reloc_requests = 0
         self.n_lost = 0
@@ -176,10 +182,14 @@ class TrackerNode:
     # ------------------------------------------------------------------------------------------------ frames
 
     def handle_frame(self, msg: FrameMsg | EndOfStream) -> list[Message]:
-        """Track one frame (or forward the end of the stream); returns the messages to publish."""
+        """Track one frame (or forward the end of the stream, with the count of frames received: the
+        acknowledgement ingestion waits for); returns the messages to publish."""
         if isinstance(msg, EndOfStream):
-            self.end = msg
-            return [msg]
+            self.end = dataclasses.replace(msg, n_received=self.n_received)
+            if not msg.error and self.n_received != msg.n_frames:
+                log.error("tracker: received %d frames, ingestion sent %d", self.n_received, msg.n_frames)
+            return [self.end]
+        self.n_received += 1
         out: list[Message] = []
         if self.n_frames == 0 and self.initial_prompt is not None:
             prompt, version = self.initial_prompt
@@ -303,7 +313,7 @@ class TrackerNode:
 
     def summary(self) -> dict[str, Any]:
         """Counts and per-stage seconds."""
-        s: dict[str, Any] = {"frames": self.n_frames, "keyframes": self.n_keyframes,
+        s: dict[str, Any] = {"frames": self.n_frames, "received": self.n_received, "keyframes": self.n_keyframes,
                              "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
                              "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
                              "prompts_refused": self.prompts_refused,
@@ -320,7 +330,11 @@ class TrackerNode:
 
 
 def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | None = None) -> int:
-    """Process loop: bind the frame pipe, handshake, then track frames and apply bus messages until Shutdown."""
+    """Process loop: bind the frame pipe, handshake, then track frames and apply bus messages until Shutdown.
+
+    Heartbeats say what the tracker does (``ipc.schema.BUSY_*``): ``tracking`` (published at once when frames come
+    again), ``waiting for frames`` once the queue has been empty for a heartbeat period, ``end of stream`` after it.
+    """
     from ipc.transport import FrameReceiver
     from ipc.worker_link import WorkerLink
 
@@ -330,6 +344,7 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
     try:
         if not link.handshake(info=info):
             return 0 if link.stopping else 1
+        state, idle_since = BUSY_TRACKING, time.monotonic()
         while not link.stopping:
             for m in link.poll(timeout_s=0.0):
                 if not isinstance(m, Shutdown):
@@ -339,11 +354,18 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
                 break
             frame = rx.recv(timeout_s=0.01) if node.end is None else None
             if frame is not None:
+                if state != BUSY_TRACKING:  # at once: the app must never take a long frame for an idle tracker
+                    state = BUSY_TRACKING
+                    link.heartbeat(busy=_tracker_busy(state, node), force=True)
                 for out in node.handle_frame(frame):
                     link.publish(out)
+                idle_since = time.monotonic()
             elif node.end is not None:
+                state = BUSY_END_OF_STREAM
                 time.sleep(0.01)
-            link.heartbeat(busy="tracking" if node.end is None else "done")
+            elif time.monotonic() - idle_since >= spec.heartbeat_s:
+                state = BUSY_WAITING_FOR_FRAMES
+            link.heartbeat(busy=_tracker_busy(state, node))
     except Exception as exc:
         log.exception("tracker failed")
         link.error(f"tracker failed: {type(exc).__name__}: {exc}")
@@ -354,6 +376,13 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
         node.close()
         link.finish(summary=summary)
     return code
+
+
+def _tracker_busy(state: str, node: TrackerNode) -> str:
+    """The tracker's ``Heartbeat.busy``: its state and the frame counts."""
+    if state == BUSY_END_OF_STREAM and node.end is not None:
+        return f"{state} (received {node.n_received} of {node.end.n_frames} frames)"
+    return f"{state} (received {node.n_received} frames)"
 
 
 def _prompt_version(prompt: np.ndarray, version: int) -> Any:

@@ -33,6 +33,9 @@ WorkerError         any worker -> app                        bus; an error the w
 Finished            each worker -> app                       bus; last message of a worker, with its summary
 FrameMsg            ingestion -> tracker                     frames pipe; one decoded, resized frame
 EndOfStream         ingestion -> tracker                     frames pipe; the source is exhausted (or broken)
+                    tracker -> app, ingestion                bus; forwarded with ``n_received``: the tracker has
+                                                             every frame sent, so ingestion may close its end of
+                                                             the pipe (it waits for this, never for a timeout)
 TrackingState       tracker -> app, viewer                   bus; one per processed frame
 KeyframeAdded       tracker -> backend, tuner, viewer, app   bus; a new keyframe (also in the keyframe buffer)
 KeyframeUpdated     tracker -> viewer                        bus; a keyframe's fused pointmap changed
@@ -59,7 +62,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Bumped whenever a message's fields or meaning change; peers with another version are refused."""
 
 _COPY_BELOW = 65536
@@ -156,7 +159,30 @@ class Heartbeat(Message):
     seq: int
     """Counter, starts at 0."""
     busy: str = ""
-    """What the worker is doing (free text, e.g. ``tracking``, ``idle``)."""
+    """What the worker is doing: a state, optionally followed by `` (details)``; the app's stall check reads the
+    state (:func:`busy_state`) of the tracker and ingestion, which use the ``BUSY_*`` states below."""
+
+
+BUSY_WAITING_FOR_FRAMES = "waiting for frames"
+"""Tracker: its frame queue has been empty for at least one heartbeat period (idle, waiting for input)."""
+BUSY_TRACKING = "tracking"
+"""Tracker: processing frames (published at once when the tracker leaves ``waiting for frames``)."""
+BUSY_END_OF_STREAM = "end of stream"
+"""Tracker: the end of the stream arrived and was forwarded; waiting for the app's Shutdown."""
+BUSY_PAUSED = "paused"
+"""Ingestion: held by a ``Control(paused=True)`` (or before the app's go)."""
+BUSY_READING = "reading"
+"""Ingestion: reading and resizing the next frame."""
+BUSY_BLOCKED = "blocked on a full frame queue"
+"""Ingestion (replay): the tracker's queue is full; it waits until the tracker takes a frame."""
+BUSY_WAITING_FOR_END_ACK = "waiting for the tracker to acknowledge the end of stream"
+"""Ingestion: every frame and the EndOfStream are queued; it keeps its end of the pipe open until the tracker
+forwards the EndOfStream on the bus (or a Shutdown comes), so no frame is lost however slow the tracker is."""
+
+
+def busy_state(busy: str) -> str:
+    """The state part of a ``Heartbeat.busy`` string (what precedes `` (``)."""
+    return busy.split(" (", 1)[0]
 
 
 @message("control")
@@ -246,6 +272,9 @@ class EndOfStream(Message):
     """Frames dropped because the tracker lagged (live mode only)."""
     error: str = ""
     """Empty when the source ended normally; else a one-line description."""
+    n_received: int = -1
+    """Frames the tracker received before this message: set by the tracker when it forwards the message on the bus
+    (its acknowledgement of the end); -1 on the frame pipe. A replay with ``n_received != n_frames`` lost frames."""
 
 
 # --------------------------------------------------------------------------------------------------- tracker

@@ -168,7 +168,8 @@ def tuning_config_from_run(config: dict) -> TuningConfig:
     """The tuner's config from the run config's ``tuning`` section (its fields that ``TuningConfig`` knows)."""
     section = dict(config.get("tuning") or {})
     known = set(TuningConfig.__dataclass_fields__)
-    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items() if k in known}
+    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items()
+              if k in known and v is not None}  # mode None: not resolved yet (app.run resolves it), the default
     return TuningConfig(**kwargs)
 
 

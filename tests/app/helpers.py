@@ -15,11 +15,12 @@ HERE = Path(__file__).resolve().parent
 DOUBLES = {"tracker": "tests.app.app_doubles", "backend": "tests.app.app_doubles", "tuner": "tests.app.app_doubles"}
 
 
-def write_config(path: Path, *, modules: dict | None = None, **runtime) -> Path:
-    """A YAML run config selecting the test-double worker modules."""
+def write_config(path: Path, *, modules: dict | None = None, tuning: str = "full", **runtime) -> Path:
+    """A YAML run config selecting the test-double worker modules (tuning ``full`` so that the tuner double runs
+    with the oracle predictor too, whose default is off)."""
     rt = {"worker_modules": DOUBLES if modules is None else modules, "startup_timeout_s": 120.0,
           "stop_timeout_s": 30.0, **runtime}
-    path.write_text(yaml.safe_dump({"runtime": rt, "model": {"image_size": 224}}))
+    path.write_text(yaml.safe_dump({"runtime": rt, "model": {"image_size": 224}, "tuning": {"mode": tuning}}))
     return path
 
 

@@ -11,8 +11,9 @@ from app.config import ConfigError, RunConfig, config_from_dict, load_config, sa
 def test_defaults():
     cfg = RunConfig()
     assert cfg.viewer.enabled and cfg.viewer.host == "127.0.0.1"
-    assert cfg.tuning.mode == "full" and cfg.output.out is None and cfg.runtime.bus == "ipc"
+    assert cfg.tuning.mode is None and cfg.output.out is None and cfg.runtime.bus == "ipc"
     assert cfg.runtime.bus_host == "127.0.0.1"
+    assert cfg.runtime.stall_timeout_s == 10.0
 
 
 def test_yaml_round_trip(tmp_path):

@@ -17,9 +17,11 @@ N_FRAMES = 6
 
 
 def _config(path, **runtime):
-    """Real worker modules, the demo's native size, a short tuning schedule (2 iterations per keyframe)."""
+    """Real worker modules, the demo's native size, tuning on (the oracle's default is off) with a short schedule (2
+    iterations per keyframe)."""
     rt = {"startup_timeout_s": 120.0, "stop_timeout_s": 60.0, **runtime}
-    path.write_text(yaml.safe_dump({"runtime": rt, "tuning": {"iters_per_keyframe": 2, "backlog": "fifo"}}))
+    path.write_text(yaml.safe_dump({"runtime": rt, "tuning": {"mode": "full", "iters_per_keyframe": 2,
+                                                                      "backlog": "fifo"}}))
     return path
 
 

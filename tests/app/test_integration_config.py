@@ -80,8 +80,30 @@ def test_demo_uses_the_oracle_until_the_network_tracks(tmp_path, monkeypatch):
     notes = resolve_inputs(cfg)
     assert cfg.model.predictor == "oracle" and any("not trained well enough" in n for n in notes)
     assert cfg.model.image_size == 0 and cfg.source.dataset == str(tmp_path)
+    # the oracle and no --tuning: tuning off, said in the notes; the tuner is not started
+    assert cfg.tuning.mode == "off" and any("tuning is off by default with the oracle" in n for n in notes)
+    roles, _ = choose_roles(cfg)
+    assert "tuner" not in roles
+    # an explicit --tuning wins
+    cfg = config_from_dict({"source": {"demo": True}, "tuning": {"mode": "full"}})
+    notes = resolve_inputs(cfg)
+    assert cfg.tuning.mode == "full" and not any("tuning is off" in n for n in notes)
     roles, notes = choose_roles(cfg)
     assert "tuner" in roles and any("oracle tracker itself does not use the prompt" in n for n in notes)
+
+
+@pytest.mark.parametrize("predictor,tuning,expected", [
+    ("oracle", None, "off"), ("oracle", "local", "local"), ("network", None, "full"), ("network", "off", "off"),
+])
+def test_default_tuning_follows_the_predictor(tmp_path, predictor, tuning, expected):
+    data = {"source": {"dataset": str(tmp_path)}, "model": {"predictor": predictor}}
+    if tuning is not None:
+        data["tuning"] = {"mode": tuning}
+    cfg = config_from_dict(data)
+    if predictor == "network":
+        cfg.model.checkpoint = str(demo.DEMO_CHECKPOINT)
+    resolve_inputs(cfg)
+    assert cfg.tuning.mode == expected
 
 
 def test_image_size_default_and_native_plan(tmp_path):
