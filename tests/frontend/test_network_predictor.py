@@ -5,13 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+import model  # part of this project: an import failure must fail the suite, not skip these tests
 from frontend.errors import FrontendError
 from frontend.keyframes import Frame
 from frontend.network import NetworkPredictor
 from frontend.predictor import Predictor
 from frontend.tracker import Tracker
-
-model = pytest.importorskip("model")
 
 
 @pytest.fixture(scope="module")

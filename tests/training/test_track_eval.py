@@ -6,7 +6,7 @@ import torch
 from model.network import MASt3R
 from training.cli import DEMO_SEQUENCE, main
 from training.presets import train_preset
-from training.track_eval import NetworkPredictor, track_sequence
+from training.track_eval import NetworkPredictor, oracle_predictor, track_sequence
 
 
 def test_oracle_tracks_the_bundled_demo_sequence(capsys, tmp_path):
@@ -21,9 +21,15 @@ def test_oracle_tracks_the_bundled_demo_sequence(capsys, tmp_path):
 def test_network_predictor_follows_the_frontend_protocol():
     torch.manual_seed(0)
     net = MASt3R(train_preset("demo-tiny"))
-    res = track_sequence(NetworkPredictor(net), DEMO_SEQUENCE, max_frames=2)
-    assert res.frames >= 1 and res.tracked >= 1 and res.keyframes >= 1
-    assert math.isnan(res.ate_rmse) or res.ate_rmse >= 0
+    res = track_sequence(NetworkPredictor(net), DEMO_SEQUENCE, max_frames=4)
+    # an untrained network through the frontend's predictor protocol: the first frame starts the map (one
+    # keyframe, one pose), the tracker's match gate refuses the second, which ends the run (frames after a failure
+    # are not tracked), and with fewer than 3 poses the ATE is undefined (NaN), not made up
+    assert (res.frames, res.tracked, res.keyframes) == (2, 1, 1)
+    assert math.isnan(res.ate_rmse) and math.isnan(res.ate_pct) and res.length == 0.0
+    # the same protocol with exact pointmaps tracks every frame to millimetres
+    oracle = track_sequence(oracle_predictor(DEMO_SEQUENCE), DEMO_SEQUENCE, max_frames=4)
+    assert (oracle.frames, oracle.tracked) == (4, 4) and oracle.ate_rmse < 0.01
 
 
 def test_track_command_rejects_bad_input(tmp_path, capsys):

@@ -53,10 +53,13 @@ def test_predictor_uses_the_prompt_and_drops_stale_features(net: model.MASt3R, k
 def test_tracking_run_reports_a_lost_untrained_network_without_failing(net: model.MASt3R, kitchen) -> None:  # noqa: ANN001
     frames, K = kitchen
     res = track_with_tuning(net, frames, config=TuningConfig(iters_per_keyframe=1), intrinsics=K)
-    assert res.frames >= 1 and res.tracked >= 1 and res.keyframes >= 1 and res.mode == "full"
-    if res.tracked < 3:  # random weights rarely track; the metrics are then undefined, not made up
-        assert math.isnan(res.ate_rmse) and math.isnan(res.accuracy)
-    assert res.tuning and res.tuning[0]["skipped"] == "first keyframe"
+    # random weights: the first frame starts the map (one keyframe), the second is lost and ends the run
+    assert (res.frames, res.tracked, res.keyframes, res.mode) == (2, 1, 1, "full")
+    # with fewer than 3 tracked frames the metrics are undefined, reported as NaN, never made up
+    assert math.isnan(res.ate_rmse) and math.isnan(res.accuracy)
+    # the only keyframe is the first one: nothing to tune on, no prompt published
+    assert [t["skipped"] for t in res.tuning] == ["first keyframe"] and res.prompt_version == 0
+    assert not any(t["published"] for t in res.tuning)
 
 
 class _OracleWithPrompt:
