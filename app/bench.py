@@ -183,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("suite", choices=sorted(SUITES), help="benchmark: tum (fr1), 7scenes, nrgbd")
     p.add_argument("root", type=Path, help="folder holding the benchmark as its official download unpacks")
     p.add_argument("--calibrated", action="store_true", help="use the datasets' intrinsics (calibrated mode)")
-    p.add_argument("--tuning", choices=TUNING_MODES, default=None, help="prompt tuning mode (default full)")
+    p.add_argument("--tuning", choices=TUNING_MODES, default=None,
+                   help="prompt tuning mode (default full; off with the oracle predictor)")
     p.add_argument("--checkpoint", help="MASt3R checkpoint (default: the bundled demo network)")
     p.add_argument("--predictor", choices=("network", "oracle"), default=None, help="network (default) or oracle")
     p.add_argument("--device", default=None, help="torch device (default auto)")

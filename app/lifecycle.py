@@ -1,8 +1,8 @@
 """Process lifecycle pieces shared by both run modes: exit codes, logging, signals, worker modules, the child entry.
 
-Exit codes (``online3r-app``, ``online3r-bench``): ``0`` ok; ``1`` internal error (a bug, or the tracker / backend /
-ingestion died); ``2`` bad input (missing file, bad checkpoint, unwritable ``--out``, port in use, bad flag);
-``130`` interrupted (Ctrl-C or SIGTERM; the outputs are still written).
+Exit codes (``online3r-app``, ``online3r-bench``): ``0`` ok; ``1`` internal error (a bug, the tracker / backend /
+ingestion died, the pipeline stalled, or a replay lost frames); ``2`` bad input (missing file, bad checkpoint,
+unwritable ``--out``, port in use, bad flag); ``130`` interrupted (Ctrl-C or SIGTERM; the outputs are still written).
 """
 
 from __future__ import annotations
