@@ -69,3 +69,15 @@ def test_end_of_stream_never_acknowledged_is_a_stall_exit_1(tmp_path, kitchen, c
                      log), log[-3000:]
     waited = (_log_time(log, "the pipeline stalled") - _log_time(log, "stall double: swallowed")).total_seconds()
     assert STALL_S <= waited < 30.0, waited
+
+
+def test_replay_that_lost_a_frame_is_an_internal_error_with_outputs(tmp_path, kitchen, capfd):
+    code, out, _ = _run(tmp_path, kitchen, "tests.app.stall_doubles_lose")
+    err = capfd.readouterr().err
+    assert code == 1, err
+    s = summary(out)
+    assert s["exit_code"] == 1 and s["end_reason"] == f"frames lost: ingestion sent {N_FRAMES} frame(s), the " \
+        f"tracker received {N_FRAMES - 1}"
+    assert (s["frames_sent"], s["frames_received"]) == (N_FRAMES, N_FRAMES - 1)
+    assert s["frames"] == N_FRAMES - 1 and len(tum_lines(out / "trajectory.txt")) == N_FRAMES - 1
+    assert (out / "map.ply").exists() and "frames lost" in err and "Traceback" not in err
