@@ -251,9 +251,10 @@ def run_node(spec: WorkerSpec, node: Node, *, info: dict[str, Any] | None = None
                 _publish_all(link, node.handle(msg))
             if link.stopping:
                 break
-            if not msgs and not _publish_all(link, node.step()):
+            worked = bool(msgs) or _publish_all(link, node.step())
+            if not worked:
                 time.sleep(idle_sleep_s)
-            link.heartbeat()
+            link.heartbeat(busy="working" if worked else "idle (waiting for messages)")
     except Exception as exc:  # reported to the app, which decides what the run does
         log.exception("%s failed", spec.role)
         code = 1

@@ -15,12 +15,15 @@ HERE = Path(__file__).resolve().parent
 DOUBLES = {"tracker": "tests.app.app_doubles", "backend": "tests.app.app_doubles", "tuner": "tests.app.app_doubles"}
 
 
-def write_config(path: Path, *, modules: dict | None = None, tuning: str = "full", **runtime) -> Path:
+def write_config(path: Path, *, modules: dict | None = None, tuning: str | None = "full", **runtime) -> Path:
     """A YAML run config selecting the test-double worker modules (tuning ``full`` so that the tuner double runs
-    with the oracle predictor too, whose default is off)."""
+    with the oracle predictor too, whose default is off; None leaves the mode to its default)."""
     rt = {"worker_modules": DOUBLES if modules is None else modules, "startup_timeout_s": 120.0,
           "stop_timeout_s": 30.0, **runtime}
-    path.write_text(yaml.safe_dump({"runtime": rt, "model": {"image_size": 224}, "tuning": {"mode": tuning}}))
+    data = {"runtime": rt, "model": {"image_size": 224}}
+    if tuning is not None:
+        data["tuning"] = {"mode": tuning}
+    path.write_text(yaml.safe_dump(data))
     return path
 
 
