@@ -32,6 +32,7 @@ def _check(out, err):
     assert any("tuning is off by default with the oracle predictor" in ln for ln in head), head
     assert err.count("not trained well enough") <= 1  # the demo's note, printed once
     assert s["ate_rmse"] < max(0.01 * s["trajectory_length"], 0.005)
+    return s
 
 
 @pytest.mark.slow
@@ -62,5 +63,5 @@ def test_full_demo_ends_by_itself_with_every_frame(tmp_path, capfd):
     code = run_app([*base, "--out", str(out), "--config", str(cfg)])
     err = capfd.readouterr().err
     assert code == 0, err
-    s = _check(out, err) or summary(out)
+    s = _check(out, err)
     assert s["stage_seconds"]["tracker_total"] >= 0.3 * N_DEMO * 0.99  # the delay really was in the tracker
