@@ -30,7 +30,7 @@ def _check(out, err):
     assert s["predictor"] == "oracle" and s["tuning_mode"] == "off" and "tuner" not in s["roles"]
     head = err.strip().splitlines()[:3]
     assert any("tuning is off by default with the oracle predictor" in ln for ln in head), head
-    assert err.count("not trained well enough") <= 1  # the demo's note, printed once
+    assert err.count("not trained well enough") == 1  # the demo's note, printed once
     assert s["ate_rmse"] < max(0.01 * s["trajectory_length"], 0.005)
     return s
 
