@@ -36,7 +36,7 @@ from model.run_config import PREDICTORS, ModelConfig
 from tuner.config import TuningConfig
 from viewer.config import ViewerConfig
 
-TUNING_MODES = ("off", "local", "global", "full")
+TUNING_MODES = ("auto", "off", "local", "global", "full")
 
 DERIVED = {"frontend.use_calib": "calibrated", "backend.solver.use_calib": "calibrated"}
 """Leaves that follow another setting (``RunConfig.validate`` sets them) and cannot be set themselves."""

@@ -245,6 +245,10 @@ class RuntimeConfig:
     """How long the workers may take to become ready (loading the network included)."""
     stop_timeout_s: float = 60.0
     """How long the workers may take to finish after the end of the stream (or an interrupt)."""
+    stall_timeout_s: float = 10.0
+    """A pipeline that makes no progress for this long is stuck and the run stops with exit code 1 (outputs
+    written): the tracker alive and waiting for frames while ingestion has exited, is blocked on a full queue or
+    waits for the end acknowledgement. The log names which process waits for what."""
     remote_roles: list[str] = field(default_factory=list)
     """Roles (``tuner``, ``viewer``) not started here but joined from another machine with ``python -m app.remote``
     (needs ``bus: tcp``); the app waits for them in the handshake."""
@@ -269,7 +273,7 @@ class RuntimeConfig:
             raise ConfigError(f"runtime.bus_port must be in 1..65534 (--bus-port), got {self.bus_port}")
         if self.queue_size < 1:
             raise ConfigError(f"runtime.queue_size must be >= 1, got {self.queue_size}")
-        for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s"):
+        for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s", "stall_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"runtime.{name} must be > 0, got {getattr(self, name)}")
         for role in THREAD_ROLES:

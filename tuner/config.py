@@ -11,8 +11,10 @@ import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
-TuningMode = Literal["off", "local", "global", "full"]
-"""``off``: never tune; ``local``: Eq. 4 only; ``global``: Eq. 5 only; ``full``: λ·Eq. 4 + (1-λ)·Eq. 5."""
+TuningMode = Literal["auto", "off", "local", "global", "full"]
+"""``off``: never tune; ``local``: Eq. 4 only; ``global``: Eq. 5 only; ``full``: λ·Eq. 4 + (1-λ)·Eq. 5; ``auto``:
+``full``, except that the app turns it into ``off`` for a run with the oracle predictor (whose tracker never uses
+the prompt, so tuning would only burn CPU). Inside the tuner ``auto`` is ``full``."""
 
 Reduction = Literal["mean", "sum"]
 """How the per-pixel L1 distances of one pointmap pair are reduced: ``sum`` is Eq. 4/5 literally (Σ_z ‖·‖₁);
@@ -32,8 +34,9 @@ class TunerError(ValueError):
 class TuningConfig:
     """Everything that decides what the tuner computes. Pass it down explicitly; there is no global config."""
 
-    mode: TuningMode = "full"
-    """Which consistency losses drive the prompt: off | local | global | full."""
+    mode: TuningMode = "auto"
+    """Which consistency losses drive the prompt: auto | off | local | global | full (``auto``: see
+    ``TuningMode``; a mode given explicitly always wins)."""
     lam: float = 0.5
     """λ in L_total = λ·L_local + (1-λ)·L_global (Eq. 6). Only used in mode ``full``."""
     lr: float = 1e-4
@@ -75,8 +78,8 @@ class TuningConfig:
     """Seed of the tuner's own random generator (sampling of h1, h2); runs are reproducible for a given seed."""
 
     def __post_init__(self) -> None:
-        if self.mode not in ("off", "local", "global", "full"):
-            raise TunerError(f"tuning mode must be one of off|local|global|full, got {self.mode!r}")
+        if self.mode not in ("auto", "off", "local", "global", "full"):
+            raise TunerError(f"tuning mode must be one of auto|off|local|global|full, got {self.mode!r}")
         if not 0.0 <= self.lam <= 1.0:
             raise TunerError(f"lam must lie in [0, 1], got {self.lam}")
         if not (self.lr > 0.0 and math.isfinite(self.lr)):
@@ -103,19 +106,24 @@ class TuningConfig:
             raise TunerError(f"max_grad_norm must be > 0, got {self.max_grad_norm}")
 
     @property
+    def effective_mode(self) -> str:
+        """The mode the tuner runs (``auto`` is ``full`` here; the app turns it into ``off`` for oracle runs)."""
+        return "full" if self.mode == "auto" else self.mode
+
+    @property
     def uses_local(self) -> bool:
         """True when the local loss (Eq. 4) enters the objective."""
-        return self.mode in ("local", "full")
+        return self.mode in ("local", "full", "auto")
 
     @property
     def uses_global(self) -> bool:
         """True when the global loss (Eq. 5) enters the objective."""
-        return self.mode in ("global", "full")
+        return self.mode in ("global", "full", "auto")
 
     @property
     def weights(self) -> tuple[float, float]:
         """(w_local, w_global) of the total loss for this mode: (λ, 1-λ) in ``full``, (1, 0) / (0, 1) otherwise."""
-        if self.mode == "full":
+        if self.mode in ("full", "auto"):
             return self.lam, 1.0 - self.lam
         if self.mode == "local":
             return 1.0, 0.0

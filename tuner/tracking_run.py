@@ -228,7 +228,7 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
         if intrinsics is not None:
             acc = _map_accuracy(tracker, frames[:n], intrinsics, conf_threshold=conf_threshold,
                                 threshold=accuracy_threshold, max_points=max_map_points, seed=seed)
-    return TunedTrackingResult(mode=config.mode, frames=n, tracked=len(ids), keyframes=len(tracker.keyframes),
+    return TunedTrackingResult(mode=config.effective_mode, frames=n, tracked=len(ids), keyframes=len(tracker.keyframes),
                                ate_rmse=float(ate), accuracy=float(acc), prompt_version=state.current.version,
                                tracking_s=t_track, tuning_s=t_tune, tuning=[s.as_dict() for s in tuner.history])
 

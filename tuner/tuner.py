@@ -251,7 +251,7 @@ class PromptTuner:
         elif self._order.index(kf_id) == 0:
             stats.skipped = "first keyframe"
         elif not self._usable(sample):
-            stats.skipped = f"no {cfg.mode} term available yet"
+            stats.skipped = f"no {cfg.effective_mode} term available yet"
         if not stats.skipped:
             for it in range(cfg.iters_per_keyframe):
                 if it > 0 and cfg.resample_per_iter:

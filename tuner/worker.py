@@ -46,7 +46,8 @@ class TunerNode:
         self._buffer: Any = None
         self.n_steps = 0
         self.n_published = 0
-        self.info: dict[str, Any] = {"tuning": tuner.config.mode, "prompt_shape": list(tuner.latest.prompt.shape)}
+        self.info: dict[str, Any] = {"tuning": tuner.config.effective_mode,
+                                     "prompt_shape": list(tuner.latest.prompt.shape)}
 
     # --------------------------------------------------------------------------------------------- buffer
     def _buf(self) -> Any:
@@ -122,7 +123,7 @@ class TunerNode:
         """Counts, losses per keyframe, prompt version and norm, step times, backlog drops."""
         hist = self.tuner.history
         times = [s.step_time_s for s in hist if not s.skipped]
-        return {"mode": self.tuner.config.mode, "steps": self.n_steps, "published": self.n_published,
+        return {"mode": self.tuner.config.effective_mode, "steps": self.n_steps, "published": self.n_published,
                 "version": self.tuner.version, "prompt_norm": self.tuner.latest.norm,
                 "dropped_keyframes": self.tuner.dropped_total,
                 "discarded_iterations": sum(s.discarded for s in hist),

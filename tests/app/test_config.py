@@ -13,8 +13,9 @@ from app.config import ConfigError, RunConfig, config_from_dict, load_config, sa
 def test_defaults():
     cfg = RunConfig()
     assert cfg.viewer.enabled and cfg.viewer.host == "127.0.0.1"
-    assert cfg.tuning.mode == "full" and cfg.output.out is None and cfg.runtime.bus == "ipc"
+    assert cfg.tuning.mode == "auto" and cfg.output.out is None and cfg.runtime.bus == "ipc"
     assert cfg.runtime.bus_host == "127.0.0.1"
+    assert cfg.runtime.stall_timeout_s == 10.0
 
 
 def test_yaml_round_trip(tmp_path):
@@ -43,7 +44,7 @@ def test_unknown_and_mistyped_keys_are_errors(tmp_path):
 @pytest.mark.parametrize("data,needle", [
     ({}, "exactly one input"),
     ({"source": {"video": "a", "camera": 0}}, "exactly one input"),
-    ({"source": {"video": "a"}, "tuning": {"mode": "x"}}, "'tuning.mode' must be 'off' or"),
+    ({"source": {"video": "a"}, "tuning": {"mode": "x"}}, "'tuning.mode' must be 'auto' or"),
     ({"source": {"video": "a"}, "runtime": {"remote_roles": ["tuner"]}}, "tcp bus"),
     ({"source": {"video": "a"}, "runtime": {"remote_roles": ["backend"]}}, "tuner and"),
     ({"source": {"video": "a"}, "model": {"image_size": 300}}, "model.image_size: .*224 or 512"),

@@ -9,8 +9,8 @@ from tuner.config import TunerError, TuningConfig
 
 def test_defaults_follow_the_paper() -> None:
     cfg = TuningConfig()
-    assert (cfg.mode, cfg.lam, cfg.lr, cfg.n_tokens, cfg.iters_per_keyframe) == ("full", 0.5, 1e-4, 32, 32)
-    assert cfg.weights == (0.5, 0.5)
+    assert (cfg.mode, cfg.lam, cfg.lr, cfg.n_tokens, cfg.iters_per_keyframe) == ("auto", 0.5, 1e-4, 32, 32)
+    assert cfg.weights == (0.5, 0.5) and cfg.uses_local and cfg.uses_global  # auto = full inside the tuner
 
 
 @pytest.mark.parametrize(("mode", "weights", "local", "glob"), [

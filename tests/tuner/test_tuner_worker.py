@@ -117,7 +117,7 @@ def test_bad_inputs() -> None:
     assert cfg.mode == "local" and cfg.iters_per_keyframe == 8 and cfg.betas == (0.8, 0.9)
     with pytest.raises(ConfigError, match="unknown config key 'tuning.unknown'"):  # refused, as everywhere
         from_plain(TuningConfig, {"unknown": 1}, path="tuning")
-    with pytest.raises(ConfigError, match="'tuning.mode' must be 'off' or"):
+    with pytest.raises(ConfigError, match="'tuning.mode' must be 'auto' or"):
         from_plain(TuningConfig, {"mode": "sometimes"}, path="tuning")
     with pytest.raises(ConfigError, match="tuning.lam: lam must lie in"):
         from_plain(TuningConfig, {"lam": 2.0}, path="tuning")
