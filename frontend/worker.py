@@ -571,12 +571,13 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
     if m.predictor == "network":
         from frontend.network import load_network
 
-        network = load_network(m)
+        network = load_network(m, n_tokens=config.tuning.n_tokens)  # the tuner's prompt shape
         net, prompt, version = network
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
     fft = FrontendFrameTracker(model=m, frontend=config.frontend, network=network)
     info["config"] = report(config, "model", "runtime", frontend=fft.frontend)
+    info["prompt_tokens"] = int(info["initial_prompt"][0].shape[1]) if "initial_prompt" in info else None
     return fft, info
 
 

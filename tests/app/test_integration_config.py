@@ -159,3 +159,21 @@ def test_prompt_swap_drops_the_network_feature_cache():
     fft.set_prompt(new, 3)
     assert len(inner._cache) == 0 and inner.prompt_version == 3
     assert torch.equal(inner.prompt, torch.from_numpy(new))
+
+
+def test_tracker_starts_from_the_tuners_prompt_shape():
+    """``tuning.n_tokens`` sets the tracker's zero prompt too (before, the tracker always made 32 tokens and then
+    refused every prompt of a tuner configured otherwise as 'of another shape')."""
+    if demo.demo_checkpoint() is None:
+        pytest.skip("bundled demo network not installed")
+    from dataclasses import replace
+
+    from app.config import RunConfig
+    from frontend.worker import build_frame_tracker
+
+    cfg = RunConfig()
+    cfg.model = ModelConfig(predictor="network", checkpoint=str(demo.demo_checkpoint()), device="cpu")
+    cfg.tuning = replace(cfg.tuning, n_tokens=4)
+    _, info = build_frame_tracker(cfg)
+    prompt, version = info["initial_prompt"]
+    assert prompt.shape[1] == 4 and version == 0 and info["prompt_tokens"] == 4
