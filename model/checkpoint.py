@@ -66,17 +66,13 @@ def _read_official(path: Path, head: bytes) -> tuple[MASt3RConfig, dict[str, Ten
             what = match.group(1) if match else "a Python object"
             raise CheckpointError(f"{path} is not a safe checkpoint: a weights-only load refused it because it "
                                   f"contains {what}; only tensors and argparse.Namespace are allowed") from None
-        if isinstance(exc, pickle.UnpicklingError) and "Weights only load failed" in text:
-            # torch's weights-only unpickler blocks a GLOBAL of a module such as os / posix / builtins: the pickle
+        match = re.search(r"GLOBAL (\S+)", text)
+        if isinstance(exc, pickle.UnpicklingError) and "Weights only load failed" in text and match:
+            # torch's weights-only unpickler blocked a GLOBAL of a module such as os / posix / builtins: the pickle
             # would call that function on load, i.e. run code
-            match = re.search(r"GLOBAL (\S+)", text)
-            if match:
-                raise CheckpointError(f"{path} was refused: loading it would execute code (it calls "
-                                      f"{match.group(1)}); a checkpoint holds only tensors and argparse.Namespace. "
-                                      "Do not load it; get the checkpoint from its official source") from None
-            detail = next((ln.strip() for ln in text.splitlines() if ln.strip().startswith("Unsupported")), first)
-            raise CheckpointError(f"{path} was refused by the weights-only loader ({detail[:120]}); it is not a "
-                                  "checkpoint saved with torch.save of tensors and argparse.Namespace") from None
+            raise CheckpointError(f"{path} was refused: loading it would execute code (it calls {match.group(1)}); "
+                                  "a checkpoint holds only tensors and argparse.Namespace. Do not load it; get the "
+                                  "checkpoint from its official source") from None
         if head.startswith(_ZIP_MAGIC):
             raise CheckpointError(f"{path} is truncated or corrupt (the zip archive cannot be read: {first[:120]}); "
                                   "download it again") from None
