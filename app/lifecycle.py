@@ -93,11 +93,11 @@ def load_role(role: str, overrides: dict[str, str] | None = None) -> Any | None:
         raise
 
 
-def set_worker_threads(role: str, runtime: RuntimeConfig) -> int:
+def set_worker_threads(role: str, runtime: RuntimeConfig, *, single_process: bool = False) -> int:
     """Set this process's torch CPU thread count for ``role`` from the run's runtime section
     (``runtime.<role>_threads``, ``ipc.config.RuntimeConfig``) and return it. Called once at worker start, before any
     torch work."""
-    n = runtime.threads_for(role)
+    n = runtime.threads_for(role, single_process=single_process)
     import torch
 
     torch.set_num_threads(n)

@@ -70,7 +70,7 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
     from frontend.ingest import Ingestor, ingest_report, open_run_source
 
-    set_worker_threads("tracker", cfg.runtime)  # one process: the tracker's share (by default every core)
+    set_worker_threads("tracker", cfg.runtime, single_process=True)  # one process, components in turn: every core
     overrides = cfg.runtime.worker_modules
     rec = RunRecorder()
     placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")

@@ -221,9 +221,13 @@ class BackendNode:
         if self.backend is None:
             return []
         frame_index = self.store[kf_id].frame_id
-        self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
-        if self.backend.optimise() is None:
+        rep = self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
+        res = self.backend.optimise()
+        if res is None:
             return []  # nothing to optimise yet (the first keyframe)
+        log.debug("backend: keyframe %d: edges to %s; solve %d iterations, cost %s, step norms %s", kf_id,
+                  rep.added, res.n_iters, " ".join(f"{c:.4g}" for c in res.costs),
+                  " ".join(f"{s:.3g}" for s in res.step_norms))
         return [self._poses()]
 
     def _poses(self) -> PosesUpdated:

@@ -255,8 +255,10 @@ class RuntimeConfig:
     worker_modules: dict[str, str] = field(default_factory=dict)
     """Advanced: replace a role's module (``{"tuner": "my.module"}``; it must define ``run_worker`` / ``make_node``)."""
     tracker_threads: int = 0
-    """Torch CPU threads of the tracker process (0 = every core of the machine); also used by ``--single-process``,
-    where all components share one process."""
+    """Torch CPU threads of the tracker process. 0 = the cores the backend and the tuner leave free (every core
+    less ``backend_threads`` and ``tuner_threads``, at least 1: one thread on a 2-core machine, where two threads
+    fighting the tuner and the backend were measured 3-16x slower than one); with ``--single-process``, where all
+    components share one process and run in turn, 0 = every core."""
     backend_threads: int = 1
     """Torch CPU threads of the backend process (0 = every core)."""
     tuner_threads: int = 1
@@ -287,11 +289,17 @@ class RuntimeConfig:
         if unknown:
             raise ConfigError(f"runtime.worker_modules: unknown role(s) {unknown}; roles: {', '.join(ROLES)}")
 
-    def threads_for(self, role: str) -> int:
-        """Torch CPU threads for ``role`` (``tracker``, ``backend``, ``tuner``, ``viewer``, ``ingest``), >= 1; 0 in
-        the config means every core (``os.cpu_count()``); roles without a field get 1."""
+    def threads_for(self, role: str, *, single_process: bool = False) -> int:
+        """Torch CPU threads for ``role`` (``tracker``, ``backend``, ``tuner``, ``viewer``, ``ingest``), >= 1; roles
+        without a field get 1. 0 in the config means every core (``os.cpu_count()``), except for the tracker of a
+        multiprocess run: every core less the backend's and the tuner's threads (see ``tracker_threads``)."""
+        cores = max(1, os.cpu_count() or 1)
         n = int(getattr(self, f"{role}_threads")) if role in THREAD_ROLES else 1
-        return max(1, os.cpu_count() or 1) if n == 0 else max(1, n)
+        if n > 0:
+            return n
+        if role == "tracker" and not single_process:
+            return max(1, cores - self.threads_for("backend") - self.threads_for("tuner"))
+        return cores
 
 
 __all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "accepts_str", "field_docs", "from_plain",

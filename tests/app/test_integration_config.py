@@ -38,10 +38,20 @@ def test_bad_tuning_fields_are_config_errors(section, needle):
         config_from_dict({"source": {"demo": True}, "tuning": section}).validate()
 
 
-def test_thread_defaults_and_resolution():
+def test_thread_defaults_and_resolution(monkeypatch):
     r = RunConfig().runtime
-    cores = max(1, os.cpu_count() or 1)
-    assert r.threads_for("tracker") == cores
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    # a 2-core machine: the tracker process gets one thread (the backend and the tuner have one each) ...
+    assert r.threads_for("tracker") == 1
+    # ... a single process, whose components run in turn, gets both
+    assert r.threads_for("tracker", single_process=True) == 2
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert r.threads_for("tracker") == 14 and r.threads_for("tracker", single_process=True) == 16
+    assert RuntimeConfig(tuner_threads=4).threads_for("tracker") == 11
+    assert RuntimeConfig(tuner_threads=0).threads_for("tracker") == 1  # the tuner takes every core
+    assert RuntimeConfig(tracker_threads=3).threads_for("tracker") == 3
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert r.threads_for("tracker") == 1
     assert r.threads_for("backend") == r.threads_for("tuner") == r.threads_for("viewer") == 1
     assert RuntimeConfig(tuner_threads=3).threads_for("tuner") == 3
     assert r.threads_for("unknown-role") == 1

@@ -36,7 +36,9 @@ def test_shapes_and_values():
     assert out.rgb.std() > 10  # textured, not flat
     single = render(scene, T_world_cam=poses[5], intrinsics=K)
     np.testing.assert_array_equal(single.rgb, out.rgb[5])
-    np.testing.assert_array_equal(single.depth, out.depth[5])
+    # depth up to float32 round-off: a batch of one and a batch of 40 take different vector paths on some CPUs
+    # (equal bit for bit on an AVX-512 Intel machine, 1-ulp differences on an AVX2 AMD one)
+    np.testing.assert_allclose(single.depth, out.depth[5], rtol=1e-6, atol=0)
 
 
 def test_fast_image_path_equals_general_ray_cast():
