@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 from backend.errors import BackendError
 
@@ -15,7 +16,15 @@ class SolverConfig:
     """Pixel + log-depth residuals with known intrinsics (True) or ray + distance residuals (False). In a run config
     it follows the run's ``calibrated`` (``--calibrated``) and cannot be set on its own."""
     max_iters: int = 10
-    """Maximum Gauss-Newton iterations per optimisation."""
+    """Maximum iterations per optimisation (each one linearises the problem once)."""
+    step_control: Literal["levenberg-marquardt", "gauss-newton"] = "levenberg-marquardt"
+    """``gauss-newton``: take every step (MASt3R-SLAM). ``levenberg-marquardt``: the same Gauss-Newton step while it
+    lowers the robust cost; a step that raises it is refused and retried with Marquardt damping ``H + lm_lambda ·
+    diag(H)`` (x10 per refusal, /10 per accepted step), so the poses never end a solve worse (by the cost) than
+    they started it. With wrong loop edges plain Gauss-Newton was measured to diverge (the demo network: keyframe
+    positions at 4e5 m, ATE 15 % of the path; see docs/MODEL_CARD.md)."""
+    lm_lambda: float = 1e-4
+    """Initial Marquardt damping of ``levenberg-marquardt``, relative to the diagonal of ``H``."""
     delta_norm: float = 1e-8
     """Stop when the norm of the full step (all poses) falls below this."""
     Q_conf: float = 1.5
@@ -56,7 +65,10 @@ class SolverConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "max_iters", "sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber",
-                  "segment_pixels", "chunk_pixels")
+                  "segment_pixels", "chunk_pixels", "lm_lambda")
+        if self.step_control not in ("levenberg-marquardt", "gauss-newton"):
+            raise BackendError(f"solver.step_control must be 'levenberg-marquardt' or 'gauss-newton', got "
+                               f"{self.step_control!r}")
         if self.n_fixed < 1:
             raise BackendError(f"solver.n_fixed must be >= 1 (it fixes the gauge), got {self.n_fixed}")
         if self.max_pixels_per_edge is not None and self.max_pixels_per_edge < 1:

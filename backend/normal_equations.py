@@ -95,6 +95,12 @@ class System:
     g: torch.Tensor
     """``[7F]`` gradient."""
 
+    def damped(self, lam: float) -> System:
+        """The Marquardt-damped system ``H + lam · diag(H)`` (same gradient)."""
+        n = 7 * self.pattern.n_var
+        on_diag = self.pattern.flat % (n + 1) == 0  # row·n + col with row == col
+        return System(pattern=self.pattern, data=torch.where(on_diag, self.data * (1.0 + lam), self.data), g=self.g)
+
     def dense(self) -> torch.Tensor:
         """``[7F, 7F]`` ``H``."""
         n = 7 * self.pattern.n_var

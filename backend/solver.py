@@ -14,8 +14,9 @@ Each scalar residual gets the IRLS Huber weight ``info · min(1, k/|sqrt(info)·
 reduced in the edge's local frame and moved to the two poses with the adjoint: ``J_j = J_local·Adj(T_WCi^-1)``,
 ``J_i = -J_j``. The normal equations are assembled per edge in float64, the smallest-id keyframe(s) held fixed, and
 solved with a dense Cholesky (torch, small systems) or SciPy's sparse LU in symmetric mode
-(:mod:`backend.normal_equations`); a failed factorisation gives a zero step. Poses are updated with the left
-retraction ``T <- Exp(delta)·T``; during a solve they are kept in float64.
+(:mod:`backend.normal_equations`); a failed factorisation gives a zero step. By default a step that raises the
+Huber cost is refused and retried with Marquardt damping (``SolverConfig.step_control``; MASt3R-SLAM takes every
+step). Poses are updated with the left retraction ``T <- Exp(delta)·T``; during a solve they are kept in float64.
 
 How it is fast (eager PyTorch, no custom kernels), per solve of ~400k correspondences (100 keyframes, 1024 per
 directed edge) on one CPU core: ~80 % of an iteration is the per-correspondence work of :mod:`backend.rows`. Every
@@ -37,6 +38,7 @@ tensors directly; keyframes that no edge touches are left alone.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,11 +63,12 @@ class SolveResult:
     poses: torch.Tensor
     """``[N, 8]`` optimised ``T_world_cam`` (same dtype as the input)."""
     n_iters: int
-    """Gauss-Newton iterations run."""
+    """Iterations run (steps solved; with ``levenberg-marquardt`` refused tries count too)."""
     costs: list[float]
-    """Robust cost ``0.5·sum(w·e^2)`` at each linearisation point."""
+    """``gauss-newton``: the IRLS cost ``0.5·sum(w·e^2)`` at each linearisation point; ``levenberg-marquardt``: the
+    Huber cost (:func:`robust_cost`) at the start and at every accepted point, so the list never increases."""
     step_norms: list[float]
-    """Norm of each full step."""
+    """Norm of each step solved (accepted or, with ``levenberg-marquardt``, refused)."""
     fixed: list[int]
     """Keyframe ids held fixed."""
     optimised: list[int]
@@ -333,6 +336,53 @@ def cached_bytes(corr: Correspondences) -> int:
     return sum(seen.values())
 
 
+def robust_cost(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
+                config: SolverConfig, intrinsics: Intrinsics | None = None) -> float:
+    """The Huber cost ``sum rho(sqrt_info·e)`` over every scalar residual, ``rho(x) = x²/2`` for ``|x| <= k``, else
+    ``k|x| - k²/2`` (the objective whose gradient the IRLS normal equations hold), in float64."""
+    e, si = residuals(poses=poses.double(), points=points.double(), conf=conf.double(), corr=corr, config=config,
+                      intrinsics=intrinsics)
+    x = (si * e).abs()
+    k = config.huber
+    return float(torch.where(x <= k, 0.5 * x * x, k * x - 0.5 * k * k).sum())
+
+
+def _levenberg_marquardt(st: _Setup, T64: np.ndarray, config: SolverConfig, dtype: torch.dtype,
+                         cost_at: Callable[[np.ndarray], float], costs: list[float], steps: list[float]
+                         ) -> np.ndarray:
+    """``config.max_iters`` Gauss-Newton steps with Marquardt's safeguard (``SolverConfig.step_control``).
+
+    The first try is the undamped Gauss-Newton step (damping 0 while steps are accepted, so a problem that
+    Gauss-Newton solves gets its steps); a step that raises the Huber cost ``cost_at`` (:func:`robust_cost`) is refused
+    and the damping ``lam · diag(H)`` raised (``lm_lambda`` first, then x10); an accepted step divides it by 10
+    (below ``lm_lambda`` it drops to 0). Every try counts in ``max_iters``. Appends the cost of the start and of
+    every accepted point to ``costs`` and the norm of every tried step to ``steps``; returns the poses.
+    """
+    free = np.asarray(st.free)
+    H_loc, g_loc, _ = _edge_blocks(st, T64, dtype)
+    system = _assemble(st, T64, H_loc, g_loc)
+    cost = cost_at(T64)
+    costs.append(cost)
+    lam = 0.0
+    for _ in range(config.max_iters):
+        delta = solve_step(system.damped(lam) if lam > 0 else system, dense_max=config.dense_solve_max).cpu().numpy()
+        steps.append(float(np.linalg.norm(delta)))
+        if steps[-1] < config.delta_norm:
+            break
+        cand = T64.copy()
+        cand[free] = posemath.retract(T64[free], delta.reshape(-1, 7))
+        cost_c = cost_at(cand)
+        if np.isfinite(cost_c) and cost_c <= cost:
+            T64, cost = cand, cost_c
+            costs.append(cost)
+            H_loc, g_loc, _ = _edge_blocks(st, T64, dtype)
+            system = _assemble(st, T64, H_loc, g_loc)
+            lam = lam * 0.1 if lam * 0.1 >= config.lm_lambda else 0.0
+        else:
+            lam = config.lm_lambda if lam == 0.0 else lam * 10.0
+    return T64
+
+
 def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
           config: SolverConfig | None = None, intrinsics: Intrinsics | None = None) -> SolveResult:
     """Optimise the poses of every keyframe touched by ``corr`` (see the module docstring for shapes).
@@ -349,15 +399,25 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     free = np.asarray(st.free)
     costs: list[float] = []
     steps: list[float] = []
-    for _ in range(config.max_iters):
-        H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
-        system = _assemble(st, T64, H_loc, g_loc)
-        delta = solve_step(system, dense_max=config.dense_solve_max).cpu().numpy()
-        costs.append(cost)
-        steps.append(float(np.linalg.norm(delta)))
-        T64[free] = posemath.retract(T64[free], delta.reshape(-1, 7))
-        if steps[-1] < config.delta_norm:
-            break
+    if config.step_control == "gauss-newton":
+        for _ in range(config.max_iters):
+            H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
+            system = _assemble(st, T64, H_loc, g_loc)
+            delta = solve_step(system, dense_max=config.dense_solve_max).cpu().numpy()
+            costs.append(cost)
+            steps.append(float(np.linalg.norm(delta)))
+            T64[free] = posemath.retract(T64[free], delta.reshape(-1, 7))
+            if steps[-1] < config.delta_norm:
+                break
+    else:
+        cs = subsample(corr, max_per_edge=config.max_pixels_per_edge)  # the solver's correspondences (cached)
+        K = intrinsics if config.use_calib else None
+
+        def cost_at(T: np.ndarray) -> float:
+            return robust_cost(poses=torch.from_numpy(T).to(points.device), points=points, conf=conf, corr=cs,
+                               config=config, intrinsics=K)
+
+        T64 = _levenberg_marquardt(st, T64, config, poses.dtype, cost_at, costs, steps)
     T = poses.clone()
     T[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(T64[free]).to(device=poses.device,
                                                                                    dtype=poses.dtype)

@@ -87,12 +87,13 @@ class NetworkPredictor:
         return view_to_prediction(v1), view_to_prediction(v2)
 
 
-def load_network(m: ModelConfig, *, n_tokens: int = 32) -> tuple[Any, torch.Tensor, int]:
+def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, torch.Tensor, int]:
     """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode) and its initial
     prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved version), else
     the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's ``tuning.n_tokens``, so that
-    the tracker and the tuner start from the same prompt). Raises ``model.errors.CheckpointError`` /
-    ``model.errors.PromptError`` (``ValueError``s) for a bad checkpoint or prompt file."""
+    the tracker and the tuner start from the same prompt; None = the network's own count). Raises
+    ``model.errors.CheckpointError`` / ``model.errors.PromptError`` (``ValueError``s) for a bad checkpoint or prompt
+    file."""
     import model
 
     if not m.checkpoint:

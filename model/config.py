@@ -101,6 +101,11 @@ class MASt3RConfig:
     (the official checkpoint). A run's explicit ``frontend.matching.radius`` still wins."""
     refine_dilation_max: int | None = None
     """Likewise the refinement's first dilation (``MatchingConfig.dilation_max``); None = MASt3R-SLAM's."""
+    prompt_tokens: int | None = None
+    """Prompt tokens per encoder layer this network is tuned with when the run does not say
+    (``tuning.n_tokens`` unset); None = the paper's 32 (the official checkpoint: 32 against 768 patch tokens of a
+    512x384 image). The demo network keeps the paper's proportion: 2 against its 48 patch tokens at 128x96 (32
+    zero tokens, 40 % of its sequence, were measured to double its tracking error, docs/MODEL_CARD.md)."""
     prompt_mode: str = "vpt"
     """How visual prompts enter the encoder: ``vpt`` (paper Eq. 1, prompt i before block i) or ``t3r``
     (Test3R's published code, off by one; kept for comparison)."""
@@ -160,7 +165,7 @@ class MASt3RConfig:
             problems.append("desc_conf_head 'detached' needs two_confs (a separate descriptor confidence)")
         elif self.desc_conf_head == "detached" and not self.pixel_branch:
             problems.append("desc_conf_head 'detached' needs pixel_branch > 0 (it reads the branch's features)")
-        for name in ("refine_radius", "refine_dilation_max"):
+        for name in ("refine_radius", "refine_dilation_max", "prompt_tokens"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
                 problems.append(f"{name} must be None or a positive integer, got {value!r}")

@@ -102,9 +102,12 @@ class MASt3R(nn.Module):
             head.raw_dpt = torch.compile(head.raw_dpt, **kwargs)  # type: ignore[method-assign]
         return self
 
-    def new_prompt(self, n_tokens: int = 32) -> Tensor:
-        """A zero prompt ``[enc_depth, n_tokens, enc_embed_dim]`` on the network's device and dtype."""
+    def new_prompt(self, n_tokens: int | None = None) -> Tensor:
+        """A zero prompt ``[enc_depth, n_tokens, enc_embed_dim]`` on the network's device and dtype; ``n_tokens``
+        None = the network's own count (``MASt3RConfig.prompt_tokens``, else the paper's 32)."""
         cfg = self.config
+        if n_tokens is None:
+            n_tokens = cfg.prompt_tokens if cfg.prompt_tokens is not None else 32
         return zeros_prompt(n_layers=cfg.enc_depth, n_tokens=n_tokens, dim=cfg.enc_embed_dim, device=self.device,
                             dtype=self.dtype)
 

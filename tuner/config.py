@@ -45,8 +45,10 @@ class TuningConfig:
     """AdamW betas (the PyTorch defaults; the paper does not state them)."""
     weight_decay: float = 0.0
     """AdamW decoupled weight decay. 0 (as in Test3R): decay would pull the prompt back towards the zero prompt."""
-    n_tokens: int = 32
-    """Prompt tokens per encoder layer (paper: N_p = 32). Used when the tuner creates the zero prompt."""
+    n_tokens: int | None = None
+    """Prompt tokens per encoder layer of the zero prompt (of the tuner and the tracker alike). None = the network's
+    own count (``model.config.MASt3RConfig.prompt_tokens``: the paper's N_p = 32 for the official checkpoint, 2 for
+    the demo network, the same share of its much shorter token sequence)."""
     iters_per_keyframe: int = 32
     """Optimizer iterations triggered by one new keyframe (paper Table 4: 32)."""
     resample_per_iter: bool = True
@@ -88,7 +90,7 @@ class TuningConfig:
             raise TunerError(f"betas must be two numbers in [0, 1), got {self.betas}")
         if self.weight_decay < 0.0:
             raise TunerError(f"weight_decay must be >= 0, got {self.weight_decay}")
-        if self.n_tokens < 1:
+        if self.n_tokens is not None and self.n_tokens < 1:
             raise TunerError(f"n_tokens must be >= 1, got {self.n_tokens}")
         if self.iters_per_keyframe < 1:
             raise TunerError(f"iters_per_keyframe must be >= 1, got {self.iters_per_keyframe}")

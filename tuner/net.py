@@ -27,8 +27,9 @@ class PromptableNet(Protocol):
         """Decode two encoded views into two ``View`` objects (``pts3d``, ``conf`` ...)."""
         ...
 
-    def new_prompt(self, n_tokens: int = 32) -> Tensor:
-        """The zero prompt ``[n_enc_layers, n_tokens, dim]`` in the network's dtype and device."""
+    def new_prompt(self, n_tokens: int | None = None) -> Tensor:
+        """The zero prompt ``[n_enc_layers, n_tokens, dim]`` in the network's dtype and device (None = the
+        network's own token count)."""
         ...
 
     def parameters(self) -> Any:

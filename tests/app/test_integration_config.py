@@ -187,3 +187,6 @@ def test_tracker_starts_from_the_tuners_prompt_shape():
     _, info = build_frame_tracker(cfg)
     prompt, version = info["initial_prompt"]
     assert prompt.shape[1] == 4 and version == 0 and info["prompt_tokens"] == 4
+    cfg.tuning = replace(cfg.tuning, n_tokens=None)  # unset: the network's own count, as the tuner's
+    _, info = build_frame_tracker(cfg)
+    assert info["prompt_tokens"] == 2

@@ -263,3 +263,53 @@ def test_part_of_the_graph_not_tied_to_the_fixed_keyframe_gives_zero_step(dense_
               config=SolverConfig(max_iters=2, dense_solve_max=dense_max))
     assert r.step_norms == [0.0]
     torch.testing.assert_close(r.poses, init)
+
+
+def test_damped_system_scales_the_diagonal(rays):
+    from backend.solver import _assemble, _edge_blocks, _setup
+
+    T = perturb(rays.poses_gt, generator=torch.Generator().manual_seed(3), rot=0.02, trans=0.02, log_scale=0.02)
+    cfg = SolverConfig()
+    st = _setup(T, rays.points, rays.conf, rays.graph.correspondences(), cfg, None)
+    H_loc, g_loc, _ = _edge_blocks(st, T.numpy(), T.dtype)
+    system = _assemble(st, T.numpy(), H_loc, g_loc)
+    H = system.dense()
+    damped = system.damped(0.5)
+    torch.testing.assert_close(damped.dense(), H + 0.5 * torch.diag(torch.diagonal(H)), rtol=1e-15, atol=0)
+    assert torch.equal(damped.g, system.g)
+
+
+def test_marquardt_takes_the_gauss_newton_steps_when_they_descend(rays, rect):
+    for sg, K in ((rays, None), (rect, rect.intrinsics)):
+        init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(4), rot=0.03, trans=0.03,
+                       log_scale=0.03)
+        corr = sg.graph.correspondences()
+        out = {}
+        for control in ("gauss-newton", "levenberg-marquardt"):
+            cfg = SolverConfig(use_calib=K is not None, max_iters=6, step_control=control)
+            out[control] = solve(poses=init, points=sg.points, conf=sg.conf, corr=corr, config=cfg, intrinsics=K)
+        assert _pose_error(out["gauss-newton"].poses, out["levenberg-marquardt"].poses) < 1e-9
+
+
+def test_marquardt_refuses_steps_that_raise_the_cost():
+    """A start far from the truth (2 rad) where plain Gauss-Newton ends at a higher Huber cost than it started
+    (the failure that sent the demo network's keyframes 4e5 m away): the safeguarded solve never raises it."""
+    from backend.solver import robust_cost
+
+    sg = rectified_graph(n_keyframes=4, seed=5)
+    K = sg.intrinsics
+    init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(5), rot=2.0, trans=0.6, log_scale=0.6)
+    corr = sg.graph.correspondences()
+    cfg = SolverConfig(use_calib=True, max_iters=5)
+
+    def cost(T):
+        return robust_cost(poses=T, points=sg.points, conf=sg.conf, corr=corr, config=cfg, intrinsics=K)
+
+    gn = solve(poses=init, points=sg.points, conf=sg.conf, corr=corr, intrinsics=K,
+               config=replace(cfg, step_control="gauss-newton"))
+    lm = solve(poses=init, points=sg.points, conf=sg.conf, corr=corr, config=cfg, intrinsics=K)
+    assert cost(gn.poses) > 1.5 * cost(init)
+    assert cost(lm.poses) <= cost(init)
+    assert all(b <= a for a, b in zip(lm.costs, lm.costs[1:], strict=False))
+    assert lm.costs[-1] == pytest.approx(cost(lm.poses))
+    assert lm.n_iters == 5 and len(lm.step_norms) == 5

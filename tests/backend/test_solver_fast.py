@@ -70,7 +70,8 @@ def test_huber_outliers_and_confidence_gate_equal_the_reference(rays):
 def test_solve_equals_the_reference(rays, rect, calib):
     sg = rect if calib else rays
     K = sg.intrinsics if calib else None
-    cfg = SolverConfig(use_calib=calib, max_iters=5, delta_norm=0.0, segment_pixels=40, chunk_pixels=90)
+    cfg = SolverConfig(use_calib=calib, max_iters=5, delta_norm=0.0, segment_pixels=40, chunk_pixels=90,
+                       step_control="gauss-newton")  # the reference takes every step
     T = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(6), rot=0.03, trans=0.03, log_scale=0.03)
     pts = _noisy(sg.points, 7)
     corr = sg.graph.correspondences()

@@ -25,6 +25,23 @@ def test_new_prompt_is_zeros_on_network_device(small_net):
         small_net.new_prompt(0)
 
 
+def test_a_network_may_name_its_own_prompt_size():
+    """``MASt3RConfig.prompt_tokens`` is the count of ``new_prompt()`` (None: the paper's 32); an explicit count
+    wins; the bundled demo network asks for 2 (the paper's share of its 48 patch tokens)."""
+    from dataclasses import replace
+
+    from app import demo
+
+    net = model.MASt3R(replace(model.get_preset("test-small"), prompt_tokens=3))
+    assert net.new_prompt().shape[1] == 3 and net.new_prompt(5).shape[1] == 5
+    with pytest.raises(model.ConfigError, match="prompt_tokens"):
+        replace(model.get_preset("test-small"), prompt_tokens=0)
+    if demo.demo_checkpoint() is None:
+        pytest.skip("bundled demo network not installed")
+    demo_net = model.load_checkpoint(demo.demo_checkpoint())
+    assert demo_net.config.prompt_tokens == 2 and demo_net.new_prompt().shape[1] == 2
+
+
 def test_network_parameters_frozen(small_net, tiny_net):
     for net in (small_net, tiny_net):
         assert not any(p.requires_grad for p in net.parameters())

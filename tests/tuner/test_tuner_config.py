@@ -9,7 +9,8 @@ from tuner.config import TunerError, TuningConfig
 
 def test_defaults_follow_the_paper() -> None:
     cfg = TuningConfig()
-    assert (cfg.mode, cfg.lam, cfg.lr, cfg.n_tokens, cfg.iters_per_keyframe) == ("auto", 0.5, 1e-4, 32, 32)
+    # n_tokens None: the network's own count (the paper's 32 for the official checkpoint; test_prompt_tokens)
+    assert (cfg.mode, cfg.lam, cfg.lr, cfg.n_tokens, cfg.iters_per_keyframe) == ("auto", 0.5, 1e-4, None, 32)
     assert cfg.weights == (0.5, 0.5) and cfg.uses_local and cfg.uses_global  # auto = full inside the tuner
 
 

@@ -41,9 +41,9 @@ class ToyNet(nn.Module):
             for p in self.parameters():
                 p.copy_(torch.randn(p.shape, generator=g) / max(1, p.shape[-1]) ** 0.5)
 
-    def new_prompt(self, n_tokens: int = 32) -> Tensor:
+    def new_prompt(self, n_tokens: int | None = None) -> Tensor:
         p = next(self.parameters())
-        return torch.zeros(self.depth, n_tokens, self.dim, dtype=p.dtype, device=p.device)
+        return torch.zeros(self.depth, 32 if n_tokens is None else n_tokens, self.dim, dtype=p.dtype, device=p.device)
 
     def encode(self, img: Tensor, *, prompt: Tensor | None = None) -> ToyFeatures:
         b, _, h, w = img.shape
