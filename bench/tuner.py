@@ -93,7 +93,7 @@ def track(net, frames: list[torch.Tensor], *, kf_every: int, inbox: mp.Queue | N
     """The tracking loop; returns (frames/s, prompt swaps)."""
     from tuner.swap import PromptVersion, TrackerPrompt
 
-    state = TrackerPrompt(PromptVersion.snapshot(net.new_prompt(32), version=0))
+    state = TrackerPrompt(PromptVersion.snapshot(net.new_prompt(), version=0))
     kf_img = frames[0]
     kf_feat = net.encode(kf_img[None], prompt=state.current.prompt, prompt_version=0)
     fused_pts, fused_conf = None, None
@@ -168,7 +168,7 @@ def consistency_table(a: argparse.Namespace) -> int:
     for name, (frames, kfe) in seqs.items():
         half = len(frames) // 2
         ev = -(-half // kfe)
-        zero = consistency_on_sequence(net, frames, prompt=net.new_prompt(32), keyframe_every=kfe, eval_from_kf=ev)
+        zero = consistency_on_sequence(net, frames, prompt=net.new_prompt(), keyframe_every=kfe, eval_from_kf=ev)
         row = [name, f"{zero.local:.3e}", f"{zero.global_:.3e}"]
         for m in modes:
             tu = PromptTuner(net, config=TuningConfig(mode=m, iters_per_keyframe=a.iters))

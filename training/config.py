@@ -55,10 +55,11 @@ class TrainConfig:
     temperature: float = 0.07
     """InfoNCE temperature."""
     prompt_prob: float = 0.0
-    """Fraction of the steps whose pairs run with the network's zero visual prompt (``MASt3R.new_prompt()``, 32
-    tokens per encoder layer, not trained here). The app always runs the network with its prompt, starting from
-    zero; a small network trained without it loses accuracy when 32 zero tokens join its 48 patch tokens (the
-    demo sequence: 5.3 % ATE without, 9.5 % with), so the demo network is taught to expect it."""
+    """Fraction of the steps whose pairs run with the network's zero visual prompt (``MASt3R.new_prompt()``: the
+    network's own token count per encoder layer, 32 unless its config says otherwise; not trained here). The app
+    always runs the network with its prompt, starting from zero; a small network trained without it loses accuracy
+    when 32 zero tokens join its 48 patch tokens (the demo sequence: 5.3 % ATE without, 9.5 % with), which is why the
+    demo network's config asks for 2 (``MASt3RConfig.prompt_tokens``)."""
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     """Baseline curriculum."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
