@@ -336,15 +336,101 @@ def cached_bytes(corr: Correspondences) -> int:
     return sum(seen.values())
 
 
+class HuberCost:
+    """The Huber cost ``sum rho(sqrt_info·e)`` of a solve's correspondences at any poses: the objective whose
+    gradient the IRLS normal equations hold (``rho(x) = x²/2`` for ``|x| <= k``, else ``k|x| - k²/2``; the IRLS
+    value ``0.5·sum w·e²`` is not it: on the outliers its gradient is half the step's).
+
+    The residuals are those of :func:`ray_residuals` / :func:`calib_residuals` (a test holds the two equal). What
+    does not depend on the poses is prepared once, per directed edge padded to the longest edge (``[E, L]``): the
+    predicting points (constrained to their rays in calibrated mode), the measured unit rays and distances (ray
+    mode) or pixels and log-depths (calibrated), the sqrt-information; a call is one batched matrix product per
+    edge's points and a few element-wise passes, summed in float64.
+    """
+
+    def __init__(self, *, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences, config: SolverConfig,
+                 intrinsics: Intrinsics | None, dtype: torch.dtype, device: torch.device) -> None:
+        self.config, self.K = config, intrinsics if config.use_calib else None
+        self.dtype, self.device = dtype, device
+        hw = points.shape[1]
+        pts = points.to(device=device, dtype=dtype)
+        if self.K is not None:
+            pts = constrain_to_rays(pts, self.K)
+        pts = pts.reshape(-1, 3)
+        cf = conf.to(device=device, dtype=dtype).reshape(-1)
+        self.ii, self.jj = corr.ii.to(device), corr.jj.to(device)
+        counts = (corr.offsets[1:] - corr.offsets[:-1]).to(device)
+        E, L = int(counts.numel()), int(counts.max()) if counts.numel() else 0
+        edge = corr.edge_of().to(device)
+        slot = torch.arange(edge.numel(), device=device) - corr.offsets[:-1].to(device)[edge]
+        k, m = corr.k.to(device).long(), corr.m.to(device).long()
+        fj, fi = self.jj[edge] * hw + k, self.ii[edge] * hw + m
+        q = corr.q.to(device=device, dtype=dtype)
+        if config.C_conf > 0:
+            q = torch.where((cf[fi] > config.C_conf) & (cf[fj] > config.C_conf), q, torch.zeros_like(q))
+        Xi = pts[fi]
+
+        def padded(v: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros((E, L, *v.shape[1:]), dtype=v.dtype, device=device)
+            out[edge, slot] = v
+            return out
+
+        self.Xj = padded(pts[fj])  # [E, L, 3]
+        sq = torch.sqrt(torch.clamp(q, min=0.0))
+        if self.K is None:
+            di = Xi.norm(dim=-1)
+            self.meas_ok = padded((di > 0) & (q > 0))
+            di_safe = torch.where(di > 0, di, torch.ones_like(di))
+            self.ray_i = padded(Xi / di_safe[:, None])
+            self.dist_i = padded(di)
+            self.s_ray, self.s_dist = padded(sq / config.sigma_ray), padded(sq / config.sigma_dist)
+        else:
+            uv = pixel_grid(width=self.K.width, height=self.K.height, dtype=dtype, device=device)[m]
+            zi = Xi[:, 2]
+            self.meas_ok = padded((zi > config.depth_eps) & (q > 0))
+            self.uv_i = padded(uv)
+            self.logz_i = padded(torch.log(torch.where(zi > config.depth_eps, zi, torch.ones_like(zi))))
+            self.s_pix, self.s_depth = padded(sq / config.sigma_pixel), padded(sq / config.sigma_depth)
+
+    def __call__(self, poses: torch.Tensor | np.ndarray) -> float:
+        """The cost at ``poses [N, 8]`` (``T_world_cam``; a NumPy array is taken as float64 poses)."""
+        T = torch.as_tensor(poses).to(device=self.device, dtype=self.dtype)
+        M = sim3.to_matrix(sim3.relative(T[self.ii], T[self.jj]))  # [E, 4, 4]: s·R | t
+        P = torch.baddbmm(M[:, None, :3, 3], self.Xj, M[:, :3, :3].transpose(1, 2))  # [E, L, 3]
+        cfg, k = self.config, self.config.huber
+
+        def rho(x: torch.Tensor) -> torch.Tensor:
+            x = x.abs()
+            return torch.where(x <= k, 0.5 * x * x, k * x - 0.5 * k * k)
+
+        if self.K is None:
+            d = P.norm(dim=-1)
+            ok = self.meas_ok & (d > 0)
+            d_safe = torch.where(ok, d, torch.ones_like(d))
+            e_ray = P / d_safe[..., None] - self.ray_i
+            cost = rho(e_ray * (self.s_ray * ok)[..., None]).sum(dtype=torch.float64)
+            cost = cost + rho((d - self.dist_i) * self.s_dist * ok).sum(dtype=torch.float64)
+            return float(cost)
+        K = self.K
+        x, y, z = P.unbind(-1)
+        ok = self.meas_ok & (z > cfg.depth_eps)
+        z_safe = torch.where(ok, z, torch.ones_like(z))
+        u = K.fx * x / z_safe + K.cx
+        v = K.fy * y / z_safe + K.cy
+        b = cfg.pixel_border
+        ok = ok & (u > b) & (u < K.width - 1 - b) & (v > b) & (v < K.height - 1 - b)
+        sp = self.s_pix * ok
+        cost = rho((u - self.uv_i[..., 0]) * sp).sum(dtype=torch.float64)
+        cost = cost + rho((v - self.uv_i[..., 1]) * sp).sum(dtype=torch.float64)
+        cost = cost + rho((torch.log(z_safe) - self.logz_i) * self.s_depth * ok).sum(dtype=torch.float64)
+        return float(cost)
+
+
 def robust_cost(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
                 config: SolverConfig, intrinsics: Intrinsics | None = None) -> float:
-    """The Huber cost ``sum rho(sqrt_info·e)`` over every scalar residual, ``rho(x) = x²/2`` for ``|x| <= k``, else
-    ``k|x| - k²/2`` (the objective whose gradient the IRLS normal equations hold), in float64."""
-    e, si = residuals(poses=poses.double(), points=points.double(), conf=conf.double(), corr=corr, config=config,
-                      intrinsics=intrinsics)
-    x = (si * e).abs()
-    k = config.huber
-    return float(torch.where(x <= k, 0.5 * x * x, k * x - 0.5 * k * k).sum())
+    """The Huber cost (:class:`HuberCost`) of ``corr`` at ``poses``, in the dtype and on the device of ``poses``."""
+    return HuberCost(points=points, conf=conf, corr=corr, config=config, intrinsics=intrinsics, dtype=poses.dtype,
+                     device=poses.device)(poses)
 
 
 def _levenberg_marquardt(st: _Setup, T64: np.ndarray, config: SolverConfig, dtype: torch.dtype,
@@ -353,7 +439,7 @@ def _levenberg_marquardt(st: _Setup, T64: np.ndarray, config: SolverConfig, dtyp
     """``config.max_iters`` Gauss-Newton steps with Marquardt's safeguard (``SolverConfig.step_control``).
 
     The first try is the undamped Gauss-Newton step (damping 0 while steps are accepted, so a problem that
-    Gauss-Newton solves gets its steps); a step that raises the Huber cost ``cost_at`` (:func:`robust_cost`) is refused
+    Gauss-Newton solves gets its steps); a step that raises the Huber cost ``cost_at`` (:class:`HuberCost`) is refused
     and the damping ``lam · diag(H)`` raised (``lm_lambda`` first, then x10); an accepted step divides it by 10
     (below ``lm_lambda`` it drops to 0). Every try counts in ``max_iters``. Appends the cost of the start and of
     every accepted point to ``costs`` and the norm of every tried step to ``steps``; returns the poses.
@@ -410,13 +496,8 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
             if steps[-1] < config.delta_norm:
                 break
     else:
-        cs = subsample(corr, max_per_edge=config.max_pixels_per_edge)  # the solver's correspondences (cached)
-        K = intrinsics if config.use_calib else None
-
-        def cost_at(T: np.ndarray) -> float:
-            return robust_cost(poses=torch.from_numpy(T).to(points.device), points=points, conf=conf, corr=cs,
-                               config=config, intrinsics=K)
-
+        cost_at = HuberCost(points=points, conf=conf, corr=subsample(corr, max_per_edge=config.max_pixels_per_edge),
+                            config=config, intrinsics=intrinsics, dtype=poses.dtype, device=poses.device)
         T64 = _levenberg_marquardt(st, T64, config, poses.dtype, cost_at, costs, steps)
     T = poses.clone()
     T[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(T64[free]).to(device=poses.device,

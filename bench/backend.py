@@ -1,4 +1,4 @@
-"""Milliseconds per global optimisation (10 Gauss-Newton iterations) for 50/100/200 keyframes.
+"""Milliseconds per global optimisation (10 iterations) for 50/100/200 keyframes.
 
 Sizes: 128x96 is the demo resolution (the bundled demo sequence, run at its own size), 512x384 the full network
 resolution. The backend worker caps the correspondences per directed edge on a CPU
@@ -20,6 +20,8 @@ all-correspondence solve; ``err_gt`` the same against the truth.
     python bench/backend.py --device cuda --sizes 512x384
     python bench/backend.py --reference --max-pixels 1024 2048   # also the first solver, side by side
     python bench/backend.py --threads 1 --clock cpu              # CPU time: steadier when others share the CPU
+    python bench/backend.py --step-control both --threads 1      # the default (Marquardt-safeguarded) solve
+                                                                 # against plain Gauss-Newton, side by side
 
 ``--reference`` times the first implementation (``tests/backend/reference_solver.py``, with its own defaults:
 131072-correspondence chunks, dense Cholesky up to 1400 unknowns) on the same problem right after the fast one and
@@ -81,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     ap.add_argument("--reference", action="store_true", help="also time the first solver (see above)")
+    ap.add_argument("--step-control", choices=["levenberg-marquardt", "gauss-newton", "both"],
+                    default="levenberg-marquardt",
+                    help="the solver's step control (SolverConfig.step_control); 'both' times Gauss-Newton right "
+                         "after the default and prints gn_ms and the ratio lm/gn side by side")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="wall time, or this process's CPU time (steadier on a shared machine with --threads 1)")
     args = ap.parse_args(argv)
@@ -92,11 +98,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
-    print(f"device: {name}; torch {torch.__version__}; {args.iters} GN iterations per optimisation, float32; "
-          f"{args.clock} clock")
+    control = "levenberg-marquardt" if args.step_control == "both" else args.step_control
+    print(f"device: {name}; torch {torch.__version__}; {args.iters} iterations per optimisation ({control}), "
+          f"float32; {args.clock} clock")
     print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'fresh':>9} "
           f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}"
-          + (f" {'ref_ms':>9} {'speedup':>8} {'ref_diff':>9}" if args.reference else ""))
+          + (f" {'ref_ms':>9} {'speedup':>8} {'ref_diff':>9}" if args.reference else "")
+          + (f" {'gn_ms':>9} {'lm/gn':>6} {'gn_diff':>9}" if args.step_control == "both" else ""))
     for (w, h) in args.sizes:
         for n in args.keyframes:
             sg = ray_graph(n_keyframes=n, width=w, height=h, overlap=0.7, extra_edges=1, loop_every=10, seed=0,
@@ -109,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
             for mp in args.max_pixels:
                 cap = None if mp == "all" else int(mp)
                 corr = sg.graph.correspondences(max_per_edge=cap)
-                cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap)
+                cfg = replace(SolverConfig(), max_iters=args.iters, delta_norm=0.0, max_pixels_per_edge=cap,
+                              step_control=control)
                 r, best, _ = _timed(solve, init, pts, conf, corr, cfg, args.repeats, dev, clock)
                 _, fresh, _ = _timed(solve, init, pts, conf, replace(corr, cache={}), cfg, 1, dev, clock)
                 n_corr = int(corr.k.numel())
@@ -124,11 +133,16 @@ def main(argv: list[str] | None = None) -> int:
                 if args.reference:
                     from tests.backend import reference_solver
 
-                    rcfg = replace(cfg, chunk_pixels=131_072, dense_solve_max=1400)
+                    rcfg = replace(cfg, chunk_pixels=131_072, dense_solve_max=1400, step_control="gauss-newton")
                     rr, rbest, _ = _timed(reference_solver.solve, init, pts, conf, corr, rcfg, args.repeats, dev,
                                           clock)
                     diff = float(sim3.log(sim3.relative(rr.poses.double().cpu(), T)).abs().max())
                     extra = f" {rbest * 1e3:>9.1f} {rbest / best:>7.1f}x {diff:>9.1e}"
+                if args.step_control == "both":
+                    gcfg = replace(cfg, step_control="gauss-newton")
+                    rg, gbest, _ = _timed(solve, init, pts, conf, corr, gcfg, args.repeats, dev, clock)
+                    diff = float(sim3.log(sim3.relative(rg.poses.double().cpu(), T)).abs().max())
+                    extra += f" {gbest * 1e3:>9.1f} {best / gbest:>6.2f} {diff:>9.1e}"
                 print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
                       f"{fresh * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}{extra}",
                       flush=True)

@@ -291,6 +291,31 @@ def test_marquardt_takes_the_gauss_newton_steps_when_they_descend(rays, rect):
         assert _pose_error(out["gauss-newton"].poses, out["levenberg-marquardt"].poses) < 1e-9
 
 
+@pytest.mark.parametrize("calib", [False, True])
+def test_huber_cost_equals_the_plain_residuals(rays, rect, calib):
+    """``HuberCost`` (the safeguard's merit function, gathered once and padded per edge) against the Huber function
+    applied to :func:`residuals` (the plain per-correspondence form), with outliers, projections leaving the image
+    and a confidence gate."""
+    from backend.solver import HuberCost
+
+    sg = rect if calib else rays
+    K = sg.intrinsics if calib else None
+    g = torch.Generator().manual_seed(8)
+    pts = sg.points.clone()
+    bad = torch.rand(pts.shape[:2], generator=g) < 0.1
+    pts[bad] = pts[bad] * 1.7
+    cfg = SolverConfig(use_calib=calib, C_conf=1.2)
+    corr = sg.graph.correspondences()
+    cost = HuberCost(points=pts, conf=sg.conf, corr=corr, config=cfg, intrinsics=K, dtype=torch.float64,
+                     device=torch.device("cpu"))
+    for seed, size in ((0, 0.0), (1, 0.05), (2, 0.3)):
+        T = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(seed), rot=size, trans=size,
+                    log_scale=size) if size else sg.poses_gt
+        e, si = residuals(poses=T, points=pts, conf=sg.conf, corr=corr, config=cfg, intrinsics=K)
+        assert cost(T) == pytest.approx(_huber_cost(e, si), rel=1e-12)
+        assert cost(T.numpy()) == cost(T)
+
+
 def test_marquardt_refuses_steps_that_raise_the_cost():
     """A start far from the truth (2 rad) where plain Gauss-Newton ends at a higher Huber cost than it started
     (the failure that sent the demo network's keyframes 4e5 m away): the safeguarded solve never raises it."""
