@@ -213,6 +213,7 @@ class _Setup:
     fixed: list[int]
     free: list[int]
     var_of: torch.Tensor
+    corr: Correspondences  # the solved correspondences (after ``max_pixels_per_edge`` subsampling)
 
 
 def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
@@ -259,7 +260,7 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     return _Setup(prob=prob, program=program, scatter=_scatter_matrix(mode.narrow_cols, dev),
                   ii_np=lay.ii.cpu().numpy(), jj_np=lay.jj.cpu().numpy(),
                   pattern=build_pattern(lay.ii, lay.jj, var_of.to(dev), len(free)),
-                  fixed=fixed, free=free, var_of=var_of.to(dev))
+                  fixed=fixed, free=free, var_of=var_of.to(dev), corr=cs)
 
 
 @dataclass(frozen=True)
@@ -496,8 +497,8 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
             if steps[-1] < config.delta_norm:
                 break
     else:
-        cost_at = HuberCost(points=points, conf=conf, corr=subsample(corr, max_per_edge=config.max_pixels_per_edge),
-                            config=config, intrinsics=intrinsics, dtype=poses.dtype, device=poses.device)
+        cost_at = HuberCost(points=points, conf=conf, corr=st.corr, config=config, intrinsics=intrinsics,
+                            dtype=poses.dtype, device=poses.device)
         T64 = _levenberg_marquardt(st, T64, config, poses.dtype, cost_at, costs, steps)
     T = poses.clone()
     T[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(T64[free]).to(device=poses.device,
