@@ -63,8 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
                      "rate and drop frames when the tracker lags (tests live mode without a camera)")
     sel.add_argument("--calib", metavar="FILE", help="calibration YAML (fx, fy, cx, cy[, distortion]) overriding "
                      "the source's intrinsics (implies --calibrated)")
-    sel.add_argument("--calibrated", action="store_true", default=None, help="calibrated mode: track with the "
-                     "source's intrinsics (default: uncalibrated, as the paper)")
+    cal = sel.add_mutually_exclusive_group()
+    cal.add_argument("--calibrated", action="store_true", default=None, help="calibrated mode: track with the "
+                     "source's intrinsics (default: uncalibrated, as the paper; calibrated for --demo)")
+    cal.add_argument("--uncalibrated", action="store_true", default=None, help="uncalibrated mode (ray + distance "
+                     "residuals) also for --demo")
     mdl = p.add_argument_group("network")
     mdl.add_argument("--checkpoint", metavar="FILE", help="MASt3R checkpoint (default: the bundled demo network)")
     mdl.add_argument("--image-size", type=int, choices=(0, 224, 512), default=None,
@@ -160,6 +163,8 @@ def tree_flag_values(args: argparse.Namespace) -> dict[str, Any]:
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """RunConfig from ``--config`` (if any) with the given flags on top."""
+    if args.calib and args.uncalibrated:
+        raise ConfigError("--calib FILE gives intrinsics for calibrated mode; drop --uncalibrated or --calib")
     cfg = load_config(args.config) if args.config else RunConfig()
     cfg = config_from_dict(tree_flag_values(args), base=cfg)
     flags = {
@@ -175,7 +180,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                     "bus_port": args.bus_port, "remote_roles": args.remote},
         "output": {"out": args.out},
         "log_level": args.log_level,
-        "calibrated": True if (args.calibrated or args.calib) else None,
+        "calibrated": True if (args.calibrated or args.calib) else (False if args.uncalibrated else None),
     }
 
     def given(d):

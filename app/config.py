@@ -80,10 +80,11 @@ class RunConfig:
     """Processes and transport."""
     output: OutputConfig = field(default_factory=OutputConfig)
     """Outputs."""
-    calibrated: bool = False
-    """Calibrated mode (``--calibrated``): known intrinsics (the source's or ``--calib``) in tracking and in the
-    backend's global solve and relocalisation (pixel + log-depth residuals); sets ``frontend.use_calib`` and
-    ``backend.solver.use_calib``."""
+    calibrated: bool | None = None
+    """Calibrated mode (``--calibrated``; ``--uncalibrated`` for false): known intrinsics (the source's or
+    ``--calib``) in tracking and in the backend's global solve and relocalisation (pixel + log-depth residuals);
+    sets ``frontend.use_calib`` and ``backend.solver.use_calib``. Null (not given): calibrated for ``--demo`` (its
+    sequence ships its intrinsics), uncalibrated for any other input, as the paper."""
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     """Logging level: DEBUG, INFO, WARNING, ERROR."""
 
@@ -91,10 +92,11 @@ class RunConfig:
         self._derive()
 
     def _derive(self) -> None:
-        if self.frontend.use_calib != self.calibrated:
-            self.frontend = replace(self.frontend, use_calib=self.calibrated)
-        if self.backend.solver.use_calib != self.calibrated:
-            self.backend = replace(self.backend, solver=replace(self.backend.solver, use_calib=self.calibrated))
+        calibrated = bool(self.calibrated)  # null until resolved: uncalibrated
+        if self.frontend.use_calib != calibrated:
+            self.frontend = replace(self.frontend, use_calib=calibrated)
+        if self.backend.solver.use_calib != calibrated:
+            self.backend = replace(self.backend, solver=replace(self.backend.solver, use_calib=calibrated))
 
     def validate(self) -> RunConfig:
         """Check the settings that span sections (each section checked its own); raises :class:`ConfigError`.

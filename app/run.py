@@ -47,6 +47,12 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
             notes.append(f"demo: the bundled demo network is {why}, so this demo tracks with the ORACLE predictor "
                          "(ground-truth depth and poses of the demo sequence), not a network; pass --checkpoint "
                          "FILE to track with a network")
+    if cfg.calibrated is None:
+        cfg.calibrated = demo_run
+        if demo_run:  # the first thing a demo run says
+            notes.insert(0, "demo: calibrated mode (the demo sequence ships its intrinsics); pass --uncalibrated to "
+                         "track without them")
+        cfg.validate()  # the derived use_calib leaves follow
     if model.image_size is None:
         model.image_size = 0 if demo_run else 512
     if cfg.tuning.mode == "auto":  # not given: tuning a prompt the oracle tracker never uses would only burn CPU

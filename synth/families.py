@@ -1,8 +1,9 @@
 """Scene families: texture palette and style, lighting, and geometry style of procedurally generated rooms.
 
-Three training families (``apartment``, ``office``, ``workshop``) and two held-out families (``neon``, ``lowtex``)
-for the domain-shift experiment. The held-out ``neon`` family uses hues (purple / magenta, 0.72–0.95) that no
-training family draws, stripes only, coloured lights and a different geometry style (thin floating slabs and
+Four training families (``apartment``, ``office``, ``workshop``, and ``varied``, which draws every texture kind,
+most hues, flat to full contrast and one to three coloured lights) and two held-out families (``neon``,
+``lowtex``) for the domain-shift experiment. The held-out ``neon`` family uses hues (purple / magenta, 0.72–0.95)
+that no training family draws, stripes only, coloured lights and a different geometry style (thin floating slabs and
 pillars); ``lowtex`` has nearly uniform surfaces, soft flat light and a few large blocks.
 """
 
@@ -86,6 +87,16 @@ FAMILIES: dict[str, Family] = {f.name: f for f in [
         room_size=(4.0, 6.0), room_height=(3.0, 4.0), n_boxes=(3, 6), box_footprint=(0.6, 1.5),
         box_height=(0.8, 2.0), floating=0.3, ambient=(0.15, 0.3), light_intensity=(1.0, 1.4), n_lights=(1, 1),
         light_hues=((0.08, 0.14),), light_saturation=(0.1, 0.3), shadows=True),
+    Family(
+        name="varied", held_out=False,
+        description="variety for generalisation: every texture kind incl. clutter, most hues, 1-3 lights",
+        palette=Palette(hues=((0.0, 0.70), (0.96, 1.0)), saturation=(0.0, 0.9), value=(0.2, 1.0)),
+        texture_kinds=(("noise", 2.0), ("fine", 1.0), ("stripes", 1.5), ("checker", 1.0), ("blobs", 1.0),
+                       ("plain", 1.0), ("clutter", 2.5)),
+        contrast=(0.15, 1.0), grain=0.03, tile_size=(0.3, 1.6),
+        room_size=(3.5, 6.5), room_height=(2.4, 3.6), n_boxes=(3, 10), box_footprint=(0.2, 1.4),
+        box_height=(0.2, 2.0), floating=0.25, ambient=(0.1, 0.6), light_intensity=(0.4, 1.4), n_lights=(1, 3),
+        light_hues=((0.0, 0.70),), light_saturation=(0.0, 0.35), shadows=True, tables=0.3),
     Family(
         name="neon", held_out=True, description="held out: saturated purple/magenta stripes, coloured lights, slabs",
         palette=Palette(hues=((0.72, 0.95),), saturation=(0.7, 1.0), value=(0.45, 1.0)),

@@ -1,4 +1,5 @@
-"""Procedural, tileable surface textures (numpy): power-law noise, stripes, checkers, blobs, plain.
+"""Procedural, tileable surface textures (numpy): power-law noise (coarse and fine), stripes, checkers, blobs,
+plain, and clutter (overlapping shapes of many colours and sizes, a stand-in for photo-like surfaces).
 
 Every texture is ``float32 [T, T, 3]`` RGB albedo in ``[0, 1]`` and tiles seamlessly (all patterns are periodic over
 the tile), so the ray caster can wrap texture coordinates. Textures are slightly low-pass filtered so that they do
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TEXTURE_KINDS = ("noise", "stripes", "checker", "blobs", "plain")
+TEXTURE_KINDS = ("noise", "fine", "stripes", "checker", "blobs", "plain", "clutter")
 """Pattern names a family may draw from."""
 
 
@@ -82,6 +83,9 @@ def make_texture(rng: np.random.Generator, *, kind: str, palette: Palette, size:
     if kind == "noise":
         m = power_noise(rng, size, beta=rng.uniform(1.6, 3.0))
         m = np.clip((m - 0.5) * rng.uniform(1.2, 2.0) + 0.5, 0, 1)
+    elif kind == "fine":  # a flatter spectrum: detail down to the texel
+        m = power_noise(rng, size, beta=rng.uniform(0.3, 1.6))
+        m = np.clip((m - 0.5) * rng.uniform(1.5, 2.5) + 0.5, 0, 1)
     elif kind == "stripes":
         kx, ky = (int(rng.integers(2, 9)), 0) if rng.random() < 0.5 else (0, int(rng.integers(2, 9)))
         if rng.random() < 0.3:
@@ -100,6 +104,8 @@ def make_texture(rng: np.random.Generator, *, kind: str, palette: Palette, size:
             dy = np.minimum(np.abs(y - cy), 1 - np.abs(y - cy))
             m = np.maximum(m, np.exp(-(dx ** 2 + dy ** 2) / (2 * r * r)))
         m = np.clip(m * 1.3, 0, 1)
+    elif kind == "clutter":
+        return _clutter(rng, palette=palette, size=size, contrast=contrast, grain=grain)
     else:  # plain
         m = 0.5 + 0.5 * (power_noise(rng, size, beta=2.5) - 0.5) * 0.3
         c1 = c0 * 0.85
@@ -107,6 +113,26 @@ def make_texture(rng: np.random.Generator, *, kind: str, palette: Palette, size:
     if kind == "blobs":  # extra colours for blobs
         c2 = palette.sample(rng)
         tex = tex * (1 - 0.4 * m[:, :, None]) + 0.4 * m[:, :, None] * c2
+    tex = tex + grain * rng.normal(size=(size, size, 1)).astype(np.float32)
+    tex = _lowpass(tex, 0.6)
+    return np.clip(tex, 0.0, 1.0).astype(np.float32)
+
+
+def _clutter(rng: np.random.Generator, *, palette: Palette, size: int, contrast: float, grain: float) -> np.ndarray:
+    """Overlapping rectangles and ellipses, each of its own palette colour, large ones first (periodic)."""
+    x, y = _periodic_coords(size)
+    base = palette.sample(rng)
+    tex = np.broadcast_to(base, (size, size, 3)).copy()
+    n = int(rng.integers(12, 40))
+    for r in np.sort(rng.uniform(0.03, 0.3, size=n))[::-1]:
+        cx, cy = rng.uniform(0, 1, size=2)
+        dx = np.minimum(np.abs(x - cx), 1 - np.abs(x - cx))
+        dy = np.minimum(np.abs(y - cy), 1 - np.abs(y - cy))
+        aspect = rng.uniform(0.3, 1.0)
+        box = rng.random() < 0.5
+        inside = (dx < r) & (dy < r * aspect) if box else (dx / r) ** 2 + (dy / (r * aspect)) ** 2 < 1.0
+        c = palette.sample(rng)
+        tex[inside] = base + contrast * (c - base)
     tex = tex + grain * rng.normal(size=(size, size, 1)).astype(np.float32)
     tex = _lowpass(tex, 0.6)
     return np.clip(tex, 0.0, 1.0).astype(np.float32)

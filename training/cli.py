@@ -47,6 +47,9 @@ class PoolCommand:
     neon, lowtex)."""
     max_gap: int = 20
     """Largest frame gap of a pair (30 frames/s paths)."""
+    path_frames: int = 240
+    """Poses per camera path; a loop path turns 360 degrees over them (150: about 2.4 degrees per frame, the
+    demo sequence's rate; 240: 1.5)."""
     seed: int = 1
     """Base seed (use different seeds for training and held-out pools)."""
     threads: int = 1
@@ -202,7 +205,7 @@ def _run_pool(cmd: PoolCommand) -> int:
 
     torch.set_num_threads(cmd.threads)
     try:
-        synth = SynthSource(family=cmd.family, max_gap=cmd.max_gap)
+        synth = SynthSource(family=cmd.family, max_gap=cmd.max_gap, path_frames=cmd.path_frames)
         synth.check()
         pairs = synth_pair_config(cmd.width, cmd.height, noise=cmd.noise, min_overlap=cmd.min_overlap)
     except (ValueError, KeyError) as exc:

@@ -49,8 +49,8 @@ def test_calibrated_run_solves_the_backend_with_pixel_and_log_depth_residuals(tm
 @pytest.mark.slow
 def test_uncalibrated_run_solves_with_ray_residuals(tmp_path, demo_seq, capfd):
     out = tmp_path / "out"
-    args = ["--demo", "--no-viewer", "--tuning", "off", "--max-frames", str(N_FRAMES), "--single-process",
-            "--out", str(out), "--config", str(_config(tmp_path / "c.yaml"))]
+    args = ["--demo", "--uncalibrated", "--no-viewer", "--tuning", "off", "--max-frames", str(N_FRAMES),
+            "--single-process", "--out", str(out), "--config", str(_config(tmp_path / "c.yaml"))]
     assert run_app(args) == 0, capfd.readouterr().err
     backend = summary(out)["workers"]["backend"]
     assert backend["solves"] >= 1 and backend["residuals"] == "ray+distance"

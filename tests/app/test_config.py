@@ -61,9 +61,33 @@ def test_flags_override_yaml(tmp_path):
     cfg = config_from_args(args)
     assert cfg.source.video == "v.mp4" and cfg.source.stride == 2 and cfg.tuning.mode == "local"
     assert cfg.viewer.port == 9000 and cfg.viewer.enabled is False
-    assert cfg.calibrated is False
+    assert cfg.calibrated is None  # not given: resolved by the run (uncalibrated for a video)
     cfg2 = config_from_args(build_parser().parse_args(["--demo", "--calib", "k.yaml"]))
     assert cfg2.source.demo and cfg2.calibrated
+    assert config_from_args(build_parser().parse_args(["--demo", "--uncalibrated"])).calibrated is False
+    with pytest.raises(ConfigError, match="--uncalibrated"):
+        config_from_args(build_parser().parse_args(["--demo", "--calib", "k.yaml", "--uncalibrated"]))
+    with pytest.raises(SystemExit):  # one or the other
+        build_parser().parse_args(["--demo", "--calibrated", "--uncalibrated"])
+
+
+@pytest.mark.parametrize(("argv", "calibrated"), [
+    (["--demo"], True), (["--demo", "--uncalibrated"], False), (["--demo", "--calibrated"], True),
+    (["--video", "v.mp4"], False), (["--video", "v.mp4", "--calibrated"], True)])
+def test_the_demo_is_calibrated_unless_told_otherwise(argv, calibrated, monkeypatch):
+    from app import demo
+    from app.run import resolve_inputs
+
+    monkeypatch.setattr("app.run.check_file", lambda *a, **k: None)
+    cfg = config_from_args(build_parser().parse_args([*argv, "--predictor", "oracle"]))
+    notes = resolve_inputs(cfg)
+    assert cfg.calibrated is calibrated
+    assert cfg.frontend.use_calib is calibrated and cfg.backend.solver.use_calib is calibrated
+    said = any("calibrated mode" in n for n in notes)
+    assert said == (argv == ["--demo"])  # the demo says it, first
+    if said:
+        assert notes[0].startswith("demo: calibrated mode") and "--uncalibrated" in notes[0]
+        assert demo.demo_sequence() is not None
 
 
 def test_help_explains_every_flag(capsys):

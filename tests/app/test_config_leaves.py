@@ -228,6 +228,7 @@ CLI_FLAGS = [
     (["--demo", "--calib", "k.yaml"], "source.calib", "k.yaml"),
     (["--demo", "--calib", "k.yaml"], "calibrated", True),
     (["--demo", "--calibrated"], "calibrated", True),
+    (["--demo", "--uncalibrated"], "calibrated", False),
     (["--demo", "--checkpoint", "c.pth"], "model.checkpoint", "c.pth"),
     (["--demo", "--image-size", "224"], "model.image_size", 224),
     (["--demo", "--predictor", "oracle"], "model.predictor", "oracle"),

@@ -86,10 +86,11 @@ def test_textures_tile_and_bad_kind():
     for kind in TEXTURE_KINDS:
         t = make_texture(rng, kind=kind, palette=pal, size=32)
         assert t.shape == (32, 32, 3) and t.dtype == np.float32 and t.min() >= 0 and t.max() <= 1
-        # seamless: the jump across the border is like a jump inside
-        inner = np.abs(np.diff(t, axis=1)).mean()
+        # seamless: the jump across the border is like a jump between two inner columns (a checker's border
+        # is one of its cell edges, so compare with the largest inner jump, not the mean)
+        inner = np.abs(np.diff(t, axis=1)).mean(axis=(0, 2))
         border = np.abs(t[:, 0] - t[:, -1]).mean()
-        assert border < 3 * inner + 1e-3
+        assert border < 1.5 * inner.max() + 1e-3, kind
     with pytest.raises(ValueError, match="unknown texture kind"):
         make_texture(rng, kind="marble", palette=pal)
 

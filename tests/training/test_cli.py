@@ -55,3 +55,15 @@ def test_model_card_is_written_from_measured_files(tiny_pool, tmp_path, capsys):
     assert main(["card", "--weights", str(weights), "--evals", "train=/nope.json", "--log", str(run / "log.jsonl"),
                  "--out", str(card)]) == 2
     capsys.readouterr()
+
+
+def test_pool_command_passes_the_path_length_and_families(tmp_path, capsys):
+    """``--path-frames`` (the turn rate of loop paths) and the ``varied`` family reach the pool's synth source."""
+    out = tmp_path / "p"
+    assert main(["pool", "--out", str(out), "--capacity", "8", "--family", "varied", "--path-frames", "150",
+                 "--max-gap", "6"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["synth"] == {"family": "varied", "path_frames": 150, "max_gap": 6} and meta["count"] == 8
+    assert main(["pool", "--out", str(tmp_path / "q"), "--capacity", "8", "--path-frames", "6",
+                 "--max-gap", "6"]) == 2  # a gap as long as the path
+    capsys.readouterr()
