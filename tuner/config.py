@@ -62,6 +62,13 @@ class TuningConfig:
     global_conf_weighted: bool = False
     """Global loss (Eq. 5): weight each pixel by the smaller of the two predicted confidences (normalised to mean 1,
     detached) instead of weighting all pixels equally (False, the paper)."""
+    global_scale_invariant: bool = True
+    """Global loss (Eq. 5): compare the two predictions after dividing each by its own mean distance to the camera
+    (times their detached mean, so the loss keeps the network's units). The literal L1 (False, the paper) falls
+    when both predictions shrink together, and does so in proportion: on the demo network the tuned prompt of a
+    150-frame run shrank every prediction to 0.67x and the tracker's scale drifted with each new prompt version
+    (docs/MODEL_CARD.md, session 6). The invariant form has no gradient along a common scale; the local loss,
+    anchored to the fused map, keeps the network's scale."""
     align_scale: bool = False
     """Local loss: rescale the fused pointmap by the detached median ratio ‖pred‖/‖fused‖ before the L1, so that a
     scale gap between the map and the network is not learned into the prompt. False is the paper."""
@@ -135,8 +142,8 @@ class TuningConfig:
 
     @classmethod
     def paper(cls, **overrides: object) -> TuningConfig:
-        """The paper's literal behaviour: Σ_z reduction, all pixels, no confidence weighting, no scale alignment,
-        one (h1, h2) draw per keyframe."""
+        """The paper's literal behaviour: Σ_z reduction, all pixels, no confidence weighting, no scale alignment or
+        normalisation, one (h1, h2) draw per keyframe."""
         base = cls(reduction="sum", local_min_conf=-math.inf, global_conf_weighted=False, align_scale=False,
-                   resample_per_iter=False)
+                   resample_per_iter=False, global_scale_invariant=False)
         return replace(base, **overrides)  # type: ignore[arg-type]

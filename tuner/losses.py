@@ -9,7 +9,10 @@ is ``‖a(z) - b(z)‖₁ = Σ_c |a_c(z) - b_c(z)|`` over the 3 coordinates, the
   (pseudo ground truth, detached, in K^(l-1)'s camera frame) and the network's fresh prediction of K^(l-1) from
   the pair (K^(l-1), K^l), view 1, also in K^(l-1)'s frame.
 * Global (Eq. 5): ``L_global = Σ_z ‖X^l_{h1}(z) - X^l_{h2}(z)‖₁`` between two predictions of keyframe K^l, view 1
-  of the pairs (K^l, K^h1) and (K^l, K^h2), both in K^l's frame. Gradients flow into both predictions.
+  of the pairs (K^l, K^h1) and (K^l, K^h2), both in K^l's frame. Gradients flow into both predictions. Scale-
+  invariant form (our default): ``m̄ · Σ_z ‖X_{h1}(z)/m_1 - X_{h2}(z)/m_2‖₁`` with ``m_i`` the mean distance
+  ``‖X_{hi}(z)‖₂`` over pixels and ``m̄ = (m_1 + m_2)/2`` detached: the same value as Eq. 5 when the two
+  predictions share their scale, and no gradient along a common scale (Eq. 5 falls by shrinking both).
 """
 
 from __future__ import annotations
@@ -109,15 +112,28 @@ def local_loss(pred_prev: Tensor, fused_prev: Tensor, fused_conf: Tensor | None 
     return masked_l1(pred_prev, target, valid=valid, reduction=reduction)
 
 
+def mean_distance(pts: Tensor) -> Tensor:
+    """Mean over pixels of ``‖pts(z)‖₂`` for pointmaps ``[..., H, W, 3]``: ``[...]`` (attached to the graph)."""
+    return pts.norm(dim=-1).flatten(-2).mean(dim=-1)
+
+
 def global_loss(pred_h1: Tensor, pred_h2: Tensor, *, conf_h1: Tensor | None = None, conf_h2: Tensor | None = None,
-                conf_weighted: bool = False, reduction: Reduction = "mean") -> Tensor:
+                conf_weighted: bool = False, reduction: Reduction = "mean", scale_invariant: bool = False) -> Tensor:
     """Global consistency loss (Eq. 5) between two predictions of keyframe K^l, ``[..., H, W, 3]`` in K^l's frame,
     from the pairs (K^l, K^h1) and (K^l, K^h2).
 
     With ``conf_weighted`` each pixel is weighted by min(conf_h1, conf_h2) normalised to mean 1 (detached; both
     confidences ``[..., H, W]`` are then required). Without it all pixels weigh the same (the paper).
+    With ``scale_invariant`` each prediction is divided by its own :func:`mean_distance` and the L1 multiplied by
+    their detached mean (module docstring); False is Eq. 5 literally.
     """
     _check_pointmaps(pred_h1, pred_h2, "global_loss")
+    if scale_invariant:
+        m1, m2 = mean_distance(pred_h1), mean_distance(pred_h2)
+        tiny = torch.finfo(pred_h1.dtype).tiny
+        m_bar = (0.5 * (m1 + m2)).detach()[..., None, None, None]
+        pred_h1 = pred_h1 / m1.clamp_min(tiny)[..., None, None, None] * m_bar
+        pred_h2 = pred_h2 / m2.clamp_min(tiny)[..., None, None, None] * m_bar
     weight = None
     if conf_weighted:
         if conf_h1 is None or conf_h2 is None:

@@ -131,7 +131,8 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
         k = 1
     if do_global:
         l_global = global_loss(pts[k], pts[k + 1], conf_h1=confs[k], conf_h2=confs[k + 1],
-                               conf_weighted=config.global_conf_weighted, reduction=config.reduction)
+                               conf_weighted=config.global_conf_weighted, reduction=config.reduction,
+                               scale_invariant=config.global_scale_invariant)
         total = total + w_global * l_global
     return LossTerms(total=total, local=l_local, global_=l_global)
 

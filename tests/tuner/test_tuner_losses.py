@@ -66,6 +66,31 @@ def test_global_loss_is_symmetric_and_zero_on_identical_predictions() -> None:
         global_loss(a, b, conf_weighted=True)
 
 
+def test_scale_invariant_global_loss_has_no_gradient_along_a_common_scale() -> None:
+    """Eq. 5 literally falls in proportion when both predictions shrink (the prompt learned to shrink the network's
+    output); the invariant form does not move along a common scale, is zero for copies that differ only by scale,
+    and equals Eq. 5 when the two predictions share their mean distance."""
+    g = torch.Generator().manual_seed(3)
+    a = torch.randn(1, 4, 5, 3, generator=g) + torch.tensor([0.0, 0.0, 3.0])
+    b = torch.randn(1, 4, 5, 3, generator=g) + torch.tensor([0.0, 0.0, 3.0])
+    for invariant, expect_zero in ((False, False), (True, True)):
+        s = torch.ones((), requires_grad=True)
+        loss = global_loss(s * a, s * b, scale_invariant=invariant)
+        (grad,) = torch.autograd.grad(loss, s)
+        if expect_zero:
+            assert abs(float(grad)) < 1e-5 * float(loss)
+        else:  # d/ds (s * L) = L at s = 1
+            assert float(grad) == pytest.approx(float(loss), rel=1e-5)
+    assert float(global_loss(a, 0.5 * a, scale_invariant=True)) == pytest.approx(0.0, abs=1e-6)
+    assert float(global_loss(a, 0.5 * a)) > 0.1
+    from tuner.losses import mean_distance
+
+    b_same = b * (mean_distance(a) / mean_distance(b))[..., None, None, None]  # same mean distance as a
+    assert float(global_loss(a, b_same, scale_invariant=True)) == pytest.approx(float(global_loss(a, b_same)),
+                                                                                rel=1e-5)
+    assert TuningConfig().global_scale_invariant and not TuningConfig.paper().global_scale_invariant
+
+
 def test_median_scale_aligns_a_scaled_copy() -> None:
     pred = torch.randn(6, 7, 3)
     valid = torch.ones(6, 7, dtype=torch.bool)

@@ -44,7 +44,8 @@ def test_inline_run_publishes_numbered_versions_and_leaves_weights_bitwise_uncha
 def test_prompt_gradient_matches_finite_differences_float64(kitchen_small: list[torch.Tensor]) -> None:
     net = ToyNet(seed=1).double()
     frames = [f.double() for f in kitchen_small[:4]]
-    tuner = PromptTuner(net, config=_cfg(), initial=None)
+    # the literal Eq. 5 (the scale-invariant default's detached weight makes its gradient that of the held weight)
+    tuner = PromptTuner(net, config=_cfg(global_scale_invariant=False), initial=None)
     for i, f in enumerate(frames):
         with torch.no_grad():
             pts = net.pair(f[None], frames[max(i - 1, 0)][None])[0].pts3d[0] + 0.05
@@ -183,7 +184,7 @@ def test_paper_configuration_runs(toy: ToyNet, kitchen_small: list[torch.Tensor]
     res = run_inline(kitchen_small[:7], tuner=tuner, keyframe_every=2)
     assert tuner.version == 3 and all(s.discarded == 0 for s in res.stats)
     # Σ_z reduction: the loss scales with the number of pixels (32 x 32 here)
-    mean_cfg = TuningConfig(n_tokens=4)
+    mean_cfg = TuningConfig(n_tokens=4, global_scale_invariant=False)
     s = tuner.sample_for(3)
     with torch.no_grad():
         paper = consistency_losses(toy, tuner.latest.prompt, s, config=tuner.config)
