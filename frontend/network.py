@@ -1,5 +1,9 @@
 """The MASt3R network as a frontend :class:`~frontend.predictor.Predictor` (through the model's public API).
 
+The project's one adapter from a network to predictions: the tracker worker, the backend worker, the tuner's
+tracking harness (``tuner.tracking_run``) and the training's tracking check (``training.track_eval``) all use
+:class:`NetworkPredictor`.
+
 Encoder features are cached per frame id (a keyframe reuses the features computed when it was tracked as a frame)
 and tied to the prompt version: :meth:`NetworkPredictor.set_prompt` drops the cache, because features made with an
 older prompt must not be decoded against new ones. Every call runs under ``torch.inference_mode``.
@@ -23,20 +27,31 @@ from model.run_config import ModelConfig, resolve_device
 __all__ = ["NetworkPredictor", "load_network", "make_predictor", "view_to_prediction"]
 
 
-def view_to_prediction(view: object, b: int = 0) -> Prediction:
-    """Flatten batch element ``b`` of a ``model.View`` (pts3d, conf, desc, desc_conf) into a :class:`Prediction`."""
+def view_to_prediction(view: object, b: int = 0, *, device: torch.device | str | None = None) -> Prediction:
+    """Flatten batch element ``b`` of a ``model.View`` (pts3d ``[B, H, W, 3]``, conf ``[B, H, W]``, desc
+    ``[B, H, W, F]``, desc_conf ``[B, H, W]``) into a float32 :class:`Prediction` (``X [H*W, 3]``, ``C [H*W]``,
+    ``D [H*W, F]``, ``Q [H*W]``, in the frame the view was predicted in), on ``device`` (None: where the network put
+    them)."""
     pts3d, conf = view.pts3d[b], view.conf[b]  # type: ignore[attr-defined]
     desc, desc_conf = view.desc[b], view.desc_conf[b]  # type: ignore[attr-defined]
     H, W = conf.shape
-    return Prediction(X=pts3d.reshape(H * W, 3).float(), C=conf.reshape(H * W).float(),
-                      D=desc.reshape(H * W, -1).float(), Q=desc_conf.reshape(H * W).float())
+    X, C = pts3d.reshape(H * W, 3).float(), conf.reshape(H * W).float()
+    D, Q = desc.reshape(H * W, -1).float(), desc_conf.reshape(H * W).float()
+    if device is not None:
+        X, C, D, Q = X.to(device), C.to(device), D.to(device), Q.to(device)
+    return Prediction(X=X, C=C, D=D, Q=Q)
 
 
 class NetworkPredictor:
-    """Adapter from ``model.MASt3R`` (``encode`` / ``decode``) to the frontend's predictor protocol."""
+    """Adapter from ``model.MASt3R`` (``encode`` / ``decode``) to the frontend's predictor protocol.
+
+    ``prompt`` ``[n_enc_layers, n_tokens, dim]`` (None: no prompt) is moved to the network's device for every
+    encoder pass; ``cache_size`` frames' encoder features are kept (at least a frame and its keyframe);
+    ``output_device`` is where the predictions go (None: the network's device; ``"cpu"`` for a tracker that runs
+    on the CPU next to a network on a GPU)."""
 
     def __init__(self, net: torch.nn.Module, *, prompt: torch.Tensor | None = None, prompt_version: int | None = None,
-                 cache_size: int = 64) -> None:
+                 cache_size: int = 64, output_device: torch.device | str | None = None) -> None:
         if cache_size < 2:
             raise FrontendError(f"NetworkPredictor: cache_size must be >= 2 (a frame and its keyframe), "
                                 f"got {cache_size}")
@@ -44,12 +59,14 @@ class NetworkPredictor:
         self.prompt = prompt
         self.prompt_version = prompt_version
         self.cache_size = cache_size
+        self.output_device = output_device
         self._cache: OrderedDict[int, object] = OrderedDict()
         self.encodes = 0
         """Number of encoder passes run (for tests and benchmarks)."""
 
     def set_prompt(self, prompt: torch.Tensor | None, version: int | None) -> None:
-        """Use a new visual prompt from now on; cached features of the old one are dropped."""
+        """Use a new visual prompt ``[n_enc_layers, n_tokens, dim]`` (version ``version``) from now on (call between
+        frames); cached features of the old one are dropped."""
         self.prompt, self.prompt_version = prompt, version
         self._cache.clear()
 
@@ -63,8 +80,9 @@ class NetworkPredictor:
         if view.img is None:
             raise FrontendError(f"frame {view.frame_id} has no network input image")
         device = next(self.net.parameters()).device
+        prompt = None if self.prompt is None else self.prompt.to(device)
         with torch.inference_mode():
-            feat = self.net.encode(view.img[None].to(device), prompt=self.prompt,  # type: ignore[operator]
+            feat = self.net.encode(view.img[None].to(device), prompt=prompt,  # type: ignore[operator]
                                    prompt_version=self.prompt_version)
         self.encodes += 1
         self._cache[key] = feat
@@ -77,14 +95,14 @@ class NetworkPredictor:
         f = self.features(view)
         with torch.inference_mode():
             v1, _ = self.net.decode(f, f)  # type: ignore[operator]
-        return view_to_prediction(v1)
+        return view_to_prediction(v1, device=self.output_device)
 
     def pair(self, view1: ViewLike, view2: ViewLike) -> tuple[Prediction, Prediction]:
         """One asymmetric decode: ``(view 1 in frame 1, view 2 in frame 1)``."""
         f1, f2 = self.features(view1), self.features(view2)
         with torch.inference_mode():
             v1, v2 = self.net.decode(f1, f2)  # type: ignore[operator]
-        return view_to_prediction(v1), view_to_prediction(v2)
+        return view_to_prediction(v1, device=self.output_device), view_to_prediction(v2, device=self.output_device)
 
 
 def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, torch.Tensor, int]:

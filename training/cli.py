@@ -300,7 +300,8 @@ def _run_export(cmd: ExportCommand) -> int:
 def _run_track(cmd: TrackCommand) -> int:
     import torch
 
-    from training.track_eval import NetworkPredictor, oracle_predictor, track_sequence
+    from frontend.network import NetworkPredictor
+    from training.track_eval import oracle_predictor, track_sequence
 
     torch.set_num_threads(cmd.threads)
     if not (Path(cmd.sequence) / "groundtruth.txt").is_file():
@@ -311,7 +312,7 @@ def _run_track(cmd: TrackCommand) -> int:
         predictor = oracle_predictor(cmd.sequence)
     else:
         net, _ = load_network(cmd.weights)
-        predictor = NetworkPredictor(net)
+        predictor = NetworkPredictor(net, cache_size=8, output_device="cpu")
     if cmd.q_conf is not None and cmd.q_conf < 0:
         raise BadInput(f"--q-conf must be >= 0, got {cmd.q_conf}")
     res = track_sequence(predictor, cmd.sequence, max_frames=cmd.max_frames, q_conf=cmd.q_conf,

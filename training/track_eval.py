@@ -1,6 +1,6 @@
 """Stage-2 check: does a network track? Run the frontend tracker (no backend) over a sequence and measure ATE.
 
-:class:`NetworkPredictor` adapts a :class:`model.MASt3R` to the frontend's predictor protocol (encoder features
+A network is tracked through the frontend's adapter, ``frontend.network.NetworkPredictor`` (encoder features
 cached per frame, one asymmetric decode per pair, the mono prediction = the image decoded against itself). The
 trajectory error is evaluated with :mod:`evaluation.trajectory` (Sim(3) alignment) on the tracked frames and
 reported as a percentage of the ground-truth trajectory length. Frames after a tracking failure are not tracked
@@ -9,7 +9,6 @@ reported as a percentage of the ground-truth trajectory length. Frames after a t
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -17,50 +16,10 @@ import numpy as np
 import torch
 
 from frontend.keyframes import Frame
-from frontend.predictor import OraclePredictor, Prediction
+from frontend.predictor import OraclePredictor
 from frontend.tracker import Tracker
 from geometry import sim3
 from geometry.camera import Intrinsics
-
-
-class NetworkPredictor:
-    """The frontend predictor protocol on a :class:`model.MASt3R` (features cached for the last few frames)."""
-
-    def __init__(self, net, *, cache: int = 8) -> None:
-        self.net = net.eval()
-        self._feats: OrderedDict[int, object] = OrderedDict()
-        self._cache = cache
-
-    def _feat(self, view):
-        fid = int(view.frame_id)
-        if fid not in self._feats:
-            with torch.inference_mode():
-                self._feats[fid] = self.net.encode(view.img[None].to(self.net.device))
-            while len(self._feats) > self._cache:
-                self._feats.popitem(last=False)
-        else:
-            self._feats.move_to_end(fid)
-        return self._feats[fid]
-
-    @staticmethod
-    def _flat(v, b: int = 0) -> Prediction:
-        return Prediction(X=v.pts3d[b].reshape(-1, 3).float().cpu(), C=v.conf[b].reshape(-1).float().cpu(),
-                          D=v.desc[b].reshape(-1, v.desc.shape[-1]).float().cpu(),
-                          Q=v.desc_conf[b].reshape(-1).float().cpu())
-
-    def mono(self, view) -> Prediction:
-        """The view decoded against itself: its own points in its own frame."""
-        f = self._feat(view)
-        with torch.inference_mode():
-            v1, _ = self.net.decode(f, f)
-        return self._flat(v1)
-
-    def pair(self, view1, view2) -> tuple[Prediction, Prediction]:
-        """One asymmetric decode: view 1 in its frame, view 2 in view 1's frame."""
-        f1, f2 = self._feat(view1), self._feat(view2)
-        with torch.inference_mode():
-            v1, v2 = self.net.decode(f1, f2)
-        return self._flat(v1), self._flat(v2)
 
 
 @dataclass

@@ -1,10 +1,11 @@
 """Tracking with online prompt tuning in one process, and its evaluation (trajectory error, map Accuracy).
 
 This is the harness of the domain-shift experiment (tuning ``full`` against ``off``, with the ``local`` and
-``global`` ablations): the frontend tracker (``frontend.tracker.Tracker``, no backend) runs on a prompt-aware
-network predictor; every new keyframe K^l hands the now complete fused pointmap of K^(l-1) and K^l's image to a
-``PromptTuner`` whose update runs synchronously (Algorithm 1, inline); the new prompt version is swapped in before
-the next frame, and the predictor drops its cached encoder features (they depend on the prompt).
+``global`` ablations): the frontend tracker (``frontend.tracker.Tracker``, no backend) runs on the frontend's
+network adapter (``frontend.network.NetworkPredictor``, which uses the prompt); every new keyframe K^l hands the
+now complete fused pointmap of K^(l-1) and K^l's image to a ``PromptTuner`` whose update runs synchronously
+(Algorithm 1, inline); the new prompt version is swapped in before the next frame, and the predictor drops its
+cached encoder features (they depend on the prompt).
 
 Evaluation: ATE RMSE of the tracked frames after Sim(3) alignment to the ground truth (``evaluation.trajectory``),
 and Accuracy (``evaluation.reconstruction``) of the keyframe map (canonical points with average confidence >=
@@ -17,68 +18,16 @@ maps and poses. The run stops at the first lost frame
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 
+from frontend.network import NetworkPredictor
 from tuner.config import TunerError, TuningConfig
 from tuner.swap import PromptVersion, TrackerPrompt
 from tuner.tuner import PromptTuner
-
-
-class PromptedPredictor:
-    """The frontend predictor protocol (``mono``, ``pair``) on a ``model.MASt3R`` with a swappable prompt.
-
-    Encoder features are cached per frame id for the current prompt version only; ``set_prompt`` clears them."""
-
-    def __init__(self, net: torch.nn.Module, *, prompt: PromptVersion, cache: int = 8) -> None:
-        self.net = net
-        self.prompt = prompt
-        self._feats: OrderedDict[int, object] = OrderedDict()
-        self._cache = cache
-
-    def set_prompt(self, v: PromptVersion) -> None:
-        """Use version ``v`` from now on (call between frames); cached features are dropped."""
-        self.prompt = v
-        self._feats.clear()
-
-    def _feat(self, view) -> object:  # noqa: ANN001
-        fid = int(view.frame_id)
-        if fid not in self._feats:
-            with torch.inference_mode():
-                p = self.prompt.prompt.to(self.net.device)
-                self._feats[fid] = self.net.encode(view.img[None].to(self.net.device), prompt=p,
-                                                   prompt_version=self.prompt.version)
-            while len(self._feats) > self._cache:
-                self._feats.popitem(last=False)
-        else:
-            self._feats.move_to_end(fid)
-        return self._feats[fid]
-
-    @staticmethod
-    def _flat(v, b: int = 0):  # noqa: ANN001, ANN205
-        from frontend.predictor import Prediction
-
-        return Prediction(X=v.pts3d[b].reshape(-1, 3).float().cpu(), C=v.conf[b].reshape(-1).float().cpu(),
-                          D=v.desc[b].reshape(-1, v.desc.shape[-1]).float().cpu(),
-                          Q=v.desc_conf[b].reshape(-1).float().cpu())
-
-    def mono(self, view):  # noqa: ANN001, ANN201
-        """The view decoded against itself."""
-        f = self._feat(view)
-        with torch.inference_mode():
-            v1, _ = self.net.decode(f, f)
-        return self._flat(v1)
-
-    def pair(self, view1, view2):  # noqa: ANN001, ANN201
-        """One asymmetric decode: view 1 in its frame, view 2 in view 1's frame."""
-        f1, f2 = self._feat(view1), self._feat(view2)
-        with torch.inference_mode():
-            v1, v2 = self.net.decode(f1, f2)
-        return self._flat(v1), self._flat(v2)
 
 
 @dataclass
@@ -174,8 +123,8 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
     """Track ``frames`` (``frontend.keyframes.Frame``, ground-truth ``T_WC_gt`` and ``depth`` for the metrics) with
     prompt tuning in ``config.mode`` (``off`` = the untuned baseline); see the module docstring.
 
-    ``predictor`` replaces the ``PromptedPredictor`` on ``net`` (it must have ``mono``, ``pair`` and
-    ``set_prompt``); the tuner always uses ``net``. Meant for diagnostics and tests."""
+    ``predictor`` replaces the ``frontend.network.NetworkPredictor`` on ``net`` (it must have ``mono``, ``pair`` and
+    ``set_prompt(prompt, version)``); the tuner always uses ``net``. Meant for diagnostics and tests."""
     from evaluation.trajectory import evaluate_arrays
     from frontend.tracker import Tracker
     from geometry import sim3
@@ -184,7 +133,8 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
         raise TunerError("track_with_tuning needs at least two frames")
     tuner = PromptTuner(net, config=config, initial=initial)
     if predictor is None:
-        predictor = PromptedPredictor(net, prompt=tuner.latest)
+        predictor = NetworkPredictor(net, prompt=tuner.latest.prompt, prompt_version=tuner.latest.version,
+                                     cache_size=8, output_device="cpu")
     tracker = Tracker(predictor, config=frontend_config, intrinsics=intrinsics)
     state = TrackerPrompt(tuner.latest)
     t_track = t_tune = 0.0
@@ -211,7 +161,7 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
             tuner.step()
             state.offer(tuner.latest)
             if (new := state.swap()) is not None:
-                predictor.set_prompt(new)
+                predictor.set_prompt(new.prompt, new.version)
             t_tune += time.perf_counter() - t0
 
     ids, ts, T = tracker.trajectory()

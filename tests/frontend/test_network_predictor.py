@@ -79,3 +79,13 @@ def test_refinement_settings_come_from_the_network_unless_the_run_sets_them():
     got = run_set.resolved(demo)
     assert (got.radius, got.dilation_max) == (1, 3)
     assert got.resolved(official) is got  # nothing left to fill in
+
+
+def test_predictions_go_to_the_output_device(net):
+    a, b = _frame(0, 0), _frame(1, 1)
+    here = NetworkPredictor(net).pair(a, b)
+    moved = NetworkPredictor(net, output_device="meta").pair(a, b)  # a device other than the network's
+    assert all(t.device.type == "meta" for p in moved for t in (p.X, p.C, p.D, p.Q))
+    assert all(t.device == next(net.parameters()).device for p in here for t in (p.X, p.C, p.D, p.Q))
+    assert [tuple(t.shape) for p in moved for t in (p.X, p.C, p.D, p.Q)] == \
+        [tuple(t.shape) for p in here for t in (p.X, p.C, p.D, p.Q)]

@@ -3,10 +3,11 @@ import math
 
 import torch
 
+from frontend.network import NetworkPredictor
 from model.network import MASt3R
 from training.cli import DEMO_SEQUENCE, main
 from training.presets import train_preset
-from training.track_eval import NetworkPredictor, oracle_predictor, track_sequence
+from training.track_eval import oracle_predictor, track_sequence
 
 
 def test_oracle_tracks_the_bundled_demo_sequence(capsys, tmp_path):
@@ -21,7 +22,7 @@ def test_oracle_tracks_the_bundled_demo_sequence(capsys, tmp_path):
 def test_network_predictor_follows_the_frontend_protocol():
     torch.manual_seed(0)
     net = MASt3R(train_preset("demo-tiny"))
-    res = track_sequence(NetworkPredictor(net), DEMO_SEQUENCE, max_frames=4)
+    res = track_sequence(NetworkPredictor(net, cache_size=8, output_device="cpu"), DEMO_SEQUENCE, max_frames=4)
     # an untrained network through the frontend's predictor protocol: the first frame starts the map (one
     # keyframe, one pose), the tracker's match gate refuses the second, which ends the run (frames after a failure
     # are not tracked), and with fewer than 3 poses the ATE is undefined (NaN), not made up

@@ -1,4 +1,4 @@
-"""The tracking-with-tuning harness (domain-shift experiment) and its prompt-aware predictor."""
+"""The tracking-with-tuning harness (domain-shift experiment) on the frontend's network adapter with a prompt."""
 
 from __future__ import annotations
 
@@ -9,9 +9,10 @@ import pytest
 import torch
 
 import model
+from frontend.network import NetworkPredictor
 from tuner.config import TuningConfig
 from tuner.swap import PromptVersion
-from tuner.tracking_run import PromptedPredictor, load_sequence, track_with_tuning
+from tuner.tracking_run import load_sequence, track_with_tuning
 
 
 @pytest.fixture(scope="module")
@@ -36,11 +37,11 @@ def test_load_sequence_keeps_image_depth_and_intrinsics_consistent(kitchen) -> N
 def test_predictor_uses_the_prompt_and_drops_stale_features(net: model.MASt3R, kitchen) -> None:  # noqa: ANN001
     frames, _ = kitchen
     zero = PromptVersion.snapshot(net.new_prompt(32), version=0)
-    pred = PromptedPredictor(net, prompt=zero)
+    pred = NetworkPredictor(net, prompt=zero.prompt, prompt_version=zero.version, cache_size=8, output_device="cpu")
     a, b = pred.pair(frames[0], frames[1])
     assert a.X.shape == (48 * 64, 3) and b.C.shape == (48 * 64,) and a.D.shape[0] == 48 * 64
     p = PromptVersion.snapshot(torch.randn(net.new_prompt(32).shape) * 0.5, version=1)
-    pred.set_prompt(p)
+    pred.set_prompt(p.prompt, p.version)
     a2, _ = pred.pair(frames[0], frames[1])
     assert not torch.allclose(a.X, a2.X)  # re-encoded with the new prompt, not served from the cache
     with torch.no_grad():
@@ -72,8 +73,8 @@ class _OracleWithPrompt:
         self.version = 0
         self.calls: list[tuple[int, int]] = []  # (frame id, prompt version)
 
-    def set_prompt(self, v: PromptVersion) -> None:
-        self.version = v.version
+    def set_prompt(self, prompt: torch.Tensor, version: int) -> None:
+        self.version = version
 
     def mono(self, view):  # noqa: ANN001, ANN201
         self.calls.append((int(view.frame_id), self.version))
