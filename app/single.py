@@ -7,6 +7,10 @@ tuner, viewer; a node receives its own messages, as on the bus); then every node
 return nothing (bounded by ``max_settle_steps``), so the backend's solve and the tuner's step for a new keyframe
 finish before the next frame. The result does not depend on timing, unlike the multiprocess run, which overlaps
 the same work.
+
+It does not use the evaluations' tracking loop (``frontend.loop.track_frames``, a bare ``Tracker``): its per-frame
+step is the tracker *node* and keyframes reach the backend and the tuner as messages, so that this run exercises
+the very objects the multiprocess run uses.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ reported as a percentage of the ground-truth trajectory length. Frames after a t
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 from frontend.keyframes import Frame
+from frontend.loop import rigid_trajectory, track_frames
 from frontend.predictor import OraclePredictor
 from frontend.tracker import Tracker
 from geometry import sim3
@@ -57,7 +59,6 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
     predictor's refinement settings (``refine_radius`` / ``refine_dilation_max`` of its config) are used, as the
     app's tracker does.
     """
-    import time
     from dataclasses import replace
 
     from evaluation.trajectory import evaluate_arrays
@@ -74,41 +75,29 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
     if q_conf is not None:
         config = replace(config, tracking=replace(config.tracking, Q_conf=q_conf))
     tracker = Tracker(predictor, intrinsics=intrinsics, config=config)
-    gt_t, gt_T = [], []
-    n = 0
-    t0 = time.monotonic()
-    for rec in src:
-        if max_frames is not None and n >= max_frames:
-            break
-        T_gt = torch.as_tensor(rec.T_world_cam, dtype=torch.float64) if rec.T_world_cam is not None else None
-        frame = Frame(frame_id=n, timestamp=float(rec.timestamp), rgb=torch.as_tensor(rec.rgb),
-                      depth=torch.as_tensor(rec.depth) if rec.depth is not None else None,
-                      T_WC_gt=sim3.from_matrix(T_gt) if T_gt is not None else None)
-        res = tracker.step(frame)
-        if T_gt is not None:
-            gt_t.append(float(rec.timestamp))
-            gt_T.append(T_gt.numpy())
-        n += 1
-        if res.lost:
-            break
-    seconds = time.monotonic() - t0
-    ids, ts, T = tracker.trajectory()
-    est = sim3.to_matrix(T).numpy() if len(ids) else np.zeros((0, 4, 4))
-    if len(ids) and not np.allclose(est[:, 3, :3], 0):
-        raise AssertionError("unexpected pose layout")
-    # drop the Sim(3) scale of each pose (keep centre and rotation), as the trajectory files do
-    if len(ids):
-        R = est[:, :3, :3]
-        s = np.cbrt(np.linalg.det(R))
-        est[:, :3, :3] = R / s[:, None, None]
+    gt_t, gt_T = [], []  # ground truth of the frames fed to the tracker
+
+    def frames() -> Iterator[Frame]:
+        for n, rec in enumerate(src):
+            T_gt = torch.as_tensor(rec.T_world_cam, dtype=torch.float64) if rec.T_world_cam is not None else None
+            if T_gt is not None:
+                gt_t.append(float(rec.timestamp))
+                gt_T.append(T_gt.numpy())
+            yield Frame(frame_id=n, timestamp=float(rec.timestamp), rgb=torch.as_tensor(rec.rgb),
+                        depth=torch.as_tensor(rec.depth) if rec.depth is not None else None,
+                        T_WC_gt=sim3.from_matrix(T_gt) if T_gt is not None else None)
+
+    run = track_frames(tracker, frames(), max_frames=max_frames)
+    ts, est = rigid_trajectory(tracker)  # the Sim(3) scale dropped (centre and rotation kept), as trajectory files
     gt_t_arr, gt_T_arr = np.asarray(gt_t), np.asarray(gt_T)
-    tracked_gt = gt_T_arr[: len(ids)]
-    length = float(np.linalg.norm(np.diff(tracked_gt[:, :3, 3], axis=0), axis=1).sum()) if len(ids) > 1 else 0.0
+    tracked_gt = gt_T_arr[: len(ts)]
+    length = float(np.linalg.norm(np.diff(tracked_gt[:, :3, 3], axis=0), axis=1).sum()) if len(ts) > 1 else 0.0
     ate = float("nan")
-    if len(ids) >= 3 and length > 0:
+    if len(ts) >= 3 and length > 0:
         ate = evaluate_arrays(gt_t_arr, gt_T_arr, np.asarray(ts), est, align="sim3").ate_rmse
-    return TrackResult(frames=n, tracked=len(ids), keyframes=len(tracker.keyframes), ate_rmse=ate, length=length,
-                       ate_pct=100 * ate / length if length > 0 else float("nan"), seconds=seconds)
+    return TrackResult(frames=run.frames, tracked=len(ts), keyframes=len(tracker.keyframes), ate_rmse=ate,
+                       length=length, ate_pct=100 * ate / length if length > 0 else float("nan"),
+                       seconds=run.seconds)
 
 
 def sequence_intrinsics(path: str | Path) -> Intrinsics:

@@ -14,6 +14,10 @@ points with the tracked pose T_lt; the frontend's fusion does that in the full s
 starts from its prediction in the pair (I^t, K^(l-1)) (view 1), as MASt3R-SLAM initialises it from tracking;
 frame 0's from the pair (I^0, I^0).
 The fused confidence is the running sum of confidences (the paper's C̃).
+
+This is not a tracking loop and does not use the shared one (``frontend.loop.track_frames``): there is no tracker,
+no pose and a fixed keyframe schedule, so the tuner's steps can be checked on their own, deterministically. Tuning
+inside tracking is ``tuner.tracking_run.track_with_tuning``, on the shared loop.
 """
 
 from __future__ import annotations

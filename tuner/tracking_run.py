@@ -17,14 +17,15 @@ maps and poses. The run stops at the first lost frame
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 
+from frontend.loop import rigid_trajectory, track_frames
 from frontend.network import NetworkPredictor
+from frontend.tracker import FrameResult, Tracker
 from tuner.config import TunerError, TuningConfig
 from tuner.swap import PromptVersion, TrackerPrompt
 from tuner.tuner import PromptTuner
@@ -126,7 +127,6 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
     ``predictor`` replaces the ``frontend.network.NetworkPredictor`` on ``net`` (it must have ``mono``, ``pair`` and
     ``set_prompt(prompt, version)``); the tuner always uses ``net``. Meant for diagnostics and tests."""
     from evaluation.trajectory import evaluate_arrays
-    from frontend.tracker import Tracker
     from geometry import sim3
 
     if len(frames) < 2:
@@ -137,50 +137,36 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
                                      cache_size=8, output_device="cpu")
     tracker = Tracker(predictor, config=frontend_config, intrinsics=intrinsics)
     state = TrackerPrompt(tuner.latest)
-    t_track = t_tune = 0.0
-    n = 0
-    for frame in frames:
-        state.begin_frame()
-        t0 = time.perf_counter()
-        res = tracker.step(frame)
-        t_track += time.perf_counter() - t0
-        state.end_frame()
-        n += 1
-        if res.lost:
-            break
-        if res.new_keyframe:
-            t0 = time.perf_counter()
-            store = tracker.keyframes
-            k = res.kf_index
-            h, w = store[k].shape
-            if k >= 1:  # K^(k-1) is complete now
-                prev = store[k - 1]
-                tuner.update_pointmap(kf_id=k - 1, pts=prev.X.reshape(h, w, 3), conf=prev.C.reshape(h, w))
-            kf = store[k]
-            tuner.add_keyframe(kf_id=k, image=kf.img, pts=kf.X.reshape(h, w, 3), conf=kf.C.reshape(h, w))
-            tuner.step()
-            state.offer(tuner.latest)
-            if (new := state.swap()) is not None:
-                predictor.set_prompt(new.prompt, new.version)
-            t_tune += time.perf_counter() - t0
 
-    ids, ts, T = tracker.trajectory()
+    def tune(tracker: Tracker, res: FrameResult) -> None:
+        store = tracker.keyframes
+        k = res.kf_index
+        h, w = store[k].shape
+        if k >= 1:  # K^(k-1) is complete now
+            prev = store[k - 1]
+            tuner.update_pointmap(kf_id=k - 1, pts=prev.X.reshape(h, w, 3), conf=prev.C.reshape(h, w))
+        kf = store[k]
+        tuner.add_keyframe(kf_id=k, image=kf.img, pts=kf.X.reshape(h, w, 3), conf=kf.C.reshape(h, w))
+        tuner.step()
+        state.offer(tuner.latest)  # swapped in by the loop before the next frame
+
+    run = track_frames(tracker, frames, on_keyframe=tune, prompt=state)
+    n = run.frames
+    ts, est = rigid_trajectory(tracker)  # rotation + centre; the scale is aligned
     ate = acc = float("nan")
     gt = [(float(f.timestamp), sim3.to_matrix(f.T_WC_gt.double()).numpy()) for f in frames[:n]
           if f.T_WC_gt is not None]
-    if len(ids) >= 3 and len(gt) >= 3:
-        est = sim3.to_matrix(T.double()).numpy()
-        R = est[:, :3, :3]
-        est[:, :3, :3] = R / np.cbrt(np.linalg.det(R))[:, None, None]  # rotation + centre; scale is aligned
+    if len(ts) >= 3 and len(gt) >= 3:
         m = evaluate_arrays(np.array([g[0] for g in gt]), np.stack([g[1] for g in gt]), np.asarray(ts), est,
                             align="sim3")
         ate = m.ate_rmse
         if intrinsics is not None:
             acc = _map_accuracy(tracker, frames[:n], intrinsics, conf_threshold=conf_threshold,
                                 threshold=accuracy_threshold, max_points=max_map_points, seed=seed)
-    return TunedTrackingResult(mode=config.effective_mode, frames=n, tracked=len(ids), keyframes=len(tracker.keyframes),
+    return TunedTrackingResult(mode=config.effective_mode, frames=n, tracked=len(ts), keyframes=len(tracker.keyframes),
                                ate_rmse=float(ate), accuracy=float(acc), prompt_version=state.current.version,
-                               tracking_s=t_track, tuning_s=t_tune, tuning=[s.as_dict() for s in tuner.history])
+                               tracking_s=run.tracking_s, tuning_s=run.between_s,
+                               tuning=[s.as_dict() for s in tuner.history])
 
 
 def load_sequence(path, *, size: int | tuple[int, int], stride: int = 1,  # noqa: ANN001, ANN201
