@@ -16,7 +16,7 @@ import torch
 
 from backend.graph import KeyframeGraph, PairMatches
 from geometry import sim3
-from geometry.camera import Intrinsics
+from geometry.camera import Intrinsics, camera_rays
 
 
 @dataclass(frozen=True)
@@ -147,9 +147,7 @@ def rectified_graph(*, n_keyframes: int = 5, width: int = 32, height: int = 30, 
         depth[j, rows] = K.fx * b / (d * float(s[j]))
         depth[i, rows] = K.fx * b / (d * float(s[i]))
         matches.append((i, j, rows, d))
-    uv = torch.stack(torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij"), -1)  # [H, W, (v, u)]
-    vv, uu = uv[..., 0].double(), uv[..., 1].double()
-    rays = torch.stack([(uu - K.cx) / K.fx, (vv - K.cy) / K.fy, torch.ones_like(uu)], -1)
+    rays = camera_rays(K, dtype=torch.float64)  # [H, W, 3], z = 1
     points = depth[..., None] * rays[None]
     points[..., :2] += 0.05 * torch.randn(n_keyframes, height, width, 2, generator=g, dtype=torch.float64)
     points = points.reshape(n_keyframes, hw, 3)

@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import model  # noqa: E402
 from model.errors import ModelError  # noqa: E402
+from model.run_config import resolve_device  # noqa: E402
 
 # Dense bf16 tensor-core peaks in TFLOP/s, by substring of the CUDA device name.
 BF16_PEAK_TFLOPS = {"H200": 989.0, "H100 PCIe": 756.0, "H100": 989.0, "A100": 312.0, "L40S": 362.0,
@@ -183,13 +184,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=1, help="untimed calls before timing (default 1)")
     parser.add_argument("--prompt-tokens", type=int, default=32, help="prompt tokens per encoder layer")
     parser.add_argument("--no-ttt", action="store_true", help="skip the prompt-tuning (forward+backward) column")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--device", default="auto", help="torch device; auto = cuda when available, else cpu")
     parser.add_argument("--amp", choices=["bf16", "fp16"], help="autocast the encoder/decoders (CUDA)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the network stages")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     args = parser.parse_args(argv)
     try:
-        device = torch.device(args.device)
+        device = torch.device(resolve_device(args.device))
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ModelError("--device cuda was asked for but no CUDA device is available")
         if args.threads:

@@ -282,18 +282,14 @@ class TrackerNode:
     def _offer_prompt(self, msg: PromptVersion) -> None:
         """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
         prompt = np.array(msg.prompt, np.float32)
-        if self.prompt_state is None:  # no initial prompt (oracle runs): the first valid message sets the shape
-            if prompt.ndim != 3 or not np.isfinite(prompt).all():
-                self.prompts_refused += 1
-                log.warning("tracker: prompt version %d refused (not a finite [L, N, D] array)", msg.version)
-                return
-            self.prompt_state = _tracker_prompt(np.zeros_like(prompt), 0)
         try:
-            v = _prompt_version(prompt, int(msg.version))
+            v = _prompt_version(prompt, int(msg.version))  # model.prompts.check_prompt: a finite [L, N, D] array
         except ValueError as exc:  # model.errors.PromptError
             self.prompts_refused += 1
             log.warning("tracker: prompt version %s refused: %s", msg.version, exc)
             return
+        if self.prompt_state is None:  # no initial prompt (oracle runs): the first valid message sets the shape
+            self.prompt_state = _tracker_prompt(np.zeros_like(prompt), 0)
         before = self.prompt_state.refused
         if not self.prompt_state.offer(v) and self.prompt_state.refused > before:
             self.prompts_refused += 1

@@ -43,27 +43,25 @@ class PreprocessedImage:
 
 
 def rgb_to_input(rgb: np.ndarray | Tensor, *, dtype: torch.dtype = torch.float32) -> Tensor:
-    """The network input ``[3, H, W]`` in ``[-1, 1]`` (``x/127.5 - 1``) of one RGB uint8 image ``[H, W, 3]`` at
-    network size (a numpy array or a torch tensor; copied). In float32 it equals MASt3R's ``ToTensor`` +
-    ``Normalize(0.5, 0.5)`` (:func:`normalize_rgb`) for every uint8 value. The one conversion the tracker, the
-    backend and the tuner use, so that they all feed the network the same image."""
+    """The network input ``[..., 3, H, W]`` in ``[-1, 1]`` (``x/127.5 - 1``) of RGB uint8 images ``[..., H, W, 3]``
+    at network size (one image ``[H, W, 3]`` gives ``[3, H, W]``; a numpy array or a torch tensor, on any device;
+    copied). In float32 it equals MASt3R's ``ToTensor`` + ``Normalize(0.5, 0.5)`` for every uint8 value. The one
+    conversion of the project (:func:`normalize_rgb`, the tracker, the backend, the tuner and the training use it),
+    so that they all feed the network the same image."""
     t = torch.from_numpy(np.array(rgb, copy=True)) if isinstance(rgb, np.ndarray) else rgb
-    if not isinstance(t, Tensor) or t.dtype != torch.uint8 or t.dim() != 3 or t.shape[-1] != 3:
-        raise ModelInputError(f"expected an RGB uint8 image [H, W, 3], got {getattr(rgb, 'dtype', type(rgb))} "
-                              f"{tuple(getattr(rgb, 'shape', ()))}")
-    return (t.to(dtype) / 127.5 - 1.0).permute(2, 0, 1).contiguous()
+    if not isinstance(t, Tensor) or t.dtype != torch.uint8 or t.dim() < 3 or t.shape[-1] != 3:
+        raise ModelInputError(f"expected an RGB uint8 image [H, W, 3] (or a batch [..., H, W, 3]), got "
+                              f"{getattr(rgb, 'dtype', type(rgb))} {tuple(getattr(rgb, 'shape', ()))}")
+    return (t.to(dtype) / 127.5 - 1.0).movedim(-1, -3).contiguous()
 
 
 def normalize_rgb(rgb: np.ndarray) -> Tensor:
-    """RGB uint8 ``[H, W, 3]`` (or ``[B, H, W, 3]``) -> float32 ``[B, 3, H, W]`` in ``[-1, 1]``."""
+    """RGB uint8 ``[H, W, 3]`` (or ``[B, H, W, 3]``) numpy -> float32 ``[B, 3, H, W]`` in ``[-1, 1]``
+    (:func:`rgb_to_input` with a batch dimension)."""
     if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim not in (3, 4) or rgb.shape[-1] != 3:
         raise ModelInputError(f"expected an RGB uint8 array [H, W, 3], got {getattr(rgb, 'dtype', type(rgb))} "
                               f"{getattr(rgb, 'shape', '')}")
-    x = torch.from_numpy(np.ascontiguousarray(rgb)).to(torch.float32) / 255.0
-    x = (x - 0.5) / 0.5
-    if x.dim() == 3:
-        x = x.unsqueeze(0)
-    return x.permute(0, 3, 1, 2).contiguous()
+    return rgb_to_input(rgb if rgb.ndim == 4 else rgb[None])
 
 
 def target_geometry(width: int, height: int, *, size: int = 512, patch_size: int = 16,

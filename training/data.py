@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from model.preprocess import rgb_to_input
 from training.pairs import pair_geometry
 from training.pool import PairPool
 
@@ -56,9 +57,8 @@ def select_indices(difficulty: np.ndarray, limit: float, batch: int, gen: torch.
 
 
 def to_network_images(rgb: Tensor) -> Tensor:
-    """``[..., H, W, 3]`` uint8 -> ``[..., 3, H, W]`` float in ``[-1, 1]``."""
-    x = rgb.to(torch.float32) / 255.0
-    return (x * 2.0 - 1.0).movedim(-1, -3).contiguous()
+    """``[..., H, W, 3]`` uint8 -> ``[..., 3, H, W]`` float32 in ``[-1, 1]`` (``model.preprocess.rgb_to_input``)."""
+    return rgb_to_input(rgb)
 
 
 def make_batch(raw: dict[str, Tensor], pool: PairPool, *, augment: AugmentConfig, gen: torch.Generator,

@@ -81,7 +81,16 @@ def test_rgb_to_input_is_the_official_normalisation_for_numpy_and_torch():
     rgb = np.arange(256 * 3, dtype=np.int64).reshape(16, 16, 3).astype(np.uint8)
     x = rgb_to_input(rgb)
     assert x.shape == (3, 16, 16) and x.dtype == torch.float32 and x.is_contiguous()
-    assert torch.equal(x, normalize_rgb(rgb)[0])  # bitwise, for every uint8 value
+    # MASt3R's ToTensor + Normalize(0.5, 0.5), bitwise, for every uint8 value
+    official = ((torch.from_numpy(rgb).to(torch.float32) / 255.0 - 0.5) / 0.5).permute(2, 0, 1)
+    assert torch.equal(x, official)
+    assert torch.equal(x, (torch.from_numpy(rgb).to(torch.float32) / 255.0 * 2.0 - 1.0).permute(2, 0, 1))
+    assert torch.equal(normalize_rgb(rgb), x[None])
+    # a batch [..., H, W, 3] (the training's pairs [B, 2, H, W, 3]) is converted image by image
+    batch = np.stack([np.stack([rgb, rgb[::-1]]), np.stack([rgb[:, ::-1], rgb])])
+    xb = rgb_to_input(batch)
+    assert xb.shape == (2, 2, 3, 16, 16) and torch.equal(xb[1, 0], rgb_to_input(rgb[:, ::-1].copy()))
+    assert torch.equal(normalize_rgb(batch[0]), xb[0])
     assert torch.equal(rgb_to_input(torch.from_numpy(rgb)), x)
     assert rgb_to_input(rgb, dtype=torch.float64).dtype == torch.float64
     with pytest.raises(ValueError, match="uint8"):
