@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # torch is imported lazily so that Intrinsics stays cheap to import
-    import torch
+    import torch  # lazy: geometry imports without torch (see the TYPE_CHECKING note above)
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ def image_pixel_grid(*, width: int, height: int, dtype: torch.dtype | None = Non
 
     The one pixel grid of the project (``geometry.rays.pixel_grid`` is its flat form); keyword-only, so that width
     and height cannot be swapped."""
-    import torch
+    import torch  # lazy: geometry imports without torch (see the TYPE_CHECKING note above)
 
     if height <= 0 or width <= 0:
         raise ValueError(f"pixel grid: image size must be positive, got {width}x{height}")
@@ -84,7 +84,7 @@ def image_pixel_grid(*, width: int, height: int, dtype: torch.dtype | None = Non
 def camera_rays(intrinsics: Intrinsics, *, dtype: torch.dtype | None = None,
                 device: torch.device | str | None = None) -> torch.Tensor:
     """Per-pixel ray directions ``[H, W, 3]`` in the camera frame with ``z = 1``: ``((u - cx)/fx, (v - cy)/fy, 1)``."""
-    import torch
+    import torch  # lazy: geometry imports without torch (see the TYPE_CHECKING note above)
 
     g = image_pixel_grid(width=intrinsics.width, height=intrinsics.height, dtype=dtype, device=device)
     x = (g[..., 0] - intrinsics.cx) / intrinsics.fx
@@ -110,7 +110,7 @@ def points_to_pixels(points: torch.Tensor, intrinsics: Intrinsics, *,
     ``uv`` uses integer pixel centres; ``valid`` is ``z > min_depth`` and ``uv`` inside ``[-0.5, W - 0.5) x
     [-0.5, H - 0.5)`` (the area of the image's pixels). Points behind the camera get ``uv = 0``.
     """
-    import torch
+    import torch  # lazy: geometry imports without torch (see the TYPE_CHECKING note above)
 
     z = points[..., 2]
     front = z > min_depth

@@ -16,9 +16,12 @@ Values are checked against the fields' annotations (``int``, ``float`` (ints acc
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
+import inspect
 import os
+import textwrap
 import types
 import typing
 from dataclasses import dataclass, field
@@ -103,10 +106,6 @@ def report(tree: Any, *sections: str, **effective: Any) -> dict[str, Any]:
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring under each field of dataclass ``cls`` (the project's convention), by field name (cached: do not
     modify the result)."""
-    import ast
-    import inspect
-    import textwrap
-
     docs: dict[str, str] = {}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):

@@ -24,6 +24,7 @@ A worker on another machine builds the same ``WorkerSpec`` with ``tcp://`` endpo
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import signal
@@ -206,8 +207,6 @@ def process_info(spec: WorkerSpec) -> dict[str, Any]:
 
 
 def _with_timeout(spec: WorkerSpec, timeout: float) -> WorkerSpec:
-    import dataclasses
-
     return dataclasses.replace(spec, handshake_timeout_s=timeout)
 
 

@@ -23,6 +23,8 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from model.config import MASt3RConfig
@@ -96,9 +98,6 @@ def _read_official(path: Path, head: bytes) -> tuple[MASt3RConfig, dict[str, Ten
 
 
 def _read_ours(path: Path) -> tuple[MASt3RConfig, dict[str, Tensor]]:
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     meta_path = path.with_suffix(".json")
     if not meta_path.is_file():
         raise CheckpointError(f"{path}: its config file {meta_path} is missing (an Online3R checkpoint is a "
@@ -216,8 +215,6 @@ def load_checkpoint(path: str | Path, *, device: torch.device | str = "cpu",
 
 def save_checkpoint(net: MASt3R, path: str | Path) -> tuple[Path, Path]:
     """Write ``net`` as ``path`` (``.safetensors``, aliases dropped) plus its ``.json`` config; returns both."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     if path.suffix != ".safetensors":
         raise CheckpointError(f"an Online3R checkpoint path must end in .safetensors, got {path}")

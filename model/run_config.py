@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import torch
+
 PREDICTORS = ("network", "oracle")
 
 
@@ -35,7 +37,5 @@ class ModelConfig:
 def resolve_device(name: str | None) -> str:
     """``auto`` (or None / empty) -> ``cuda`` when available, else ``cpu``; any other name unchanged."""
     if name in (None, "", "auto"):
-        import torch
-
         return "cuda" if torch.cuda.is_available() else "cpu"
     return str(name)
