@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from frontend.config import SourceConfig
+from frontend.sources import SourceError, open_source
 from geometry.camera import Intrinsics
 from ipc.config import report
 from ipc.schema import (
@@ -35,6 +36,8 @@ from ipc.schema import (
     FrameMsg,
     Shutdown,
 )
+from ipc.transport import FrameSender
+from ipc.worker_link import WorkerLink
 
 log = logging.getLogger("online3r.ingest")
 
@@ -169,8 +172,6 @@ class Ingestor:
 
 def open_run_source(src: SourceConfig) -> Any:
     """Open the frame source a run's source section names (``source.dataset`` resolved for ``--demo``)."""
-    from frontend.sources import open_source
-
     if src.camera is not None:
         path, kind = f"camera:{src.camera}", "camera"
     elif src.video:
@@ -192,10 +193,6 @@ def _source_fps(source: Any, default: float) -> float:
 
 def run_worker(spec: Any) -> int:
     """Ingestion process loop: handshake, wait for the app's go (``Control(paused=False)``), stream, exit."""
-    from frontend.sources import SourceError
-    from ipc.transport import FrameSender
-    from ipc.worker_link import WorkerLink
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = spec.config
     link = WorkerLink(spec, subscribe=[Control, Shutdown, EndOfStream])

@@ -20,8 +20,10 @@ from typing import Any
 
 import torch
 
+import model
 from frontend.errors import FrontendError
-from frontend.predictor import Prediction, ViewLike
+from frontend.predictor import OraclePredictor, Prediction, ViewLike
+from model.prompt_io import load_prompt
 from model.run_config import ModelConfig, resolve_device
 
 __all__ = ["NetworkPredictor", "load_network", "make_predictor", "view_to_prediction"]
@@ -112,8 +114,6 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
     the tracker and the tuner start from the same prompt; None = the network's own count). Raises
     ``model.errors.CheckpointError`` / ``model.errors.PromptError`` (``ValueError``s) for a bad checkpoint or prompt
     file."""
-    import model
-
     if not m.checkpoint:
         raise FrontendError("the network predictor needs model.checkpoint (--checkpoint FILE); "
                             "or run with --predictor oracle")
@@ -121,8 +121,6 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
     net.eval()
     zero = net.new_prompt(n_tokens)
     if m.prompt:
-        from model.prompt_io import load_prompt
-
         pv = load_prompt(m.prompt, like=zero)
         return net, pv.prompt, int(pv.version)
     return net, zero, 0
@@ -141,7 +139,6 @@ def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.T
         if K is None:
             raise FrontendError("the oracle predictor needs the working-resolution intrinsics; use a source with "
                                 "calibration, depth and ground truth (TUM RGB-D, 7-Scenes, synthetic)")
-        from frontend.predictor import OraclePredictor
 
         return OraclePredictor(K)
     if kind != "network":

@@ -16,6 +16,7 @@ from frontend.errors import FrontendError
 from frontend.keyframes import Frame
 from geometry import sim3
 from geometry.camera import Intrinsics
+from model.preprocess import preprocess_image, target_geometry
 
 __all__ = ["prepare_frame"]
 
@@ -45,8 +46,6 @@ def prepare_frame(record: object, *, size: int | tuple[int, int] = 512,
                      if depth is not None and (w0, h0) != (W, H) else depth)
         out_K = K.resized(width=W, height=H) if K is not None else None
     else:
-        from model.preprocess import preprocess_image, target_geometry
-
         pre = preprocess_image(rgb, size=size, intrinsics=K, patch_size=patch_size)
         out_rgb, out_K = pre.rgb, pre.intrinsics
         out_depth = None

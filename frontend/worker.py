@@ -16,9 +16,15 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar, Protocol
 
+import cv2
 import numpy as np
+import torch
 
 from frontend.config import FrontendConfig
+from frontend.keyframes import Frame, Keyframe
+from frontend.network import load_network, make_predictor
+from geometry import sim3
+from geometry.camera import Intrinsics
 from ipc.config import report
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
@@ -38,6 +44,11 @@ from ipc.schema import (
     Shutdown,
     TrackingState,
 )
+from ipc.transport import FrameReceiver
+from ipc.worker_link import WorkerLink
+from model.errors import CheckpointError
+from model.prompt_version import PromptVersion as ModelPromptVersion
+from model.prompt_version import TrackerPrompt
 from model.run_config import ModelConfig
 
 log = logging.getLogger("online3r.tracker")
@@ -52,7 +63,6 @@ def thumbnail(rgb: np.ndarray, *, max_side: int = THUMBNAIL_MAX_SIDE) -> np.ndar
     scale = max_side / max(h, w)
     if scale >= 1.0:
         return np.ascontiguousarray(rgb, dtype=np.uint8).copy()
-    import cv2
 
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
     return cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
@@ -332,9 +342,6 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
     Heartbeats say what the tracker does (``ipc.schema.BUSY_*``): ``tracking`` (published at once when frames come
     again), ``waiting for frames`` once the queue has been empty for a heartbeat period, ``end of stream`` after it.
     """
-    from ipc.transport import FrameReceiver
-    from ipc.worker_link import WorkerLink
-
     link = WorkerLink(spec, subscribe=[*node.SUBSCRIBE, Shutdown])
     rx = FrameReceiver(spec.endpoints.frames, queue_size=spec.config.runtime.queue_size)
     code = 0
@@ -384,16 +391,12 @@ def _tracker_busy(state: str, node: TrackerNode) -> str:
 
 def _prompt_version(prompt: np.ndarray, version: int) -> Any:
     """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt``."""
-    import torch
 
-    from model.prompt_version import PromptVersion as ModelPromptVersion
 
     return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
 
 def _tracker_prompt(prompt: np.ndarray, version: int) -> Any:
-    from model.prompt_version import TrackerPrompt
-
     return TrackerPrompt(_prompt_version(prompt, version))
 
 
@@ -447,9 +450,7 @@ class FrontendFrameTracker:
         self.H = self.W = 0
 
     def _build(self, frame: FrameMsg) -> None:
-        from frontend.network import make_predictor
-        from frontend.tracker import Tracker
-        from geometry.camera import Intrinsics
+        from frontend.tracker import Tracker  # lazy: frontend/tracker.py may be absent (build_frame_tracker says so)
 
         h, w = frame.rgb.shape[:2]
         self.H, self.W = h, w
@@ -472,10 +473,7 @@ class FrontendFrameTracker:
         self.tracker = Tracker(self.predictor, config=fcfg, intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
-        import torch
 
-        from frontend.keyframes import Frame
-        from geometry import sim3
 
         if self.tracker is None:
             self._build(frame)
@@ -511,8 +509,6 @@ class FrontendFrameTracker:
                            match_fraction=float(res.match_frac), timings={"network": net, "track": dt - net})
 
     def set_keyframe_poses(self, kf_ids: np.ndarray, poses: np.ndarray) -> None:
-        import torch
-
         if self.tracker is None:
             return
         n = len(self.tracker.keyframes)
@@ -521,8 +517,6 @@ class FrontendFrameTracker:
             self.tracker.keyframes.set_poses([int(kf_ids[i]) for i in keep], torch.from_numpy(np.asarray(poses)[keep]))
 
     def set_prompt(self, prompt: np.ndarray, version: int) -> None:
-        import torch
-
         inner = self.predictor.inner if self.predictor is not None else None
         setter = getattr(inner, "set_prompt", None)
         if setter is None:
@@ -534,9 +528,7 @@ class FrontendFrameTracker:
         setter(t, version)
 
     def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> RelocKeyframe | None:
-        import torch
 
-        from frontend.keyframes import Keyframe
 
         cand = None if self.tracker is None else self.tracker.reloc_candidate()
         if cand is None or cand[0].frame_id != index:
@@ -557,7 +549,7 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
     sections; predictor ``network`` or ``oracle``), and facts for the log and the Ready message (``config``: the
     frontend's effective config)."""
     try:
-        import frontend.tracker  # noqa: F401
+        import frontend.tracker  # noqa: F401  # lazy on purpose: probes whether the tracker is installed
     except ModuleNotFoundError as exc:
         raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
@@ -565,8 +557,6 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
     info: dict[str, Any] = {"predictor": m.predictor, "device": m.device}
     network = None
     if m.predictor == "network":
-        from frontend.network import load_network
-
         network = load_network(m, n_tokens=config.tuning.n_tokens)  # the tuner's prompt shape
         net, prompt, version = network
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
@@ -587,10 +577,7 @@ def make_node(spec: Any) -> TrackerNode:
 
 def run_worker(spec: Any) -> int:
     """Tracker process entry: build the node (a bad checkpoint or prompt is reported as bad input), then loop."""
-    from ipc.worker_link import WorkerLink
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from model.errors import CheckpointError
 
     try:
         node = make_node(spec)

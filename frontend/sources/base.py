@@ -148,7 +148,7 @@ class FrameSource:
         """Number of frames resized to the first frame's size (updated during iteration)."""
         self._calibration = None
         if self.options.calibration is not None:
-            from frontend.sources.calibration import load_calibration
+            from frontend.sources.calibration import load_calibration  # lazy: import cycle (calibration imports base)
 
             self._calibration = load_calibration(self.options.calibration)
         self._undistorter: _Undistorter | None = None
@@ -320,7 +320,7 @@ def open_source(path: str | Path, *, kind: str = "auto", start: int = 0, stride:
     ``undistort`` remaps images to a distortion-free pinhole camera (EuRoC always does). Raises :class:`SourceError`
     for a missing path, an unknown format or an empty source.
     """
-    from frontend.sources.detect import detect_format, make_source
+    from frontend.sources.detect import detect_format, make_source  # lazy: import cycle (detect imports base)
 
     options = SourceOptions(start=start, stride=stride, max_frames=max_frames,
                             calibration=None if calibration is None else Path(calibration), undistort=undistort)

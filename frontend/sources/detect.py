@@ -6,10 +6,13 @@ import re
 from pathlib import Path
 
 from frontend.sources.base import FrameSource, SourceError, SourceOptions
-from frontend.sources.euroc import find_mav0
-from frontend.sources.folder import list_images
-from frontend.sources.sevenscenes import find_sequence
-from frontend.sources.video import VIDEO_EXTENSIONS
+from frontend.sources.euroc import EurocSource, find_mav0
+from frontend.sources.folder import FolderSource, list_images
+from frontend.sources.live import CameraSource
+from frontend.sources.nrgbd import NrgbdSource
+from frontend.sources.sevenscenes import SevenScenesSource, find_sequence
+from frontend.sources.tum import TumSource
+from frontend.sources.video import VIDEO_EXTENSIONS, VideoSource
 
 _CAMERA_RE = re.compile(r"^(?:camera:|cam:|webcam:?)?(\d*)$", re.IGNORECASE)
 
@@ -55,8 +58,6 @@ def detect_format(text: str) -> str:
 def make_source(kind: str, text: str, *, options: SourceOptions) -> FrameSource:
     """Construct the reader for ``kind`` on ``text``."""
     if kind == "camera":
-        from frontend.sources.live import CameraSource
-
         idx = camera_index(text)
         if idx is None:
             raise SourceError(f"{text!r} is not a camera; write camera:N (N = device index)")
@@ -65,27 +66,15 @@ def make_source(kind: str, text: str, *, options: SourceOptions) -> FrameSource:
     if not path.exists():
         raise SourceError(f"input {text} does not exist")
     if kind == "tum":
-        from frontend.sources.tum import TumSource
-
         return TumSource(path, options=options)
     if kind == "7scenes":
-        from frontend.sources.sevenscenes import SevenScenesSource
-
         return SevenScenesSource(path, options=options)
     if kind == "nrgbd":
-        from frontend.sources.nrgbd import NrgbdSource
-
         return NrgbdSource(path, options=options)
     if kind == "euroc":
-        from frontend.sources.euroc import EurocSource
-
         return EurocSource(path, options=options)
     if kind == "video":
-        from frontend.sources.video import VideoSource
-
         return VideoSource(path, options=options)
     if kind == "folder":
-        from frontend.sources.folder import FolderSource
-
         return FolderSource(path, options=options)
     raise SourceError(f"unknown source format {kind!r}")

@@ -8,6 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import cv2
+
 from frontend.sources.base import FrameSource, RawFrame, SourceError, SourceOptions
 from frontend.sources.imageio import to_rgb_uint8
 
@@ -18,8 +20,6 @@ MAX_CONSECUTIVE_FAILURES = 30
 
 
 def _opencv_capture(index: int) -> Any:
-    import cv2
-
     return cv2.VideoCapture(index)
 
 
