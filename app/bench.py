@@ -96,7 +96,7 @@ def _geometry(out: Path, seq_path: Path) -> dict[str, Any] | None:
 
 def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: list[str] | None = None) -> dict:
     """Run every present sequence; returns the results (also written to ``out/results.json``)."""
-    from app.run import run
+    from app.run import run  # lazy: the run machinery (zmq, frame sources) stays out of --help
 
     present, missing = find_sequences(suite, root, only)
     if not present:
@@ -150,8 +150,6 @@ def _given(d: dict) -> dict:
 
 def load_config_copy(base: RunConfig) -> RunConfig:
     """A deep copy of ``base`` (each sequence changes its own copy)."""
-    from app.config import config_from_dict
-
     return config_from_dict(base.to_dict())
 
 
@@ -211,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point of online3r-bench."""
+    # lazy: as app.cli.main, the run machinery stays out of --help
     from app.outdir import OutputError
     from frontend.sources import SourceError
 

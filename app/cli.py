@@ -192,6 +192,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns (and exits with) the exit code."""
+    # lazy: the run machinery (zmq, frame sources) stays out of --help and --print-config
     from app.outdir import OutputError
     from app.run import run
     from frontend.sources import SourceError

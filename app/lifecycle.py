@@ -98,7 +98,7 @@ def set_worker_threads(role: str, runtime: RuntimeConfig, *, single_process: boo
     (``runtime.<role>_threads``, ``ipc.config.RuntimeConfig``) and return it. Called once at worker start, before any
     torch work."""
     n = runtime.threads_for(role, single_process=single_process)
-    import torch
+    import torch  # lazy: the workers' entry module stays torch-free until a worker starts
 
     torch.set_num_threads(n)
     return n
@@ -111,7 +111,7 @@ def worker_main(module_name: str, spec: Any) -> None:
     message); SIGTERM waits briefly for that Shutdown too (``ipc.worker_link.SigtermGrace``), so SIGTERM sent to
     the whole group stops the run as cleanly as Ctrl-C, while SIGTERM to one worker still ends it.
     """
-    from ipc.worker_link import SIGTERM_GRACE
+    from ipc.worker_link import SIGTERM_GRACE  # lazy: brings zmq, kept out of the CLI's imports (as below)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     SIGTERM_GRACE.install(grace_s=2.0)

@@ -28,6 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from safetensors.numpy import save_file
 
 from app.metrics import ate
 from app.outdir import OutputError, prepare_out_dir  # noqa: F401  (re-exported)
@@ -35,7 +36,7 @@ from app.recorder import RunRecorder
 from evaluation.ply import read_ply, write_ply  # noqa: F401  (read_ply re-exported)
 from evaluation.tum_io import write_tum
 from geometry import sim3
-from ipc.keyframe_buffer import KeyframeBufferError
+from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
 
 log = logging.getLogger("online3r.app")
 
@@ -50,7 +51,6 @@ def _tum_rows(poses8: np.ndarray) -> np.ndarray:
 def _keyframe_data(keyframe_dir: str | None) -> Any:
     if keyframe_dir is None or not Path(keyframe_dir, "header.bin").exists():
         return None
-    from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
 
     try:
         return KeyframeBuffer.attach(keyframe_dir, role="app")
@@ -114,8 +114,6 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
 
     prompt_file = None
     if rec.prompt is not None:
-        from safetensors.numpy import save_file
-
         version = rec.prompt_versions[-1]["version"] if rec.prompt_versions else 0
         save_file({"prompt": np.ascontiguousarray(rec.prompt)}, str(out_dir / "prompt.safetensors"),
                   metadata={"format": "online3r-prompt-1", "version": str(version), "kf_id": ""})

@@ -6,6 +6,8 @@ import logging
 import sys
 import time
 
+from tqdm import tqdm
+
 from ipc.schema import TrackingState
 
 log = logging.getLogger("online3r.app")
@@ -23,8 +25,6 @@ class Progress:
         self.t0 = time.perf_counter()
         self._bar = None
         if sys.stderr.isatty():
-            from tqdm import tqdm
-
             self._bar = tqdm(total=total, unit="frame", desc="live" if live else "replay", dynamic_ncols=True)
 
     def fps(self) -> float:

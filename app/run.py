@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import platform
 import shutil
+import socket
 import sys
 import time
 from dataclasses import replace
@@ -24,6 +25,13 @@ from app.lifecycle import (
     setup_logging,
 )
 from app.outdir import OutputError, prepare_out_dir
+from app.outputs import write_outputs
+from app.runtime import run_multiprocess
+from app.single import run_single_process
+from frontend.ingest import open_run_source
+from frontend.sources import SourceError
+from ipc.keyframe_buffer import default_buffer_dir
+from ipc.transport import Endpoints, TransportError, make_runtime_dir
 from model.run_config import resolve_device
 
 log = logging.getLogger("online3r.app")
@@ -89,8 +97,6 @@ _NO_INTRINSICS = ("--calibrated needs the camera intrinsics and {what} has none;
 
 def _probe_ports(host: str, port: int) -> None:
     """Fail early (before the slow imports) when a tcp bus port is taken; the broker's bind stays the real test."""
-    import socket
-
     for p in (port, port + 1):
         with socket.socket() as s:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -151,10 +157,6 @@ def run(cfg: RunConfig) -> int:
 
 
 def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path, t_wall: float) -> int:
-    from frontend.ingest import open_run_source
-    from frontend.sources import SourceError
-    from ipc.transport import Endpoints, TransportError, make_runtime_dir
-
     for n in notes:  # once on the console (the log file gets it too; the console handler shows warnings only)
         log.info("%s", n)
         print(f"online3r: {n}", file=sys.stderr, flush=True)
@@ -184,7 +186,6 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
     if cfg.model.predictor == "oracle" and cfg.source.camera is not None:
         raise BadInput("--predictor oracle needs a source with ground truth (a dataset), not a camera")
 
-    from ipc.keyframe_buffer import default_buffer_dir
 
     runtime_dir = make_runtime_dir()
     keyframe_dir = default_buffer_dir()
@@ -193,13 +194,9 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
     code = EXIT_INTERNAL
     try:
         if cfg.runtime.single_process:
-            from app.single import run_single_process
-
             outcome = run_single_process(cfg, roles=roles, keyframe_dir=str(keyframe_dir), stop=stop,
                                          expected_frames=expected)
         else:
-            from app.runtime import run_multiprocess
-
             if cfg.runtime.bus == "tcp":
                 eps = Endpoints.tcp(host=cfg.runtime.bus_host, port=cfg.runtime.bus_port, runtime_dir=runtime_dir)
                 log.info("bus on %s and %s (remote workers connect there)", eps.bus_in, eps.bus_out)
@@ -223,8 +220,6 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
 
 def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, ground_truth: Any,
             t_wall: float, roles: list[str], notes: list[str]) -> int:
-    from app.outputs import write_outputs
-
     code, reason = outcome.exit_code, outcome.reason
     counts = frame_counts(outcome.recorder)
     sent, received = counts["frames_sent"], counts["frames_received"]

@@ -37,6 +37,7 @@ from app.lifecycle import (
     EXIT_OK,
     StopFlag,
     module_for,
+    worker_main,
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
@@ -121,7 +122,6 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
                               config=cfg, heartbeat_s=rt.heartbeat_s,
                               handshake_timeout_s=rt.startup_timeout_s, log_file=str(log_file),
                               log_level=cfg.log_level)
-            from app.lifecycle import worker_main
 
             proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
                                daemon=False)

@@ -25,6 +25,7 @@ from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_ro
 from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
+from frontend.ingest import Ingestor, ingest_report, open_run_source
 from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
 from ipc.transport import Endpoints
 from ipc.worker_link import WorkerSpec, process_info
@@ -72,8 +73,6 @@ class Router:
 def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, stop: StopFlag,
                        expected_frames: int | None, max_settle_steps: int = 10000) -> RunOutcome:
     """Run ``roles`` in this process; same outcome semantics as ``app.runtime.run_multiprocess``."""
-    from frontend.ingest import Ingestor, ingest_report, open_run_source
-
     set_worker_threads("tracker", cfg.runtime, single_process=True)  # one process, components in turn: every core
     overrides = cfg.runtime.worker_modules
     rec = RunRecorder()

@@ -143,8 +143,9 @@ def solve_step(system: System, *, dense_max: int) -> torch.Tensor:
         if int(info) != 0:
             return torch.zeros_like(g)
         return -torch.cholesky_solve(g[:, None], L)[:, 0]
+    # lazy: scipy.sparse is heavy and only the sparse solve path needs it
     import scipy.sparse
-    import scipy.sparse.linalg
+    import scipy.sparse.linalg  # lazy: as above
 
     p = system.pattern
     S = scipy.sparse.csc_matrix((system.data.cpu().numpy(), p.indices, p.indptr), shape=(n, n))

@@ -28,16 +28,20 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from backend.backend import Backend, TokenSource
+from backend.backend import Backend, EncoderTokens, PredictionTokens, TokenSource
 from backend.config import BackendConfig
 from backend.errors import BackendError
 from frontend.config import MatchingConfig
 from frontend.fusion import MapState, init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
+from frontend.network import make_predictor
 from frontend.predictor import Predictor
+from geometry import sim3
 from geometry.camera import Intrinsics
 from ipc.config import report
+from ipc.keyframe_buffer import KeyframeBuffer
 from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
+from ipc.worker_link import run_node
 from model.run_config import ModelConfig, resolve_device
 
 log = logging.getLogger("online3r.backend")
@@ -116,8 +120,6 @@ class BackendNode:
     # ------------------------------------------------------------------ setup
     def _buffer(self) -> Any:
         if self.store.buffer is None and self.keyframe_dir is not None:
-            from ipc.keyframe_buffer import KeyframeBuffer
-
             self.store.buffer = KeyframeBuffer.attach(self.keyframe_dir, role="backend", timeout_s=5.0)
         return self.store.buffer
 
@@ -282,8 +284,6 @@ def _oracle_inputs(msg: Message) -> tuple[torch.Tensor | None, torch.Tensor | No
     d = None if depth is None else torch.from_numpy(np.array(depth, np.float32))
     g = None
     if gt is not None:
-        from geometry import sim3
-
         g = torch.from_numpy(np.array(gt, np.float64))
         g = sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
     return d, g
@@ -292,8 +292,6 @@ def _oracle_inputs(msg: Message) -> tuple[torch.Tensor | None, torch.Tensor | No
 def _predictor_factory(m: ModelConfig) -> Any:
     """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run's model section (the same
     builder the tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
-    from frontend.network import make_predictor
-
     def make(K: Intrinsics | None) -> Predictor | None:
         return make_predictor(m, K)
 
@@ -303,8 +301,6 @@ def _predictor_factory(m: ModelConfig) -> Any:
 def _tokens_for(predictor: Any) -> TokenSource:
     """Frozen encoder tokens when the predictor exposes its network (``net`` or ``model``), else pooled
     descriptors of the predictor's own-view prediction."""
-    from backend.backend import EncoderTokens, PredictionTokens
-
     net = getattr(predictor, "net", None) or getattr(predictor, "model", None)
     if net is not None and hasattr(net, "encode"):
         return EncoderTokens(net)
@@ -330,8 +326,6 @@ def make_node(spec: Any) -> BackendNode:
 
 def run_worker(spec: Any) -> int:
     """Process entry: the standard node loop (``ipc.worker_link.run_node``)."""
-    from ipc.worker_link import run_node
-
     torch.set_grad_enabled(False)
     node = make_node(spec)
     return run_node(spec, node, info=node.info)

@@ -13,6 +13,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from evaluation.plots import plot_trajectory
 from evaluation.ply import PlyError, read_ply
 from evaluation.reconstruction import reconstruction_metrics
 from evaluation.trajectory import ALIGNMENTS, TrajectoryEvalError, evaluate_files
@@ -52,8 +53,6 @@ def _run(args: argparse.Namespace) -> dict:
         res = evaluate_files(args.gt, args.est, align=args.align, max_diff=args.max_diff)
         out = res.summary()
         if args.plot:
-            from evaluation.plots import plot_trajectory
-
             out["plots"] = [str(p) for p in plot_trajectory(res, args.plot)]
         return out
     gt, _ = read_ply(args.gt)

@@ -21,10 +21,10 @@ def top_view_axes(xyz: np.ndarray) -> tuple[int, int]:
 
 def plot_trajectory(result: TrajectoryMetrics, out_dir: str | Path, *, title: str = "") -> list[Path]:
     """Write ``trajectory_top.png`` and ``ate_over_time.png`` into ``out_dir`` (created); returns the paths."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib is heavy and only --plot needs it
 
     matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: after matplotlib.use, as matplotlib requires
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

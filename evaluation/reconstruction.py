@@ -89,6 +89,6 @@ def reconstruction_metrics(est: np.ndarray, gt: np.ndarray, *, threshold: float 
 
 def score_run(*, run_dir: str | Path, sequence: str | Path, threshold: float = 0.5) -> dict:
     """See :func:`evaluation.run_score.score_run` (kept here for the benchmark runner's import)."""
-    from evaluation.run_score import score_run as _score_run
+    from evaluation.run_score import score_run as _score_run  # lazy: import cycle (run_score imports this module)
 
     return _score_run(run_dir=run_dir, sequence=sequence, threshold=threshold)

@@ -18,6 +18,7 @@ from evaluation.ply import read_ply
 from evaluation.reconstruction import reconstruction_metrics
 from evaluation.trajectory import evaluate_arrays
 from evaluation.tum_io import read_tum
+from frontend.sources import open_source
 
 
 def _voxel(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -34,7 +35,6 @@ def ground_truth_cloud(sequence: str | Path, *, frame_step: int = 5, pixel_step:
     seq = Path(sequence)
     if (seq / "gt.ply").is_file():
         return read_ply(seq / "gt.ply")[0]
-    from frontend.sources import open_source
 
     chunks = []
     for rec in open_source(seq, stride=frame_step):
@@ -59,7 +59,6 @@ def score_run(*, run_dir: str | Path, sequence: str | Path, threshold: float = 0
     """
     run = Path(run_dir)
     est, _ = read_ply(run / "map.ply")
-    from frontend.sources import open_source
 
     gt = open_source(sequence).ground_truth()
     if gt is None:

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from synth.families import Family, get_family
+from synth.raycast import bake_lightmaps, face_texture_table, quad_layout
 from synth.textures import make_texture
 
 TEXTURE_SIZE = 128
@@ -91,8 +92,6 @@ class Scene:
 
     def tensors(self, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
         """float32 torch copies of what the ray caster needs, plus the baked light maps (cached per device)."""
-        from synth.raycast import bake_lightmaps, face_texture_table, quad_layout
-
         key = str(device)
         if key not in self._torch:
             f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)  # noqa: E731

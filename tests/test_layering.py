@@ -3,7 +3,7 @@
 Every module of the project is parsed with `ast` (nothing is imported), and the test fails when
 (a) a package imports a package of its own layer or of a layer above it,
 (b) a runtime module outside `app/` imports `app`, or any runtime module imports `tests`,
-(c) an import inside a function has no comment on its line or on the line above saying why it is not at the top.
+(c) an import inside a function has no comment on its line or above its block of imports saying why it is not at the top.
 """
 
 from __future__ import annotations
@@ -92,7 +92,10 @@ def uncommented_local_imports(modules: list[tuple[str, Path]] | None = None) -> 
                 continue
             seen.add(node.lineno)
             line = lines[node.lineno - 1]
-            above = lines[node.lineno - 2].strip() if node.lineno > 1 else ""
+            k = node.lineno - 2  # the line above; a comment above a block of imports covers the whole block
+            while k >= 0 and lines[k].strip().startswith(("import ", "from ")) and "#" not in lines[k]:
+                k -= 1
+            above = lines[k].strip() if k >= 0 else ""
             if "#" not in line and not above.startswith("#"):
                 problems.append(f"{path.relative_to(ROOT)}:{node.lineno}: {line.strip()}")
     return problems

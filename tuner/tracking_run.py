@@ -20,12 +20,21 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
+from evaluation.reconstruction import reconstruction_metrics
+from evaluation.trajectory import evaluate_arrays
+from frontend.keyframes import Frame
 from frontend.loop import rigid_trajectory, track_frames
 from frontend.network import NetworkPredictor
+from frontend.sources import open_source
 from frontend.tracker import FrameResult, Tracker
+from geometry import sim3
+from geometry.align import umeyama
+from geometry.camera import depth_to_points
+from model import normalize_rgb, preprocess_image
 from tuner.config import TunerError, TuningConfig
 from tuner.swap import PromptVersion, TrackerPrompt
 from tuner.tuner import PromptTuner
@@ -60,8 +69,6 @@ class TunedTrackingResult:
 
 
 def _gt_cloud(frames: Sequence, intrinsics, *, every: int, max_points: int, seed: int) -> np.ndarray:  # noqa: ANN001
-    from geometry import sim3
-    from geometry.camera import depth_to_points
 
     pts = []
     for f in frames[::every]:
@@ -85,11 +92,6 @@ def _map_accuracy(tracker, frames: Sequence, intrinsics, *, conf_threshold: floa
     The alignment uses the dense pixel correspondences of the keyframes (estimated world point of pixel z against
     its depth back-projected with the ground-truth pose): camera centres alone leave the rotation about a nearly
     straight path undetermined. NaN when the keyframes have no depth or ground-truth pose."""
-    from evaluation.reconstruction import reconstruction_metrics
-    from geometry import sim3
-    from geometry.align import umeyama
-    from geometry.camera import depth_to_points
-
     est, ref = [], []
     for i in range(len(tracker.keyframes)):
         kf = tracker.keyframes[i]
@@ -126,9 +128,6 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
 
     ``predictor`` replaces the ``frontend.network.NetworkPredictor`` on ``net`` (it must have ``mono``, ``pair`` and
     ``set_prompt(prompt, version)``); the tuner always uses ``net``. Meant for diagnostics and tests."""
-    from evaluation.trajectory import evaluate_arrays
-    from geometry import sim3
-
     if len(frames) < 2:
         raise TunerError("track_with_tuning needs at least two frames")
     tuner = PromptTuner(net, config=config, initial=initial)
@@ -175,12 +174,7 @@ def load_sequence(path, *, size: int | tuple[int, int], stride: int = 1,  # noqa
     resized and cropped the same way as the image: ``size`` 512 or 224 uses ``model.preprocess_image``; a
     ``(width, height)`` pair (multiples of 16) resizes directly, without cropping (small test resolutions).
     Returns ``(frames, intrinsics)`` (intrinsics None when the source has none)."""
-    import cv2
 
-    from frontend.keyframes import Frame
-    from frontend.sources import open_source
-    from geometry import sim3
-    from model import normalize_rgb, preprocess_image
 
     frames, K = [], None
     for rec in open_source(path, stride=stride, max_frames=max_frames):

@@ -16,17 +16,23 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
 import time
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
+import model
 from ipc.config import report
+from ipc.keyframe_buffer import KeyframeBuffer
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
+from ipc.worker_link import WorkerLink, run_node
+from model.errors import ModelError
 from model.preprocess import rgb_to_input
 from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
+from tuner.prompt_io import load_prompt
 from tuner.tuner import PromptTuner, StepStats
 
 log = logging.getLogger("online3r.tuner")
@@ -52,8 +58,6 @@ class TunerNode:
     # --------------------------------------------------------------------------------------------- buffer
     def _buf(self) -> Any:
         if self._buffer is None and self._kf_dir is not None:
-            from ipc.keyframe_buffer import KeyframeBuffer
-
             self._buffer = KeyframeBuffer.attach(self._kf_dir, role="tuner", timeout_s=5.0)
         return self._buffer
 
@@ -156,9 +160,6 @@ def stats_message(s: StepStats, *, step: int) -> TuningStats:
 def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTuner:
     """The tuner of a run from its ``model`` and ``tuning`` sections: its own copy of the frozen network
     (``checkpoint`` or the bundled demo network) and the starting prompt (``prompt`` file or zeros)."""
-    import model
-    from tuner.prompt_io import load_prompt
-
     ckpt = model_config.checkpoint  # the app resolves the default (the bundled demo network) before any worker starts
     if ckpt is None:
         raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
@@ -180,10 +181,7 @@ def make_node(spec: Any) -> TunerNode:
 
 def run_worker(spec: Any) -> int:
     """Process entry: build the node (bad input -> WorkerError with ``bad_input``, exit 2), then the standard loop."""
-    import signal
 
-    from ipc.worker_link import WorkerLink, run_node
-    from model.errors import ModelError
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the app owns Ctrl-C and sends Shutdown
     t0 = time.perf_counter()

@@ -13,8 +13,10 @@ import sys
 import threading
 from pathlib import Path
 
+from viewer.browser import map_drawn, screenshot
 from viewer.config import ViewerConfig
 from viewer.errors import ViewerError
+from viewer.run_files import read_run
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -50,8 +52,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def open_run(outdir: Path, *, config: ViewerConfig):
     """Start a viewer showing the run in ``outdir``; returns ``(viewer, run_files)``. Raises ``ViewerError``."""
-    from viewer.run_files import read_run
-    from viewer.server import Viewer
+    from viewer.server import Viewer  # lazy: viser is heavy; --help and bad input answer without it
 
     run = read_run(outdir)
     viewer = Viewer(config=config, title=f"Online3R: {Path(outdir).name}")
@@ -92,8 +93,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"online3r-view: {len(run.keyframes)} keyframes, {viewer.scene.shown_points()} points drawn",
               file=sys.stderr)
         if args.screenshot is not None:
-            from viewer.browser import map_drawn, screenshot
-
             screenshot(viewer.url, args.screenshot, width=size[0], height=size[1],
                        wait_text=("backend iterations", "last keyframe"), until=map_drawn, clean=True)
             print(f"online3r-view: wrote {args.screenshot}", file=sys.stderr)

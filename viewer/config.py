@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from viewer.errors import ViewerError
+
 
 @dataclass
 class ViewerConfig:
@@ -52,8 +54,6 @@ class ViewerConfig:
 
     def validate(self) -> ViewerConfig:
         """Return self, or raise ``ViewerError`` naming the first bad option."""
-        from viewer.errors import ViewerError
-
         if not 0 <= self.port <= 65535:
             raise ViewerError(f"viewer port must be in 0..65535, got {self.port}")
         if self.max_points < 1:

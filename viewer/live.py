@@ -25,6 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
 from ipc.schema import (
     Control,
     Finished,
@@ -87,8 +88,6 @@ class _KeyframeSource:
 
     def _attach(self) -> None:
         if self.buffer is None and self.directory is not None:
-            from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
-
             try:
                 self.buffer = KeyframeBuffer.attach(self.directory, role="viewer", timeout_s=0.0)
             except KeyframeBufferError as e:

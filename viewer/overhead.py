@@ -25,7 +25,9 @@ import numpy as np
 from ipc.schema import Hello, KeyframeAdded, PosesUpdated, Ready, Shutdown, TrackingState
 from ipc.transport import Broker, BusClient, Endpoints, make_runtime_dir
 from ipc.worker_link import WorkerSpec
+from viewer.browser import Browser
 from viewer.config import ViewerConfig
+from viewer.worker import run_worker
 
 
 def _tracker(endpoints: Endpoints, seconds: float, work: int, kf_every: int, size: tuple[int, int],
@@ -81,8 +83,6 @@ def cpu_seconds(*, pid: int | None = None, pgid: int | None = None) -> float:
 
 
 def _viewer_entry(spec: WorkerSpec) -> None:
-    from viewer.worker import run_worker
-
     raise SystemExit(run_worker(spec))
 
 
@@ -108,7 +108,6 @@ def _round(*, viewer: bool, args, tmp: str) -> tuple[float, float, float]:
                     url = m.info["url"]
             if url is None:
                 raise RuntimeError("the viewer process did not start")
-            from viewer.browser import Browser
 
             browser = Browser(width=1280, height=800, nice=args.browser_nice)
             browser.open(url)

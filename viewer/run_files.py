@@ -16,6 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from evaluation.tum_io import TrajectoryFileError, read_tum
+from viewer.convert import pose_from_matrix
 from viewer.errors import ViewerError
 from viewer.ply import read_ply
 from viewer.state import KeyframeData, RunStats, TuningSample
@@ -54,8 +56,6 @@ def _read_keyframe(npz: Path, kf_id: int) -> KeyframeData:
     except (OSError, ValueError, zipfile.BadZipFile) as e:
         raise ViewerError(f"cannot read keyframe file {npz}: {e}") from e
     if T.shape == (16,):
-        from viewer.convert import pose_from_matrix
-
         T = pose_from_matrix(T.reshape(4, 4))
     bgr = cv2.imread(str(png), cv2.IMREAD_COLOR) if png.exists() else None
     if bgr is None or bgr.shape[:2] != pm.shape[:2]:
@@ -71,7 +71,6 @@ def _trajectory(path: Path, notes: list[str]) -> np.ndarray:
     if not path.exists():
         notes.append(f"no {path.name}: no trajectory drawn")
         return np.zeros((0, 3))
-    from evaluation.tum_io import TrajectoryFileError, read_tum
 
     try:
         _, poses = read_tum(path)
