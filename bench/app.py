@@ -34,11 +34,13 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from app.config import config_from_dict  # noqa: E402
+from app.demo import DEMO_NETWORK_TRACKS, demo_checkpoint, demo_sequence  # noqa: E402
+from app.run import run  # noqa: E402
+from viewer.browser import Browser  # noqa: E402
 
 
 def _default_dataset() -> Path | None:
-    from app.demo import demo_sequence
-
     seq = demo_sequence()
     if seq is not None:
         return seq
@@ -98,15 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
 
-    from app.config import config_from_dict
-    from app.demo import demo_checkpoint
-    from app.run import run
 
     dataset = args.dataset or _default_dataset()
     if dataset is None:
         print("bench/app.py: no sequence: pass --dataset DIR", file=sys.stderr)
         return 2
-    from app.demo import DEMO_NETWORK_TRACKS, demo_sequence
 
     on_demo = demo_sequence() is not None and Path(dataset).resolve() == demo_sequence().resolve()
     if args.image_size is None:
@@ -132,7 +130,6 @@ def main(argv: list[str] | None = None) -> int:
         browser, opener, stop = None, None, threading.Event()
         if cfg.viewer.enabled and args.browser:
             cfg.viewer.wait_for_browser_s = args.browser_wait
-            from viewer.browser import Browser
 
             browser = Browser(nice=args.browser_nice)
             opener = threading.Thread(target=_open_when_up, args=(browser, cfg.viewer.port, stop), daemon=True)

@@ -46,6 +46,7 @@ from backend.config import SolverConfig  # noqa: E402
 from backend.solver import solve  # noqa: E402
 from backend.synthetic import perturb, ray_graph  # noqa: E402
 from geometry import sim3  # noqa: E402
+from tests.backend import reference_solver  # noqa: E402
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -131,8 +132,6 @@ def main(argv: list[str] | None = None) -> int:
                     dev_all = f"{float(sim3.log(sim3.relative(ref, T)).abs().max()):.2e}"
                 extra = ""
                 if args.reference:
-                    from tests.backend import reference_solver
-
                     rcfg = replace(cfg, chunk_pixels=131_072, dense_solve_max=1400, step_control="gauss-newton")
                     rr, rbest, _ = _timed(reference_solver.solve, init, pts, conf, corr, rcfg, args.repeats, dev,
                                           clock)

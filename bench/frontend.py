@@ -51,13 +51,21 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import torch  # noqa: E402
 
 import frontend.matching as fm  # noqa: E402
+import frontend.tracker as ftr  # noqa: E402
+from app.demo import demo_sequence  # noqa: E402
 from frontend.config import FrontendConfig, MatchingConfig, TrackingConfig  # noqa: E402
 from frontend.fusion import fuse, init_map  # noqa: E402
 from frontend.matching import match, match_quality, refine_matches  # noqa: E402
-from frontend.predictor import OracleConfig  # noqa: E402
+from frontend.predictor import (
+    OracleConfig,  # noqa: E402
+    OraclePredictor,  # noqa: E402
+)
+from frontend.prepare import prepare_frame  # noqa: E402
+from frontend.sources import open_source  # noqa: E402
 from frontend.synthetic import camera_points, default_intrinsics, fourier_descriptors  # noqa: E402
 from frontend.tracking import _optimize_sim3, subsample_mask  # noqa: E402
 from geometry import sim3  # noqa: E402
+from geometry.align import alignment_residuals, umeyama  # noqa: E402
 
 _CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
 _clock = time.perf_counter
@@ -242,14 +250,7 @@ def bench_tracker(*, dataset: Path | None, frames: int, options: Options | None,
 
     ``size`` ``(W, H)`` resizes the frames (default: the sequence's own size); ``base`` replaces the default config
     of the first row (e.g. the 7-Scenes test's one-level 3x3 refinement), ``options`` apply on top of it."""
-    import frontend.tracker as ftr
-    from frontend.predictor import OraclePredictor
-    from frontend.prepare import prepare_frame
-    from frontend.sources import open_source
-
     if dataset is None:
-        from app.demo import demo_sequence
-
         dataset = demo_sequence()
         if dataset is None:
             raise SystemExit("error: no demo sequence installed: pass --dataset DIR")
@@ -335,8 +336,6 @@ def bench_tracker(*, dataset: Path | None, frames: int, options: Options | None,
 
 def _ate(gt: torch.Tensor, est: torch.Tensor) -> float:
     """RMSE (m) of positions after Sim(3) Umeyama alignment of ``est [n, 8]`` onto ``gt [n, 8]``."""
-    from geometry.align import alignment_residuals, umeyama
-
     src, dst = est[:, :3].double(), gt[:, :3].double()
     R, t, s = umeyama(src, dst, with_scale=True)
     return float((alignment_residuals(src, dst, R, t, s) ** 2).mean().sqrt())

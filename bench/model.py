@@ -31,6 +31,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
 import model  # noqa: E402
 from model.errors import ModelError  # noqa: E402
 from model.run_config import resolve_device  # noqa: E402
@@ -90,8 +92,6 @@ def timed(fn: Callable[[], object], *, device: torch.device, reps: int, warmup: 
 
 def pair_gflop(cfg: model.MASt3RConfig, w: int, h: int) -> float:
     """GFLOP of one pair forward (2 x multiply-adds of matmuls/convs), counted on the meta device."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     with torch.device("meta"):
         net = model.MASt3R(cfg)
         img = torch.zeros(1, 3, h, w)

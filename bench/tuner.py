@@ -32,12 +32,22 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+import math  # noqa: E402
+
+import cv2  # noqa: E402
+
+import model  # noqa: E402
+from synth import PathOptions, build_scene, camera_path, default_intrinsics, render  # noqa: E402
+from tuner.config import TuningConfig  # noqa: E402
+from tuner.evaluate import consistency_on_sequence  # noqa: E402
+from tuner.inline import run_inline  # noqa: E402
+from tuner.swap import PromptVersion, TrackerPrompt  # noqa: E402
+from tuner.tracking_run import load_sequence, track_with_tuning  # noqa: E402
+from tuner.tuner import PromptTuner  # noqa: E402
 
 
 def load_frames(root: Path, *, count: int, stride: int, width: int, height: int) -> list[torch.Tensor]:
     """``count`` 7-Scenes redkitchen frames ``[3, H, W]`` in [-1, 1]."""
-    import cv2
-
     files = sorted((root / "data" / "7scenes_redkitchen" / "seq-01").glob("frame-*.color.jpg"))[::stride][:count]
     if len(files) < count:
         raise SystemExit(f"error: only {len(files)} frames under {root}/data/7scenes_redkitchen; pass --shared")
@@ -50,7 +60,6 @@ def load_frames(root: Path, *, count: int, stride: int, width: int, height: int)
 
 
 def build_net(preset: str, seed: int):  # noqa: ANN201
-    import model
 
     torch.manual_seed(seed)
     return model.MASt3R(model.get_preset(preset)).eval()
@@ -59,8 +68,6 @@ def build_net(preset: str, seed: int):  # noqa: ANN201
 def tuner_process(preset: str, seed: int, iters: int, inbox: mp.Queue, outbox: mp.Queue) -> None:
     """The tuner side: its own network copy; keyframes in, whole prompt versions out."""
     torch.set_num_threads(1)
-    from tuner.config import TuningConfig
-    from tuner.tuner import PromptTuner
 
     net = build_net(preset, seed)
     tuner = PromptTuner(net, config=TuningConfig(mode="full", iters_per_keyframe=iters))
@@ -91,8 +98,6 @@ def tuner_process(preset: str, seed: int, iters: int, inbox: mp.Queue, outbox: m
 def track(net, frames: list[torch.Tensor], *, kf_every: int, inbox: mp.Queue | None,  # noqa: ANN001
           outbox: mp.Queue | None) -> tuple[float, int]:
     """The tracking loop; returns (frames/s, prompt swaps)."""
-    from tuner.swap import PromptVersion, TrackerPrompt
-
     state = TrackerPrompt(PromptVersion.snapshot(net.new_prompt(), version=0))
     kf_img = frames[0]
     kf_feat = net.encode(kf_img[None], prompt=state.current.prompt, prompt_version=0)
@@ -134,26 +139,18 @@ def track(net, frames: list[torch.Tensor], *, kf_every: int, inbox: mp.Queue | N
 def consistency_table(a: argparse.Namespace) -> int:
     """Tune on the first half of each sequence (modes full, local, global), measure the consistency losses of the
     second half's keyframes without updating, against the zero prompt (the table in tuner/README.md)."""
-    from tuner.config import TuningConfig
-    from tuner.evaluate import consistency_on_sequence
-    from tuner.inline import run_inline
-    from tuner.tuner import PromptTuner
-
     net = build_net(a.preset, a.seed)
     seqs: dict[str, tuple[list[torch.Tensor], int]] = {}
     files = sorted((a.shared / "data" / "7scenes_redkitchen" / "seq-01").glob("frame-*.color.jpg"))
     for start in (0, 50, 150):
         frames = load_frames(a.shared, count=24 * 4 + start, stride=1, width=a.width, height=a.height)[start::4]
         seqs[f"7scenes {files[start].name[:12]}.. every 8th original"] = (frames, 3)
-    import cv2
 
     tum = sorted((a.shared / "data" / "tum_fr3_long_office_household_excerpt" / "rgb").glob("*.png"))[:16]
     seqs["tum excerpt 16 frames"] = ([torch.from_numpy(np.ascontiguousarray(cv2.cvtColor(cv2.resize(
         cv2.imread(str(f)), (a.width, a.height), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))).permute(
         2, 0, 1).float() / 127.5 - 1.0 for f in tum], 2)
     try:
-        from synth import PathOptions, build_scene, camera_path, default_intrinsics, render
-
         for fam in ("neon", "lowtex"):
             for seed in (1, 2):
                 scene = build_scene(seed=seed, family=fam)
@@ -183,11 +180,7 @@ def consistency_table(a: argparse.Namespace) -> int:
 def track_table(a: argparse.Namespace) -> int:
     """Tracking with tuning off / full / local / global on each sequence (same frames, same seeds): ATE RMSE and
     map Accuracy, and their change against ``off``; the mean change over the sequences."""
-    import math
 
-    import model
-    from tuner.config import TuningConfig
-    from tuner.tracking_run import load_sequence, track_with_tuning
 
     net = model.load_checkpoint(a.track)
     size: int | tuple[int, int] = a.size if a.size in (224, 512) else (a.width, a.height)
@@ -248,9 +241,6 @@ def main(argv: list[str] | None = None) -> int:
     net = build_net(a.preset, a.seed)
 
     # 1. seconds per keyframe update, synchronous (nothing else running in this process)
-    from tuner.config import TuningConfig
-    from tuner.inline import run_inline
-    from tuner.tuner import PromptTuner
 
     sync = PromptTuner(net, config=TuningConfig(mode="full", iters_per_keyframe=a.iters))
     res = run_inline(frames[: 4 * a.kf_every + 1], tuner=sync, keyframe_every=a.kf_every)

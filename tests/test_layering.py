@@ -3,7 +3,8 @@
 Every module of the project is parsed with `ast` (nothing is imported), and the test fails when
 (a) a package imports a package of its own layer or of a layer above it,
 (b) a runtime module outside `app/` imports `app`, or any runtime module imports `tests`,
-(c) an import inside a function has no comment on its line or above its block of imports saying why it is not at the top.
+(c) an import inside a function has no comment on its line or above its block of imports saying why it is
+    not at the top.
 """
 
 from __future__ import annotations

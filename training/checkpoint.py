@@ -12,6 +12,7 @@ It is written to a temporary file and renamed, so an interrupted write never cor
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -69,8 +70,6 @@ def export_weights(net: MASt3R, path: str | Path, *, half: bool = True, extra: d
     ``extra`` is merged into the JSON under ``"training"`` (steps, pairs seen, recipe), which the model loader
     ignores. Returns the two paths.
     """
-    import copy
-
     out = copy.deepcopy(net).cpu()
     if half:
         out = out.half()

@@ -17,15 +17,29 @@ exists; ``--init-weights FILE`` starts from bundled weights with a fresh optimiz
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated
 
+import torch
 import tyro
 
+from frontend.network import NetworkPredictor
+from model.checkpoint import load_checkpoint
+from model.config import MASt3RConfig
+from model.errors import ModelError
+from model.network import MASt3R
+from training.checkpoint import TrainCheckpointError, export_weights, load_train_checkpoint
 from training.config import TrainConfig
-from training.desc_finetune import DescPathConfig
+from training.desc_finetune import DescPathConfig, add_patch_path, finetune
+from training.evaluate import evaluate_pairs
+from training.loop import train
+from training.model_card import write_model_card
+from training.pool import PairPool, PoolError, generate_pool
+from training.synth_pairs import SynthSource, synth_pair_config
+from training.track_eval import oracle_predictor, track_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SEQUENCE = REPO / "app" / "demo_sequence"
@@ -181,11 +195,6 @@ class BadInput(Exception):
 
 def load_network(path: str):
     """A network from a training checkpoint (``.pt``) or an Online3R ``.safetensors`` file (float32, CPU)."""
-    from model.checkpoint import load_checkpoint
-    from model.config import MASt3RConfig
-    from model.network import MASt3R
-    from training.checkpoint import load_train_checkpoint
-
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"weights file not found: {path}")
@@ -198,10 +207,7 @@ def load_network(path: str):
 
 
 def _run_pool(cmd: PoolCommand) -> int:
-    import torch
 
-    from training.pool import generate_pool
-    from training.synth_pairs import SynthSource, synth_pair_config
 
     torch.set_num_threads(cmd.threads)
     try:
@@ -221,9 +227,7 @@ def _raise_interrupt(signum: int, frame: object) -> None:
 
 
 def _run_train(cfg: TrainConfig) -> int:
-    import signal
 
-    from training.loop import train
 
     signal.signal(signal.SIGTERM, _raise_interrupt)  # a killed background run still writes its checkpoint
     summary = train(cfg)
@@ -232,10 +236,7 @@ def _run_train(cfg: TrainConfig) -> int:
 
 
 def _run_eval(cmd: EvalCommand) -> int:
-    import torch
 
-    from training.evaluate import evaluate_pairs
-    from training.pool import PairPool
 
     if cmd.decompose and not cmd.match:
         raise BadInput("--decompose needs the matcher: drop --no-match")
@@ -253,12 +254,7 @@ def _run_eval(cmd: EvalCommand) -> int:
 
 
 def _run_descpath(cmd: DescPathCommand) -> int:
-    import torch
 
-    from training.checkpoint import export_weights
-    from training.desc_finetune import add_patch_path, finetune
-    from training.evaluate import evaluate_pairs
-    from training.pool import PairPool
 
     torch.set_num_threads(cmd.settings.threads)
     net, _ = load_network(cmd.weights)
@@ -279,8 +275,6 @@ def _run_descpath(cmd: DescPathCommand) -> int:
 
 
 def _run_export(cmd: ExportCommand) -> int:
-    from training.checkpoint import export_weights
-
     path = Path(cmd.run) / "last.pt"
     net, state = load_network(str(path))
     extra = {"step": state["step"], "pairs_seen": state["pairs_seen"], "wall_s": round(state["wall_s"], 1),
@@ -298,10 +292,7 @@ def _run_export(cmd: ExportCommand) -> int:
 
 
 def _run_track(cmd: TrackCommand) -> int:
-    import torch
 
-    from frontend.network import NetworkPredictor
-    from training.track_eval import oracle_predictor, track_sequence
 
     torch.set_num_threads(cmd.threads)
     if not (Path(cmd.sequence) / "groundtruth.txt").is_file():
@@ -327,8 +318,6 @@ def _run_track(cmd: TrackCommand) -> int:
 
 
 def _run_card(cmd: CardCommand) -> int:
-    from training.model_card import write_model_card
-
     def named(items: tuple[str, ...], flag: str) -> dict[str, str]:
         found = {}
         for item in items:
@@ -351,10 +340,6 @@ def _run_card(cmd: CardCommand) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``online3r-train-demo``; returns the exit code."""
-    from model.errors import ModelError
-    from training.checkpoint import TrainCheckpointError
-    from training.pool import PoolError
-
     try:
         cmd = tyro.cli(Command, args=argv, description=__doc__.split("\n\n")[0])
     except SystemExit as exc:  # tyro prints usage errors itself

@@ -31,6 +31,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from frontend.config import MatchingConfig, TrackingConfig
+from frontend.matching import match as dense_match
+from frontend.matching import match_quality
 from geometry.align import umeyama
 from geometry.camera import camera_rays
 from training.data import AugmentConfig, make_batch
@@ -131,9 +134,6 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
     projective-only fractions (the ``match_*_within2px`` decomposition fields; NaN otherwise)."""
     if decompose and not match:
         raise ValueError("evaluate_pairs: decompose needs match=True")
-    from frontend.config import MatchingConfig, TrackingConfig
-    from frontend.matching import match as dense_match
-    from frontend.matching import match_quality
 
     mcfg = MatchingConfig().resolved(net.config)  # the refinement the tracker runs for this network
     q_gate = TrackingConfig().Q_conf

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from model.checkpoint import read_checkpoint
 from model.config import MASt3RConfig
@@ -25,6 +26,7 @@ from model.views import View
 from training.checkpoint import load_train_checkpoint, save_train_checkpoint
 from training.config import TrainConfig
 from training.data import make_batch, select_indices
+from training.evaluate import evaluate_pairs
 from training.losses import descriptor_loss, regression_loss
 from training.pool import PairPool
 from training.presets import train_preset
@@ -164,7 +166,6 @@ def train(cfg: TrainConfig) -> dict:
         fh.write(json.dumps({"event": "start", "origin": origin, "step": step, "config": _config_dict(cfg)}) + "\n")
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
         bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
     smooth = _Smoother()
     t_start = time.monotonic()
@@ -232,7 +233,6 @@ def train(cfg: TrainConfig) -> dict:
                     bar.set_postfix(loss=f"{row['loss']:.3f}", regr=f"{row['regr']:.3f}",
                                     acc=f"{row.get('acc', float('nan')):.2f}", pps=f"{row['pairs_per_s']:.1f}")
             if eval_pool is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
-                from training.evaluate import evaluate_pairs
                 res = evaluate_pairs(net, eval_pool, n_pairs=cfg.eval_pairs, device=device, match=False)
                 row = {"val": True, "step": step, "pairs": pairs_seen,
                        **{k: round(v, 5) for k, v in res.as_dict().items() if isinstance(v, float)}}

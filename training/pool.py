@@ -18,11 +18,13 @@ refused with a message.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from training.pairs import PairConfig
 from training.synth_pairs import SynthSource, render_synth_chunk
@@ -92,12 +94,9 @@ def generate_pool(folder: str | Path, *, capacity: int, pairs: PairConfig, seed:
     start = meta["count"] - meta["count"] % CHUNK
     bar = None
     if progress:
-        from tqdm import tqdm
         bar = tqdm(total=capacity, initial=start, desc="pool", unit="pair")
     jobs = [(synth, pairs, seed, c, min(c + CHUNK, capacity)) for c in range(start, capacity, CHUNK)]
     if workers > 1:
-        import multiprocessing as mp
-
         ctx = mp.get_context("spawn")
         executor = ctx.Pool(workers, initializer=torch.set_num_threads, initargs=(1,))
         results = executor.imap(_render_chunk, jobs)  # in order, so count only ever covers finished chunks

@@ -13,6 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from synth.families import get_family
+from synth.paths import PathOptions, camera_path
+from synth.render import render
+from synth.scene import build_scene
 from training.pairs import PairConfig, pair_geometry
 
 
@@ -41,8 +45,6 @@ class SynthSource:
 
     def check(self) -> None:
         """Raise ``ValueError`` for an unknown family or bad ranges."""
-        from synth.families import get_family
-
         for name in self.families:
             get_family(name)
         if self.path_frames < 2 or not 1 <= self.max_gap < self.path_frames:
@@ -57,10 +59,6 @@ def synth_pair_config(width: int = 128, height: int = 96, *, hfov_deg: float = 6
 
 def render_synth_chunk(source: SynthSource, pairs: PairConfig, *, seed: int, n: int) -> dict[str, np.ndarray]:
     """``n`` pairs from one scene and path (seeded by ``seed``), as pool arrays (rgb, depth, pose, difficulty)."""
-    from synth.paths import PathOptions, camera_path
-    from synth.render import render
-    from synth.scene import build_scene
-
     cam = pairs.camera()
     rng = np.random.default_rng(seed)
     family = source.family_of_chunk(seed)

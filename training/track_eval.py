@@ -10,15 +10,19 @@ reported as a percentage of the ground-truth trajectory length. Frames after a t
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
+from evaluation.trajectory import evaluate_arrays
+from frontend.config import FrontendConfig
 from frontend.keyframes import Frame
 from frontend.loop import rigid_trajectory, track_frames
 from frontend.predictor import OraclePredictor
+from frontend.sources import open_source
 from frontend.tracker import Tracker
 from geometry import sim3
 from geometry.camera import Intrinsics
@@ -59,11 +63,7 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
     predictor's refinement settings (``refine_radius`` / ``refine_dilation_max`` of its config) are used, as the
     app's tracker does.
     """
-    from dataclasses import replace
 
-    from evaluation.trajectory import evaluate_arrays
-    from frontend.config import FrontendConfig
-    from frontend.sources import open_source
 
     src = open_source(path)
     if calibrated and intrinsics is None:
@@ -102,8 +102,6 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
 
 def sequence_intrinsics(path: str | Path) -> Intrinsics:
     """The intrinsics of a synthetic sequence (its ``calibration.yaml``)."""
-    import yaml
-
     cal = yaml.safe_load((Path(path) / "calibration.yaml").read_text())
     return Intrinsics(float(cal["fx"]), float(cal["fy"]), float(cal["cx"]), float(cal["cy"]), int(cal["width"]),
                       int(cal["height"]))
