@@ -4,7 +4,7 @@ Sizes: 128x96 is the demo resolution (the bundled demo sequence, run at its own 
 resolution. The backend worker caps the correspondences per directed edge on a CPU
 (``backend.worker.CPU_PIXELS_PER_EDGE``); ``--max-pixels`` compares caps (and ``all``).
 
-Synthetic ray-mode graphs (``backend.synthetic.ray_graph``): every keyframe has edges to the two previous ones
+Synthetic ray-mode graphs (``tests.backend.synthetic.ray_graph``): every keyframe has edges to the two previous ones
 (70 % and 40 % image overlap) and every 10th keyframe a loop edge across the ring's seam, i.e. about 2 edges per
 keyframe, 10 % of matches invalid, 1 % multiplicative noise on the pointmaps. Poses start perturbed; the solver runs
 exactly ``--iters`` iterations (no early exit, so that figures are comparable) on the graph's capped
@@ -44,9 +44,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 from backend.config import SolverConfig  # noqa: E402
 from backend.solver import solve  # noqa: E402
-from backend.synthetic import perturb, ray_graph  # noqa: E402
 from geometry import sim3  # noqa: E402
 from tests.backend import reference_solver  # noqa: E402
+from tests.backend.synthetic import perturb, ray_graph  # noqa: E402
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from backend import posemath
-from backend.synthetic import random_poses
 from geometry import sim3
+from tests.backend.synthetic import random_poses
 
 
 @pytest.fixture(scope="module")

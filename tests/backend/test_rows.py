@@ -7,8 +7,8 @@ import torch
 
 from backend import rows, solver
 from backend.config import SolverConfig
-from backend.synthetic import perturb, ray_graph, rectified_graph
 from tests.backend import reference_solver as ref
+from tests.backend.synthetic import perturb, ray_graph, rectified_graph
 
 
 @pytest.fixture(scope="module")

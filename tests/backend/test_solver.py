@@ -12,8 +12,8 @@ from backend.config import SolverConfig
 from backend.errors import BackendError
 from backend.graph import KeyframeGraph, PairMatches
 from backend.solver import linearise, residuals, solve
-from backend.synthetic import perturb, ray_graph, rectified_graph
 from geometry import sim3
+from tests.backend.synthetic import perturb, ray_graph, rectified_graph
 
 
 def _pose_error(a: torch.Tensor, b: torch.Tensor) -> float:

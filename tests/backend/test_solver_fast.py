@@ -9,9 +9,9 @@ import torch
 
 from backend import solver
 from backend.config import SolverConfig
-from backend.synthetic import perturb, ray_graph, rectified_graph
 from geometry import sim3
 from tests.backend import reference_solver as ref
+from tests.backend.synthetic import perturb, ray_graph, rectified_graph
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from backend.errors import BackendError
-from backend.synthetic import random_poses
 from backend.trajectory import FrameTrajectory, all_frame_poses
 from geometry import sim3
+from tests.backend.synthetic import random_poses
 
 
 def test_all_frame_poses_follow_moved_keyframes():
