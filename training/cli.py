@@ -31,6 +31,7 @@ from model.checkpoint import load_checkpoint
 from model.config import MASt3RConfig
 from model.errors import ModelError
 from model.network import MASt3R
+from model.prompt_io import load_prompt
 from training.checkpoint import TrainCheckpointError, export_weights, load_train_checkpoint
 from training.config import TrainConfig
 from training.desc_finetune import DescPathConfig, add_patch_path, finetune
@@ -92,6 +93,9 @@ class EvalCommand:
     """Evaluate only the first N pairs (default: all)."""
     match: bool = True
     """Also run the frontend matcher (matching criterion)."""
+    prompt: str | None = None
+    """Condition the network with this prompt (``prompt.safetensors`` of an ``online3r-app`` run); the result then
+    also holds ``prompt_scale``, how much the prompt rescales the output against the zero prompt."""
     decompose: bool = False
     """Also decompose the matching figure: ground-truth pointmaps with the network's descriptors, and projective
     matching alone (no descriptor refinement) with predicted and ground-truth pointmaps (needs matching on)."""
@@ -243,9 +247,12 @@ def _run_eval(cmd: EvalCommand) -> int:
     torch.set_num_threads(cmd.threads)
     net, _ = load_network(cmd.weights)
     net = net.to(cmd.device)
+    prompt = None
+    if cmd.prompt is not None:
+        prompt = load_prompt(cmd.prompt, like=net.new_prompt()).prompt.to(cmd.device)
     res = evaluate_pairs(net, PairPool(cmd.pool), n_pairs=cmd.pairs, match=cmd.match, decompose=cmd.decompose,
-                         device=cmd.device)
-    text = json.dumps({"weights": cmd.weights, "pool": cmd.pool, **res.as_dict()}, indent=1)
+                         device=cmd.device, prompt=prompt)
+    text = json.dumps({"weights": cmd.weights, "pool": cmd.pool, "prompt": cmd.prompt, **res.as_dict()}, indent=1)
     print(text)
     if cmd.json:
         Path(cmd.json).parent.mkdir(parents=True, exist_ok=True)

@@ -94,6 +94,9 @@ class EvalResult:
     match-quality gate ``sqrt(Q1 Q2) > 1.5`` (``frontend.config.TrackingConfig.Q_conf``): what tracking uses."""
     match_gated_within2px: float = math.nan
     """Precision among those gated matches: the fraction within 2 px of the truth."""
+    prompt_scale: float = math.nan
+    """With a prompt: mean over pairs of the per-pair median ``|X_prompt| / |X_zero prompt|`` of view 1's points,
+    how much the prompt rescales the network's output (1 = not at all); NaN without a prompt."""
 
     def as_dict(self) -> dict[str, float]:
         """A JSON-ready dict."""
@@ -127,8 +130,12 @@ def within_2px(found: Tensor, corr: Tensor, *, width: int) -> Tensor:
 
 @torch.no_grad()
 def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: int = 8, match: bool = True,
-                   decompose: bool = False, device: torch.device | str = "cpu") -> EvalResult:
+                   decompose: bool = False, device: torch.device | str = "cpu",
+                   prompt: Tensor | None = None) -> EvalResult:
     """Evaluate ``net`` (a :class:`model.MASt3R`) on the first ``n_pairs`` pairs of ``pool`` (no augmentation).
+
+    ``prompt`` ``[n_enc_layers, n_tokens, enc_dim]`` conditions every forward pass (a tuned prompt of a run; None:
+    no prompt tokens); with it ``prompt_scale`` compares view 1 with that of the network's zero prompt.
 
     ``decompose`` (needs ``match``) also runs the matcher on the ground-truth pointmaps and reports the
     projective-only fractions (the ``match_*_within2px`` decomposition fields; NaN otherwise)."""
@@ -154,9 +161,13 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
         idx = np.arange(start, min(start + batch, n))
         data = make_batch(pool.batch(idx), pool, augment=AugmentConfig(swap=False, flip=False, jitter=0.0),
                           gen=gen, device=device)
-        v1, v2 = net.pair(data["img1"], data["img2"])
-        s1, _ = net.pair(data["img2"], data["img1"])
+        v1, v2 = net.pair(data["img1"], data["img2"], prompt=prompt)
+        s1, _ = net.pair(data["img2"], data["img1"], prompt=prompt)
         b = idx.size
+        if prompt is not None:
+            z1, _ = net.pair(data["img1"], data["img2"], prompt=torch.zeros_like(prompt))
+            ratio = v1.pts3d.norm(dim=-1) / z1.pts3d.norm(dim=-1).clamp_min(1e-12)
+            put("prompt_scale", ratio.reshape(b, -1).median(dim=1).values)
         p1, p2 = v1.pts3d.reshape(b, -1, 3).double(), v2.pts3d.reshape(b, -1, 3).double()
         g1, g2 = data["pts1"].reshape(b, -1, 3).double(), data["pts2"].reshape(b, -1, 3).double()
         s = _median_scale(torch.cat((p1, p2), 1), torch.cat((g1, g2), 1))[:, None, None]
@@ -228,4 +239,5 @@ def evaluate_pairs(net, pool: PairPool, *, n_pairs: int | None = None, batch: in
                       plane_view1_err=mean("plane_view1_err"),
                       plane_view2_err=mean("plane_view2_err"),
                       match_gated_frac=mean("match_gated_frac"),
-                      match_gated_within2px=mean("match_gated_within2px"))
+                      match_gated_within2px=mean("match_gated_within2px"),
+                      prompt_scale=mean("prompt_scale"))

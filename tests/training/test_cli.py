@@ -67,3 +67,38 @@ def test_pool_command_passes_the_path_length_and_families(tmp_path, capsys):
     assert main(["pool", "--out", str(tmp_path / "q"), "--capacity", "8", "--path-frames", "6",
                  "--max-gap", "6"]) == 2  # a gap as long as the path
     capsys.readouterr()
+
+
+def test_eval_with_a_prompt_reports_how_it_rescales_the_output(tiny_pool, tmp_path, capsys):
+    """``eval --prompt``: the zero prompt rescales nothing (prompt_scale 1), a large prompt changes the output."""
+    import torch
+
+    from model.prompt_io import save_prompt
+    from model.prompt_version import PromptVersion
+
+    run = tmp_path / "run"
+    train(TrainConfig(pool=str(tiny_pool), out=str(run), preset="demo-tiny-pix", steps=1, batch=2, warmup=1,
+                      desc_samples=8, progress=False, curriculum=CurriculumConfig(start=1.0)))
+    weights = tmp_path / "w" / "demo.safetensors"
+    assert main(["export", "--run", str(run), "--out", str(weights)]) == 0
+    from model import load_checkpoint
+
+    zero = load_checkpoint(weights).new_prompt()
+    results = {}
+    for name, p in (("zero", zero), ("big", 3.0 * torch.randn(zero.shape, generator=torch.Generator().manual_seed(0)))):
+        save_prompt(tmp_path / f"{name}.safetensors", PromptVersion.snapshot(p, version=1))
+        out = tmp_path / f"{name}.json"
+        assert main(["eval", "--weights", str(weights), "--pool", str(tiny_pool), "--pairs", "2", "--no-match",
+                     "--prompt", str(tmp_path / f"{name}.safetensors"), "--json", str(out)]) == 0
+        results[name] = json.loads(out.read_text())
+    assert results["zero"]["prompt_scale"] == 1.0
+    assert math.isfinite(results["big"]["prompt_scale"]) and results["big"]["prompt_scale"] != 1.0
+    assert results["big"]["view1_err"] != results["zero"]["view1_err"]
+    plain = tmp_path / "plain.json"
+    assert main(["eval", "--weights", str(weights), "--pool", str(tiny_pool), "--pairs", "2", "--no-match",
+                 "--json", str(plain)]) == 0
+    assert math.isnan(json.loads(plain.read_text())["prompt_scale"])
+    (tmp_path / "bad.safetensors").write_bytes(b"not a prompt")
+    assert main(["eval", "--weights", str(weights), "--pool", str(tiny_pool), "--prompt",
+                 str(tmp_path / "bad.safetensors")]) == 2
+    capsys.readouterr()
