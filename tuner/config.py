@@ -62,13 +62,12 @@ class TuningConfig:
     global_conf_weighted: bool = False
     """Global loss (Eq. 5): weight each pixel by the smaller of the two predicted confidences (normalised to mean 1,
     detached) instead of weighting all pixels equally (False, the paper)."""
-    global_scale_invariant: bool = True
+    global_scale_invariant: bool = False
     """Global loss (Eq. 5): compare the two predictions after dividing each by its own mean distance to the camera
-    (times their detached mean, so the loss keeps the network's units). The literal L1 (False, the paper) falls
-    when both predictions shrink together, and does so in proportion: on the demo network the tuned prompt of a
-    150-frame run shrank every prediction to 0.67x and the tracker's scale drifted with each new prompt version
-    (docs/MODEL_CARD.md, session 6). The invariant form has no gradient along a common scale; the local loss,
-    anchored to the fused map, keeps the network's scale."""
+    (times their detached mean, so the loss keeps the network's units): no gradient along a common scale, where
+    Eq. 5 literally (False, the default and the paper) falls when both predictions shrink together. Measured on the
+    demo network it did not help (docs/MODEL_CARD.md, session 6): tuned prompts shrank the output with either form
+    (single-process demo run: 0.75x literal, 0.73x invariant) and the ATE was not lower, so it is opt-in."""
     align_scale: bool = False
     """Local loss: rescale the fused pointmap by the detached median ratio ‖pred‖/‖fused‖ before the L1, so that a
     scale gap between the map and the network is not learned into the prompt. False is the paper."""

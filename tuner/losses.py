@@ -9,10 +9,11 @@ is ``‖a(z) - b(z)‖₁ = Σ_c |a_c(z) - b_c(z)|`` over the 3 coordinates, the
   (pseudo ground truth, detached, in K^(l-1)'s camera frame) and the network's fresh prediction of K^(l-1) from
   the pair (K^(l-1), K^l), view 1, also in K^(l-1)'s frame.
 * Global (Eq. 5): ``L_global = Σ_z ‖X^l_{h1}(z) - X^l_{h2}(z)‖₁`` between two predictions of keyframe K^l, view 1
-  of the pairs (K^l, K^h1) and (K^l, K^h2), both in K^l's frame. Gradients flow into both predictions. Scale-
-  invariant form (our default): ``m̄ · Σ_z ‖X_{h1}(z)/m_1 - X_{h2}(z)/m_2‖₁`` with ``m_i`` the mean distance
-  ``‖X_{hi}(z)‖₂`` over pixels and ``m̄ = (m_1 + m_2)/2`` detached: the same value as Eq. 5 when the two
-  predictions share their scale, and no gradient along a common scale (Eq. 5 falls by shrinking both).
+  of the pairs (K^l, K^h1) and (K^l, K^h2), both in K^l's frame. Gradients flow into both predictions.
+  Scale-invariant form (opt-in, ``TuningConfig.global_scale_invariant``):
+  ``m̄ · Σ_z ‖X_{h1}(z)/m_1 - X_{h2}(z)/m_2‖₁`` with ``m_i`` the mean distance ``‖X_{hi}(z)‖₂`` over pixels and
+  ``m̄ = (m_1 + m_2)/2`` detached: the same value as Eq. 5 when the two predictions share their scale, and no
+  gradient along a common scale (Eq. 5 falls by shrinking both).
 """
 
 from __future__ import annotations

@@ -88,7 +88,7 @@ def test_scale_invariant_global_loss_has_no_gradient_along_a_common_scale() -> N
     b_same = b * (mean_distance(a) / mean_distance(b))[..., None, None, None]  # same mean distance as a
     assert float(global_loss(a, b_same, scale_invariant=True)) == pytest.approx(float(global_loss(a, b_same)),
                                                                                 rel=1e-5)
-    assert TuningConfig().global_scale_invariant and not TuningConfig.paper().global_scale_invariant
+    assert not TuningConfig().global_scale_invariant and not TuningConfig.paper().global_scale_invariant
 
 
 def test_median_scale_aligns_a_scaled_copy() -> None:

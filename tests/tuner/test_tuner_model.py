@@ -40,8 +40,8 @@ def test_prompt_gradient_equals_finite_differences_float64(shared_dir: Path) -> 
     net = model.MASt3R(model.get_preset("test-small")).to(torch.float64).eval()
     frames = load_frames(shared_dir, kind="7scenes", start=0, count=4, stride=8, width=W, height=H,
                          dtype=torch.float64)
-    # the literal Eq. 5: the scale-invariant default weighs its L1 by a detached mean distance, so its gradient
-    # is that of the loss with the weight held (tests/tuner/test_tuner_losses.py checks that form)
+    # the literal Eq. 5 (global_scale_invariant weighs its L1 by a detached mean distance, so its gradient is
+    # that of the loss with the weight held; tests/tuner/test_tuner_losses.py checks that form)
     tuner = PromptTuner(net, config=TuningConfig(n_tokens=4, global_scale_invariant=False))
     for i, f in enumerate(frames):
         with torch.no_grad():
@@ -153,5 +153,4 @@ def test_batched_forward_equals_the_plain_pairs(shared_dir: Path) -> None:
         cur_h1 = net.pair(frames[3][None], frames[1][None], prompt=p)[0].pts3d[0]
         cur_h2 = net.pair(frames[3][None], frames[0][None], prompt=p)[0].pts3d[0]
     assert float(terms.local) == pytest.approx(float(local_loss(prev_cur, sample.prev.pts)), rel=1e-10)
-    assert float(terms.global_) == pytest.approx(float(global_loss(cur_h1, cur_h2, scale_invariant=True)),
-                                                 rel=1e-10)
+    assert float(terms.global_) == pytest.approx(float(global_loss(cur_h1, cur_h2)), rel=1e-10)

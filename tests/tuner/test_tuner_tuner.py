@@ -44,7 +44,7 @@ def test_inline_run_publishes_numbered_versions_and_leaves_weights_bitwise_uncha
 def test_prompt_gradient_matches_finite_differences_float64(kitchen_small: list[torch.Tensor]) -> None:
     net = ToyNet(seed=1).double()
     frames = [f.double() for f in kitchen_small[:4]]
-    # the literal Eq. 5 (the scale-invariant default's detached weight makes its gradient that of the held weight)
+    # the literal Eq. 5 (global_scale_invariant's detached weight makes its gradient that of the held weight)
     tuner = PromptTuner(net, config=_cfg(global_scale_invariant=False), initial=None)
     for i, f in enumerate(frames):
         with torch.no_grad():
