@@ -186,7 +186,6 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
     if cfg.model.predictor == "oracle" and cfg.source.camera is not None:
         raise BadInput("--predictor oracle needs a source with ground truth (a dataset), not a camera")
 
-
     runtime_dir = make_runtime_dir()
     keyframe_dir = default_buffer_dir()
     stop = StopFlag().install()

@@ -100,7 +100,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
 
-
     dataset = args.dataset or _default_dataset()
     if dataset is None:
         print("bench/app.py: no sequence: pass --dataset DIR", file=sys.stderr)

@@ -181,7 +181,6 @@ def track_table(a: argparse.Namespace) -> int:
     """Tracking with tuning off / full / local / global on each sequence (same frames, same seeds): ATE RMSE and
     map Accuracy, and their change against ``off``; the mean change over the sequences."""
 
-
     net = model.load_checkpoint(a.track)
     size: int | tuple[int, int] = a.size if a.size in (224, 512) else (a.width, a.height)
     modes = ("off", "full", "local", "global")

@@ -392,7 +392,6 @@ def _tracker_busy(state: str, node: TrackerNode) -> str:
 def _prompt_version(prompt: np.ndarray, version: int) -> Any:
     """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt``."""
 
-
     return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
 
@@ -473,8 +472,6 @@ class FrontendFrameTracker:
         self.tracker = Tracker(self.predictor, config=fcfg, intrinsics=K)
 
     def process(self, frame: FrameMsg) -> TrackResult:
-
-
         if self.tracker is None:
             self._build(frame)
         assert self.predictor is not None
@@ -528,8 +525,6 @@ class FrontendFrameTracker:
         setter(t, version)
 
     def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> RelocKeyframe | None:
-
-
         cand = None if self.tracker is None else self.tracker.reloc_candidate()
         if cand is None or cand[0].frame_id != index:
             return None  # tracking resumed meanwhile, or a later frame is the current candidate

@@ -211,8 +211,6 @@ def load_network(path: str):
 
 
 def _run_pool(cmd: PoolCommand) -> int:
-
-
     torch.set_num_threads(cmd.threads)
     try:
         synth = SynthSource(family=cmd.family, max_gap=cmd.max_gap, path_frames=cmd.path_frames)
@@ -231,8 +229,6 @@ def _raise_interrupt(signum: int, frame: object) -> None:
 
 
 def _run_train(cfg: TrainConfig) -> int:
-
-
     signal.signal(signal.SIGTERM, _raise_interrupt)  # a killed background run still writes its checkpoint
     summary = train(cfg)
     print(json.dumps(summary))
@@ -240,8 +236,6 @@ def _run_train(cfg: TrainConfig) -> int:
 
 
 def _run_eval(cmd: EvalCommand) -> int:
-
-
     if cmd.decompose and not cmd.match:
         raise BadInput("--decompose needs the matcher: drop --no-match")
     torch.set_num_threads(cmd.threads)
@@ -261,8 +255,6 @@ def _run_eval(cmd: EvalCommand) -> int:
 
 
 def _run_descpath(cmd: DescPathCommand) -> int:
-
-
     torch.set_num_threads(cmd.settings.threads)
     net, _ = load_network(cmd.weights)
     pool = PairPool(cmd.pool)
@@ -299,8 +291,6 @@ def _run_export(cmd: ExportCommand) -> int:
 
 
 def _run_track(cmd: TrackCommand) -> int:
-
-
     torch.set_num_threads(cmd.threads)
     if not (Path(cmd.sequence) / "groundtruth.txt").is_file():
         raise BadInput(f"{cmd.sequence} is not a sequence with ground truth (no groundtruth.txt)")

@@ -64,7 +64,6 @@ def track_sequence(predictor, path: str | Path, *, max_frames: int | None = None
     app's tracker does.
     """
 
-
     src = open_source(path)
     if calibrated and intrinsics is None:
         intrinsics = sequence_intrinsics(path)

@@ -175,7 +175,6 @@ def load_sequence(path, *, size: int | tuple[int, int], stride: int = 1,  # noqa
     ``(width, height)`` pair (multiples of 16) resizes directly, without cropping (small test resolutions).
     Returns ``(frames, intrinsics)`` (intrinsics None when the source has none)."""
 
-
     frames, K = [], None
     for rec in open_source(path, stride=stride, max_frames=max_frames):
         if isinstance(size, tuple):

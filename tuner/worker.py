@@ -182,7 +182,6 @@ def make_node(spec: Any) -> TunerNode:
 def run_worker(spec: Any) -> int:
     """Process entry: build the node (bad input -> WorkerError with ``bad_input``, exit 2), then the standard loop."""
 
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the app owns Ctrl-C and sends Shutdown
     t0 = time.perf_counter()
     try:
