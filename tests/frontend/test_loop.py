@@ -17,6 +17,7 @@ from frontend.synthetic import default_intrinsics, render_depth
 from frontend.tracker import Tracker
 from geometry import sim3
 from model.prompt_version import PromptVersion, TrackerPrompt
+from tests.frontend.predictor_doubles import VersionRecordingOracle
 
 W, H = 64, 48
 K = default_intrinsics(W, H)
@@ -53,27 +54,6 @@ class _Counting:
         for f in self.frames:
             self.read += 1
             yield f
-
-
-class _Versioned:
-    """The oracle with a settable prompt: records the prompt version each frame is predicted with."""
-
-    def __init__(self) -> None:
-        self.inner = _oracle()
-        self.version = 0
-        self.calls: list[tuple[int, int]] = []  # (frame id, version)
-
-    def set_prompt(self, prompt: torch.Tensor, version: int) -> None:
-        assert prompt.shape == (2, 3, 4)
-        self.version = version
-
-    def mono(self, view):  # noqa: ANN001, ANN201
-        self.calls.append((int(view.frame_id), self.version))
-        return self.inner.mono(view)
-
-    def pair(self, view1, view2):  # noqa: ANN001, ANN201
-        self.calls.append((int(view1.frame_id), self.version))
-        return self.inner.pair(view1, view2)
 
 
 class _BlindFrom:
@@ -123,7 +103,7 @@ def test_the_loop_stops_at_the_first_lost_frame_and_reads_no_further() -> None:
 
 
 def test_a_prompt_offered_at_a_keyframe_is_swapped_in_before_the_next_frame() -> None:
-    pred = _Versioned()
+    pred = VersionRecordingOracle(K, config=OracleConfig(desc_wavelength=1.0), prompt_shape=(2, 3, 4))
     state = TrackerPrompt(PromptVersion.snapshot(torch.zeros(2, 3, 4), version=0))
     offered: list[tuple[int, int]] = []  # (frame id of the keyframe, version offered)
 

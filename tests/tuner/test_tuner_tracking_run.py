@@ -10,6 +10,7 @@ import torch
 
 import model
 from frontend.network import NetworkPredictor
+from tests.frontend.predictor_doubles import VersionRecordingOracle
 from tuner.config import TuningConfig
 from tuner.swap import PromptVersion
 from tuner.tracking_run import load_sequence, track_with_tuning
@@ -63,34 +64,12 @@ def test_tracking_run_reports_a_lost_untrained_network_without_failing(net: mode
     assert not any(t["published"] for t in res.tuning)
 
 
-class _OracleWithPrompt:
-    """The frontend's oracle geometry, recording which prompt version each frame was predicted with."""
-
-    def __init__(self, K) -> None:  # noqa: ANN001
-        from frontend.predictor import OraclePredictor
-
-        self.oracle = OraclePredictor(K)
-        self.version = 0
-        self.calls: list[tuple[int, int]] = []  # (frame id, prompt version)
-
-    def set_prompt(self, prompt: torch.Tensor, version: int) -> None:
-        self.version = version
-
-    def mono(self, view):  # noqa: ANN001, ANN201
-        self.calls.append((int(view.frame_id), self.version))
-        return self.oracle.mono(view)
-
-    def pair(self, view1, view2):  # noqa: ANN001, ANN201
-        self.calls.append((int(view1.frame_id), self.version))
-        return self.oracle.pair(view1, view2)
-
-
 def test_keyframes_drive_the_tuner_and_versions_change_only_between_frames(net: model.MASt3R,
                                                                            shared_dir: Path) -> None:
     from frontend.config import FrontendConfig, TrackingConfig
 
     frames, K = load_sequence(shared_dir / "data" / "7scenes_redkitchen", size=(64, 48), stride=6, max_frames=8)
-    pred = _OracleWithPrompt(K)
+    pred = VersionRecordingOracle(K)
     fc = FrontendConfig(tracking=TrackingConfig(match_frac_thresh=0.9))  # frequent keyframes
     res = track_with_tuning(net, frames, config=TuningConfig(iters_per_keyframe=1), intrinsics=K,
                             frontend_config=fc, predictor=pred)
