@@ -31,6 +31,7 @@ from app.single import run_single_process
 from frontend.ingest import open_run_source
 from frontend.sources import SourceError
 from ipc.keyframe_buffer import default_buffer_dir
+from ipc.memory import MemoryProbe
 from ipc.transport import Endpoints, TransportError, make_runtime_dir
 from model.run_config import resolve_device
 
@@ -243,6 +244,7 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
         "host": platform.node(),
         "wall_seconds": round(time.perf_counter() - t_wall, 3),
         "worker_info": outcome.info,
+        "memory": process_memory(outcome.recorder),
         "config": cfg.to_dict(),
     }
     try:
@@ -266,6 +268,16 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
         if bad:
             print(f"online3r: error: {bad[0]}", file=sys.stderr)
     return code
+
+
+def process_memory(rec: Any) -> dict[str, dict[str, int]]:
+    """Peak memory per process of a run (``ipc.memory``): each worker's from its Finished summary, and this (the
+    app's) process; in a single-process run ``app`` is the whole run."""
+    out = {"app": MemoryProbe().report()}
+    for role, summary in sorted(rec.finished.items()):
+        if isinstance(summary, dict) and summary.get("memory"):
+            out[role] = summary["memory"]
+    return out
 
 
 def frame_counts(rec: Any) -> dict[str, int | None]:

@@ -318,7 +318,12 @@ class Backend:
             return None
         t0 = time.perf_counter()
         n = len(self.keyframes)
-        points, conf = self._maps.update([self.keyframes[i] for i in range(n)], device=self.device, dtype=self.dtype)
+        shared = self._shared_maps(n)
+        if shared is not None:
+            points, conf = shared
+        else:
+            points, conf = self._maps.update([self.keyframes[i] for i in range(n)], device=self.device,
+                                             dtype=self.dtype)
         poses64 = self.keyframes.poses().to(torch.float64)
         scfg = self.config.solver
         corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)
@@ -336,6 +341,18 @@ class Backend:
         self.last_solve = res
         self.seconds["solve"] += time.perf_counter() - t0
         return res
+
+    def _shared_maps(self, n: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The store's maps as they are (zero-copy, e.g. ``backend.keyframes.SharedKeyframeStore.maps``) when the
+        solve runs on the CPU in float32, so the backend holds no copy of them; None otherwise (then the
+        incremental device copy of :class:`_MapCache`)."""
+        maps = getattr(self.keyframes, "maps", None)
+        if maps is None or self.device.type != "cpu" or self.dtype != torch.float32:
+            return None
+        got = maps(n)
+        if got is None or got[0].dtype != torch.float32 or got[1].dtype != torch.float32:
+            return None
+        return got
 
     def step_keyframe(self, kf_id: int) -> tuple[EdgeReport, SolveResult | None]:
         """``add_keyframe`` then ``optimise`` (what the backend does for every new keyframe)."""

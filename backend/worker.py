@@ -2,10 +2,13 @@
 
 :class:`BackendNode` is a thin ``ipc.worker_link.Node`` around :class:`backend.backend.Backend`:
 
-* ``KeyframeAdded`` → the keyframe joins the node's keyframe store (arrays from the message, else from the shared
-  keyframe buffer) and is queued; ``step`` then builds its edges, runs the global solve, writes the poses into the
-  buffer's ``T_world_cam`` field and publishes ``PosesUpdated`` (all keyframe poses, the graph's edges);
-* ``KeyframeUpdated`` → the keyframe's fused pointmap is re-read (the backend always optimises on current maps);
+* ``KeyframeAdded`` → the keyframe joins the node's keyframe store and is queued; ``step`` then builds its edges,
+  runs the global solve, writes the poses into the buffer's ``T_world_cam`` field and publishes ``PosesUpdated``
+  (all keyframe poses, the graph's edges). The store (``backend.keyframes``) reads the keyframe arrays from the
+  shared buffer as zero-copy views (``ipc.keyframe_reader``), so the backend always optimises on the tracker's
+  current maps and holds no copy of them; without a buffer it keeps the arrays the messages carry;
+* ``KeyframeUpdated`` → with a buffer nothing to do (the views are current); without one, a message with arrays
+  replaces the stored map;
 * ``RelocRequest`` → only the newest request is kept; ``step`` verifies it (retrieval + match fraction) and
   publishes ``RelocResult``. On success the tracker turns the frame into a keyframe (it is the only appender) and
   announces it with ``KeyframeAdded``; the node recognises the frame index and joins that keyframe to the verified
@@ -13,8 +16,8 @@
 
 Relocalisation is answered before queued keyframes (the tracker is waiting for it); one unit of work per ``step``.
 The predictor comes from ``frontend.network.make_predictor`` (network or oracle, built as the tracker builds it); the
-oracle needs each keyframe's depth and ground-truth pose, read from optional ``depth`` / ``T_world_cam_gt`` message
-fields; when the messages do not carry them the node keeps the poses as tracked and says so in its summary (it never
+oracle needs each keyframe's depth (the buffer's ``depth`` field, or the message's) and ground-truth pose (the
+message's ``T_world_cam_gt``); without them the node keeps the poses as tracked and says so in its summary (it never
 stops the run).
 """
 
@@ -22,7 +25,6 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -31,15 +33,16 @@ import torch
 from backend.backend import Backend, EncoderTokens, PredictionTokens, TokenSource
 from backend.config import BackendConfig
 from backend.errors import BackendError
+from backend.keyframes import MessageKeyframeStore, SharedKeyframeStore
 from frontend.config import MatchingConfig
-from frontend.fusion import MapState, init_map
+from frontend.fusion import init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
 from frontend.network import make_predictor
 from frontend.predictor import Predictor
 from geometry import sim3
 from geometry.camera import Intrinsics
 from ipc.config import report
-from ipc.keyframe_buffer import KeyframeBuffer
+from ipc.keyframe_reader import KeyframeReader
 from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
 from ipc.worker_link import run_node
 from model.run_config import ModelConfig, resolve_device
@@ -49,44 +52,6 @@ log = logging.getLogger("online3r.backend")
 CPU_PIXELS_PER_EDGE = BackendConfig().cpu_max_pixels_per_edge
 """Default correspondences per directed edge the solve uses when the backend runs on a CPU
 (``BackendConfig.cpu_max_pixels_per_edge``)."""
-
-
-class NodeKeyframeStore:
-    """The backend's keyframe store (``frontend.keyframes.KeyframeStoreLike``), filled from messages; grows freely.
-
-    Poses set by the backend are mirrored into the shared keyframe buffer when one is attached.
-    """
-
-    def __init__(self, buffer: Any = None) -> None:
-        self.keyframes: list[Keyframe] = []
-        self.buffer = buffer
-
-    def __len__(self) -> int:
-        return len(self.keyframes)
-
-    def __getitem__(self, i: int) -> Keyframe:
-        return self.keyframes[i]
-
-    def append(self, kf: Keyframe) -> int:
-        kf.index = len(self.keyframes)
-        self.keyframes.append(kf)
-        return kf.index
-
-    def update_map(self, i: int, state: MapState) -> None:
-        kf = self.keyframes[i]
-        kf.X, kf.C, kf.N, kf.N_updates = state.X.float(), state.C.float(), state.N, state.N_updates
-
-    def set_poses(self, indices: Sequence[int], T_WC: torch.Tensor) -> None:
-        for i, T in zip(indices, T_WC, strict=True):
-            self.keyframes[int(i)].T_WC = T.to(torch.float64).clone()
-        if self.buffer is not None:
-            self.buffer.write_poses(list(indices), T_WC.to(torch.float64))
-
-    def poses(self) -> torch.Tensor:
-        return torch.stack([kf.T_WC for kf in self.keyframes])
-
-    def pop_last(self) -> Keyframe:
-        return self.keyframes.pop()
 
 
 class BackendNode:
@@ -104,25 +69,22 @@ class BackendNode:
         self.make_tokens = tokens
         """Optional ``(predictor) -> TokenSource``."""
         self.device = device
-        self.store = NodeKeyframeStore()
+        self.reader = KeyframeReader(keyframe_dir, role="backend", attach_timeout_s=5.0)
+        """Resolves keyframe arrays (the shared buffer when ``keyframe_dir`` is given, else the messages)."""
+        self.store: SharedKeyframeStore | MessageKeyframeStore = (
+            SharedKeyframeStore(self.reader) if self.reader.shared else MessageKeyframeStore())
         self.backend: Backend | None = None
         self.predictor: Predictor | None = None
         self.disabled_reason = ""
         self.queue: deque[int] = deque()
         self.pending_reloc: RelocRequest | None = None
         self.reloc_candidates: dict[int, list[int]] = {}
-        self.dirty: set[int] = set()
         self.oracle = False
         """True for ``--predictor oracle`` runs (keyframes then need depth and ground truth)."""
         self.version = 0
         self.info: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ setup
-    def _buffer(self) -> Any:
-        if self.store.buffer is None and self.keyframe_dir is not None:
-            self.store.buffer = KeyframeBuffer.attach(self.keyframe_dir, role="backend", timeout_s=5.0)
-        return self.store.buffer
-
     def _build(self, msg: KeyframeAdded, hw: tuple[int, int]) -> None:
         K = None
         if msg.intrinsics is not None and all(np.isfinite(msg.intrinsics)):
@@ -146,74 +108,49 @@ class BackendNode:
         self.backend = Backend(predictor=self.predictor, keyframes=self.store, config=cfg, intrinsics=K,
                                tokens=tokens, device=self.device, matching=matching)
 
-    def _arrays(self, kf_id: int, msg: KeyframeAdded | KeyframeUpdated) -> dict[str, np.ndarray]:
-        names = ("rgb", "pointmap", "conf") if isinstance(msg, KeyframeAdded) else ("pointmap", "conf")
-        have = {n: getattr(msg, n) for n in names if getattr(msg, n, None) is not None}
-        missing = [n for n in names if n not in have]
-        if missing:
-            buf = self._buffer()
-            if buf is None:
-                raise ValueError(f"keyframe {kf_id}: message lacks {missing} and no keyframe buffer is attached")
-            have.update(buf.read(kf_id, *missing))
-        return {n: np.array(v) for n, v in have.items()}
-
     # ------------------------------------------------------------------ messages
     def handle(self, msg: Message) -> list[Message]:
         """Queue keyframes and relocalisation requests; refresh fused maps."""
         if isinstance(msg, KeyframeAdded):
-            a = self._arrays(msg.kf_id, msg)
-            rgb = torch.from_numpy(a["rgb"])
-            H, W = rgb.shape[:2]
             if msg.kf_id != len(self.store):
                 log.warning("backend: keyframe %d arrived, expected %d; ignoring it", msg.kf_id, len(self.store))
                 return []
-            state = init_map(torch.from_numpy(a["pointmap"]).reshape(-1, 3).float(),
-                             torch.from_numpy(a["conf"]).reshape(-1).float())
-            depth, gt = _oracle_inputs(msg)
-            self.store.append(Keyframe(frame_id=msg.frame_index, timestamp=msg.timestamp, rgb=rgb,
-                                       img=rgb_to_input(rgb), T_WC=torch.from_numpy(np.array(msg.T_world_cam)),
-                                       X=state.X, C=state.C, depth=depth, T_WC_gt=gt))
+            gt = _ground_truth(msg)
+            T_WC = torch.from_numpy(np.array(msg.T_world_cam, np.float64))
+            if isinstance(self.store, SharedKeyframeStore):
+                self.store.register(msg.kf_id, frame_id=msg.frame_index, timestamp=msg.timestamp, T_WC=T_WC,
+                                    T_WC_gt=gt)
+                has_depth = self.reader.has("depth")
+            else:
+                a = self.reader.read(msg.kf_id, "rgb", "pointmap", "conf", msg=msg)
+                rgb = torch.from_numpy(a["rgb"])
+                state = init_map(torch.from_numpy(a["pointmap"]).reshape(-1, 3).float(),
+                                 torch.from_numpy(a["conf"]).reshape(-1).float())
+                depth = None if msg.depth is None else torch.from_numpy(np.array(msg.depth, np.float32))
+                has_depth = depth is not None
+                self.store.append(Keyframe(frame_id=msg.frame_index, timestamp=msg.timestamp, rgb=rgb,
+                                           img=rgb_to_input(rgb), T_WC=T_WC, X=state.X, C=state.C, depth=depth,
+                                           T_WC_gt=gt))
             if self.backend is None and not self.disabled_reason:
-                self._build(msg, (H, W))
-            if self.oracle and (depth is None or gt is None) and self.backend is not None:
+                self._build(msg, self.store[msg.kf_id].shape)
+            if self.oracle and (not has_depth or gt is None) and self.backend is not None:
                 self.backend, self.disabled_reason = None, "the oracle predictor needs depth and ground truth, " \
                     "which these keyframe messages do not carry"
                 log.warning("backend disabled: %s", self.disabled_reason)
             self.queue.append(msg.kf_id)
         elif isinstance(msg, KeyframeUpdated):
-            if 0 <= msg.kf_id < len(self.store):
-                if msg.pointmap is not None and msg.conf is not None:
-                    self._set_map(msg.kf_id, msg.pointmap, msg.conf)
-                    self.dirty.discard(msg.kf_id)
-                else:
-                    self.dirty.add(msg.kf_id)  # read from the buffer before the next solve
+            # With the shared buffer the store's views are the current maps: nothing to do.
+            if isinstance(self.store, MessageKeyframeStore) and 0 <= msg.kf_id < len(self.store) and \
+                    msg.pointmap is not None and msg.conf is not None:
+                self.store.update_map(msg.kf_id, init_map(
+                    torch.from_numpy(np.array(msg.pointmap)).reshape(-1, 3).float(),
+                    torch.from_numpy(np.array(msg.conf)).reshape(-1).float()))
         elif isinstance(msg, RelocRequest):
             self.pending_reloc = msg
         return []
 
-    def _set_map(self, kf_id: int, pointmap: np.ndarray, conf: np.ndarray) -> None:
-        self.store.update_map(kf_id, init_map(torch.from_numpy(np.array(pointmap)).reshape(-1, 3).float(),
-                                              torch.from_numpy(np.array(conf)).reshape(-1).float()))
-
-    def _refresh(self) -> None:
-        """Re-read the fused maps the tracker changed (shared keyframe buffer); skipped without a buffer."""
-        if not self.dirty:
-            return
-        try:
-            buf = self._buffer()
-        except Exception as exc:  # no buffer (remote backend without map updates): keep the maps we have
-            log.debug("backend: keyframe buffer unavailable (%s); using the maps from KeyframeAdded", exc)
-            buf = None
-        if buf is not None:
-            for k in sorted(self.dirty):
-                a = buf.read(k, "pointmap", "conf")
-                self._set_map(k, a["pointmap"], a["conf"])
-        self.dirty.clear()
-
     def step(self) -> list[Message]:
         """One unit of work: answer the pending relocalisation, else join and optimise one queued keyframe."""
-        if self.pending_reloc is not None or self.queue:
-            self._refresh()
         if self.pending_reloc is not None:
             req, self.pending_reloc = self.pending_reloc, None
             return self._reloc(req)
@@ -244,7 +181,7 @@ class BackendNode:
         if self.backend is None or self.predictor is None:
             return [RelocResult(index=req.index, success=False)]
         rgb = torch.from_numpy(np.array(req.rgb))
-        depth, gt = _oracle_inputs(req)
+        depth, gt = None, _ground_truth(req)
         frame = Frame(frame_id=req.index, timestamp=req.timestamp, rgb=rgb, depth=depth, T_WC_gt=gt)
         try:
             p = self.predictor.mono(frame)
@@ -262,7 +199,8 @@ class BackendNode:
 
     def summary(self) -> dict[str, Any]:
         """Counts and seconds (``summary.json``)."""
-        s: dict[str, Any] = {"poses_versions": self.version, "keyframes_received": len(self.store)}
+        s: dict[str, Any] = {"poses_versions": self.version, "keyframes_received": len(self.store),
+                             "keyframe_store": "shared buffer" if self.reader.shared else "messages"}
         if self.backend is not None:
             s.update(self.backend.summary())
         if self.disabled_reason:
@@ -271,22 +209,17 @@ class BackendNode:
 
     def close(self) -> None:
         """Unmap the keyframe buffer."""
-        if self.store.buffer is not None:
-            self.store.buffer.close()
-            self.store.buffer = None
+        self.reader.close()
 
 
-def _oracle_inputs(msg: Message) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-    """Optional ``depth [H, W]`` and ``T_world_cam_gt`` (Sim(3) ``[8]`` or ``[4, 4]``) of a message, for oracle
-    runs (read only if the schema carries them)."""
-    depth = getattr(msg, "depth", None)
+def _ground_truth(msg: Message) -> torch.Tensor | None:
+    """The optional ``T_world_cam_gt`` of a message (Sim(3) ``[8]`` or ``[4, 4]``) as Sim(3) ``[8]``, for oracle
+    runs (read only if the schema carries it)."""
     gt = getattr(msg, "T_world_cam_gt", None)
-    d = None if depth is None else torch.from_numpy(np.array(depth, np.float32))
-    g = None
-    if gt is not None:
-        g = torch.from_numpy(np.array(gt, np.float64))
-        g = sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
-    return d, g
+    if gt is None:
+        return None
+    g = torch.from_numpy(np.array(gt, np.float64))
+    return sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
 
 
 def _predictor_factory(m: ModelConfig) -> Any:

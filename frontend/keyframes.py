@@ -60,8 +60,10 @@ class Keyframe:
     """Timestamp of the source frame, seconds."""
     rgb: torch.Tensor
     """``uint8 [H, W, 3]``."""
-    img: torch.Tensor
-    """``float32 [3, H, W]`` network input in ``[-1, 1]``."""
+    img: torch.Tensor | None
+    """``float32 [3, H, W]`` network input in ``[-1, 1]``; None once the tracker process handed a final keyframe's
+    arrays to the shared buffer (``frontend.worker.FrontendFrameTracker.share_keyframe``: only the current keyframe
+    is paired with frames; derive it with ``rgb_to_input(rgb)`` when needed)."""
     T_WC: torch.Tensor
     """``float64 [8]`` Sim(3) ``T_world_cam`` (the backend may move it)."""
     X: torch.Tensor

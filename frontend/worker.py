@@ -80,6 +80,8 @@ class NewKeyframe:
     """``float32 [H, W]`` average confidence."""
     T_world_cam: np.ndarray
     """Sim(3) ``[8]`` initial pose."""
+    depth: np.ndarray | None = None
+    """``float32 [H, W]`` sensor depth of the frame (m, 0 invalid) when the source has it (oracle runs)."""
 
 
 @dataclass
@@ -154,6 +156,10 @@ class FrameTracker(Protocol):
         tracker makes that frame a keyframe and resumes tracking; returns it (None when it was stale)."""
         ...
 
+    # Optional: ``share_keyframe(kf_id, arrays)`` - keyframe ``kf_id`` is final (no more fusion); ``arrays`` are
+    # views of its slot in the shared buffer (``rgb``, ``pointmap``, ``conf``, maybe ``depth``) to use instead of
+    # the tracker's own copies (see ``FrontendFrameTracker.share_keyframe``).
+
 
 def _identity8() -> np.ndarray:
     return np.array([0, 0, 0, 0, 0, 0, 1, 1], np.float64)
@@ -165,8 +171,11 @@ class TrackerNode:
     ROLE: ClassVar[str] = "tracker"
     SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (PosesUpdated, PromptVersion, RelocResult, Control)
 
-    def __init__(self, tracker: FrameTracker, *, keyframe_dir: str, send_keyframe_arrays: bool = True,
+    def __init__(self, tracker: FrameTracker, *, keyframe_dir: str, send_keyframe_arrays: bool = False,
                  initial_prompt: tuple[np.ndarray, int] | None = None) -> None:
+        """``send_keyframe_arrays``: also put each keyframe's arrays into its ``KeyframeAdded``, for workers on another
+        machine (they keep the keyframe's first map: fused maps are not streamed); local processes read the shared
+        buffer, which is then the only copy (``ipc.keyframe_reader``)."""
         self.tracker = tracker
         self.keyframe_dir = keyframe_dir
         self.send_keyframe_arrays = send_keyframe_arrays
@@ -185,6 +194,8 @@ class TrackerNode:
         self.n_received = 0
         """Frames received from ingestion (counted before tracking; forwarded in the EndOfStream)."""
         self.n_keyframes = 0
+        self.n_shared = 0
+        """Keyframes whose arrays the frontend now reads from the buffer (every one but the current)."""
         self.n_reloc_requests = 0
         self.n_lost = 0
         self.n_relocalised = 0
@@ -230,6 +241,7 @@ class TrackerNode:
             f = res.fused
             self.buffer.write(f.kf_id, pointmap=f.pointmap, conf=f.conf, n_fused=f.n_fused)
             out.append(KeyframeUpdated(kf_id=f.kf_id, n_fused=f.n_fused))
+        self._share_final()
         if res.state == "lost":
             self.n_reloc_requests += 1
             out.append(RelocRequest(index=msg.index, timestamp=msg.timestamp, rgb=msg.rgb))
@@ -246,22 +258,41 @@ class TrackerNode:
     def _append(self, index: int, timestamp: float, intrinsics: list[float] | None, kf: NewKeyframe) -> int:
         if self.buffer is None:
             h, w = kf.rgb.shape[:2]
-            self.buffer = KeyframeBuffer.create(self.keyframe_dir, fields=default_layout(height=h, width=w))
+            layout = default_layout(height=h, width=w, depth=kf.depth is not None)
+            self.buffer = KeyframeBuffer.create(self.keyframe_dir, fields=layout)
         intr = np.full(4, np.nan) if intrinsics is None else np.asarray(intrinsics, np.float64)
+        extra = {}
+        if "depth" in self.buffer.fields:  # a keyframe without depth in a run with depth: all invalid
+            extra["depth"] = kf.depth if kf.depth is not None else np.zeros(kf.rgb.shape[:2], np.float32)
         slot = self.buffer.append(rgb=kf.rgb, pointmap=kf.pointmap, conf=kf.conf, n_fused=1,
                                   frame_index=index, timestamp=timestamp, intrinsics=intr,
-                                  T_world_cam=kf.T_world_cam)
+                                  T_world_cam=kf.T_world_cam, **extra)
         self.n_keyframes = slot + 1
         return slot
 
+    def _share_final(self) -> None:
+        """Hand the frontend the buffer's views of every keyframe before the current one: they are final (the last
+        fusion into a keyframe happens on the frame that makes the next one), so the buffer holds their arrays once
+        and the tracker process does not keep copies."""
+        share = getattr(self.tracker, "share_keyframe", None)
+        if share is None or self.buffer is None:
+            return
+        names = [n for n in ("rgb", "pointmap", "conf", "depth") if n in self.buffer.fields]
+        while self.n_shared < self.n_keyframes - 1:
+            k = self.n_shared
+            share(k, {n: self.buffer.view(k, n) for n in names})
+            self.n_shared += 1
+
     def _keyframe_added(self, kf_id: int, index: int, timestamp: float, intrinsics: list[float] | None,
                         nk: NewKeyframe, frame: FrameMsg | None = None) -> KeyframeAdded:
-        # copies: the message is sent zero-copy after this returns, while the frontend may fuse into its maps
-        arrays = (dict(rgb=np.array(nk.rgb), pointmap=np.array(nk.pointmap), conf=np.array(nk.conf))
-                  if self.send_keyframe_arrays else {})
-        if frame is not None and frame.depth is not None:  # oracle runs: the backend's oracle needs them too
-            arrays["depth"] = np.array(frame.depth)
-        if frame is not None and frame.T_world_cam_gt is not None:
+        # Arrays only for remote workers (copies: the message is sent zero-copy after this returns, while the
+        # frontend may fuse into its maps); local processes read them from the shared buffer.
+        arrays: dict[str, np.ndarray] = {}
+        if self.send_keyframe_arrays:
+            arrays = dict(rgb=np.array(nk.rgb), pointmap=np.array(nk.pointmap), conf=np.array(nk.conf))
+            if nk.depth is not None:
+                arrays["depth"] = np.array(nk.depth)
+        if frame is not None and frame.T_world_cam_gt is not None:  # oracle runs: a pose, kept in the message
             arrays["T_world_cam_gt"] = np.array(frame.T_world_cam_gt)
         return KeyframeAdded(kf_id=kf_id, frame_index=index, timestamp=timestamp,
                              T_world_cam=np.asarray(nk.T_world_cam, np.float64), intrinsics=intrinsics, **arrays)
@@ -282,6 +313,7 @@ class TrackerNode:
                     if slot != r.kf_id:
                         log.warning("keyframe ids diverged: buffer slot %d, tracker keyframe %d", slot, r.kf_id)
                     self.n_relocalised += 1
+                    self._share_final()
                     return [self._keyframe_added(slot, r.index, r.timestamp, r.intrinsics, r.keyframe)]
         elif isinstance(msg, Control) and msg.paused is not None:
             self.paused = msg.paused
@@ -323,7 +355,7 @@ class TrackerNode:
         s: dict[str, Any] = {"frames": self.n_frames, "received": self.n_received, "keyframes": self.n_keyframes,
                              "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
                              "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
-                             "prompts_refused": self.prompts_refused,
+                             "prompts_refused": self.prompts_refused, "keyframes_shared": self.n_shared,
                              "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()}}
         if self.end is not None:
             s.update(input_frames=self.end.n_frames, dropped=self.end.n_dropped, input_error=self.end.error)
@@ -492,9 +524,7 @@ class FrontendFrameTracker:
         new = None
         if res.new_keyframe:
             kf = self.tracker.keyframes[res.kf_index]
-            new = NewKeyframe(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(self.H, self.W, 3).numpy(),
-                              conf=kf.average_conf().reshape(self.H, self.W).float().numpy(),
-                              T_world_cam=kf.T_WC.numpy())
+            new = _new_keyframe(kf, self.H, self.W)
         fused = None
         if not res.lost and not first:
             k = res.kf_index - 1 if res.new_keyframe else res.kf_index
@@ -524,6 +554,22 @@ class FrontendFrameTracker:
             t = t.to(device=net.device, dtype=net.dtype)
         setter(t, version)
 
+    def share_keyframe(self, kf_id: int, arrays: dict[str, np.ndarray]) -> None:
+        """Keyframe ``kf_id`` is final: read its arrays from these shared-buffer views (``rgb [H, W, 3]``,
+        ``pointmap [H, W, 3]``, average ``conf [H, W]``, optional ``depth [H, W]``) and drop the tracker's copies,
+        its network input ``img`` included (``None`` from now on: only the current keyframe is ever paired).
+        Its map becomes the buffer's average-confidence map with ``N = 1`` (the same ``C / N``)."""
+        if self.tracker is None or not 0 <= kf_id < len(self.tracker.keyframes):
+            return
+        kf = self.tracker.keyframes[kf_id]
+        kf.rgb = torch.from_numpy(arrays["rgb"])
+        kf.X = torch.from_numpy(arrays["pointmap"]).reshape(-1, 3)
+        kf.C = torch.from_numpy(arrays["conf"]).reshape(-1)
+        kf.N = kf.N_updates = 1
+        kf.img = None
+        if "depth" in arrays and kf.depth is not None:
+            kf.depth = torch.from_numpy(arrays["depth"])
+
     def relocalised(self, *, index: int, kf_id: int, T_world_cam: np.ndarray) -> RelocKeyframe | None:
         cand = None if self.tracker is None else self.tracker.reloc_candidate()
         if cand is None or cand[0].frame_id != index:
@@ -532,11 +578,17 @@ class FrontendFrameTracker:
         kf = Keyframe.from_frame(frame, T_WC=torch.from_numpy(np.asarray(T_world_cam, np.float64)), state=state)
         idx = self.tracker.keyframes.append(kf)
         self.tracker.relocalized(idx)
-        nk = NewKeyframe(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(self.H, self.W, 3).numpy(),
-                         conf=kf.average_conf().reshape(self.H, self.W).float().numpy(), T_world_cam=kf.T_WC.numpy())
+        nk = _new_keyframe(kf, self.H, self.W)
         K = self.tracker.K
         return RelocKeyframe(keyframe=nk, kf_id=idx, index=frame.frame_id, timestamp=frame.timestamp,
                              intrinsics=None if K is None else [K.fx, K.fy, K.cx, K.cy])
+
+
+def _new_keyframe(kf: Keyframe, h: int, w: int) -> NewKeyframe:
+    """The node's view of a frontend keyframe (arrays shared with it, not copied)."""
+    return NewKeyframe(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(h, w, 3).numpy(),
+                       conf=kf.average_conf().reshape(h, w).float().numpy(), T_world_cam=kf.T_WC.numpy(),
+                       depth=None if kf.depth is None else kf.depth.reshape(h, w).float().numpy())
 
 
 def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
@@ -565,7 +617,8 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
 def make_node(spec: Any) -> TrackerNode:
     """Build the tracker node a run config asks for (predictor + frontend tracker)."""
     tracker, info = build_frame_tracker(spec.config)
-    node = TrackerNode(tracker, keyframe_dir=spec.keyframe_dir, initial_prompt=info.pop("initial_prompt", None))
+    node = TrackerNode(tracker, keyframe_dir=spec.keyframe_dir, initial_prompt=info.pop("initial_prompt", None),
+                       send_keyframe_arrays=bool(spec.config.runtime.remote_roles))
     node.info = info  # type: ignore[attr-defined]
     return node
 

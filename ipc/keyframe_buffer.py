@@ -15,8 +15,14 @@ fields the opening role does not own. Each owner group of each slot has a sequen
 odd while they write, readers retry until they see the same even value before and after copying, so a read never
 mixes two versions of a group.
 
+**The one copy.** For local processes the buffer is the only holder of keyframe arrays: messages carry ids, poses
+and versions (arrays only for workers on another machine), and every process resolves a keyframe's arrays through
+``ipc.keyframe_reader.KeyframeReader``; :meth:`KeyframeBuffer.slots` gives zero-copy views of many slots at once (the
+backend's global solve reads every keyframe's map that way).
+
 Shapes: ``rgb uint8 [H, W, 3]``; ``pointmap float32 [H, W, 3]`` (canonical, in the keyframe's camera frame);
-``conf float32 [H, W]`` (average confidence); ``T_world_cam float64 [8]`` Sim(3) ``[t, q_xyzw, s]``.
+``conf float32 [H, W]`` (average confidence); ``depth float32 [H, W]`` (sensor depth in metres, 0 = invalid; only in
+layouts made with ``depth=True``, for the oracle predictor); ``T_world_cam float64 [8]`` Sim(3) ``[t, q_xyzw, s]``.
 """
 
 from __future__ import annotations
@@ -65,10 +71,16 @@ class FieldSpec:
         return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
 
 
-def default_layout(*, height: int, width: int) -> tuple[FieldSpec, ...]:
-    """The standard fields for keyframes of ``height x width`` pixels."""
+CHUNK_BYTES = 256 * 1024 * 1024
+"""Default size of one chunk file (:func:`chunk_slots_for`). Files are sparse: only written slots take memory, so a
+large chunk costs nothing up front and keeps the slots of a typical run contiguous (zero-copy :meth:`slots`)."""
+
+
+def default_layout(*, height: int, width: int, depth: bool = False) -> tuple[FieldSpec, ...]:
+    """The standard fields for keyframes of ``height x width`` pixels (``depth``: also the sensor depth)."""
     if height <= 0 or width <= 0:
         raise KeyframeBufferError(f"keyframe size must be positive, got {width}x{height}")
+    extra = (FieldSpec("depth", "float32", (height, width), "tracker"),) if depth else ()
     return (
         FieldSpec("rgb", "uint8", (height, width, 3), "tracker"),
         FieldSpec("pointmap", "float32", (height, width, 3), "tracker"),
@@ -78,7 +90,13 @@ def default_layout(*, height: int, width: int) -> tuple[FieldSpec, ...]:
         FieldSpec("timestamp", "float64", (), "tracker"),
         FieldSpec("intrinsics", "float64", (4,), "tracker"),
         FieldSpec("T_world_cam", "float64", (8,), "backend"),
-    )
+    ) + extra
+
+
+def chunk_slots_for(fields: tuple[FieldSpec, ...], *, chunk_bytes: int = CHUNK_BYTES) -> int:
+    """Slots per chunk so that one chunk file is about ``chunk_bytes`` (at least 32)."""
+    per_slot = sum(f.nbytes for f in fields) or 1
+    return max(32, chunk_bytes // per_slot)
 
 
 def default_buffer_dir(*, prefix: str = "online3r-kf-") -> Path:
@@ -155,9 +173,13 @@ class KeyframeBuffer:
     # ------------------------------------------------------------------------------------------------ opening
 
     @classmethod
-    def create(cls, directory: str | Path, *, fields: tuple[FieldSpec, ...], chunk_slots: int = 32) -> KeyframeBuffer:
-        """Create an empty buffer in ``directory`` (must exist, should be private) as the ``tracker``."""
+    def create(cls, directory: str | Path, *, fields: tuple[FieldSpec, ...], chunk_slots: int | None = None
+               ) -> KeyframeBuffer:
+        """Create an empty buffer in ``directory`` (must exist, should be private) as the ``tracker``;
+        ``chunk_slots`` default: :func:`chunk_slots_for`."""
         directory = Path(directory)
+        if chunk_slots is None:
+            chunk_slots = chunk_slots_for(tuple(fields))
         if chunk_slots < 1:
             raise KeyframeBufferError(f"chunk_slots must be >= 1, got {chunk_slots}")
         names = [f.name for f in fields]
@@ -321,6 +343,21 @@ class KeyframeBuffer:
         self._check_fields([name])
         chunk, i = self._locate(slot)
         arr = chunk.arrays[name][i, ...]  # a view, 0-d for scalar fields
+        if self.fields[name].owner != self.role:
+            arr = arr.view()
+            arr.flags.writeable = False
+        return arr
+
+    def slots(self, name: str, n: int) -> np.ndarray | None:
+        """Zero-copy read-only view ``[n, *shape]`` of field ``name`` of slots ``0 .. n-1`` when they lie in one chunk
+        (every run below :func:`chunk_slots_for` keyframes), else None. No consistency guarantee: a slot its owner is
+        writing may be read half old, half new (each element is whole)."""
+        self._check_fields([name])
+        if not 0 < n <= len(self):
+            raise KeyframeBufferError(f"slots: need 0 < n <= {len(self)}, got {n}")
+        if (n - 1) // self.chunk_slots != 0:
+            return None
+        arr = self._chunk(0).arrays[name][:n]
         if self.fields[name].owner != self.role:
             arr = arr.view()
             arr.flags.writeable = False

@@ -35,6 +35,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
+from ipc.memory import MemoryProbe
 from ipc.schema import Finished, Heartbeat, Hello, Message, Ready, Shutdown, WorkerError
 from ipc.transport import BusClient, Endpoints
 
@@ -125,6 +126,8 @@ class WorkerLink:
         self._seq = 0
         self._last_beat = 0.0
         self._ready_sent = False
+        self.memory = MemoryProbe()
+        """This process's memory, sampled with every heartbeat; its peaks go into the Finished summary."""
 
     def handshake(self, *, info: dict[str, Any] | None = None) -> bool:
         """Wait for the app's Hello and answer Ready; False if none came within ``spec.handshake_timeout_s``.
@@ -166,6 +169,7 @@ class WorkerLink:
         now = time.monotonic()
         if force or now - self._last_beat >= self.spec.heartbeat_s:
             self.bus.publish(Heartbeat(role=self.spec.role, pid=os.getpid(), seq=self._seq, busy=busy))
+            self.memory.sample()
             self._seq += 1
             self._last_beat = now
 
@@ -187,8 +191,13 @@ class WorkerLink:
         self.bus.publish(WorkerError(role=self.spec.role, message=message, fatal=fatal, bad_input=bad_input))
 
     def finish(self, *, summary: dict[str, Any] | None = None) -> None:
-        """Publish Finished with ``summary`` and close the bus connection."""
-        self.bus.publish(Finished(role=self.spec.role, summary=dict(summary or {})))
+        """Publish Finished with ``summary`` (plus ``memory``: this process's peaks, ``ipc.memory``) and close the bus
+        connection."""
+        summary = dict(summary or {})
+        memory = self.memory.report()
+        if memory:
+            summary.setdefault("memory", memory)
+        self.bus.publish(Finished(role=self.spec.role, summary=summary))
         self.close()
 
     def close(self) -> None:

@@ -21,6 +21,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field
+from typing import Protocol
 
 import torch
 from torch import Tensor
@@ -29,6 +30,15 @@ from tuner.config import TunerError, TuningConfig
 from tuner.net import PromptableNet, freeze
 from tuner.objective import KeyframeData, Sample, consistency_losses, has_global, has_local
 from tuner.swap import PromptBoard, PromptVersion, check_prompt
+
+
+class KeyframeSource(Protocol):
+    """Where the tuner reads keyframes it does not keep itself (e.g. the shared keyframe buffer,
+    ``tuner.worker.BufferKeyframes``): the tuner then holds only their ids."""
+
+    def get(self, kf_id: int) -> KeyframeData:
+        """Keyframe ``kf_id`` as it is now (image, current fused pointmap and confidence)."""
+        ...
 
 
 class TuningWarning(UserWarning):
@@ -93,10 +103,13 @@ class PromptTuner:
         initial: the starting prompt (e.g. ``prompt_io.load_prompt``); default: the zero prompt of
             ``config.n_tokens`` tokens (version 0). Each accepted update publishes the next version number.
         board: optional in-process ``PromptBoard`` that receives every new version (and the initial one).
+        keyframes: optional :class:`KeyframeSource`: keyframes are then read from it whenever a step needs them,
+            and the tuner keeps only their ids (``add_keyframe`` registers an id; images and pointmaps are not
+            stored). Default: the tuner keeps what ``add_keyframe`` / ``update_pointmap`` give it.
     """
 
     def __init__(self, net: PromptableNet, *, config: TuningConfig, initial: PromptVersion | None = None,
-                 board: PromptBoard | None = None) -> None:
+                 board: PromptBoard | None = None, keyframes: KeyframeSource | None = None) -> None:
         if not isinstance(net, torch.nn.Module):
             raise TunerError(f"the tuner needs the torch network module, got {type(net).__name__}")
         freeze(net)
@@ -112,6 +125,7 @@ class PromptTuner:
                                       weight_decay=config.weight_decay)
         self._rng = random.Random(config.seed)
         self._keyframes: dict[int, KeyframeData] = {}
+        self._source = keyframes
         self._order: list[int] = []
         self._pending: deque[int] = deque()
         # Numbering continues from the starting version (0 for the zero prompt, the saved number for a loaded one),
@@ -126,11 +140,22 @@ class PromptTuner:
         """Keyframes dropped by the backlog policy so far."""
 
     # ----------------------------------------------------------------------------------------------- keyframes
-    def add_keyframe(self, *, kf_id: int, image: Tensor, pts: Tensor | None = None,
+    def add_keyframe(self, *, kf_id: int, image: Tensor | None = None, pts: Tensor | None = None,
                      conf: Tensor | None = None) -> None:
         """Register keyframe ``kf_id`` (ids increase with time) with its image ``[3, H, W]`` in [-1, 1] and, if
         already known, its fused pointmap ``[H, W, 3]`` (own camera frame) and confidence ``[H, W]``. A new id is
-        queued for tuning (Algorithm 1 is triggered by every new keyframe); a known id only updates its data."""
+        queued for tuning (Algorithm 1 is triggered by every new keyframe); a known id only updates its data.
+        With a :class:`KeyframeSource` only the id is registered (the arrays stay in the source)."""
+        if self._source is not None:
+            kf_id = int(kf_id)
+            if self._order and kf_id < self._order[-1]:
+                raise TunerError(f"keyframe id {kf_id} arrives after {self._order[-1]}; ids must increase")
+            if kf_id not in self._order:
+                self._order.append(kf_id)
+                self._enqueue(kf_id)
+            return
+        if image is None:
+            raise TunerError(f"keyframe {kf_id}: the tuner keeps its own keyframes and needs the image")
         dev = self._prompt.device  # stored where the network runs: no host-to-device copy per iteration
         kf = KeyframeData(kf_id=int(kf_id), image=image.detach().to(dev),
                           pts=None if pts is None else pts.detach().to(dev),
@@ -151,19 +176,38 @@ class PromptTuner:
         self._keyframes[kf.kf_id] = kf
 
     def update_pointmap(self, *, kf_id: int, pts: Tensor, conf: Tensor | None = None) -> None:
-        """Replace the fused pointmap ``[H, W, 3]`` and confidence ``[H, W]`` of a registered keyframe."""
-        if kf_id not in self._keyframes:
+        """Replace the fused pointmap ``[H, W, 3]`` and confidence ``[H, W]`` of a registered keyframe (nothing to do
+        with a :class:`KeyframeSource`: it gives the current map)."""
+        if not self._known(kf_id):
             raise TunerError(f"update_pointmap: keyframe {kf_id} is unknown; call add_keyframe first")
+        if self._source is not None:
+            return
         old = self._keyframes[kf_id]
         dev = self._prompt.device
         self._keyframes[kf_id] = KeyframeData(kf_id=kf_id, image=old.image, pts=pts.detach().to(dev),
                                               conf=None if conf is None else conf.detach().to(dev))
 
     def keyframe(self, kf_id: int) -> KeyframeData:
-        """The stored data of keyframe ``kf_id``."""
-        if kf_id not in self._keyframes:
+        """The data of keyframe ``kf_id`` (stored, or read from the :class:`KeyframeSource` now)."""
+        if not self._known(kf_id):
             raise TunerError(f"keyframe {kf_id} is unknown")
+        if self._source is not None:
+            return self._source.get(kf_id)
         return self._keyframes[kf_id]
+
+    def read_keyframes_from(self, source: KeyframeSource) -> None:
+        """From now on read keyframes from ``source`` and keep only their ids (before any keyframe is added)."""
+        if self._order:
+            raise TunerError("read_keyframes_from: keyframes were already added; set the source first")
+        self._source = source
+
+    def _known(self, kf_id: int) -> bool:
+        return kf_id in self._keyframes if self._source is None else kf_id in self._order
+
+    @property
+    def stored_keyframes(self) -> int:
+        """Keyframes whose arrays the tuner holds itself (0 with a :class:`KeyframeSource`)."""
+        return len(self._keyframes)
 
     @property
     def keyframe_ids(self) -> list[int]:
@@ -178,7 +222,7 @@ class PromptTuner:
 
     def predecessor(self, kf_id: int) -> int | None:
         """The keyframe registered just before ``kf_id`` (K^(l-1) of K^l), or None for the first."""
-        if kf_id not in self._keyframes:
+        if not self._known(kf_id):
             raise TunerError(f"keyframe {kf_id} is unknown")
         i = self._order.index(kf_id)
         return self._order[i - 1] if i >= 1 else None
@@ -208,15 +252,15 @@ class PromptTuner:
     def sample_for(self, kf_id: int, *, rng: random.Random | None = None) -> Sample:
         """The sample of keyframe ``kf_id``: its predecessor and, when at least two earlier keyframes exist, two
         distinct ones drawn uniformly (with ``rng``, default the tuner's own seeded generator)."""
-        if kf_id not in self._keyframes:
+        if not self._known(kf_id):
             raise TunerError(f"keyframe {kf_id} is unknown")
         i = self._order.index(kf_id)
-        prev = self._keyframes[self._order[i - 1]] if i >= 1 else None
+        prev = self.keyframe(self._order[i - 1]) if i >= 1 else None
         h1 = h2 = None
         if i >= 2:
             a, b = (rng or self._rng).sample(range(i), 2)
-            h1, h2 = self._keyframes[self._order[a]], self._keyframes[self._order[b]]
-        return Sample(cur=self._keyframes[kf_id], prev=prev, h1=h1, h2=h2)
+            h1, h2 = self.keyframe(self._order[a]), self.keyframe(self._order[b])
+        return Sample(cur=self.keyframe(kf_id), prev=prev, h1=h1, h2=h2)
 
     def _usable(self, sample: Sample) -> bool:
         return (self.config.uses_local and has_local(sample)) or (self.config.uses_global and has_global(sample))
@@ -328,11 +372,11 @@ class PromptTuner:
         fused pointmap and L_global averaged over ``h_pairs`` (keyframe-id pairs; default: every pair of distinct
         earlier keyframes). ``prompt`` defaults to the latest version. Both terms are measured whatever the mode."""
         p = (self._latest.prompt if prompt is None else prompt).to(self._prompt)
-        if kf_id not in self._keyframes:
+        if not self._known(kf_id):
             raise TunerError(f"measure: keyframe {kf_id} is unknown")
         i = self._order.index(kf_id)
-        cur = self._keyframes[kf_id]
-        prev = self._keyframes[self._order[i - 1]] if i >= 1 else None
+        cur = self.keyframe(kf_id)
+        prev = self.keyframe(self._order[i - 1]) if i >= 1 else None
         out: dict[str, float | None] = {"local": None, "global": None}
         s = Sample(cur=cur, prev=prev)
         if has_local(s):
@@ -343,7 +387,7 @@ class PromptTuner:
             h_pairs = [(a, b) for j, a in enumerate(earlier) for b in earlier[j + 1:]]
         vals = []
         for a, b in h_pairs:
-            s = Sample(cur=cur, h1=self._keyframes[a], h2=self._keyframes[b])
+            s = Sample(cur=cur, h1=self.keyframe(a), h2=self.keyframe(b))
             vals.append(consistency_losses(self.net, p, s, config=self.config, use_local=False,
                                            use_global=True).floats()["global"])
         if vals:

@@ -1,13 +1,16 @@
 """The tuner process: a thin loop around ``PromptTuner`` on the message bus (``ipc``).
 
-``TunerNode`` is an ``ipc.worker_link.Node``: ``handle`` registers keyframes from ``KeyframeAdded`` (image, initial
-pointmap, confidence; from the message or from the shared keyframe buffer) and fused-pointmap updates from
-``KeyframeUpdated``, and obeys ``Control(tuning=...)``; ``step`` runs one keyframe update (``PromptTuner.step``,
-backlog policy of the config) and returns a ``PromptVersion`` message (the whole tensor, published only when the
-update produced a new, validated version) and a ``TuningStats`` message. Right before an update, the fused pointmap
-of the predecessor K^(l-1) is refreshed from the keyframe buffer (it is complete once K^l exists). The tuner never
-blocks the tracker: it only reads the buffer, and the tracker swaps prompts between frames when it handles the
-``PromptVersion`` message.
+``TunerNode`` is an ``ipc.worker_link.Node``: ``handle`` registers keyframes from ``KeyframeAdded`` and obeys
+``Control(tuning=...)``; ``step`` runs one keyframe update (``PromptTuner.step``, backlog policy of the config) and
+returns a ``PromptVersion`` message (the whole tensor, published only when the update produced a new, validated
+version) and a ``TuningStats`` message.
+
+Keyframes (``ipc.keyframe_reader``): a local tuner keeps only keyframe ids and reads image, fused pointmap and
+confidence from the shared keyframe buffer whenever an update needs them (:class:`BufferKeyframes`), so the fused
+map of the predecessor K^(l-1) is its final one (complete once K^l exists) and nothing is held twice. A remote tuner
+(no buffer) keeps the arrays the ``KeyframeAdded`` messages carry (the keyframe's first map) and applies
+``KeyframeUpdated`` messages that carry arrays. The tuner never blocks the tracker: it only reads the buffer, and the
+tracker swaps prompts between frames when it handles the ``PromptVersion`` message.
 
 ``run_worker(spec)`` is the process entry (``app.lifecycle``); ``make_node(spec)`` the single-process one.
 """
@@ -25,17 +28,34 @@ import torch
 
 import model
 from ipc.config import report
-from ipc.keyframe_buffer import KeyframeBuffer
+from ipc.keyframe_reader import KeyframeReader
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
 from ipc.worker_link import WorkerLink, run_node
 from model.errors import ModelError
 from model.preprocess import rgb_to_input
 from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
+from tuner.objective import KeyframeData
 from tuner.prompt_io import load_prompt
 from tuner.tuner import PromptTuner, StepStats
 
 log = logging.getLogger("online3r.tuner")
+
+
+class BufferKeyframes:
+    """The tuner's ``tuner.tuner.KeyframeSource`` over the shared keyframe buffer: keyframes read when needed."""
+
+    def __init__(self, reader: KeyframeReader, *, dtype: torch.dtype, device: torch.device) -> None:
+        self.reader = reader
+        self.dtype = dtype
+        self.device = device
+
+    def get(self, kf_id: int) -> KeyframeData:
+        """Keyframe ``kf_id`` now: network input, current fused pointmap ``[H, W, 3]`` and confidence ``[H, W]``."""
+        d = self.reader.read(kf_id, "rgb", "pointmap", "conf")
+        return KeyframeData(kf_id=kf_id, image=rgb_to_input(d["rgb"], dtype=self.dtype).to(self.device),
+                            pts=torch.from_numpy(d["pointmap"]).to(device=self.device, dtype=self.dtype),
+                            conf=torch.from_numpy(d["conf"]).to(device=self.device, dtype=self.dtype))
 
 
 class TunerNode:
@@ -48,29 +68,18 @@ class TunerNode:
         self.tuner = tuner
         self.enabled = tuner.config.mode != "off"
         """Tuning on/off (``Control.tuning``); keyframes are registered either way."""
-        self._kf_dir = keyframe_dir
-        self._buffer: Any = None
+        self.reader = KeyframeReader(keyframe_dir, role="tuner", attach_timeout_s=5.0)
+        """Resolves keyframe arrays (the shared buffer when ``keyframe_dir`` is given, else the messages)."""
+        if self.reader.shared:
+            p = tuner.latest.prompt
+            tuner.read_keyframes_from(BufferKeyframes(self.reader, dtype=p.dtype, device=p.device))
         self.n_steps = 0
         self.n_published = 0
         self.info: dict[str, Any] = {"tuning": tuner.config.effective_mode,
                                      "prompt_shape": list(tuner.latest.prompt.shape)}
 
-    # --------------------------------------------------------------------------------------------- buffer
-    def _buf(self) -> Any:
-        if self._buffer is None and self._kf_dir is not None:
-            self._buffer = KeyframeBuffer.attach(self._kf_dir, role="tuner", timeout_s=5.0)
-        return self._buffer
-
     def _dtype(self) -> torch.dtype:
         return self.tuner.latest.prompt.dtype
-
-    def _refresh_pointmap(self, kf_id: int) -> None:
-        buf = self._buf()
-        if buf is None or kf_id >= len(buf):
-            return
-        d = buf.read(kf_id, "pointmap", "conf")
-        self.tuner.update_pointmap(kf_id=kf_id, pts=torch.from_numpy(d["pointmap"]).to(self._dtype()),
-                                   conf=torch.from_numpy(d["conf"]).to(self._dtype()))
 
     # --------------------------------------------------------------------------------------------- node API
     def handle(self, msg: Message) -> list[Message]:
@@ -81,19 +90,17 @@ class TunerNode:
                 # e.g. a keyframe slot re-used after a failed relocalisation: tuning goes on with the keyframes it has
                 log.warning("tuner: keyframe %d arrived after %d; ignored", msg.kf_id, ids[-1])
                 return []
-            rgb = msg.rgb
-            if rgb is None:
-                buf = self._buf()
-                if buf is None:
-                    raise TunerError(f"keyframe {msg.kf_id} came without an image and there is no keyframe buffer")
-                rgb = buf.read(msg.kf_id, "rgb")["rgb"]
+            if self.reader.shared:  # the arrays stay in the buffer (BufferKeyframes)
+                self.tuner.add_keyframe(kf_id=msg.kf_id)
+                return []
+            rgb = self.reader.read(msg.kf_id, "rgb", msg=msg)["rgb"]
             dt = self._dtype()
             self.tuner.add_keyframe(
                 kf_id=msg.kf_id, image=rgb_to_input(rgb, dtype=dt),
                 pts=None if msg.pointmap is None else torch.from_numpy(np.array(msg.pointmap)).to(dt),
                 conf=None if msg.conf is None else torch.from_numpy(np.array(msg.conf)).to(dt))
         elif isinstance(msg, KeyframeUpdated):
-            if msg.pointmap is not None and msg.kf_id in self.tuner.keyframe_ids:
+            if not self.reader.shared and msg.pointmap is not None and msg.kf_id in self.tuner.keyframe_ids:
                 dt = self._dtype()
                 self.tuner.update_pointmap(
                     kf_id=msg.kf_id, pts=torch.from_numpy(np.array(msg.pointmap)).to(dt),
@@ -108,8 +115,6 @@ class TunerNode:
         if not self.enabled or kf_id is None:
             return []
         prev = self.tuner.predecessor(kf_id)
-        if prev is not None:
-            self._refresh_pointmap(prev)
         stats = self.tuner.step()
         assert stats is not None
         self.n_steps += 1
@@ -130,15 +135,14 @@ class TunerNode:
         return {"mode": self.tuner.config.effective_mode, "steps": self.n_steps, "published": self.n_published,
                 "version": self.tuner.version, "prompt_norm": self.tuner.latest.norm,
                 "dropped_keyframes": self.tuner.dropped_total,
+                "keyframes_held": self.tuner.stored_keyframes,
                 "discarded_iterations": sum(s.discarded for s in hist),
                 "mean_step_s": (sum(times) / len(times)) if times else 0.0,
                 "per_keyframe": [_plain_stats(s) for s in hist]}
 
     def close(self) -> None:
         """Unmap the keyframe buffer."""
-        if self._buffer is not None:
-            self._buffer.close()
-            self._buffer = None
+        self.reader.close()
 
 
 def _plain_stats(s: StepStats) -> dict[str, Any]:

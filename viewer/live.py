@@ -20,12 +20,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
+from ipc.keyframe_reader import KeyframeReader, KeyframeUnavailable
 from ipc.schema import (
     Control,
     Finished,
@@ -71,44 +70,6 @@ class LiveCounters:
     """Most browsers connected at once, sampled at each step (benchmarks check that theirs was there)."""
 
 
-class _KeyframeSource:
-    """Reads keyframe fields from the shared buffer when a message came without them.
-
-    Takes an attached buffer, or the buffer's directory (attached on first use, as the tracker may create it
-    after the viewer started), or None.
-    """
-
-    def __init__(self, buffer) -> None:
-        self.buffer = None
-        self.directory = None
-        if isinstance(buffer, (str, Path)):
-            self.directory = Path(buffer)
-        else:
-            self.buffer = buffer
-
-    def _attach(self) -> None:
-        if self.buffer is None and self.directory is not None:
-            try:
-                self.buffer = KeyframeBuffer.attach(self.directory, role="viewer", timeout_s=0.0)
-            except KeyframeBufferError as e:
-                log.warning("keyframe buffer not available yet: %s", e)
-
-    def close(self) -> None:
-        if self.buffer is not None and self.directory is not None:
-            self.buffer.close()
-        self.buffer = None
-
-    def read(self, kf_id: int, *names: str) -> dict[str, np.ndarray] | None:
-        self._attach()
-        if self.buffer is None or kf_id >= len(self.buffer):
-            return None
-        try:
-            return self.buffer.read(kf_id, *names)
-        except Exception as e:  # a dying tracker must not take the viewer down
-            log.warning("cannot read keyframe %d from the shared buffer: %s", kf_id, e)
-            return None
-
-
 class LiveViewer:
     """The viewer process's component, an ``ipc.worker_link.Node``: ``handle`` records a message, ``step`` draws
     when due and returns the browsers' ``Control`` requests to publish.
@@ -124,15 +85,15 @@ class LiveViewer:
 
     def __init__(self, viewer: Viewer, *, keyframe_buffer=None, clock: Callable[[], float] = time.monotonic,
                  owns_viewer: bool = False) -> None:
-        """Draw into ``viewer``. ``keyframe_buffer``: an attached ``ipc.keyframe_buffer.KeyframeBuffer``, its
-        directory (attached when first needed) or None (keyframe messages must then carry their arrays). With
-        ``owns_viewer`` :meth:`close` also stops the viewer's web server."""
+        """Draw into ``viewer``. ``keyframe_buffer``: the shared keyframe buffer's directory (attached when first
+        needed; keyframe arrays are read there, ``ipc.keyframe_reader``) or None (a remote viewer: keyframe messages
+        then carry their arrays). With ``owns_viewer`` :meth:`close` also stops the viewer's web server."""
         self._owns_viewer = owns_viewer
         self.viewer = viewer
         self.config_report: dict = {}
         """Run-config sections the worker read besides the viewer's own (``ipc.config.report``), for :attr:`info`."""
         self.counters = LiveCounters()
-        self._source = _KeyframeSource(keyframe_buffer)
+        self._reader = KeyframeReader(keyframe_buffer, role="viewer", attach_timeout_s=0.0)
         self._clock = clock
         self._period = 1.0 / viewer.config.max_update_hz
         self._last_draw = -float("inf")
@@ -158,7 +119,7 @@ class LiveViewer:
 
     def close(self) -> None:
         """Release the keyframe buffer if this component attached it, and stop the viewer if it owns it."""
-        self._source.close()
+        self._reader.close()
         if self._owns_viewer:
             self.viewer.close()
 
@@ -330,29 +291,33 @@ class LiveViewer:
             log.warning("viewer: %s not drawn: %s", what, e)
             return False
 
+    def _read(self, kf_id: int, *names: str, msg: Message | None = None) -> dict[str, np.ndarray] | None:
+        """Arrays of a keyframe (``ipc.keyframe_reader``); None, with a warning, when they cannot be had: a keyframe
+        the viewer cannot read is not drawn, the run goes on."""
+        try:
+            return self._reader.read(kf_id, *names, msg=msg)
+        except KeyframeUnavailable as exc:
+            self.counters.rejected += 1
+            log.warning("viewer: keyframe %d not drawn: %s", kf_id, exc)
+            return None
+
     def _keyframe_data(self, msg: KeyframeAdded) -> KeyframeData | None:
-        pm, conf, rgb = msg.pointmap, msg.conf, msg.rgb
-        if pm is None or conf is None or rgb is None:
-            got = self._source.read(msg.kf_id, "rgb", "pointmap", "conf")
-            if got is None:
-                log.warning("keyframe %d came without arrays and no keyframe buffer has it; not drawn", msg.kf_id)
-                return None
-            pm = got["pointmap"] if pm is None else pm
-            conf = got["conf"] if conf is None else conf
-            rgb = got["rgb"] if rgb is None else rgb
+        got = self._read(msg.kf_id, "rgb", "pointmap", "conf", msg=msg)
+        if got is None:
+            return None
+        pm, conf, rgb = got["pointmap"], got["conf"], got["rgb"]
         intr = msg.intrinsics
         fy = float(intr[1]) if intr else None
         return KeyframeData(kf_id=msg.kf_id, T_world_cam=np.asarray(msg.T_world_cam, np.float64),
                             points_cam=pm, conf=conf, rgb=rgb, frame_index=msg.frame_index, fy=fy)
 
     def _refresh_keyframe(self, kf_id: int, upd: KeyframeUpdated) -> None:
-        pm, conf = upd.pointmap, upd.conf
-        if pm is None or conf is None:
-            got = self._source.read(kf_id, "pointmap", "conf")
-            if got is None:
-                return
-            pm = got["pointmap"] if pm is None else pm
-            conf = got["conf"] if conf is None else conf
+        if not self._reader.shared and (upd.pointmap is None or upd.conf is None):
+            return  # a remote viewer keeps the first map unless the update carries one
+        got = self._read(kf_id, "pointmap", "conf", msg=upd)
+        if got is None:
+            return
+        pm, conf = got["pointmap"], got["conf"]
         if self.viewer.scene.update_cloud(kf_id, points_cam=pm, conf=conf):
             self.counters.keyframes_drawn += 1
 

@@ -68,6 +68,12 @@ def test_demo_end_to_end_single_and_multiprocess(tmp_path, capfd):
     assert "disabled" not in s1["workers"]["backend"] and s1["workers"]["backend"]["keyframes_received"] >= 1
     assert run_app([*base, "--out", str(multi)]) == 0, capfd.readouterr().err
     s2, t2 = _check_outputs(multi, frames=N_FRAMES)
+    for s in (s1, s2):  # keyframe arrays are held once, by the shared buffer (ipc.keyframe_reader)
+        w = s["workers"]
+        assert w["tracker"]["keyframes_shared"] == s["keyframes"] - 1  # the current keyframe stays private
+        assert w["backend"]["keyframe_store"] == "shared buffer" and w["tuner"]["keyframes_held"] == 0
+    assert {"app", "ingest", "tracker", "backend", "tuner"} <= set(s2["memory"])  # peaks per process
+    assert all(m["peak_private_bytes"] > 0 for m in s2["memory"].values())
     # same frames and the oracle's poses: the two modes agree to well under the ATE bound
     assert np.array_equal(t1[:, 0], t2[:, 0])
     assert np.abs(t1[:, 1:4] - t2[:, 1:4]).max() < 0.01

@@ -63,11 +63,13 @@ def test_tracker_node_protocol(tmp_path):
     node = TrackerNode(t, keyframe_dir=str(tmp_path), initial_prompt=(np.zeros((1, 2, 3), np.float32), 0))
     out0 = node.handle_frame(_frame(0))
     assert [type(m) for m in out0] == [PromptVersion, KeyframeAdded, TrackingState]
-    assert out0[1].kf_id == 0 and out0[1].pointmap.shape == (H, W, 3) and out0[2].is_keyframe
+    assert out0[1].kf_id == 0 and out0[2].is_keyframe
+    assert out0[1].rgb is None and out0[1].pointmap is None and out0[1].conf is None  # the buffer holds them
     out1 = node.handle_frame(_frame(1))
     assert [type(m) for m in out1] == [KeyframeUpdated, TrackingState] and out1[0].n_fused == 2
     reader = KeyframeBuffer.attach(tmp_path, role="backend")
     assert len(reader) == 1 and float(reader.read(0, "conf")["conf"][0, 0]) == 3.0
+    assert reader.read(0, "pointmap")["pointmap"].shape == (H, W, 3)
     out2 = node.handle_frame(_frame(2))
     assert [type(m) for m in out2] == [RelocRequest, TrackingState] and out2[1].state == "lost"
     got = node.handle(RelocResult(index=2, success=True, kf_id=0, T_world_cam=I8))
@@ -105,12 +107,34 @@ def test_real_frontend_tracker_with_oracle(tmp_path, kitchen, capfd):
     assert {"network", "track"} <= set(s["stage_seconds"])
 
 
-def test_keyframe_added_carries_oracle_inputs_when_the_frame_has_them(tmp_path):
-    node = TrackerNode(Scripted(), keyframe_dir=str(tmp_path))
+class _WithDepth(Scripted):
+    """A keyframe with sensor depth, as the frontend reports one in oracle runs."""
+
+    def process(self, frame):
+        res = super().process(frame)
+        if res.new_keyframe is not None:
+            res.new_keyframe.depth = np.full((H, W), 2.0, np.float32)
+        return res
+
+
+def test_oracle_inputs_go_to_the_buffer_and_the_ground_truth_pose_in_the_message(tmp_path):
+    node = TrackerNode(_WithDepth(), keyframe_dir=str(tmp_path))
     f = FrameMsg(index=0, source_index=0, timestamp=0.0, rgb=np.zeros((H, W, 3), np.uint8),
                  depth=np.ones((H, W), np.float32), T_world_cam_gt=np.eye(4))
     kf = [m for m in node.handle_frame(f) if isinstance(m, KeyframeAdded)][0]
-    assert kf.depth.shape == (H, W) and kf.T_world_cam_gt.shape == (4, 4)
+    assert kf.depth is None and kf.T_world_cam_gt.shape == (4, 4)
+    buf = KeyframeBuffer.attach(tmp_path, role="backend")
+    assert float(buf.read(0, "depth")["depth"].mean()) == 2.0
+    buf.close()
+    node.close()
+
+
+def test_keyframe_messages_carry_arrays_only_for_remote_workers(tmp_path):
+    node = TrackerNode(_WithDepth(), keyframe_dir=str(tmp_path / "a"), send_keyframe_arrays=True)
+    (tmp_path / "a").mkdir()
+    kf = [m for m in node.handle_frame(_frame(0)) if isinstance(m, KeyframeAdded)][0]
+    assert kf.rgb.shape == (H, W, 3) and kf.pointmap.shape == (H, W, 3) and kf.conf.shape == (H, W)
+    assert float(kf.depth.mean()) == 2.0
     node.close()
 
 
@@ -161,3 +185,59 @@ def test_thumbnail_bounds_the_long_side():
     assert th.shape == (120, THUMBNAIL_MAX_SIDE, 3) and th.dtype == np.uint8
     small = np.zeros((20, 30, 3), np.uint8)
     assert thumbnail(small).shape == (20, 30, 3)
+
+
+class _Sharing(Scripted):
+    """Records the keyframes the node hands back as shared-buffer views."""
+
+    def __init__(self):
+        super().__init__()
+        self.shared = {}
+
+    def share_keyframe(self, kf_id, arrays):
+        self.shared[kf_id] = arrays
+
+
+def test_final_keyframes_are_handed_back_as_buffer_views(tmp_path):
+    t = _Sharing()
+    node = TrackerNode(t, keyframe_dir=str(tmp_path))
+    node.handle_frame(_frame(0))
+    node.handle_frame(_frame(1))
+    assert t.shared == {}  # keyframe 0 is current: the frontend keeps fusing into its own copy
+    node.handle_frame(_frame(2))  # lost; the relocalised frame becomes keyframe 1
+    node.handle(RelocResult(index=2, success=True, kf_id=0, T_world_cam=I8))
+    assert set(t.shared) == {0} and node.summary()["keyframes_shared"] == 1
+    views = t.shared[0]
+    assert set(views) == {"rgb", "pointmap", "conf"}
+    node.buffer.write(0, pointmap=np.full((H, W, 3), 6.0, np.float32))
+    assert float(views["pointmap"].mean()) == 6.0  # views of the slot, not copies
+    node.close()
+
+
+def test_the_frontend_reads_a_shared_keyframe_from_the_buffer(tmp_path):
+    import torch
+
+    from frontend.config import FrontendConfig
+    from frontend.fusion import init_map
+    from frontend.keyframes import Frame, Keyframe, KeyframeStore
+    from frontend.worker import FrontendFrameTracker
+    from ipc.keyframe_buffer import default_layout
+    from model.run_config import ModelConfig
+
+    fft = FrontendFrameTracker(model=ModelConfig(predictor="oracle"), frontend=FrontendConfig())
+    store = KeyframeStore()
+    rgb = torch.full((H, W, 3), 9, dtype=torch.uint8)
+    state = init_map(torch.full((H * W, 3), 2.0), torch.full((H * W,), 3.0))
+    state.N = 2  # two fused maps: average confidence 1.5
+    kf = Keyframe.from_frame(Frame(frame_id=0, timestamp=0.0, rgb=rgb), T_WC=torch.tensor(I8), state=state)
+    store.append(kf)
+    fft.tracker = type("T", (), {"keyframes": store})()
+    buf = KeyframeBuffer.create(tmp_path, fields=default_layout(height=H, width=W))
+    buf.append(rgb=rgb.numpy(), pointmap=kf.X.reshape(H, W, 3).numpy(),
+               conf=kf.average_conf().reshape(H, W).numpy(), n_fused=2, frame_index=0, timestamp=0.0,
+               intrinsics=np.zeros(4), T_world_cam=I8)
+    before = kf.average_conf().clone()
+    fft.share_keyframe(0, {n: buf.view(0, n) for n in ("rgb", "pointmap", "conf")})
+    assert kf.img is None and kf.N == 1 and torch.equal(kf.average_conf(), before)
+    assert np.shares_memory(kf.X.numpy(), buf.view(0, "pointmap")) and torch.equal(kf.rgb, rgb)
+    buf.close()

@@ -89,7 +89,9 @@ def test_run_node_handshake_echo_heartbeat_and_finish(tmp_path):
         app.publish(Shutdown(reason="done", drain=True))
         got = _collect(app, lambda m: isinstance(m, Finished))
         fin = [m for m in got if isinstance(m, Finished)]
-        assert fin and fin[0].summary == {"seen": 1}
+        assert fin and {k: v for k, v in fin[0].summary.items() if k != "memory"} == {"seen": 1}
+        mem = fin[0].summary["memory"]  # the link adds this process's memory peaks (ipc.memory)
+        assert mem["peak_private_bytes"] > 0 and mem["peak_rss_bytes"] >= mem["peak_private_bytes"]
         proc.join(20)
         assert proc.exitcode == 0
     finally:

@@ -11,11 +11,12 @@ import torch
 
 from ipc.config import ConfigError, from_plain
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
+from ipc.keyframe_reader import KeyframeUnavailable
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, PromptVersion, TuningStats, decode, encode
 from model.errors import PromptError
 from model.run_config import ModelConfig
 from tests.tuner.tuner_toynet import ToyNet
-from tuner.config import TunerError, TuningConfig
+from tuner.config import TuningConfig
 from tuner.swap import PromptVersion as Version
 from tuner.swap import TrackerPrompt
 from tuner.tuner import PromptTuner
@@ -87,13 +88,14 @@ def test_pointmaps_come_from_the_keyframe_buffer(tmp_path: Path) -> None:
         # the tracker keeps fusing keyframe 0 after the message; the tuner must train on the fused state
         buf.write(0, pointmap=np.full((H, W, 3), 7.0, np.float32), conf=np.full((H, W), 5.0, np.float32),
                   n_fused=np.int64(4))
-        node.handle(_kf(1, with_arrays=False))
-        assert node.tuner.keyframe(0).pts is None or float(node.tuner.keyframe(0).pts.mean()) != 7.0
-        node.step()  # first keyframe: nothing to train
-        node.step()
-        kf0 = node.tuner.keyframe(0)
+        node.handle(_kf(1, with_arrays=True))  # arrays in a message are ignored: the buffer is the one copy
+        kf0 = node.tuner.keyframe(0)  # read now, from the buffer
         assert float(kf0.pts.mean()) == 7.0 and float(kf0.conf.mean()) == 5.0
         assert torch.equal(node.tuner.keyframe(1).image, rgb_to_input(_rgb(1)))
+        assert float(node.tuner.keyframe(1).pts.mean()) == 1.0
+        assert node.tuner.stored_keyframes == 0 and node.tuner.keyframe_ids == [0, 1]
+        out = node.step() + node.step()  # keyframe 1 against keyframe 0's fused map, then keyframe 0 (nothing)
+        assert any(isinstance(m, PromptVersion) for m in out)
         node.close()
     finally:
         buf.close()
@@ -109,7 +111,8 @@ def test_keyframe_updated_replaces_the_fused_pointmap() -> None:
 
 def test_bad_inputs() -> None:
     node = _node()
-    with pytest.raises(TunerError, match="without an image"):
+    with pytest.raises(KeyframeUnavailable, match="keyframe 0: the message carries no .'rgb'. and this process has "
+                       "no shared buffer"):
         node.handle(_kf(0, with_arrays=False))
     with pytest.raises(ValueError, match="uint8"):
         rgb_to_input(np.zeros((H, W, 3), np.float32))
