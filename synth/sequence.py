@@ -98,7 +98,7 @@ def _generate(config: SynthConfig) -> SynthResult:
     K = default_intrinsics(config.width, config.height, hfov_deg=config.hfov_deg)
     meta = {"generator": "online3r-synth", "seed": config.seed, "family": config.family,
             "held_out_family": get_family(config.family).held_out, "loop_closed": poses_close_loop(poses),
-            "noise": config.noise}
+            "noise": config.noise, "hfov_deg": config.hfov_deg}
     t_render = 0.0
     with SequenceWriter(config.out, intrinsics=K, fps=config.fps, meta=meta,
                         options=WriteOptions(video=config.video, point_cloud=config.point_cloud)) as w:
