@@ -104,6 +104,13 @@ def set_worker_threads(role: str, runtime: RuntimeConfig, *, single_process: boo
     return n
 
 
+def set_worker_nice(role: str, runtime: RuntimeConfig) -> int:
+    """Lower this process's CPU priority by ``runtime.<role>_nice`` (``ipc.config.RuntimeConfig``; 0 leaves it
+    unchanged) and return the resulting niceness. Called once at worker start, in the worker's own process."""
+    inc = runtime.nice_for(role)
+    return os.nice(inc) if inc else os.nice(0)
+
+
 def worker_main(module_name: str, spec: Any) -> None:
     """Entry point of every spawned worker process: logging, signals, torch threads, then ``module.run_worker(spec)``.
 
@@ -118,7 +125,8 @@ def worker_main(module_name: str, spec: Any) -> None:
     setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
     log = logging.getLogger(f"online3r.{spec.role}")
     threads = set_worker_threads(spec.role, spec.config.runtime)
-    log.debug("%s: %d torch threads", spec.role, threads)
+    niceness = set_worker_nice(spec.role, spec.config.runtime)
+    log.debug("%s: %d torch threads, niceness %d", spec.role, threads, niceness)
     try:
         module = importlib.import_module(module_name)
         code = int(module.run_worker(spec) or 0)

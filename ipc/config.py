@@ -220,6 +220,9 @@ THREAD_ROLES = ("tracker", "backend", "tuner", "viewer", "ingest")
 ROLES = ("ingest", "tracker", "backend", "tuner", "viewer")
 """Worker roles of a run."""
 
+NICE_ROLES = ("tuner", "backend")
+"""Processes with a configurable niceness (``runtime.<role>_nice``; the viewer has its own, ``viewer.nice``)."""
+
 
 @dataclass
 class RuntimeConfig:
@@ -266,6 +269,12 @@ class RuntimeConfig:
     """Torch CPU threads of the viewer process (0 = every core)."""
     ingest_threads: int = 1
     """Torch CPU threads of the ingestion process (0 = every core)."""
+    tuner_nice: int = 10
+    """Niceness the tuner process adds to itself at start (``os.nice``; 0 = unchanged, at most 19): the tracker
+    comes first, the tuner takes the CPU time the tracker leaves. Multiprocess runs only (``--single-process``
+    runs the components in turn in one process)."""
+    backend_nice: int = 0
+    """Niceness the backend process adds to itself at start (as ``tuner_nice``; 0 = unchanged)."""
 
     def __post_init__(self) -> None:
         if self.bus not in ("ipc", "tcp"):
@@ -281,6 +290,10 @@ class RuntimeConfig:
             if getattr(self, f"{role}_threads") < 0:
                 raise ConfigError(f"runtime.{role}_threads must be >= 0 (0 = every core), got "
                                   f"{getattr(self, f'{role}_threads')}")
+        for role in NICE_ROLES:
+            if not 0 <= getattr(self, f"{role}_nice") <= 19:
+                raise ConfigError(f"runtime.{role}_nice must be in 0..19 (0 = unchanged), got "
+                                  f"{getattr(self, f'{role}_nice')}")
         bad = [x for x in self.remote_roles if x not in ("tuner", "viewer")]
         if bad:
             raise ConfigError(f"runtime.remote_roles (--remote) accepts tuner and viewer only, got {bad}")
@@ -300,6 +313,10 @@ class RuntimeConfig:
             return max(1, cores - self.threads_for("backend") - self.threads_for("tuner"))
         return cores
 
+    def nice_for(self, role: str) -> int:
+        """Niceness increment for ``role`` (``runtime.<role>_nice``; 0 for roles without a field)."""
+        return int(getattr(self, f"{role}_nice")) if role in NICE_ROLES else 0
 
-__all__ = ["ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "accepts_str", "field_docs", "from_plain",
-           "leaf_specs", "leaves", "report", "to_plain"]
+
+__all__ = ["NICE_ROLES", "ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "accepts_str", "field_docs",
+           "from_plain", "leaf_specs", "leaves", "report", "to_plain"]

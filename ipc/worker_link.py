@@ -197,9 +197,9 @@ class WorkerLink:
 
 
 def process_info(spec: WorkerSpec) -> dict[str, Any]:
-    """Facts of this process for the app: its log level, heartbeat period and torch CPU threads (when torch is
-    loaded)."""
-    out: dict[str, Any] = {"log_level": spec.log_level, "heartbeat_s": spec.heartbeat_s}
+    """Facts of this process for the app: its log level, heartbeat period, niceness (``os.nice(0)``) and torch CPU
+    threads (when torch is loaded)."""
+    out: dict[str, Any] = {"log_level": spec.log_level, "heartbeat_s": spec.heartbeat_s, "nice": os.nice(0)}
     torch = sys.modules.get("torch")
     if torch is not None:
         out["threads"] = int(torch.get_num_threads())

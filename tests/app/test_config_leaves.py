@@ -68,7 +68,8 @@ VALUES: dict[str, typing.Any] = {
 
 MULTIPROCESS_ONLY = ("runtime.queue_size", "runtime.heartbeat_s", "runtime.worker_timeout_s",
                      "runtime.startup_timeout_s", "runtime.stop_timeout_s", "runtime.backend_threads",
-                     "runtime.tuner_threads", "runtime.viewer_threads", "runtime.ingest_threads")
+                     "runtime.tuner_threads", "runtime.viewer_threads", "runtime.ingest_threads",
+                     "runtime.tuner_nice", "runtime.backend_nice")
 """Process settings that do not apply to ``--single-process`` (one process, no bus): checked in the multiprocess
 run only."""
 
@@ -214,6 +215,9 @@ def test_every_leaf_reaches_its_worker(tmp_path, demo_seq, single, capfd):
     if not single:
         assert info["backend"]["threads"] == 2
         assert info["backend"]["heartbeat_s"] == flat["runtime.heartbeat_s"]
+        # runtime.<role>_nice: the worker processes run at that much more niceness than the tracker
+        assert info["tuner"]["nice"] - info["tracker"]["nice"] == flat["runtime.tuner_nice"]
+        assert info["backend"]["nice"] - info["tracker"]["nice"] == flat["runtime.backend_nice"]
 
 
 CLI_FLAGS = [

@@ -11,7 +11,7 @@ import torch
 
 from app import demo
 from app.config import ConfigError, RunConfig, RuntimeConfig, config_from_dict
-from app.lifecycle import set_worker_threads
+from app.lifecycle import set_worker_nice, set_worker_threads
 from app.run import choose_roles, resolve_inputs
 from frontend.config import FrontendConfig
 from frontend.ingest import plan_resize
@@ -68,6 +68,44 @@ def test_set_worker_threads_applies_the_config():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def _niceness_in_child(role: str, runtime: RuntimeConfig) -> tuple[int, int]:
+    """(niceness before, niceness reported by set_worker_nice) of a forked child process that applies it."""
+    import multiprocessing as mp  # lazy: only this test forks
+
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe()
+
+    def body() -> None:
+        before = os.nice(0)
+        got = set_worker_nice(role, runtime)
+        child.send((before, got, os.nice(0)))
+
+    p = ctx.Process(target=body)
+    p.start()
+    before, got, now = parent.recv()
+    p.join(10)
+    assert p.exitcode == 0
+    assert got == now
+    return before, now
+
+
+def test_set_worker_nice_lowers_the_priority_of_that_process_only():
+    ours = os.nice(0)
+    before, now = _niceness_in_child("tuner", RuntimeConfig())
+    assert now - before == min(10, 19 - before)  # the default runtime.tuner_nice is 10
+    before, now = _niceness_in_child("tuner", RuntimeConfig(tuner_nice=3))
+    assert now - before == min(3, 19 - before)
+    before, now = _niceness_in_child("backend", RuntimeConfig(backend_nice=5, tuner_nice=0))
+    assert now - before == min(5, 19 - before)
+    assert _niceness_in_child("tuner", RuntimeConfig(tuner_nice=0)) == (ours, ours)
+    assert _niceness_in_child("tracker", RuntimeConfig(tuner_nice=7, backend_nice=7)) == (ours, ours)
+    assert os.nice(0) == ours  # the parent's priority is untouched
+    with pytest.raises(ConfigError, match="tuner_nice"):
+        config_from_dict({"source": {"demo": True}, "runtime": {"tuner_nice": 20}}).validate()
+    with pytest.raises(ConfigError, match="backend_nice"):
+        config_from_dict({"source": {"demo": True}, "runtime": {"backend_nice": -1}}).validate()
 
 
 def test_demo_points_at_the_bundled_files():
