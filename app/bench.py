@@ -6,13 +6,25 @@ Suites and the layout of ROOT (as the official downloads unpack):
 * ``7scenes`` - 7-Scenes, MASt3R-SLAM's list (``seq-01`` of each scene):
   ``ROOT/{chess,fire,heads,office,pumpkin,redkitchen,stairs}/seq-01/``;
 * ``nrgbd`` - NRGBD: ``ROOT/{breakfast_room,complete_kitchen,green_room,grey_white_room,kitchen,morning_apartment,
-  staircase,thin_geometry,whiteroom}/``.
+  staircase,thin_geometry,whiteroom}/``;
+* ``shift`` / ``indomain`` - the synthetic domain-shift suite and its in-domain control (``synth.suites``: fixed
+  seeds, 150 frames at 128x96, ``gt.ply`` and ``calibration.yaml``), ``ROOT/<sequence>/`` as ``online3r-synth
+  --suite NAME --out ROOT`` writes it; ``--build`` renders the missing ones first. ``indomain`` also runs the bundled
+  demo sequence (``app/demo_sequence``).
 
-Each sequence's run goes to ``OUT/<sequence>/`` (``online3r-app`` outputs); the table (per sequence and average ATE
-RMSE in m, frames/s, and Acc / Comp / Chamfer where the suite has geometry and the evaluation package can score it)
-is printed as Markdown and written to ``OUT/results.md`` and ``OUT/results.json``. Sequences missing under ROOT are
-listed and skipped; ``--sequences`` picks a subset. Exit code 0 when every selected sequence ran, 1 when some run
-failed, 2 for bad input (no sequence found, bad flags).
+``--modes off local global full second`` runs each sequence once per tuning mode, the modes of one sequence one
+after the other (so that load on the machine affects them alike); ``second`` is ``full`` started from the prompt
+the sequence's ``full`` run saved (``--prompt``). Each run goes to ``OUT/<sequence>/<mode>/`` and the table has one
+row per sequence and mode, ATE also in % of the ground-truth path length, the tracked fraction (frames not lost),
+frames/s and its ratio to ``off``, and per mode the averages and their change against ``off``. The synthetic suites
+run all five modes unless ``--modes`` or ``--tuning`` says otherwise.
+
+Without ``--modes``, each sequence's run goes to ``OUT/<sequence>/`` (``online3r-app`` outputs); the table (per
+sequence and average ATE RMSE in m, frames/s, and Acc / Comp / Chamfer where the suite has geometry and the
+evaluation package can score it) is printed as Markdown and written to ``OUT/results.md`` and
+``OUT/results.json``. Sequences missing under ROOT are listed and skipped; ``--sequences`` picks a subset.
+Exit code 0 when every selected sequence ran, 1 when some run failed, 2 for bad input (no sequence found, bad
+flags).
 """
 
 from __future__ import annotations
@@ -25,13 +37,19 @@ from pathlib import Path
 from typing import Any
 
 from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, load_config
+from app.demo import DEMO_SEQUENCE
 from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OK, BadInput
+from synth.suites import SUITES as SYNTH_SUITES
+from synth.suites import write_suite
 
 TUM_FR1 = tuple(f"rgbd_dataset_freiburg1_{s}" for s in ("360", "desk", "desk2", "floor", "plant", "room", "rpy",
                                                           "teddy", "xyz"))
 SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 NRGBD = ("breakfast_room", "complete_kitchen", "green_room", "grey_white_room", "kitchen", "morning_apartment",
          "staircase", "thin_geometry", "whiteroom")
+
+BENCH_MODES = ("off", "local", "global", "full", "second")
+"""Rows of ``--modes``: the tuning modes, and ``second``: ``full`` from the prompt of the sequence's ``full`` run."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +66,10 @@ class Suite:
     """``--dataset-format`` of its sequences."""
     geometry: bool
     """True when the paper reports Acc / Comp / Chamfer on it."""
+    synth: str | None = None
+    """Name of the ``synth.suites`` suite that ``--build`` renders under ROOT (None: a downloaded benchmark)."""
+    extra: tuple[tuple[str, Path], ...] = ()
+    """Sequences outside ROOT, ``(name, absolute path)``, run before the others (the bundled demo sequence)."""
 
     def short(self, seq: str) -> str:
         """Column name of a sequence (the paper's abbreviations)."""
@@ -58,6 +80,9 @@ SUITES = {
     "tum": Suite("tum", TUM_FR1, "{seq}", "tum", False),
     "7scenes": Suite("7scenes", SEVEN_SCENES, "{seq}/seq-01", "7scenes", True),
     "nrgbd": Suite("nrgbd", NRGBD, "{seq}", "nrgbd", True),
+    "shift": Suite("shift", tuple(q.name for q in SYNTH_SUITES["shift"]), "{seq}", "tum", True, synth="shift"),
+    "indomain": Suite("indomain", ("demo", *(q.name for q in SYNTH_SUITES["indomain"])), "{seq}", "tum", True,
+                      synth="indomain", extra=(("demo", DEMO_SEQUENCE),)),
 }
 
 
@@ -71,8 +96,9 @@ def find_sequences(suite: Suite, root: Path, only: list[str] | None = None) -> t
             raise BadInput(f"unknown {suite.name} sequences {unknown}; the suite has {', '.join(names)}")
         names = [n for n in names if n in only or suite.short(n) in only]
     present, missing = [], []
+    extra = dict(suite.extra)
     for n in names:
-        p = root / suite.layout.format(seq=n)
+        p = extra[n] if n in extra else root / suite.layout.format(seq=n)
         if not p.exists() and suite.name == "7scenes" and (root / n).is_dir():
             p = root / n
         (present.append((n, p)) if p.exists() else missing.append(n))
@@ -94,8 +120,12 @@ def _geometry(out: Path, seq_path: Path) -> dict[str, Any] | None:
     return {k: float(res[k]) for k in ("accuracy", "completion", "chamfer") if k in res}
 
 
-def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: list[str] | None = None) -> dict:
-    """Run every present sequence; returns the results (also written to ``out/results.json``)."""
+def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: list[str] | None = None,
+              modes: list[str] | None = None) -> dict:
+    """Run every present sequence (once per mode of ``modes``, see the module docstring; once with ``base`` when
+    None); returns the results (also written to ``out/results.json``)."""
+    if modes is not None:
+        return _run_modes(suite, root, out=out, base=base, only=only, modes=modes)
     from app.run import run  # lazy: the run machinery (zmq, frame sources) stays out of --help
 
     present, missing = find_sequences(suite, root, only)
@@ -133,6 +163,160 @@ def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: lis
     md = markdown_table(suite, results)
     (out / "results.md").write_text(md)
     return results
+
+
+def _run_one(cfg: RunConfig, *, name: str, path: Path, out: Path, geometry: bool) -> dict[str, Any]:
+    """Run the app with ``cfg`` on ``path`` into ``out``; the row of the table (``summary.json`` and scores)."""
+    from app.run import run  # lazy: the run machinery (zmq, frame sources) stays out of --help
+
+    cfg.viewer.enabled = False
+    cfg.output.out = str(out)
+    try:
+        code = run(cfg)
+    except (BadInput, ConfigError, ValueError) as exc:
+        print(f"online3r-bench: {name}: {exc}", file=sys.stderr)
+        return {"sequence": name, "exit_code": EXIT_BAD_INPUT, "error": str(exc)}
+    row: dict[str, Any] = {"sequence": name, "exit_code": code}
+    summ = out / "summary.json"
+    if summ.exists():
+        s = json.loads(summ.read_text())
+        row.update(ate_rmse=s.get("ate_rmse"), fps=s.get("fps"), frames=s.get("frames"),
+                   keyframes=s.get("keyframes"), trajectory_length=s.get("trajectory_length"),
+                   lost_frames=s.get("lost_frames"), relocalisations=s.get("relocalisations"),
+                   tuning_steps=(s.get("tuning") or {}).get("steps"))
+        if row["ate_rmse"] is not None and row["trajectory_length"]:
+            row["ate_pct"] = 100.0 * row["ate_rmse"] / row["trajectory_length"]
+        if row["frames"]:
+            row["tracked"] = 1.0 - (row["lost_frames"] or 0) / row["frames"]
+        info = s.get("worker_info") or {}
+        if "tuner" in info and "tracker" in info and "nice" in info["tuner"]:
+            row["tuner_nice"] = info["tuner"]["nice"] - info["tracker"].get("nice", 0)
+        if geometry:
+            g = _geometry(out, path)
+            if g:
+                row.update(g)
+    return row
+
+
+def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: list[str] | None,
+               modes: list[str]) -> dict:
+    bad = [m for m in modes if m not in BENCH_MODES]
+    if bad or not modes:
+        raise BadInput(f"--modes takes {', '.join(BENCH_MODES)}, got {modes}")
+    if "second" in modes and "full" not in modes[:modes.index("second")]:
+        raise BadInput("--modes: 'second' starts from the prompt of the sequence's full run; list full before it")
+    present, missing = find_sequences(suite, root, only)
+    if not present:
+        raise BadInput(f"no {suite.name} sequence found under {root} (expected e.g. "
+                       f"{root / suite.layout.format(seq=suite.sequences[0])})")
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    for name, path in present:
+        fps_off = None
+        for mode in modes:
+            change: dict[str, Any] = {"source": {"dataset": str(path), "dataset_format": suite.fmt},
+                                      "tuning": {"mode": "full" if mode == "second" else mode}}
+            run_dir = out / name / mode
+            if mode == "second":
+                prompt = out / name / "full" / "prompt.safetensors"
+                if not prompt.is_file():
+                    rows.append({"sequence": name, "mode": mode, "exit_code": EXIT_INTERNAL,
+                                 "error": f"the full run saved no prompt ({prompt})"})
+                    continue
+                change["model"] = {"prompt": str(prompt)}
+            cfg = config_from_dict(change, base=load_config_copy(base))
+            print(f"online3r-bench: {suite.name}/{name} tuning {mode} ...", file=sys.stderr, flush=True)
+            row = {"mode": mode, **_run_one(cfg, name=name, path=path, out=run_dir, geometry=suite.geometry)}
+            if mode == "off":
+                fps_off = row.get("fps")
+            if fps_off and row.get("fps") is not None:
+                row["fps_vs_off"] = row["fps"] / fps_off
+            rows.append(row)
+    results = {"suite": suite.name, "root": str(root), "modes": modes, "calibrated": base.calibrated,
+               "single_process": base.runtime.single_process, "tuner_nice": base.runtime.tuner_nice,
+               "max_frames": base.source.max_frames, "missing": missing, "rows": rows,
+               "average": _mode_averages(rows, modes, n_sequences=len(present))}
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(markdown_modes(suite, results))
+    return results
+
+
+MODE_METRICS = ("ate_rmse", "ate_pct", "tracked", "accuracy", "completion", "chamfer", "fps", "fps_vs_off")
+"""Per-row metrics the mode tables average."""
+
+
+def _mode_averages(rows: list[dict], modes: list[str], *, n_sequences: int) -> dict[str, dict[str, Any]]:
+    """Per mode: the mean of each metric over the sequences that have it (``n``: how many), and for ATE and the
+    geometry the relative change against ``off`` over the sequences both modes have (negative = lower = better)."""
+    out: dict[str, dict[str, Any]] = {}
+    by = {(r["sequence"], r["mode"]): r for r in rows}
+    seqs = list(dict.fromkeys(r["sequence"] for r in rows))
+    for mode in modes:
+        avg: dict[str, Any] = {"sequences": n_sequences}
+        for key in MODE_METRICS:
+            vals = [by[(q, mode)][key] for q in seqs if by.get((q, mode), {}).get(key) is not None]
+            avg[key] = sum(vals) / len(vals) if vals else None
+            avg[f"{key}_n"] = len(vals)
+        if "off" in modes:
+            for key in ("ate_rmse", "ate_pct", "accuracy", "completion", "chamfer"):
+                both = [q for q in seqs if by.get((q, mode), {}).get(key) is not None
+                        and by.get((q, "off"), {}).get(key) is not None]
+                if both:
+                    a = sum(by[(q, mode)][key] for q in both) / len(both)
+                    b = sum(by[(q, "off")][key] for q in both) / len(both)
+                    avg[f"{key}_vs_off"] = a / b - 1.0 if b else None
+        out[mode] = avg
+    return out
+
+
+MODE_LABELS = {"off": "off", "local": "local", "global": "global", "full": "full", "second": "full, 2nd pass"}
+"""Table labels of the ``--modes`` rows."""
+
+
+def _pct(v: Any) -> str:
+    return "-" if v is None else f"{100 * v:+.1f} %"
+
+
+def _avg_cell(a: dict, key: str, nd: int) -> str:
+    """An average's cell, with ``(n/N)`` when only n of the N sequences have the metric."""
+    v = _f(a.get(key), nd)
+    n = a.get(f"{key}_n")
+    return v if n in (None, a["sequences"]) or v == "-" else f"{v} ({n}/{a['sequences']})"
+
+
+def markdown_modes(suite: Suite, results: dict) -> str:
+    """The ``--modes`` tables: one row per sequence and mode (in run order), then one per mode with averages."""
+    calib = "calibrated" if results["calibrated"] else "uncalibrated"
+    proc = "single-process" if results["single_process"] else "multiprocess"
+    frames = f", at most {results['max_frames']} frames" if results.get("max_frames") else ""
+    lines = [f"**{suite.name}** ({calib}, {proc}, runtime.tuner_nice {results['tuner_nice']}{frames})", "",
+             "| sequence | tuning | ATE (m) | ATE (% path) | tracked | Acc (m) | Comp (m) | Chamfer (m) | frames/s "
+             "| fps / off |", "|---" * 10 + "|"]
+    for r in results["rows"]:
+        if r.get("exit_code") not in (0, None) and r.get("ate_rmse") is None:
+            lines.append(f"| {r['sequence']} | {MODE_LABELS[r['mode']]} | failed (exit {r.get('exit_code')}) "
+                         + "| - " * 7 + "|")
+            continue
+        lines.append(f"| {r['sequence']} | {MODE_LABELS[r['mode']]} | {_f(r.get('ate_rmse'))} | "
+                     f"{_f(r.get('ate_pct'), 2)} | {_f(r.get('tracked'), 2)} | {_f(r.get('accuracy'))} | "
+                     f"{_f(r.get('completion'))} | {_f(r.get('chamfer'))} | {_f(r.get('fps'), 2)} | "
+                     f"{_f(r.get('fps_vs_off'), 2)} |")
+    lines += ["", f"**{suite.name}, average over {len(dict.fromkeys(r['sequence'] for r in results['rows']))} "
+              "sequences** (change against off over the sequences both rows have; negative = lower = better)", "",
+              "| tuning | ATE (m) | ATE (% path) | tracked | Acc (m) | Comp (m) | Chamfer (m) | frames/s | fps / off "
+              "| ATE vs off | ATE % vs off | Acc vs off | Chamfer vs off |", "|---" * 14 + "|"]
+    for mode, a in results["average"].items():
+        cells = [_avg_cell(a, k, nd) for k, nd in (("ate_rmse", 3), ("ate_pct", 2), ("tracked", 2), ("accuracy", 3),
+                                                   ("completion", 3), ("chamfer", 3), ("fps", 2), ("fps_vs_off", 2))]
+        lines.append(f"| {MODE_LABELS[mode]} | " + " | ".join(cells) + " |"
+                     f" {_pct(a.get('ate_rmse_vs_off'))} | {_pct(a.get('ate_pct_vs_off'))} "
+                     f"| {_pct(a.get('accuracy_vs_off'))} | {_pct(a.get('chamfer_vs_off'))} |")
+    failed = sorted({f"{r['sequence']}/{r['mode']}" for r in results["rows"] if r.get("exit_code") not in (0, None)})
+    if failed:
+        lines += ["", f"runs with a non-zero exit code: {', '.join(failed)}"]
+    if results["missing"]:
+        lines += ["", f"not found under the root: {', '.join(results['missing'])}"]
+    return "\n".join(lines) + "\n"
 
 
 def _given(d: dict) -> dict:
@@ -191,7 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     """Arguments of online3r-bench."""
     p = argparse.ArgumentParser(prog="online3r-bench", description="Run online3r-app on every sequence of a "
                                 "benchmark and print the paper-style table (Markdown + JSON).")
-    p.add_argument("suite", choices=sorted(SUITES), help="benchmark: tum (fr1), 7scenes, nrgbd")
+    p.add_argument("suite", choices=sorted(SUITES), help="benchmark: tum (fr1), 7scenes, nrgbd, or the synthetic "
+                   "shift / indomain suites")
     p.add_argument("root", type=Path, help="folder holding the benchmark as its official download unpacks")
     p.add_argument("--calibrated", action="store_true", help="use the datasets' intrinsics (calibrated mode)")
     p.add_argument("--tuning", choices=TUNING_MODES, default=None,
@@ -204,6 +389,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--single-process", action="store_true", help="run each sequence in one process")
     p.add_argument("--config", help="YAML run config applied to every sequence")
     p.add_argument("--out", type=Path, help="results folder (default ./online3r-bench/<suite>)")
+    p.add_argument("--modes", nargs="+", choices=BENCH_MODES, default=None,
+                   help="one run per sequence and mode, interleaved per sequence (second: full from the prompt of "
+                   "the full run); default for shift / indomain: all five, else one run with --tuning")
+    p.add_argument("--build", action="store_true", help="shift / indomain: first render the sequences missing "
+                   "under ROOT (online3r-synth --suite)")
     return p
 
 
@@ -215,6 +405,11 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        suite = SUITES[args.suite]
+        if args.build:
+            if suite.synth is None:
+                raise BadInput(f"--build renders the synthetic suites only (shift, indomain), not {suite.name}")
+            write_suite(suite.synth, args.root)
         if not args.root.is_dir():
             raise BadInput(f"benchmark root {args.root} is not a folder")
         base = load_config(args.config) if args.config else RunConfig()
@@ -224,16 +419,18 @@ def main(argv: list[str] | None = None) -> int:
                        "runtime": {"single_process": True if args.single_process else None},
                        "calibrated": True if args.calibrated else None}
         base = config_from_dict(_given(flags), base=base)
-        suite = SUITES[args.suite]
         out = args.out or Path("online3r-bench") / suite.name
-        results = run_suite(suite, args.root, out=out, base=base, only=args.sequences)
+        modes = args.modes
+        if modes is None and suite.synth is not None and args.tuning is None:
+            modes = list(BENCH_MODES)
+        results = run_suite(suite, args.root, out=out, base=base, only=args.sequences, modes=modes)
     except (BadInput, ConfigError, OutputError, SourceError) as exc:
         print(f"online3r-bench: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("online3r-bench: interrupted", file=sys.stderr)
         return 130
-    print(markdown_table(suite, results))
+    print(markdown_table(suite, results) if modes is None else markdown_modes(suite, results))
     print(f"online3r-bench: results in {out / 'results.md'} and {out / 'results.json'}", file=sys.stderr)
     return EXIT_OK if all(r.get("exit_code") == 0 for r in results["rows"]) else EXIT_INTERNAL
 

@@ -61,3 +61,55 @@ def test_bench_bad_input_is_exit_2(tmp_path):
     with pytest.raises(SystemExit) as e:
         main(["bogus", str(tmp_path)])
     assert e.value.code == 2
+
+
+@pytest.mark.slow
+def test_bench_modes_on_a_tiny_synthetic_suite(tmp_path, capsys):
+    from synth.suites import write_suite
+
+    root = tmp_path / "shift"
+    write_suite("shift", root, frames=8, width=64, height=48)
+    cfg = write_config(tmp_path / "c.yaml", tuning=None)
+    out = tmp_path / "res"
+    code = main(["shift", str(root), "--predictor", "oracle", "--calibrated", "--max-frames", "6", "--config",
+                 str(cfg), "--out", str(out), "--sequences", "neon-11", "wide-office-32", "--modes", "off", "full",
+                 "second"])
+    assert code == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["modes"] == ["off", "full", "second"] and res["calibrated"] is True and res["tuner_nice"] == 10
+    # interleaved per sequence, in run order
+    assert [(r["sequence"], r["mode"]) for r in res["rows"]] == [
+        ("neon-11", "off"), ("neon-11", "full"), ("neon-11", "second"),
+        ("wide-office-32", "off"), ("wide-office-32", "full"), ("wide-office-32", "second")]
+    for r in res["rows"]:
+        assert r["exit_code"] == 0 and r["frames"] == 6 and r["tracked"] == 1.0
+        assert r["ate_rmse"] is not None and r["ate_pct"] == pytest.approx(100 * r["ate_rmse"]
+                                                                            / r["trajectory_length"])
+        assert r["fps_vs_off"] == pytest.approx(r["fps"] / next(
+            x["fps"] for x in res["rows"] if x["sequence"] == r["sequence"] and x["mode"] == "off"))
+        assert {"accuracy", "completion", "chamfer"} <= set(r), r
+        run = out / r["sequence"] / r["mode"]
+        summ = json.loads((run / "summary.json").read_text())
+        assert summ["config"]["tuning"]["mode"] == ("off" if r["mode"] == "off" else "full")
+        if r["mode"] == "second":  # started from the prompt the full run saved
+            assert summ["config"]["model"]["prompt"] == str(out / r["sequence"] / "full" / "prompt.safetensors")
+        else:
+            assert summ["config"]["model"]["prompt"] is None
+        if r["mode"] != "off":
+            assert r["tuner_nice"] == 10 and r["tuning_steps"] > 0  # the tuner ran, at the default niceness
+    avg = res["average"]
+    assert set(avg) == {"off", "full", "second"}
+    assert avg["full"]["ate_rmse_n"] == 2 and avg["full"]["ate_rmse"] == pytest.approx(
+        sum(r["ate_rmse"] for r in res["rows"] if r["mode"] == "full") / 2)
+    assert "ate_rmse_vs_off" in avg["full"] and avg["off"]["fps_vs_off"] == pytest.approx(1.0)
+    md = (out / "results.md").read_text()
+    assert md.count("| neon-11 |") == 3 and "| full, 2nd pass |" in md and "ATE vs off" in md
+    assert "not found under the root" not in md
+    assert "| tuning | ATE (m) |" in capsys.readouterr().out
+
+
+def test_bench_modes_bad_input_is_exit_2(tmp_path):
+    (tmp_path / "r").mkdir()
+    assert main(["tum", str(tmp_path / "r"), "--build"]) == 2  # --build is for the synthetic suites
+    assert main(["shift", str(tmp_path / "r"), "--predictor", "oracle"]) == 2  # nothing rendered there
+    assert main(["shift", str(tmp_path / "r"), "--modes", "second", "full"]) == 2  # second needs full first
