@@ -211,6 +211,7 @@ def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: li
                        f"{root / suite.layout.format(seq=suite.sequences[0])})")
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    results: dict = {}
     for name, path in present:
         fps_off = None
         for mode in modes:
@@ -222,6 +223,8 @@ def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: li
                 if not prompt.is_file():
                     rows.append({"sequence": name, "mode": mode, "exit_code": EXIT_INTERNAL,
                                  "error": f"the full run saved no prompt ({prompt})"})
+                    results = _write_modes(suite, root, out=out, base=base, modes=modes, rows=rows,
+                                           missing=missing, n_sequences=len(present))
                     continue
                 change["model"] = {"prompt": str(prompt)}
             cfg = config_from_dict(change, base=load_config_copy(base))
@@ -232,10 +235,17 @@ def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: li
             if fps_off and row.get("fps") is not None:
                 row["fps_vs_off"] = row["fps"] / fps_off
             rows.append(row)
+            results = _write_modes(suite, root, out=out, base=base, modes=modes, rows=rows, missing=missing,
+                                   n_sequences=len(present))  # after every run: an interrupted table keeps its rows
+    return results
+
+
+def _write_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, modes: list[str], rows: list[dict],
+                 missing: list[str], n_sequences: int) -> dict:
     results = {"suite": suite.name, "root": str(root), "modes": modes, "calibrated": base.calibrated,
                "single_process": base.runtime.single_process, "tuner_nice": base.runtime.tuner_nice,
-               "max_frames": base.source.max_frames, "missing": missing, "rows": rows,
-               "average": _mode_averages(rows, modes, n_sequences=len(present))}
+               "max_frames": base.source.max_frames, "image_size": base.model.image_size,
+               "missing": missing, "rows": rows, "average": _mode_averages(rows, modes, n_sequences=n_sequences)}
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(markdown_modes(suite, results))
     return results
@@ -289,7 +299,9 @@ def markdown_modes(suite: Suite, results: dict) -> str:
     calib = "calibrated" if results["calibrated"] else "uncalibrated"
     proc = "single-process" if results["single_process"] else "multiprocess"
     frames = f", at most {results['max_frames']} frames" if results.get("max_frames") else ""
-    lines = [f"**{suite.name}** ({calib}, {proc}, runtime.tuner_nice {results['tuner_nice']}{frames})", "",
+    size = {None: "auto", 0: "native"}.get(results.get("image_size"), results.get("image_size"))
+    lines = [f"**{suite.name}** ({calib}, {proc}, network input {size}, runtime.tuner_nice {results['tuner_nice']}"
+             f"{frames})", "",
              "| sequence | tuning | ATE (m) | ATE (% path) | tracked | Acc (m) | Comp (m) | Chamfer (m) | frames/s "
              "| fps / off |", "|---" * 10 + "|"]
     for r in results["rows"]:
@@ -384,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="MASt3R checkpoint (default: the bundled demo network)")
     p.add_argument("--predictor", choices=("network", "oracle"), default=None, help="network (default) or oracle")
     p.add_argument("--device", default=None, help="torch device (default auto)")
+    p.add_argument("--image-size", type=int, choices=(0, 224, 512), default=None,
+                   help="network input size (the app's --image-size; default 512, and 0 = the sequences' own size "
+                   "for shift / indomain, rendered at the demo network's 128x96)")
     p.add_argument("--sequences", nargs="+", help="only these sequences (names or the table's short names)")
     p.add_argument("--max-frames", type=int, help="at most N frames per sequence (quick checks)")
     p.add_argument("--single-process", action="store_true", help="run each sequence in one process")
@@ -413,8 +428,12 @@ def main(argv: list[str] | None = None) -> int:
         if not args.root.is_dir():
             raise BadInput(f"benchmark root {args.root} is not a folder")
         base = load_config(args.config) if args.config else RunConfig()
+        image_size = args.image_size
+        if image_size is None and suite.synth is not None and base.model.image_size is None:
+            image_size = 0  # the synthetic suites are rendered at the demo network's own input size
         flags: dict = {"tuning": {"mode": args.tuning},
-                       "model": {"checkpoint": args.checkpoint, "predictor": args.predictor, "device": args.device},
+                       "model": {"checkpoint": args.checkpoint, "predictor": args.predictor, "device": args.device,
+                                 "image_size": image_size},
                        "source": {"max_frames": args.max_frames},
                        "runtime": {"single_process": True if args.single_process else None},
                        "calibrated": True if args.calibrated else None}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import yaml
 
 from app.bench import SUITES, find_sequences, main
 from tests.app.helpers import write_config
@@ -70,6 +71,9 @@ def test_bench_modes_on_a_tiny_synthetic_suite(tmp_path, capsys):
     root = tmp_path / "shift"
     write_suite("shift", root, frames=8, width=64, height=48)
     cfg = write_config(tmp_path / "c.yaml", tuning=None)
+    plain = yaml.safe_load(cfg.read_text())
+    del plain["model"]["image_size"]  # the synthetic suites' default: the sequences' own size
+    cfg.write_text(yaml.safe_dump(plain))
     out = tmp_path / "res"
     code = main(["shift", str(root), "--predictor", "oracle", "--calibrated", "--max-frames", "6", "--config",
                  str(cfg), "--out", str(out), "--sequences", "neon-11", "wide-office-32", "--modes", "off", "full",
@@ -90,6 +94,7 @@ def test_bench_modes_on_a_tiny_synthetic_suite(tmp_path, capsys):
         assert {"accuracy", "completion", "chamfer"} <= set(r), r
         run = out / r["sequence"] / r["mode"]
         summ = json.loads((run / "summary.json").read_text())
+        assert summ["config"]["model"]["image_size"] == 0  # the suites' own size, the demo network's
         assert summ["config"]["tuning"]["mode"] == ("off" if r["mode"] == "off" else "full")
         if r["mode"] == "second":  # started from the prompt the full run saved
             assert summ["config"]["model"]["prompt"] == str(out / r["sequence"] / "full" / "prompt.safetensors")
