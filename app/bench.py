@@ -38,7 +38,7 @@ from typing import Any
 
 from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, load_config
 from app.demo import DEMO_SEQUENCE
-from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OK, BadInput
+from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, BadInput
 from synth.suites import SUITES as SYNTH_SUITES
 from synth.suites import write_suite
 
@@ -176,6 +176,8 @@ def _run_one(cfg: RunConfig, *, name: str, path: Path, out: Path, geometry: bool
     except (BadInput, ConfigError, ValueError) as exc:
         print(f"online3r-bench: {name}: {exc}", file=sys.stderr)
         return {"sequence": name, "exit_code": EXIT_BAD_INPUT, "error": str(exc)}
+    if code == EXIT_INTERRUPTED:  # the app caught Ctrl-C / SIGTERM and stopped its run: stop the table too
+        raise KeyboardInterrupt
     row: dict[str, Any] = {"sequence": name, "exit_code": code}
     summ = out / "summary.json"
     if summ.exists():

@@ -118,3 +118,21 @@ def test_bench_modes_bad_input_is_exit_2(tmp_path):
     assert main(["tum", str(tmp_path / "r"), "--build"]) == 2  # --build is for the synthetic suites
     assert main(["shift", str(tmp_path / "r"), "--predictor", "oracle"]) == 2  # nothing rendered there
     assert main(["shift", str(tmp_path / "r"), "--modes", "second", "full"]) == 2  # second needs full first
+
+
+def test_an_interrupted_run_stops_the_table(tmp_path, monkeypatch):
+    import app.run
+    from synth.suites import write_suite
+
+    root = tmp_path / "indomain"
+    write_suite("indomain", root, frames=3, width=32, height=24)
+    calls = []
+
+    def interrupted(cfg):
+        calls.append(cfg.tuning.mode)
+        return 130  # the app caught Ctrl-C and stopped its run
+
+    monkeypatch.setattr(app.run, "run", interrupted)
+    assert main(["indomain", str(root), "--predictor", "oracle", "--out", str(tmp_path / "o"), "--modes", "off",
+                 "full"]) == 130
+    assert calls == ["off"]  # no further run after the interrupted one
