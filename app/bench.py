@@ -318,7 +318,7 @@ def markdown_modes(suite: Suite, results: dict) -> str:
     lines += ["", f"**{suite.name}, average over {len(dict.fromkeys(r['sequence'] for r in results['rows']))} "
               "sequences** (change against off over the sequences both rows have; negative = lower = better)", "",
               "| tuning | ATE (m) | ATE (% path) | tracked | Acc (m) | Comp (m) | Chamfer (m) | frames/s | fps / off "
-              "| ATE vs off | ATE % vs off | Acc vs off | Chamfer vs off |", "|---" * 14 + "|"]
+              "| ATE vs off | ATE % vs off | Acc vs off | Chamfer vs off |", "|---" * 13 + "|"]
     for mode, a in results["average"].items():
         cells = [_avg_cell(a, k, nd) for k, nd in (("ate_rmse", 3), ("ate_pct", 2), ("tracked", 2), ("accuracy", 3),
                                                    ("completion", 3), ("chamfer", 3), ("fps", 2), ("fps_vs_off", 2))]
