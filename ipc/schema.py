@@ -46,9 +46,10 @@ PromptVersion       tuner -> tracker, app, viewer            bus; a new prompt (
 TuningStats         tuner -> app, viewer                     bus; losses and timings of one tuning step
 ==================  =======================================  ==============================================
 
-Keyframe data lives in the shared keyframe buffer (``ipc.keyframe_buffer``) for local processes; ``KeyframeAdded``
-also carries the keyframe's image, pointmap and confidence so that a tuner or viewer on another machine (``tcp://``
-bus) has everything without shared memory. Poses are Sim(3) ``[tx, ty, tz, qx, qy, qz, qw, s]`` (``T_world_cam``
+Keyframe data lives in the shared keyframe buffer (``ipc.keyframe_buffer``), its only copy for local processes,
+which read it through ``ipc.keyframe_reader``; ``KeyframeAdded`` carries the keyframe's image, pointmap, confidence
+(and depth) only when a tuner or viewer runs on another machine (``runtime.remote_roles``, ``tcp://`` bus), so that
+it has everything without shared memory. Poses are Sim(3) ``[tx, ty, tz, qx, qy, qz, qw, s]`` (``T_world_cam``
 unless named otherwise); images RGB ``uint8 [H, W, 3]``; pointmaps ``float32 [H, W, 3]`` in the keyframe's camera
 frame; confidences ``float32 [H, W]``.
 """
@@ -315,7 +316,7 @@ class TrackingState(Message):
 @message("keyframe_added", arrays=("rgb", "pointmap", "conf", "T_world_cam", "depth", "T_world_cam_gt"))
 @dataclass(frozen=True, kw_only=True)
 class KeyframeAdded(Message):
-    """A new keyframe. Local processes may read the same data from the shared keyframe buffer at ``slot``."""
+    """A new keyframe (already in the shared keyframe buffer at slot ``kf_id``; arrays here only for remote workers)."""
 
     kf_id: int
     """Keyframe id, 0, 1, 2, ... (equals its slot in the keyframe buffer)."""
