@@ -66,14 +66,15 @@ class Layout:
     rows_per_chunk: int
     """Rows processed together."""
     derived: dict = field(default_factory=dict, compare=False, repr=False)
-    """Per-config constants derived from ``q`` (robust-weight constants), cached with the layout."""
+    """Tensors derived from the layout alone (gather indices), cached with it. Nothing here may refer back to the
+    layout: a reference cycle would keep a replaced layout's tensors alive until the cyclic garbage collector runs
+    (measured: up to 700 MiB of a long run's backend). Programs are cached beside the layout, in the
+    correspondences' cache (``backend.solver``)."""
 
     def tensors(self) -> list[torch.Tensor]:
         """Every tensor held by the layout and what is cached with it (for memory accounting)."""
         out = [self.ii, self.jj, self.row_edge, self.flat_j, self.flat_i, self.m, self.q]
-        for v in self.derived.values():
-            out += v.tensors() if isinstance(v, RowProgram) else [v] if isinstance(v, torch.Tensor) else []
-        return out
+        return out + [v for v in self.derived.values() if isinstance(v, torch.Tensor)]
 
     @property
     def n_rows(self) -> int:
@@ -396,6 +397,26 @@ def program_key(mode: Mode, cfg: SolverConfig, K: Intrinsics | None, dtype: torc
     return ("program", mode, cfg.huber, cfg.depth_eps, cfg.pixel_border, K, dtype, str(device), cache)
 
 
+class _Loaded:
+    """The solve that a program's bound calls read, set by :meth:`RowProgram.load`. Held apart from the program so
+    that the calls do not refer to the program (no reference cycle: a program is freed as soon as it is dropped)."""
+
+    __slots__ = ("prob", "cfg")
+
+    def __init__(self, cfg: SolverConfig) -> None:
+        self.prob: Problem | None = None
+        self.cfg = cfg
+
+
+def _refill(src: _Loaded, q: torch.Tensor, mode: Mode, out: Static, a: int, b: int) -> None:
+    """Gather rows ``[a, b)`` of the loaded solve into the shared buffers ``out`` (``q``: those rows' qualities)."""
+    assert src.prob is not None
+    valid = gather_static(src.prob, a, b, src.cfg, Xj=out.Xj, meas=out.meas)
+    weight_constants(q, mode, src.cfg.huber, out=(out.c1, out.ks))
+    if valid is not None:
+        _drop(out.c1, out.ks, valid)
+
+
 class RowProgram:
     """Everything a solve runs per iteration on the rows: local poses in, per-row Gram blocks out.
 
@@ -407,8 +428,8 @@ class RowProgram:
 
     def __init__(self, lay: Layout, mode: Mode, cfg: SolverConfig, K: Intrinsics | None, *, dtype: torch.dtype,
                  device: torch.device, cache: bool) -> None:
-        self.lay, self.mode, self.cfg, self.cache = lay, mode, cfg, cache
-        self.prob: Problem | None = None
+        self.lay, self.mode, self.cache = lay, mode, cache
+        self._src = _Loaded(cfg)
         R, S = lay.n_rows, lay.segment
         nm = 4 if mode.name == "ray" else 3
 
@@ -434,7 +455,7 @@ class RowProgram:
                 st = Static(*(x[a:b] for x in (self.data.Xj, self.data.meas, self.data.c1, self.data.ks)))
             else:
                 st = Static(*(x[: b - a] for x in (shared.Xj, shared.meas, shared.c1, shared.ks)))
-                self.calls.append(partial(self._refill, st, a, b))
+                self.calls.append(partial(_refill, self._src, lay.q[a:b], mode, st, a, b))
             if mode.name == "ray":
                 if b - a not in views:
                     views[b - a] = _ray_views(buf, b - a, S)
@@ -452,7 +473,7 @@ class RowProgram:
         from the build's only in what :func:`program_key` leaves out, e.g. ``C_conf``)."""
         if prob.layout is not self.lay:
             raise ValueError("RowProgram.load: the problem has another layout")
-        self.prob, self.cfg = prob, cfg
+        self._src.prob, self._src.cfg = prob, cfg
         if not self.cache:
             return
         d = self.data
@@ -467,11 +488,15 @@ class RowProgram:
             _drop(d.c1[a:b], d.ks[a:b], valid)
         self._dropped = bool(dropped)
 
-    def _refill(self, out: Static, a: int, b: int) -> None:
-        valid = gather_static(self.prob, a, b, self.cfg, Xj=out.Xj, meas=out.meas)
-        weight_constants(self.lay.q[a:b], self.mode, self.cfg.huber, out=(out.c1, out.ks))
-        if valid is not None:
-            _drop(out.c1, out.ks, valid)
+    @property
+    def prob(self) -> Problem | None:
+        """The loaded solve (``None`` before :meth:`load`)."""
+        return self._src.prob
+
+    @property
+    def cfg(self) -> SolverConfig:
+        """The configuration of the loaded solve."""
+        return self._src.cfg
 
     def run(self, M_edges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-row Grams ``(G7 [R, 7, 7], G5 [R, 5, 5])`` for local poses ``M_edges [E, 4, 4]`` (``T_ij``)."""

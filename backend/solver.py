@@ -252,10 +252,10 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
                    mode=mode, K=K, uv=uv)
     cache = static_bytes(lay, mode) <= config.cache_bytes
     key = program_key(mode, config, K, dtype, dev, cache)
-    program = lay.derived.get(key)
+    program = cs.cache.get(key)  # beside the layout, not in it: the program refers to the layout (no cycle)
     if program is None:
         program = RowProgram(lay, mode, config, K, dtype=dtype, device=dev, cache=cache)
-        lay.derived[key] = program
+        cs.cache[key] = program
     program.load(prob, config)
     return _Setup(prob=prob, program=program, scatter=_scatter_matrix(mode.narrow_cols, dev),
                   ii_np=lay.ii.cpu().numpy(), jj_np=lay.jj.cpu().numpy(),
@@ -330,8 +330,8 @@ def cached_bytes(corr: Correspondences) -> int:
     """Bytes of the tensors the solver keeps cached on ``corr`` (row layout, gather indices, bound buffers and the
     last solve's gathered data); they are freed with ``corr`` when the graph hands out a new one."""
     seen: dict[int, int] = {}
-    for lay in corr.cache.values():
-        for t in lay.tensors():
+    for held in corr.cache.values():
+        for t in held.tensors():
             st = t.untyped_storage()
             seen[st.data_ptr()] = st.nbytes()
     return sum(seen.values())

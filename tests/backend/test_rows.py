@@ -80,12 +80,12 @@ def test_program_is_reused_and_restores_dropped_slots(rays):
     corr = rays.graph.correspondences()
     T = perturb(rays.poses_gt, generator=torch.Generator().manual_seed(4), rot=0.03, trans=0.03, log_scale=0.03)
     first = solver.linearise(poses=T, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
-    (prog,) = [v for k, v in next(iter(corr.cache.values())).derived.items() if k[0] == "program"]
+    (prog,) = [v for k, v in corr.cache.items() if k[0] == "program"]
     bad = rays.points.clone()
     bad[2, :50] = 0.0
     dropped = solver.linearise(poses=T, points=bad, conf=rays.conf, corr=corr, config=cfg)
     again = solver.linearise(poses=T, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
-    (prog2,) = [v for k, v in next(iter(corr.cache.values())).derived.items() if k[0] == "program"]
+    (prog2,) = [v for k, v in corr.cache.items() if k[0] == "program"]
     assert prog2 is prog
     assert not torch.allclose(dropped.H, first.H)
     assert torch.equal(again.H, first.H) and torch.equal(again.g, first.g)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+import weakref
 from dataclasses import replace
 
 import pytest
@@ -9,6 +11,7 @@ import torch
 
 from backend import solver
 from backend.config import SolverConfig
+from backend.rows import RowProgram
 from geometry import sim3
 from tests.backend import reference_solver as ref
 from tests.backend.synthetic import perturb, ray_graph, rectified_graph
@@ -107,9 +110,9 @@ def test_layout_is_built_once_per_correspondence_set(rays):
     corr = rays.graph.correspondences()
     cfg = SolverConfig(max_iters=1)
     solver.solve(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
-    (lay,) = corr.cache.values()
+    (lay,) = [v for k, v in corr.cache.items() if k[0] == "layout"]
     solver.solve(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
-    assert next(iter(corr.cache.values())) is lay
+    assert [v for k, v in corr.cache.items() if k[0] == "layout"] == [lay]
     assert rays.graph.correspondences() is corr  # the graph hands out the same object until it changes
     # Every correspondence appears exactly once in the padded rows, in order.
     n = corr.k.numel()
@@ -122,3 +125,24 @@ def test_bad_layout_settings_raise(rays):
     with pytest.raises(solver.BackendError, match="segment_pixels"):
         solver.solve(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr,
                      config=SolverConfig(segment_pixels=0))
+
+
+@pytest.mark.parametrize("cache_bytes", [1 << 30, 0], ids=["cached-data", "refilled-per-chunk"])
+def test_a_dropped_correspondence_set_frees_its_solver_state_without_the_cycle_collector(rays, cache_bytes):
+    """The layout, the bound program and its buffers must not form a reference cycle: the backend replaces its
+    correspondences after every new edge, and cyclic garbage is collected only now and then (a 1500-frame run's
+    backend held up to 700 MiB of dead solver buffers before this held)."""
+    corr = rays.graph.correspondences()
+    cfg = SolverConfig(max_iters=1, chunk_pixels=64, cache_bytes=cache_bytes)
+    solver.solve(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr, config=cfg)
+    (lay,) = [v for k, v in corr.cache.items() if k[0] == "layout"]
+    progs = [v for v in [*corr.cache.values(), *lay.derived.values()] if isinstance(v, RowProgram)]
+    assert len(progs) == 1 and progs[0].cache is bool(cache_bytes)
+    held = [weakref.ref(progs[0]), weakref.ref(lay)]
+    del progs, lay
+    gc.disable()
+    try:
+        corr.cache.clear()
+        assert [r() for r in held] == [None, None]
+    finally:
+        gc.enable()
