@@ -26,6 +26,7 @@ from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
 from frontend.ingest import Ingestor, ingest_report, open_run_source
+from ipc.memory import MemoryProbe
 from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
 from ipc.transport import Endpoints
 from ipc.worker_link import WorkerSpec, process_info
@@ -110,8 +111,10 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     ing = Ingestor(source, image_size=int(cfg.model.image_size),
                    with_ground_truth=cfg.model.predictor == "oracle")
     code, reason = EXIT_OK, "end of input"
+    memory = MemoryProbe()  # with every frame: gives freed heap memory back every few seconds (ipc.memory)
     try:
         for msg in ing.messages():
+            memory.sample()
             if stop.requested:
                 code, reason = EXIT_INTERRUPTED, f"interrupted ({stop.signal_name})"
                 break
