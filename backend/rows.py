@@ -488,6 +488,11 @@ class RowProgram:
             _drop(d.c1[a:b], d.ks[a:b], valid)
         self._dropped = bool(dropped)
 
+    def unload(self) -> None:
+        """Drop the loaded solve (its pointmaps: a copy of every map in calibrated mode), keeping the bound buffers
+        for the next :meth:`load`."""
+        self._src.prob = None
+
     @property
     def prob(self) -> Problem | None:
         """The loaded solve (``None`` before :meth:`load`)."""

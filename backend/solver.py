@@ -282,10 +282,13 @@ def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`)."""
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
-    T64 = poses.detach().cpu().double().numpy()
-    H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
-    system = _assemble(st, T64, H_loc, g_loc)
-    return Linearisation(H=system.dense(), g=system.g, cost=cost, free=st.free)
+    try:
+        T64 = poses.detach().cpu().double().numpy()
+        H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
+        system = _assemble(st, T64, H_loc, g_loc)
+        return Linearisation(H=system.dense(), g=system.g, cost=cost, free=st.free)
+    finally:
+        st.program.unload()
 
 
 def residuals(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
@@ -479,6 +482,14 @@ def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr
     """
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
+    try:
+        return _solve(st, poses, points, conf, config, intrinsics)
+    finally:
+        st.program.unload()  # the cached program keeps its rows, not this solve's maps (a copy when calibrated)
+
+
+def _solve(st: _Setup, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, config: SolverConfig,
+           intrinsics: Intrinsics | None) -> SolveResult:
     if not st.free:
         return SolveResult(poses=poses.clone(), n_iters=0, costs=[], step_norms=[], fixed=st.fixed, optimised=[])
     # The poses live in float64 NumPy during the solve (the per-iteration pose arithmetic is :mod:`posemath`).

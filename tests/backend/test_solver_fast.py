@@ -146,3 +146,14 @@ def test_a_dropped_correspondence_set_frees_its_solver_state_without_the_cycle_c
         assert [r() for r in held] == [None, None]
     finally:
         gc.enable()
+
+
+def test_the_cached_program_keeps_no_solve_maps_after_a_solve(rays):
+    """Between solves the cached program holds its rows but not the last solve's pointmaps (in calibrated mode a
+    constrained copy of every map, which would otherwise grow the backend by a pointmap per keyframe)."""
+    corr = rays.graph.correspondences()
+    solver.solve(poses=rays.poses_gt, points=rays.points, conf=rays.conf, corr=corr, config=SolverConfig(max_iters=2))
+    (prog,) = [v for k, v in corr.cache.items() if k[0] == "program"]
+    assert prog.prob is None
+    with pytest.raises(ValueError, match="load"):
+        prog.run(torch.eye(4, dtype=rays.points.dtype).expand(corr.n_edges * 2, 4, 4))
