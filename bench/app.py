@@ -15,7 +15,9 @@ open (``--browser-wait``, the app's ``--viewer-wait``), so neither its start-up 
 at ``nice`` ``--browser-nice``, since on a machine that also renders the page in software the browser would
 otherwise take the tracker's cores; the CPU seconds the browser used during each run are shown beside the
 figures. ``--no-browser`` measures the viewer process alone, ``--viewer-hz`` sets the viewer's refresh cap.
-Results also go to ``--out/bench_app.json``.
+After the table, per case: the tracker's milliseconds per frame by stage (``summary.json`` ``stage_ms_per_frame``)
+and the peak private memory of every process in MiB (``summary.json`` ``memory``, ``ipc.memory``). Results also go
+to ``--out/bench_app.json``.
 """
 
 from __future__ import annotations
@@ -154,7 +156,9 @@ def main(argv: list[str] | None = None) -> int:
                      "browsers_seen": (s.get("workers", {}).get("viewer") or {}).get("clients_max"),
                      "ms_per_frame": s["stage_ms_per_frame"], "device": s["device"],
                      "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse"),
-                     "browser_cpu_s": None if browser_cpu is None else round(browser_cpu, 2)})
+                     "browser_cpu_s": None if browser_cpu is None else round(browser_cpu, 2),
+                     "peak_private_mib": {role: round(m.get("peak_private_bytes", 0) / 2**20)
+                                          for role, m in (s.get("memory") or {}).items()}})
         print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}"
               + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else "")
               + (f", browser CPU {browser_cpu:.1f} s in {wall:.1f} s" if browser_cpu is not None else ""),
@@ -186,7 +190,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"viewer on / off, tuning {on.split('/')[0]}: {fps[on] / fps[off]:.3f}"
               f" ({fps[on]:.2f} / {fps[off]:.2f} frames/s)")
     (out_root / "bench_app.json").write_text(json.dumps(runs, indent=2))
-    print(f"\nper-stage ms/frame of the first run: {runs[0]['ms_per_frame']}")
+    print("\nper case (medians over the rounds): tracker ms per frame by stage; peak private memory per process")
+    for c in args.cases:
+        rs = [r for r in runs if r["case"] == c]
+        stages = sorted({k for r in rs for k in r["ms_per_frame"]})
+        ms = " ".join(f"{k} {statistics.median(r['ms_per_frame'].get(k, 0.0) for r in rs):.1f}" for k in stages)
+        roles = sorted({k for r in rs for k in r["peak_private_mib"]})
+        mem = " ".join(f"{k} {statistics.median(r['peak_private_mib'].get(k, 0) for r in rs):.0f}" for k in roles)
+        print(f"  {c}: ms/frame {ms or '-'}; MiB {mem or '-'}")
     print(f"results: {out_root / 'bench_app.json'}")
     return 0 if all(r["exit_code"] == 0 for r in runs) else 1
 
