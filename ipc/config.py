@@ -9,7 +9,8 @@ composes them into the run's tree (``RunConfig``). This module, below every comp
 * :func:`to_plain` is the inverse (plain data that ``yaml.safe_dump`` writes and :func:`from_plain` reads back);
 * :class:`RuntimeConfig`, the processes and transport section (bus, queue, heartbeats, timeouts, torch threads).
 
-Values are checked against the fields' annotations (``int``, ``float`` (ints accepted), ``bool``, ``str``,
+Values are checked against the fields' annotations (``int``, ``float`` (ints accepted, and numbers YAML reads as
+strings: ``1e-5``, ``inf``), ``bool``, ``str``,
 ``X | None``, ``Literal[...]``, ``tuple[...]``, ``list[X]``, ``dict[K, V]``, nested dataclasses); a component's
 ``__post_init__`` checks the rest and raises a ``ValueError`` whose message becomes the ConfigError's.
 """
@@ -184,6 +185,11 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads 1e-5 (no dot) and inf as strings: take them as the number
+            try:
+                return float(value.strip())
+            except ValueError:
+                raise bad from None
         raise bad
     if tp is str:
         if isinstance(value, str):

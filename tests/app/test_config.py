@@ -71,6 +71,18 @@ def test_flags_override_yaml(tmp_path):
         build_parser().parse_args(["--demo", "--calibrated", "--uncalibrated"])
 
 
+def test_numbers_yaml_reads_as_strings_are_numbers(tmp_path):
+    """YAML 1.1 reads ``1e-5`` (no dot) and ``inf`` as strings; a float field takes them as numbers, from a flag
+    and from a file, and still refuses a word."""
+    cfg = config_from_args(build_parser().parse_args(["--demo", "--tuning.lr", "1e-5", "--tuning.max_grad_norm",
+                                                      "inf"]))
+    assert cfg.tuning.lr == 1e-5 and cfg.tuning.max_grad_norm == float("inf")
+    (tmp_path / "c.yaml").write_text("tuning: {lr: 3e-4}\n")
+    assert load_config(tmp_path / "c.yaml").tuning.lr == 3e-4
+    with pytest.raises(ConfigError, match="tuning.lr.*must be float"):
+        config_from_dict({"tuning": {"lr": "fast"}})
+
+
 @pytest.mark.parametrize(("argv", "calibrated"), [
     (["--demo"], True), (["--demo", "--uncalibrated"], False), (["--demo", "--calibrated"], True),
     (["--video", "v.mp4"], False), (["--video", "v.mp4", "--calibrated"], True)])
