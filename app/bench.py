@@ -149,9 +149,7 @@ def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: lis
         row: dict[str, Any] = {"sequence": name, "exit_code": code}
         summ = out / name / "summary.json"
         if summ.exists():
-            s = json.loads(summ.read_text())
-            row.update(ate_rmse=s.get("ate_rmse"), fps=s.get("fps"), frames=s.get("frames"),
-                       keyframes=s.get("keyframes"), trajectory_length=s.get("trajectory_length"))
+            row.update(summary_row(json.loads(summ.read_text())))
             if suite.geometry:
                 g = _geometry(out / name, path)
                 if g:
@@ -163,6 +161,44 @@ def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: lis
     md = markdown_table(suite, results)
     (out / "results.md").write_text(md)
     return results
+
+
+def summary_row(s: dict[str, Any]) -> dict[str, Any]:
+    """A table row's figures from one run's ``summary.json``: ATE (m, % of the path), frames/s, counts, tracked
+    fraction, the tuner's niceness relative to the tracker, ``ms_per_frame`` (the tracker's stages,
+    ``stage_ms_per_frame``; ``tracker_ms`` its total) and ``peak_private_mib`` per process (``memory``; ``peak_mib``
+    the largest)."""
+    row: dict[str, Any] = dict(ate_rmse=s.get("ate_rmse"), fps=s.get("fps"), frames=s.get("frames"),
+                               keyframes=s.get("keyframes"), trajectory_length=s.get("trajectory_length"),
+                               lost_frames=s.get("lost_frames"), relocalisations=s.get("relocalisations"),
+                               tuning_steps=(s.get("tuning") or {}).get("steps"))
+    if row["ate_rmse"] is not None and row["trajectory_length"]:
+        row["ate_pct"] = 100.0 * row["ate_rmse"] / row["trajectory_length"]
+    if row["frames"]:
+        row["tracked"] = 1.0 - (row["lost_frames"] or 0) / row["frames"]
+    info = s.get("worker_info") or {}
+    if "tuner" in info and "tracker" in info and "nice" in info["tuner"]:
+        row["tuner_nice"] = info["tuner"]["nice"] - info["tracker"].get("nice", 0)
+    ms = s.get("stage_ms_per_frame") or {}
+    row["ms_per_frame"] = ms
+    row["tracker_ms"] = ms.get("tracker_total")
+    mem = {role: round(m["peak_private_bytes"] / 2**20) for role, m in (s.get("memory") or {}).items()
+           if isinstance(m, dict) and "peak_private_bytes" in m}
+    row["peak_private_mib"] = mem
+    row["peak_mib"] = max(mem.values()) if mem else None
+    return row
+
+
+def per_run_lines(rows: list[dict]) -> list[str]:
+    """One line per run: the tracker's ms per frame by stage and the peak private memory of each process."""
+    out = []
+    for r in rows:
+        ms = " ".join(f"{k} {v:.1f}" for k, v in sorted((r.get("ms_per_frame") or {}).items()))
+        mem = " ".join(f"{k} {v}" for k, v in sorted((r.get("peak_private_mib") or {}).items()))
+        if ms or mem:
+            name = r["sequence"] + (f" / {MODE_LABELS[r['mode']]}" if "mode" in r else "")
+            out.append(f"- {name}: ms/frame {ms or '-'}; peak private MiB {mem or '-'}")
+    return out
 
 
 def _run_one(cfg: RunConfig, *, name: str, path: Path, out: Path, geometry: bool) -> dict[str, Any]:
@@ -181,18 +217,7 @@ def _run_one(cfg: RunConfig, *, name: str, path: Path, out: Path, geometry: bool
     row: dict[str, Any] = {"sequence": name, "exit_code": code}
     summ = out / "summary.json"
     if summ.exists():
-        s = json.loads(summ.read_text())
-        row.update(ate_rmse=s.get("ate_rmse"), fps=s.get("fps"), frames=s.get("frames"),
-                   keyframes=s.get("keyframes"), trajectory_length=s.get("trajectory_length"),
-                   lost_frames=s.get("lost_frames"), relocalisations=s.get("relocalisations"),
-                   tuning_steps=(s.get("tuning") or {}).get("steps"))
-        if row["ate_rmse"] is not None and row["trajectory_length"]:
-            row["ate_pct"] = 100.0 * row["ate_rmse"] / row["trajectory_length"]
-        if row["frames"]:
-            row["tracked"] = 1.0 - (row["lost_frames"] or 0) / row["frames"]
-        info = s.get("worker_info") or {}
-        if "tuner" in info and "tracker" in info and "nice" in info["tuner"]:
-            row["tuner_nice"] = info["tuner"]["nice"] - info["tracker"].get("nice", 0)
+        row.update(summary_row(json.loads(summ.read_text())))
         if geometry:
             g = _geometry(out, path)
             if g:
@@ -325,6 +350,10 @@ def markdown_modes(suite: Suite, results: dict) -> str:
         lines.append(f"| {MODE_LABELS[mode]} | " + " | ".join(cells) + " |"
                      f" {_pct(a.get('ate_rmse_vs_off'))} | {_pct(a.get('ate_pct_vs_off'))} "
                      f"| {_pct(a.get('accuracy_vs_off'))} | {_pct(a.get('chamfer_vs_off'))} |")
+    per_run = per_run_lines(results["rows"])
+    if per_run:
+        lines += ["", "Per run: the tracker's milliseconds per frame by stage; peak private memory per process:", "",
+                  *per_run]
     failed = sorted({f"{r['sequence']}/{r['mode']}" for r in results["rows"] if r.get("exit_code") not in (0, None)})
     if failed:
         lines += ["", f"runs with a non-zero exit code: {', '.join(failed)}"]
@@ -353,7 +382,7 @@ def load_config_copy(base: RunConfig) -> RunConfig:
 
 def _average(rows: list[dict]) -> dict[str, float | None]:
     avg: dict[str, float | None] = {}
-    for key in ("ate_rmse", "fps", "accuracy", "completion", "chamfer"):
+    for key in ("ate_rmse", "fps", "accuracy", "completion", "chamfer", "tracker_ms", "peak_mib"):
         vals = [r[key] for r in rows if r.get(key) is not None]
         avg[key] = sum(vals) / len(vals) if vals and len(vals) == len(rows) else None
     return avg
@@ -373,10 +402,15 @@ def markdown_table(suite: Suite, results: dict) -> str:
     metrics = [("ATE (m)", "ate_rmse", 3)]
     if suite.geometry:
         metrics += [("Acc", "accuracy", 3), ("Comp", "completion", 3), ("Chamfer", "chamfer", 3)]
-    metrics.append(("frames/s", "fps", 1))
+    metrics += [("frames/s", "fps", 1), ("tracker ms/frame", "tracker_ms", 1), ("peak MiB (largest process)",
+                                                                              "peak_mib", 0)]
     for label, key, nd in metrics:
         vals = [_f(r.get(key), nd) for r in rows] + [_f(results["average"].get(key), nd)]
         lines.append(f"| {label} | " + " | ".join(vals) + " |")
+    per_run = per_run_lines(rows)
+    if per_run:
+        lines += ["", "Per run: the tracker's milliseconds per frame by stage; peak private memory per process:", "",
+                  *per_run]
     failed = [r["sequence"] for r in rows if r.get("exit_code") not in (0, None)]
     if failed:
         lines += ["", f"failed: {', '.join(failed)}"]

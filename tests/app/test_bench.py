@@ -47,6 +47,11 @@ def test_bench_tum_and_7scenes_tables(tmp_path, roots, capsys):
         assert res["average"]["ate_rmse"] is not None and res["average"]["ate_rmse"] < 1e-3
         md = (out / "results.md").read_text()
         assert "| ATE (m) |" in md and "| frames/s |" in md and "avg" in md
+        assert "| tracker ms/frame |" in md and "| peak MiB (largest process) |" in md
+        for r in res["rows"]:  # single-process: the app process is the whole run
+            assert r["tracker_ms"] > 0 and r["ms_per_frame"]["tracker_total"] == r["tracker_ms"]
+            assert r["peak_private_mib"]["app"] > 0 and r["peak_mib"] == max(r["peak_private_mib"].values())
+            assert f"- {r['sequence']}: ms/frame " in md
         if suite == "7scenes":
             assert "| Acc |" in md and "redkitchen" in md
         else:
@@ -100,7 +105,10 @@ def test_bench_modes_on_a_tiny_synthetic_suite(tmp_path, capsys):
             assert summ["config"]["model"]["prompt"] == str(out / r["sequence"] / "full" / "prompt.safetensors")
         else:
             assert summ["config"]["model"]["prompt"] is None
+        assert {"app", "ingest", "tracker", "backend"} <= set(r["peak_private_mib"])  # every process's peak
+        assert r["tracker_ms"] > 0
         if r["mode"] != "off":
+            assert "tuner" in r["peak_private_mib"]
             assert r["tuner_nice"] == 10 and r["tuning_steps"] > 0  # the tuner ran, at the default niceness
     avg = res["average"]
     assert set(avg) == {"off", "full", "second"}
@@ -109,6 +117,7 @@ def test_bench_modes_on_a_tiny_synthetic_suite(tmp_path, capsys):
     assert "ate_rmse_vs_off" in avg["full"] and avg["off"]["fps_vs_off"] == pytest.approx(1.0)
     md = (out / "results.md").read_text()
     assert md.count("| neon-11 |") == 3 and "| full, 2nd pass |" in md and "ATE vs off" in md
+    assert "- neon-11 / full, 2nd pass: ms/frame " in md and "peak private MiB " in md
     assert "not found under the root" not in md
     assert "| tuning | ATE (m) |" in capsys.readouterr().out
 
