@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=1, help="rounds over the sequences (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N frames per run")
     p.add_argument("--checkpoint", default=None, help="network (default: the bundled demo network)")
+    p.add_argument("--image-size", type=int, default=0,
+                   help="network input size (default 0: the sequences' own 128x96, the demo network's, as "
+                        "online3r-bench feeds these suites; 512 would upscale them four times)")
     p.add_argument("--out", type=Path, default=REPO / "runs" / "bench_tuner_nice")
     args = p.parse_args(argv)
     suite = SUITES[args.suite]
@@ -45,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
             for label, mode, nice in cases:
                 cfg = config_from_dict({"source": {"dataset": str(path), "dataset_format": suite.fmt,
                                                    "max_frames": args.max_frames},
-                                        "model": {"predictor": "network", "checkpoint": ckpt},
+                                        "model": {"predictor": "network", "checkpoint": ckpt,
+                                                  "image_size": args.image_size},
                                         "tuning": {"mode": mode}, "runtime": {"tuner_nice": nice},
                                         "calibrated": True}, base=RunConfig())
                 print(f"bench/tuner_nice: round {rnd} {name} {label} ...", file=sys.stderr, flush=True)
