@@ -190,7 +190,8 @@ def summary_row(s: dict[str, Any]) -> dict[str, Any]:
 
 
 def per_run_lines(rows: list[dict]) -> list[str]:
-    """One line per run: the tracker's ms per frame by stage and the peak private memory of each process."""
+    """Markdown lines after a table: one per run, the tracker's ms per frame by stage and the peak private memory
+    of each process (none when no run has either)."""
     out = []
     for r in rows:
         ms = " ".join(f"{k} {v:.1f}" for k, v in sorted((r.get("ms_per_frame") or {}).items()))
@@ -198,7 +199,9 @@ def per_run_lines(rows: list[dict]) -> list[str]:
         if ms or mem:
             name = r["sequence"] + (f" / {MODE_LABELS[r['mode']]}" if "mode" in r else "")
             out.append(f"- {name}: ms/frame {ms or '-'}; peak private MiB {mem or '-'}")
-    return out
+    if not out:
+        return []
+    return ["", "Per run: the tracker's milliseconds per frame by stage; peak private memory per process:", "", *out]
 
 
 def _run_one(cfg: RunConfig, *, name: str, path: Path, out: Path, geometry: bool) -> dict[str, Any]:
@@ -350,10 +353,7 @@ def markdown_modes(suite: Suite, results: dict) -> str:
         lines.append(f"| {MODE_LABELS[mode]} | " + " | ".join(cells) + " |"
                      f" {_pct(a.get('ate_rmse_vs_off'))} | {_pct(a.get('ate_pct_vs_off'))} "
                      f"| {_pct(a.get('accuracy_vs_off'))} | {_pct(a.get('chamfer_vs_off'))} |")
-    per_run = per_run_lines(results["rows"])
-    if per_run:
-        lines += ["", "Per run: the tracker's milliseconds per frame by stage; peak private memory per process:", "",
-                  *per_run]
+    lines += per_run_lines(results["rows"])
     failed = sorted({f"{r['sequence']}/{r['mode']}" for r in results["rows"] if r.get("exit_code") not in (0, None)})
     if failed:
         lines += ["", f"runs with a non-zero exit code: {', '.join(failed)}"]
@@ -407,10 +407,7 @@ def markdown_table(suite: Suite, results: dict) -> str:
     for label, key, nd in metrics:
         vals = [_f(r.get(key), nd) for r in rows] + [_f(results["average"].get(key), nd)]
         lines.append(f"| {label} | " + " | ".join(vals) + " |")
-    per_run = per_run_lines(rows)
-    if per_run:
-        lines += ["", "Per run: the tracker's milliseconds per frame by stage; peak private memory per process:", "",
-                  *per_run]
+    lines += per_run_lines(rows)
     failed = [r["sequence"] for r in rows if r.get("exit_code") not in (0, None)]
     if failed:
         lines += ["", f"failed: {', '.join(failed)}"]

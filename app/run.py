@@ -270,7 +270,7 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
     return code
 
 
-def process_memory(rec: Any) -> dict[str, dict[str, int]]:
+def process_memory(rec: Any) -> dict[str, dict[str, float]]:
     """Peak memory per process of a run (``ipc.memory``): each worker's from its Finished summary, and this (the
     app's) process; in a single-process run ``app`` is the whole run."""
     out = {"app": MemoryProbe().report()}

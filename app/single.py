@@ -111,10 +111,10 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     ing = Ingestor(source, image_size=int(cfg.model.image_size),
                    with_ground_truth=cfg.model.predictor == "oracle")
     code, reason = EXIT_OK, "end of input"
-    memory = MemoryProbe()  # with every frame: gives freed heap memory back every few seconds (ipc.memory)
+    memory = MemoryProbe()  # gives freed heap memory back every few seconds (ipc.memory)
     try:
         for msg in ing.messages():
-            memory.sample()
+            memory.release_if_due()
             if stop.requested:
                 code, reason = EXIT_INTERRUPTED, f"interrupted ({stop.signal_name})"
                 break

@@ -36,6 +36,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from app.bench import summary_row  # noqa: E402
 from app.config import config_from_dict  # noqa: E402
 from app.demo import DEMO_NETWORK_TRACKS, demo_checkpoint, demo_sequence  # noqa: E402
 from app.run import run  # noqa: E402
@@ -157,8 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                      "ms_per_frame": s["stage_ms_per_frame"], "device": s["device"],
                      "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse"),
                      "browser_cpu_s": None if browser_cpu is None else round(browser_cpu, 2),
-                     "peak_private_mib": {role: round(m.get("peak_private_bytes", 0) / 2**20)
-                                          for role, m in (s.get("memory") or {}).items()}})
+                     "peak_private_mib": summary_row(s)["peak_private_mib"]})
         print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}"
               + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else "")
               + (f", browser CPU {browser_cpu:.1f} s in {wall:.1f} s" if browser_cpu is not None else ""),

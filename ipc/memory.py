@@ -52,12 +52,13 @@ def read_status(path: Path = _STATUS) -> dict[str, int]:
 def _malloc_trim() -> Callable[[int], int] | None:
     """glibc's ``malloc_trim``, or ``None`` where the C library has none (macOS, musl)."""
     name = ctypes.util.find_library("c")
+    if not name:
+        return None
     try:
-        fn = ctypes.CDLL(name).malloc_trim if name else None
+        fn = ctypes.CDLL(name).malloc_trim
     except (OSError, AttributeError):
         return None
-    if fn is not None:
-        fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
     return fn
 
 
@@ -96,6 +97,10 @@ class MemoryProbe:
         if now:
             self._last = now
             self._peak_private = max(self._peak_private, now.get("private_bytes", 0))
+        self.release_if_due()
+
+    def release_if_due(self) -> None:
+        """Release free heap memory if ``trim_every_s`` passed since the last release (no /proc read)."""
         t = self._clock()
         if self._trim_every_s is not None and t - self._last_trim >= self._trim_every_s:
             self._last_trim = t
