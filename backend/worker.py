@@ -61,10 +61,12 @@ class BackendNode:
     SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest)
 
     def __init__(self, *, make_predictor: Any, config: BackendConfig | None = None, keyframe_dir: str | None = None,
-                 tokens: Any = None, device: str = "cpu") -> None:
+                 tokens: Any = None, device: str = "cpu", matching: MatchingConfig | None = None) -> None:
         self.make_predictor = make_predictor
         """``(intrinsics or None) -> Predictor or None``, called on the first keyframe."""
         self.config = config or BackendConfig()
+        self.matching = matching or MatchingConfig()
+        """The run's matcher settings (``frontend.matching``: the tracker's), used for every edge's matches."""
         self.keyframe_dir = keyframe_dir
         self.make_tokens = tokens
         """Optional ``(predictor) -> TokenSource``."""
@@ -104,7 +106,7 @@ class BackendNode:
                                "this keyframe message has none; pass --calib FILE or run without --calibrated")
         tokens: TokenSource | None = self.make_tokens(self.predictor) if self.make_tokens is not None else None
         net = getattr(self.predictor, "net", None)  # match with the refinement the network was trained for
-        matching = MatchingConfig().resolved(getattr(net, "config", None))
+        matching = self.matching.resolved(getattr(net, "config", None))
         self.backend = Backend(predictor=self.predictor, keyframes=self.store, config=cfg, intrinsics=K,
                                tokens=tokens, device=self.device, matching=matching)
 
@@ -242,16 +244,19 @@ def _tokens_for(predictor: Any) -> TokenSource:
 
 def make_node(spec: Any) -> BackendNode:
     """The backend node for a worker spec (single-process mode uses it directly): the run's ``backend`` section
-    (``solver.use_calib`` follows the run's ``calibrated``) and ``model`` section."""
+    (``solver.use_calib`` follows the run's ``calibrated``), ``model`` section and the matcher settings of its
+    ``frontend`` section (edges are matched as the tracker matches)."""
     m: ModelConfig = spec.config.model
     device = resolve_device(m.device)
     # On a CPU the solve uses at most cpu_max_pixels_per_edge correspondences per directed edge (bench/backend.py);
     # on a GPU every correspondence, as MASt3R-SLAM.
     bcfg: BackendConfig = spec.config.backend.for_device(device)
+    matching: MatchingConfig = spec.config.frontend.matching
     node = BackendNode(make_predictor=_predictor_factory(m), config=bcfg, keyframe_dir=spec.keyframe_dir,
-                       device=device, tokens=_tokens_for)
+                       device=device, tokens=_tokens_for, matching=matching)
     node.oracle = m.predictor == "oracle"
-    node.info = {"config": report(spec.config, "model", "runtime", backend=bcfg), "device": str(device)}
+    node.info = {"config": report(spec.config, "model", "runtime", backend=bcfg, matching=matching),
+                 "device": str(device)}
     log.info("backend: %s global solve (%s residuals)", "calibrated" if bcfg.solver.use_calib else "uncalibrated",
              "pixel + log-depth" if bcfg.solver.use_calib else "ray + distance")
     return node

@@ -2,9 +2,16 @@
 
     python bench/app.py                       # the bundled demo (or the 7-Scenes excerpt in ../shared), 30 frames
     python bench/app.py --dataset DIR --max-frames 100 --checkpoint net.pth --device cuda
+    # issue 18's two figures: the demo on the network with tuning full, the compiled (default) against the eager
+    # kernels; the 7-Scenes oracle run at 512, tuning off (seconds per frame)
+    python bench/app.py --checkpoint model/weights/demo.safetensors --max-frames 150 --rounds 3 \
+        --cases full/noviewer/eager full/noviewer
+    python bench/app.py --dataset ../shared/data/7scenes_redkitchen/seq-01 --predictor oracle --max-frames 60 \
+        --rounds 1 --cases off/noviewer/eager off/noviewer
 
-Each case is one full multiprocess run of the app (``--single-process`` to compare the in-process driver); the
-figure is the tracked frames per second between the first and the last tracked frame (``summary.json`` ``fps``),
+A case is ``TUNING/VIEWER`` or ``TUNING/VIEWER/eager`` (the matcher's eager kernels instead of the default compiled
+ones). Each case is one full multiprocess run of the app (``--single-process`` to compare the in-process driver);
+the figure is the tracked frames per second between the first and the last tracked frame (``summary.json`` ``fps``),
 so process start-up is excluded; the wall time including start-up is printed too. Cases run in turn, ``--rounds``
 times (alternating, so a change in the machine's load hits every case alike); the table shows the median over the
 rounds and the ratio to the first case, and "viewer on / off" pairs each ``X/viewer`` case with ``X/noviewer``.
@@ -71,9 +78,9 @@ def _open_when_up(browser, port: int, stop: threading.Event) -> None:
         browser.open(url)
 
 
-def _median_or_dash(rows: list[dict], key: str) -> str:
+def _median_or_dash(rows: list[dict], key: str, digits: int = 1) -> str:
     vals = [r[key] for r in rows if r.get(key) is not None]
-    return f"{statistics.median(vals):.1f}" if vals else "-"
+    return f"{statistics.median(vals):.{digits}f}" if vals else "-"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="network input (0 = the source's own size); default 0 on the bundled demo, else 512")
     p.add_argument("--single-process", action="store_true")
     p.add_argument("--cases", nargs="+", default=["off/noviewer", "full/noviewer", "off/viewer", "full/viewer"],
-                   help="tuning/viewer cases to run, e.g. off/noviewer full/viewer")
+                   help="TUNING/VIEWER[/eager] cases to run, e.g. off/noviewer full/viewer full/noviewer/eager "
+                        "(eager: the matcher's eager kernels, the path before compiled kernels were the default)")
     p.add_argument("--tracker-threads", type=int, default=None,
                    help="torch threads of the tracker (default: the app's, 0 = every core)")
     p.add_argument("--rounds", type=int, default=2, help="runs of every case (alternating); medians are shown")
@@ -117,13 +125,17 @@ def main(argv: list[str] | None = None) -> int:
     out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
     runs = []
     for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:
-        tuning, viewer = case.split("/")
+        tuning, viewer, *kernels = case.split("/")
         on = viewer == "viewer"
+        eager = kernels == ["eager"]  # the matcher's eager kernels (the default before compiled ones)
+        # the demo as online3r-app --demo runs it (calibrated, its sequence's intrinsics); any other dataset as given
+        source = {"demo": True} if on_demo else {"dataset": str(dataset)}
         cfg = config_from_dict({
-            "source": {"dataset": str(dataset), "max_frames": args.max_frames},
+            "source": {**source, "max_frames": args.max_frames},
             "model": {"predictor": predictor, "checkpoint": args.checkpoint, "device": args.device,
                       "image_size": args.image_size},
             "tuning": {"mode": tuning},
+            **({"frontend": {"matching": {"refine_compile": None, "match_compile": None}}} if eager else {}),
             "viewer": {"enabled": on, "port": _free_port() if on else 0,
                        **({} if args.viewer_hz is None else {"max_update_hz": float(args.viewer_hz)})},
             "runtime": {"single_process": bool(args.single_process),
@@ -173,14 +185,15 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.image_size} px, {'single-process' if args.single_process else 'multiprocess'}, "
           f"device {runs[0]['device']}, {args.rounds} round(s), browser "
           f"{browser_note})")
-    print("| case | frames/s (median) | per round | ratio | frames | keyframes | tuning steps | wall s | "
-          "browser CPU s | workers |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| case | frames/s (median) | per round | ratio | s/frame | ATE m (median) | frames | keyframes | "
+          "tuning steps | wall s | browser CPU s | workers |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for c in args.cases:
         rs = [r for r in runs if r["case"] == c]
         ratio = fps[c] / base if base == base and base > 0 else float("nan")
         per_round = " ".join(f"{r['fps']:.2f}" for r in rs)
-        print(f"| {c} | {fps[c]:.2f} | {per_round} | {ratio:.2f} | "
+        spf = f"{1.0 / fps[c]:.3f}" if fps[c] > 0 else "-"
+        print(f"| {c} | {fps[c]:.2f} | {per_round} | {ratio:.2f} | {spf} | {_median_or_dash(rs, 'ate_rmse', 4)} | "
               f"{rs[-1]['frames']} | {rs[-1]['keyframes']} | {rs[-1]['tuning_steps']} | "
               f"{statistics.median(r['wall_s'] for r in rs):.1f} | {_median_or_dash(rs, 'browser_cpu_s')} | "
               f"{'+'.join(rs[-1]['roles'])} |")

@@ -20,6 +20,10 @@ implementations that the tests compare the fast kernels against (``frontend.matc
 ``_refine_matches_reference``, ``frontend.tracking._optimize_sim3(fast=False)``) in the same process, right after the
 fast ones, and prints the speed-up of each stage.
 
+The first row of every size is the matcher on its **eager** kernels (``refine_compile`` and ``match_compile`` None):
+the app's default ``auto`` compiles them where a C++ compiler is found, which ``--refine-compile inductor
+--match-compile inductor`` times against it.
+
 Speed options (``--refine-compile``, ``--match-compile``, ``--refine-precision``, ``--radius``/``--dilation-max``,
 ``--max-iter``, ``--track-subsample``: the ``MatchingConfig``/``TrackingConfig`` fields of the same names) are timed
 in the same process right after the default path, and their effect is printed: the fraction of pixels whose final match
@@ -144,7 +148,7 @@ class Options:
         """A one-line description of the options that are set."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         base = {f.name: getattr(Options(), f.name) for f in dataclasses.fields(self)}
-        return ", ".join(f"{k}={v}" for k, v in d.items() if v != base[k]) or "default"
+        return ", ".join(f"{k}={v}" for k, v in d.items() if v != base[k]) or "eager kernels"
 
 
 def _pair(W: int, H: int, device: torch.device):

@@ -1,5 +1,6 @@
-"""``torch.compile``-fused versions of the matcher's two hot loops (opt-in: ``MatchingConfig.refine_compile`` and
-``MatchingConfig.match_compile``).
+"""``torch.compile``-fused versions of the matcher's two hot loops (``MatchingConfig.refine_compile`` and
+``MatchingConfig.match_compile``; their default ``"auto"`` is ``inductor`` on the CPU when a C++ compiler is found,
+see :func:`resolve_backend`).
 
 In eager PyTorch every per-pixel step of the matcher is a separate pass over memory: the descriptor refinement's
 floor on this project's 2-core CPU is a gather, a multiply and a reduction per candidate (``bench/frontend.py``
@@ -14,18 +15,30 @@ two candidate scores, or a cost and its acceptance threshold, differ only by flo
 counts the differing matches). A backend that fails to compile (e.g. no C++ compiler for ``inductor``) is reported
 once with :mod:`warnings` and the eager kernel is used instead.
 
-The first input shape is compiled for that shape (a tracker sees one image size); a second shape makes torch
-recompile once with dynamic shapes, which then covers every size (the dynamic kernel is about half as fast).
+Every input shape gets its own static kernel (``dynamic=False``: a dynamic-shape kernel was about half as fast
+here); the matcher calls the kernels one image at a time in fixed-size chunks, so a run at one image size compiles
+each kernel for one or two shapes, once (``frontend.matching.warm_up`` does it before the first frame). Compiled
+code is cached on disk by torch (``TORCHINDUCTOR_CACHE_DIR``, default ``/tmp/torchinductor_<user>``): the first run
+on a machine compiles for tens of seconds, later processes load the kernels in about a second plus torch.compile's
+own start-up (~5 s on this project's 2-core CPU).
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 import warnings
 from collections.abc import Callable
 
 import torch
 
-__all__ = ["projective_step", "refine_levels", "run_compiled"]
+__all__ = ["AUTO", "KERNELS_ENV", "compiler_available", "failed", "projective_step", "refine_levels", "resolve_backend",
+           "run_compiled"]
+
+AUTO = "auto"
+"""``MatchingConfig.refine_compile`` / ``match_compile`` value: the fastest kernel this machine can run."""
+KERNELS_ENV = "ONLINE3R_KERNELS"
+"""Environment variable: ``eager`` makes ``"auto"`` mean the eager kernels (no compilation) in this process tree."""
 
 _CACHE: dict[tuple[str, str], Callable | None] = {}
 
@@ -126,9 +139,35 @@ def projective_step(img: torch.Tensor, t: torch.Tensor, state: torch.Tensor, wid
                         torch.where(accept, lam * 0.1, lam * 10.0), torch.where(accept, cost_new, cost), conv, *G])
 
 
+def compiler_available() -> bool:
+    """Whether a C++ compiler for inductor's CPU kernels is on ``PATH`` (``$CXX``, ``c++``, ``g++`` or ``clang++``)."""
+    names = [os.environ.get("CXX", ""), "c++", "g++", "clang++"]
+    return any(n and shutil.which(n) for n in names)
+
+
+def resolve_backend(name: str | None, device: torch.device | str) -> str | None:
+    """The torch.compile backend a ``MatchingConfig`` kernel field asks for on ``device``: ``None`` (the eager
+    kernel) or a backend name. ``"auto"`` is ``"inductor"`` for CPU tensors when :func:`compiler_available` and the
+    environment does not set ``ONLINE3R_KERNELS=eager``; else ``None`` (also on CUDA, where the kernels are untuned:
+    the eager ones are used there). Any other value is returned as it is."""
+    if name != AUTO:
+        return name
+    if os.environ.get(KERNELS_ENV, "").strip().lower() == "eager":
+        return None
+    if torch.device(device).type != "cpu" or not compiler_available():
+        return None
+    return "inductor"
+
+
+def failed(fn: Callable, backend: str) -> bool:
+    """Whether compiling ``fn`` with ``backend`` failed in this process (its calls then run the eager kernel)."""
+    key = (fn.__name__, backend)
+    return key in _CACHE and _CACHE[key] is None
+
+
 def run_compiled(fn: Callable, backend: str, *args, **kwargs):
-    """Run ``torch.compile(fn, backend=backend)`` (built once per process and backend; the first shape is compiled
-    static, a second one triggers one dynamic-shape recompilation: static kernels are ~2x faster here).
+    """Run ``torch.compile(fn, backend=backend, dynamic=False)`` (built once per process and backend; one static
+    kernel per input shape: static kernels are ~2x faster than dynamic-shape ones here).
 
     On any failure to build or compile (unknown backend, no C++ compiler, ...) warn once, remember it and return
     None: the caller then runs its eager kernel.
@@ -138,7 +177,7 @@ def run_compiled(fn: Callable, backend: str, *args, **kwargs):
         return None
     try:
         if key not in _CACHE:
-            _CACHE[key] = torch.compile(fn, backend=backend)
+            _CACHE[key] = torch.compile(fn, backend=backend, dynamic=False)
         return _CACHE[key](*args, **kwargs)
     except Exception as exc:  # noqa: BLE001 - any compiler/toolchain failure means: use the eager kernel
         _CACHE[key] = None

@@ -40,18 +40,20 @@ class MatchingConfig:
     refine_chunk: int = 32768
     """Pixels per refinement chunk (bounds memory: chunk x (candidates + descriptor) floats on the default path,
     chunk x candidates x descriptor floats with refine_compile)."""
-    refine_compile: str | None = None
-    """torch.compile backend (e.g. "inductor", needs a C++ compiler) that fuses each refinement level into one
-    gather-dot-argmax loop (3-4x faster than eager on this project's CPU, bench/frontend.py; compiled on the first
-    call of a process, ~5-20 s); None = the eager kernel. Matches can differ from the eager ones where two candidate
-    scores tie up to float round-off (0.03% of the bench pair's pixels at 512x384)."""
+    refine_compile: str | None = "auto"
+    """torch.compile backend that fuses each refinement level into one gather-dot-argmax loop (2.7x faster than the
+    eager kernel on this project's CPU, bench/frontend.py): "auto" (default) = "inductor" on the CPU when a C++
+    compiler is on PATH (compiled before the first frame, cached on disk by torch; ONLINE3R_KERNELS=eager turns it
+    off), else the eager kernel; "inductor" or another backend name to insist; None = the eager kernel. Matches can
+    differ from the eager ones where two candidate scores tie up to float round-off (0.02% of the bench pair's pixels
+    at 512x384)."""
     refine_precision: RefinePrecision = "full"
     """Storage precision of the descriptors in the refinement: "full" (their own), "float16" (as MASt3R-SLAM's CUDA
     kernel) or "bfloat16"; products and sums stay float32. Changes which candidate wins near-ties."""
-    match_compile: str | None = None
-    """torch.compile backend (e.g. "inductor") that fuses each LM iteration of the projective matcher into one loop
-    over the pixels (1.5-2x faster than eager for the whole matching stage here); None = the eager kernel. Results
-    agree with it to float round-off."""
+    match_compile: str | None = "auto"
+    """torch.compile backend that fuses each LM iteration of the projective matcher into one loop over the pixels
+    (1.2-2.8x faster than eager for the whole matching stage here); "auto" / backend name / None as for
+    refine_compile. Results agree with the eager kernel to float round-off."""
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:

@@ -19,12 +19,13 @@ reduction per candidate). Opt-in ``MatchingConfig`` fields trade that for speed:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
-from frontend.compiled import projective_step, refine_levels, run_compiled
+from frontend.compiled import failed, projective_step, refine_levels, resolve_backend, run_compiled
 from frontend.config import MatchingConfig
 from frontend.errors import FrontendError
 from frontend.kernels import select
@@ -37,6 +38,7 @@ __all__ = [
     "projective_match",
     "ray_image",
     "refine_matches",
+    "warm_up",
 ]
 
 _PRECISION: dict[str, torch.dtype | None] = {"full": None, "float16": torch.float16, "bfloat16": torch.bfloat16}
@@ -111,6 +113,7 @@ def projective_match(rays9: torch.Tensor, targets: torch.Tensor, uv_init: torch.
     """
     B, H, W, _ = rays9.shape
     N = targets.shape[1]
+    compile_backend = resolve_backend(compile_backend, rays9.device)
     if compile_backend is not None:
         out = _projective_compiled(rays9, targets, uv_init, max_iter=max_iter, lambda_init=lambda_init,
                                    convergence_thresh=convergence_thresh, backend=compile_backend)
@@ -268,6 +271,7 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     """
     if radius == 0:
         return idx.clone()
+    compile_backend = resolve_backend(compile_backend, D11.device)
     B, H, W, Fd = D11.shape
     N = D21.shape[1]
     dt = D11.dtype if D11.dtype in (torch.float32, torch.float64) else torch.float32
@@ -323,22 +327,26 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
 
 def _refine_compiled(table: torch.Tensor, D21: torch.Tensor, pos_all: torch.Tensor, offsets: list[int],
                      dilation_max: int, chunk: int, backend: str, dt: torch.dtype) -> torch.Tensor | None:
-    """Padded refined positions ``[B, N]`` through the compiled :func:`frontend.compiled.refine_levels`."""
+    """Padded refined positions ``[B, N]`` through the compiled :func:`frontend.compiled.refine_levels`, one image
+    at a time in chunks of ``min(chunk, N)`` pixels (so a batch of any size reuses the kernels of one image: at most
+    two chunk shapes per image size, each compiled once)."""
     B, N, Fd = D21.shape
-    q_all = D21.reshape(B * N, Fd).contiguous()
-    pos_flat = pos_all.reshape(B * N)
     offs = torch.tensor(offsets, dtype=torch.long, device=pos_all.device)
     dil = tuple(range(dilation_max, 0, -1))
-    res = torch.empty_like(pos_flat)
-    for start in range(0, B * N, chunk):
-        sl = slice(start, min(B * N, start + chunk))
-        best = torch.full((sl.stop - sl.start,), _HALF_MIN, dtype=torch.float32 if dt != torch.float64 else dt,
-                          device=pos_all.device)
-        r = run_compiled(refine_levels, backend, table, q_all[sl], pos_flat[sl].contiguous(), offs, best, dil)
-        if r is None:
-            return None
-        res[sl] = r
-    return res.reshape(B, N)
+    res = torch.empty_like(pos_all)
+    acc = torch.float32 if dt != torch.float64 else dt
+    P = table.shape[0] // B  # padded pixels per image
+    for b in range(B):
+        tb = table[b * P:(b + 1) * P]
+        for start in range(0, N, chunk):
+            sl = slice(start, min(N, start + chunk))
+            best = torch.full((sl.stop - sl.start,), _HALF_MIN, dtype=acc, device=pos_all.device)
+            r = run_compiled(refine_levels, backend, tb, D21[b, sl].contiguous(),
+                             (pos_all[b, sl] - b * P).contiguous(), offs, best, dil)
+            if r is None:
+                return None
+            res[b, sl] = r + b * P
+    return res
 
 
 def _refine_matches_reference(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, radius: int = 3,
@@ -432,3 +440,32 @@ def match_quality(Q11: torch.Tensor, Q21: torch.Tensor, idx: torch.Tensor) -> to
     q11 = Q11.reshape(B, -1)
     q21 = Q21.reshape(B, -1)
     return torch.sqrt(torch.gather(q11, 1, idx) * q21)
+
+
+def warm_up(config: MatchingConfig, *, height: int, width: int, desc_dim: int | None,
+            device: torch.device | str = "cpu") -> dict[str, object]:
+    """Compile the kernels ``config`` resolves to for ``width x height`` images (descriptors of ``desc_dim``
+    floats, None = no refinement) by matching one synthetic pair, so that no frame waits for the compiler.
+
+    Returns ``{"refine": backend or None, "match": backend or None, "seconds": float}``: the kernels that run
+    (None = eager: asked for, or a compilation that failed and fell back, with :func:`match`'s warning) and the
+    time it took (0 s and nothing run when both are eager).
+    """
+    cfg = config.resolved()
+    dev = torch.device(device)
+    kernels = {"refine": resolve_backend(cfg.refine_compile, dev) if desc_dim and cfg.radius else None,
+               "match": resolve_backend(cfg.match_compile, dev)}
+    if not any(kernels.values()):
+        return {**kernels, "seconds": 0.0}
+    t0 = time.perf_counter()
+    g = torch.Generator().manual_seed(0)
+    X11 = torch.rand((1, height, width, 3), generator=g) + torch.tensor([-0.5, -0.5, 1.0])
+    X21 = X11 + 0.01 * torch.randn(X11.shape, generator=g)
+    D = None
+    if desc_dim:
+        D = F.normalize(torch.randn((2, height, width, desc_dim), generator=g), dim=-1).to(dev)
+    match(X11.to(dev), X21.to(dev), None if D is None else D[:1], None if D is None else D[1:], config=cfg)
+    for name, fn in (("refine", refine_levels), ("match", projective_step)):
+        if kernels[name] is not None and failed(fn, kernels[name]):
+            kernels[name] = None  # it did not compile: the eager kernel runs (match() warned)
+    return {**kernels, "seconds": time.perf_counter() - t0}

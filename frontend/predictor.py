@@ -119,9 +119,14 @@ class OraclePredictor:
     and get ``C = 1`` and ``Q = 0`` (MASt3R predicts every pixel, with low confidence where it is unsure).
     """
 
+    _VIEW_CACHE = 4
+    """Views whose noise-free quantities (filled depth, descriptors) are kept: a tracker pairs every frame with the
+    same keyframe, so its half of each pair is computed once (at 512x384 a view's entry is 21 MB)."""
+
     def __init__(self, intrinsics: Intrinsics, *, config: OracleConfig | None = None) -> None:
         self.K = intrinsics
         self.config = config or OracleConfig()
+        self._views: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
     def _gen(self, *ids: int) -> torch.Generator:
         key = ",".join(str(i) for i in (self.config.seed, *ids)).encode()
@@ -138,31 +143,46 @@ class OraclePredictor:
         return depth.float(), view.T_WC_gt.to(torch.float64)
 
     def _own_points(self, view: ViewLike, pair_key: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor,
-                                                                              torch.Tensor, torch.Tensor]:
-        """Noisy camera-frame points [HW, 3] (float64), C, Q, and the exact world points (for descriptors)."""
+                                                                              torch.Tensor]:
+        """Noisy camera-frame points [HW, 3] (float64), C and Q."""
         cfg = self.config
         depth, T = self._inputs(view)
+        d, has, fill, _ = self._view(view, depth, T)
         g = self._gen(view.frame_id, *pair_key)
+        noisy = d * (1.0 + cfg.depth_noise * torch.randn(d.shape, generator=g, dtype=torch.float64))
+        if cfg.dropout > 0 or cfg.point_noise > 0:  # else the draws below change nothing (none come after them)
+            drop = torch.rand(d.shape, generator=g, dtype=torch.float64) < cfg.dropout
+            garbage = fill * torch.exp(0.5 * torch.randn(d.shape, generator=g, dtype=torch.float64))
+            noisy = torch.where(drop, garbage, noisy)
+            good = has & ~drop
+        else:
+            good = has
+        X = backproject_depth(noisy.clamp_min(1e-3).reshape(depth.shape), self.K)
+        if cfg.point_noise > 0:
+            X = X + cfg.point_noise * torch.randn(X.shape, generator=g, dtype=torch.float64)
+        C = torch.where(good, torch.full_like(d, cfg.conf), torch.ones_like(d)).float()
+        Q = torch.where(good, torch.full_like(d, cfg.desc_conf), torch.zeros_like(d)).float()
+        return X, C, Q
+
+    def _view(self, view: ViewLike, depth: torch.Tensor, T: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The view's noise-free part, cached: depth with holes filled by the median ``[HW]`` (float64), the hole
+        mask, the fill value and the descriptors ``[HW, F]`` of its exact world points."""
+        key = (view.frame_id, view.depth.data_ptr() if view.depth is not None else 0)
+        hit = self._views.get(key)
+        if hit is not None:
+            return hit
         d = depth.reshape(-1).double()
         has = d > 0
         fill = d[has].median() if bool(has.any()) else torch.tensor(1.0, dtype=torch.float64)
         d = torch.where(has, d, fill)
         world = sim3.act(T, backproject_depth(d.reshape(depth.shape), self.K))
-        noisy = d * (1.0 + cfg.depth_noise * torch.randn(d.shape, generator=g, dtype=torch.float64))
-        drop = torch.rand(d.shape, generator=g, dtype=torch.float64) < cfg.dropout
-        garbage = fill * torch.exp(0.5 * torch.randn(d.shape, generator=g, dtype=torch.float64))
-        noisy = torch.where(drop, garbage, noisy).clamp_min(1e-3)
-        X = backproject_depth(noisy.reshape(depth.shape), self.K)
-        if cfg.point_noise > 0:
-            X = X + cfg.point_noise * torch.randn(X.shape, generator=g, dtype=torch.float64)
-        good = has & ~drop
-        C = torch.where(good, torch.full_like(d, cfg.conf), torch.ones_like(d)).float()
-        Q = torch.where(good, torch.full_like(d, cfg.desc_conf), torch.zeros_like(d)).float()
-        return X, C, Q, world
-
-    def _descriptors(self, world: torch.Tensor) -> torch.Tensor:
-        return fourier_descriptors(world, dim=self.config.desc_dim, wavelength=self.config.desc_wavelength,
+        desc = fourier_descriptors(world, dim=self.config.desc_dim, wavelength=self.config.desc_wavelength,
                                    seed=self.config.seed).float()
+        if len(self._views) >= self._VIEW_CACHE:
+            self._views.pop(next(iter(self._views)))
+        self._views[key] = (d, has, fill, desc)
+        return self._views[key]
 
     def _scale(self, *ids: int) -> float:
         if self.config.scale_error == 0:
@@ -172,16 +192,20 @@ class OraclePredictor:
 
     def mono(self, view: ViewLike) -> Prediction:
         """View's own points in its own frame (depth-based, noisy)."""
-        X, C, Q, world = self._own_points(view, (-2,))
+        X, C, Q = self._own_points(view, (-2,))
         s = self._scale(view.frame_id)
-        return Prediction(X=(s * X).float(), C=C, D=self._descriptors(world), Q=Q)
+        return Prediction(X=(s * X).float(), C=C, D=self._desc(view), Q=Q)
+
+    def _desc(self, view: ViewLike) -> torch.Tensor:
+        depth, T = self._inputs(view)
+        return self._view(view, depth, T)[3]
 
     def pair(self, view1: ViewLike, view2: ViewLike) -> tuple[Prediction, Prediction]:
         """``(view 1 in frame 1, view 2 in frame 1)`` using the true relative pose (plus the configured error)."""
         cfg = self.config
         key = (view1.frame_id, view2.frame_id)
-        X1, C1, Q1, w1 = self._own_points(view1, key)
-        X2, C2, Q2, w2 = self._own_points(view2, key)
+        X1, C1, Q1 = self._own_points(view1, key)
+        X2, C2, Q2 = self._own_points(view2, key)
         _, T1 = self._inputs(view1)
         _, T2 = self._inputs(view2)
         T12 = sim3.relative(T1, T2)
@@ -193,5 +217,5 @@ class OraclePredictor:
             T12 = sim3.retract(T12, xi)
         X21 = sim3.act(T12, X2)
         s = self._scale(*key)
-        return (Prediction(X=(s * X1).float(), C=C1, D=self._descriptors(w1), Q=Q1),
-                Prediction(X=(s * X21).float(), C=C2, D=self._descriptors(w2), Q=Q2))
+        return (Prediction(X=(s * X1).float(), C=C1, D=self._desc(view1), Q=Q1),
+                Prediction(X=(s * X21).float(), C=C2, D=self._desc(view2), Q=Q2))

@@ -22,6 +22,7 @@ import torch
 
 from frontend.config import FrontendConfig
 from frontend.keyframes import Frame, Keyframe
+from frontend.matching import warm_up
 from frontend.network import load_network, make_predictor
 from geometry import sim3
 from geometry.camera import Intrinsics
@@ -133,7 +134,8 @@ class TrackResult:
     match_fraction: float = 0.0
     """Fraction of valid matches."""
     timings: dict[str, float] = field(default_factory=dict)
-    """Seconds per stage."""
+    """Seconds per stage; the first frame may add ``setup`` (building the predictor and compiling the matching
+    kernels), which the node reports apart (``setup_seconds``), not as a stage."""
 
 
 class FrameTracker(Protocol):
@@ -200,6 +202,8 @@ class TrackerNode:
         self.n_lost = 0
         self.n_relocalised = 0
         self.stage_s: dict[str, float] = {}
+        self.setup_s = 0.0
+        """Seconds the tracker spent on its set-up on the first frame (``TrackResult.timings['setup']``)."""
         self.end: EndOfStream | None = None
         self.paused = False
 
@@ -228,7 +232,9 @@ class TrackerNode:
             if self.prompt_state is not None:
                 self.prompt_state.end_frame()
         timings = dict(res.timings)
-        timings.setdefault("tracker_total", time.perf_counter() - t0)
+        setup = timings.pop("setup", 0.0)  # the first frame's predictor build and kernel warm-up: not a stage
+        self.setup_s += setup
+        timings.setdefault("tracker_total", time.perf_counter() - t0 - setup)
         for k, v in timings.items():
             self.stage_s[k] = self.stage_s.get(k, 0.0) + float(v)
         kf_id, T_kf_cam = res.kf_id, np.asarray(res.T_kf_cam, np.float64)
@@ -356,7 +362,11 @@ class TrackerNode:
                              "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
                              "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
                              "prompts_refused": self.prompts_refused, "keyframes_shared": self.n_shared,
-                             "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()}}
+                             "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()},
+                             "setup_seconds": round(self.setup_s, 3)}
+        kernels = getattr(self.tracker, "kernels", None)
+        if kernels is not None:
+            s["kernels"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in kernels.items()}
         if self.end is not None:
             s.update(input_frames=self.end.n_frames, dropped=self.end.n_dropped, input_error=self.end.error)
         return s
@@ -479,6 +489,8 @@ class FrontendFrameTracker:
         self.tracker: Any = None
         self.predictor: _TimedPredictor | None = None
         self.H = self.W = 0
+        self.kernels: dict[str, Any] | None = None
+        """The matching kernels in use (``frontend.matching.warm_up``'s report), once the first frame came."""
 
     def _build(self, frame: FrameMsg) -> None:
         from frontend.tracker import Tracker  # lazy: frontend/tracker.py may be absent (build_frame_tracker says so)
@@ -502,10 +514,27 @@ class FrontendFrameTracker:
         if net is not None:  # the refinement the network was trained for, where the run sets none
             fcfg = replace(fcfg, matching=fcfg.matching.resolved(net.config))
         self.tracker = Tracker(self.predictor, config=fcfg, intrinsics=K)
+        self._warm_up(inner, h, w)
+
+    def _warm_up(self, inner: Any, h: int, w: int) -> None:
+        """Compile the matching kernels for this image size before the first frame is tracked
+        (``frontend.matching.warm_up``; nothing to do on the eager kernels)."""
+        net = getattr(inner, "net", None)
+        sizes = getattr(net, "config", None) or getattr(inner, "config", None)  # network or oracle config
+        desc_dim = getattr(sizes, "desc_dim", None)
+        device = getattr(net, "device", "cpu") if net is not None else "cpu"
+        self.kernels = warm_up(self.tracker.config.matching, height=h, width=w, desc_dim=desc_dim, device=device)
+        if self.kernels["seconds"] > 0:
+            log.info("tracker: matching kernels %s (refinement) / %s (projective) compiled for %dx%d in %.1f s",
+                     self.kernels["refine"] or "eager", self.kernels["match"] or "eager", w, h,
+                     self.kernels["seconds"])
 
     def process(self, frame: FrameMsg) -> TrackResult:
+        setup = 0.0
         if self.tracker is None:
+            t_setup = time.perf_counter()
             self._build(frame)
+            setup = time.perf_counter() - t_setup
         assert self.predictor is not None
         net0 = self.predictor.seconds
         t0 = time.perf_counter()
@@ -533,7 +562,8 @@ class FrontendFrameTracker:
                                   conf=kf.average_conf().reshape(self.H, self.W).float().numpy(), n_fused=kf.N)
         return TrackResult(state=state, T_world_cam=res.T_WC.numpy(), kf_id=res.kf_index,
                            T_kf_cam=T_kf.numpy(), new_keyframe=new, fused=fused,
-                           match_fraction=float(res.match_frac), timings={"network": net, "track": dt - net})
+                           match_fraction=float(res.match_frac),
+                           timings={"network": net, "track": dt - net, **({"setup": setup} if setup else {})})
 
     def set_keyframe_poses(self, kf_ids: np.ndarray, poses: np.ndarray) -> None:
         if self.tracker is None:

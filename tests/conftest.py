@@ -14,6 +14,12 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+# The matcher's default kernels ("auto") are compiled with inductor where a C++ compiler is found: about 5 s of
+# torch.compile start-up in every process that tracks, which hundreds of short test runs cannot afford. The suite
+# runs the eager kernels unless a test asks for a compiled one by name (tests/frontend/test_compiled.py, the app
+# run of tests/app/test_config_leaves.py); "auto" itself is tested with this variable unset (monkeypatch).
+os.environ.setdefault("ONLINE3R_KERNELS", "eager")
+
 
 def _shared_dir() -> Path:
     env = os.environ.get("ONLINE3R_SHARED")

@@ -81,7 +81,8 @@ def make_node(spec) -> Any:
     elif spec.role == "backend":
         node = EchoBackend()
         node.info = {"config": report(cfg, "model", "runtime",
-                                      backend=cfg.backend.for_device(resolve_device(cfg.model.device)))}
+                                      backend=cfg.backend.for_device(resolve_device(cfg.model.device)),
+                                      matching=cfg.frontend.matching)}
     elif spec.role == "tuner":
         node = CountingTuner()
         node.info = {"config": report(cfg, "model", "runtime", "tuning")}

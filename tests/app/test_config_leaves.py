@@ -211,6 +211,8 @@ def test_every_leaf_reaches_its_worker(tmp_path, demo_seq, single, capfd):
         assert info[role]["log_level"] == "DEBUG"
     assert info["tracker"]["config"]["frontend"]["use_calib"] is True  # calibrated
     assert info["backend"]["config"]["backend"]["solver"]["use_calib"] is True
+    # the backend matches its edges with the run's matcher settings (frontend.matching), as the tracker does
+    assert info["backend"]["config"]["matching"] == info["tracker"]["config"]["frontend"]["matching"]
     assert info["tracker"]["threads"] == 1
     if not single:
         assert info["backend"]["threads"] == 2

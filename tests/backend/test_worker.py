@@ -9,6 +9,7 @@ import torch
 
 from backend.config import BackendConfig
 from backend.worker import BackendNode, make_node
+from frontend.config import FrontendConfig, MatchingConfig
 from frontend.keyframes import KeyframeStore
 from frontend.predictor import OracleConfig, OraclePredictor
 from frontend.synthetic import default_intrinsics
@@ -105,9 +106,11 @@ def test_node_without_predictor_keeps_tracked_poses():
 
     spec = WorkerSpec(role="backend", run_id="t", endpoints=Endpoints("inproc://a", "inproc://b", "inproc://c"),
                       config=SimpleNamespace(model=ModelConfig(predictor="oracle", device="cpu"),
-                                             backend=BackendConfig()))
+                                             backend=BackendConfig(),
+                                             frontend=FrontendConfig(matching=MatchingConfig(radius=1))))
     node = make_node(spec)
     assert node.info["config"]["backend"]["solver"]["max_pixels_per_edge"] == 1024  # the CPU cap
+    assert node.matching.radius == 1 and node.info["config"]["matching"]["radius"] == 1  # the run's matcher
     rgb = np.zeros((32, 48, 3), np.uint8)
     msg = KeyframeAdded(kf_id=0, frame_index=0, timestamp=0.0, T_world_cam=np.array([0, 0, 0, 0, 0, 0, 1, 1.0]),
                         rgb=rgb, pointmap=np.ones((32, 48, 3), np.float32), conf=np.ones((32, 48), np.float32),

@@ -111,3 +111,88 @@ def test_inductor_refinement_equals_eager():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would hide a broken kernel
         out = refine_matches(D11, D21, idx, compile_backend="inductor")
     assert torch.equal(out, ref)
+
+
+def test_auto_is_inductor_on_a_cpu_with_a_compiler(monkeypatch):
+    monkeypatch.delenv(fc.KERNELS_ENV, raising=False)
+    monkeypatch.setattr(fc, "compiler_available", lambda: True)
+    assert fc.resolve_backend("auto", "cpu") == "inductor"
+    assert fc.resolve_backend("auto", torch.device("cpu")) == "inductor"
+    assert fc.resolve_backend("auto", "cuda:0") is None  # the kernels are CPU-tuned: eager on a GPU
+    for name in (None, "eager", "inductor"):  # anything else is taken as it is
+        assert fc.resolve_backend(name, "cpu") == name
+    monkeypatch.setattr(fc, "compiler_available", lambda: False)
+    assert fc.resolve_backend("auto", "cpu") is None  # no compiler: the eager kernel, no warning
+    monkeypatch.setattr(fc, "compiler_available", lambda: True)
+    monkeypatch.setenv(fc.KERNELS_ENV, "Eager")
+    assert fc.resolve_backend("auto", "cpu") is None  # ONLINE3R_KERNELS=eager: no compilation
+    assert fc.resolve_backend("inductor", "cpu") == "inductor"  # ... unless a backend is named
+
+
+def test_compiler_available_looks_on_path(monkeypatch, tmp_path):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("CXX", raising=False)
+    assert not fc.compiler_available()
+    cxx = tmp_path / "g++"
+    cxx.write_text("#!/bin/sh\n")
+    cxx.chmod(0o755)
+    assert fc.compiler_available()
+
+
+def test_auto_without_a_compiler_matches_as_eager(monkeypatch):
+    monkeypatch.delenv(fc.KERNELS_ENV, raising=False)
+    monkeypatch.setattr(fc, "compiler_available", lambda: False)
+    X11, X21, D11, D21 = _two_views(40, 30)
+    D21 = D21.reshape(1, 30, 40, -1)
+    ref = match(X11, X21, D11, D21, config=MatchingConfig(refine_compile=None, match_compile=None))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no compile attempt, no fallback warning
+        out = match(X11, X21, D11, D21, config=MatchingConfig())
+    assert torch.equal(out.idx, ref.idx) and torch.equal(out.valid, ref.valid)
+
+
+def test_batched_refinement_reuses_the_one_image_kernel(monkeypatch):
+    """The compiled refinement runs image by image on per-image tables: a batch of three images calls the kernel
+    with the shapes of a single image (no recompilation per batch size) and equals the eager result."""
+    shapes = []
+    real = fc.run_compiled
+
+    def spy(fn, backend, *args, **kwargs):
+        shapes.append(tuple(tuple(a.shape) for a in args if isinstance(a, torch.Tensor)))
+        return real(fn, backend, *args, **kwargs)
+
+    monkeypatch.setattr("frontend.matching.run_compiled", spy)
+    D11, D21, idx = _random_desc(3, 9, 10)
+    ref = refine_matches(D11, D21, idx)
+    out = refine_matches(D11, D21, idx, compile_backend="eager")
+    assert torch.equal(out, ref)
+    one = refine_matches(D11[:1], D21[:1], idx[:1], compile_backend="eager")
+    assert torch.equal(one, ref[:1])
+    assert len(set(shapes)) == 1 and len(shapes) == 4  # 3 images + 1, each one chunk of the same shapes
+
+
+def test_warm_up_reports_the_kernels_and_compiles_nothing_when_eager(monkeypatch):
+    from frontend.matching import warm_up
+
+    calls = []
+    monkeypatch.setattr("frontend.matching.run_compiled", lambda fn, *a, **k: calls.append(fn.__name__))
+    eager = warm_up(MatchingConfig(refine_compile=None, match_compile=None), height=12, width=16, desc_dim=8)
+    assert eager == {"refine": None, "match": None, "seconds": 0.0} and not calls
+    monkeypatch.setattr(fc, "compiler_available", lambda: True)
+    monkeypatch.delenv(fc.KERNELS_ENV, raising=False)
+    r = warm_up(MatchingConfig(), height=12, width=16, desc_dim=8)  # the spy returns None: eager fallback
+    assert (r["refine"], r["match"]) == ("inductor", "inductor") and r["seconds"] > 0
+    assert set(calls) == {"refine_levels", "projective_step"}
+    calls.clear()
+    r = warm_up(MatchingConfig(), height=12, width=16, desc_dim=None)  # no descriptors: no refinement
+    assert r["refine"] is None and set(calls) == {"projective_step"}
+
+
+def test_warm_up_reports_a_failed_compilation_as_eager(monkeypatch):
+    from frontend.matching import warm_up
+
+    monkeypatch.setattr(fc, "_CACHE", {})
+    with pytest.warns(RuntimeWarning, match="no_such_backend"):
+        r = warm_up(MatchingConfig(refine_compile="no_such_backend", match_compile=None), height=12, width=16,
+                    desc_dim=8)
+    assert r["refine"] is None and r["match"] is None

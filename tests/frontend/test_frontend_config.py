@@ -22,8 +22,10 @@ def test_defaults_match_mast3r_slam():
     assert (t.pixel_border, t.depth_eps, t.filtering_mode, t.filtering_score) == \
         (-10.0, 1e-6, "weighted_pointmap", "median")
     assert FrontendConfig().use_calib is False
-    # the speed options are off by default: the default path is MASt3R-SLAM's exact search on every pixel
-    assert (m.refine_compile, m.match_compile, m.refine_precision, t.subsample) == (None, None, "full", 1)
+    # the default path is MASt3R-SLAM's search on every pixel, on the fastest kernels this machine has ("auto":
+    # compiled where a C++ compiler is found, the same search up to float round-off); options that change the
+    # search are off
+    assert (m.refine_compile, m.match_compile, m.refine_precision, t.subsample) == ("auto", "auto", "full", 1)
 
 
 def test_every_field_has_a_docstring():

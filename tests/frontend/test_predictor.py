@@ -87,3 +87,25 @@ def test_missing_inputs_raise():
         OraclePredictor(K).mono(g)
     with pytest.raises(FrontendError, match="dropout"):
         OracleConfig(dropout=1.0)
+
+
+def test_cached_views_give_the_predictions_of_a_fresh_oracle(monkeypatch):
+    """A tracker pairs every frame with one keyframe: the keyframe's noise-free part (filled depth, descriptors) is
+    computed once, and the predictions are those of an oracle that computes everything afresh."""
+    import frontend.predictor as fp
+
+    calls = []
+    real = fp.fourier_descriptors
+    monkeypatch.setattr(fp, "fourier_descriptors", lambda *a, **k: calls.append(1) or real(*a, **k))
+    F3 = _frame(2, [0.2, -0.1, 0.0, 0.0, 0.08, 0.0, 0])
+    for cfg in (OracleConfig(), OracleConfig(dropout=0.2, point_noise=0.01, depth_noise=0.02, seed=5)):
+        calls.clear()
+        cached = OraclePredictor(K, config=cfg)
+        got = [cached.pair(F2, F1), cached.pair(F3, F1), cached.mono(F3), cached.pair(F3, F1)]
+        assert len(calls) == 3  # F1, F2, F3 once each
+        for g, (a, b) in zip(got, [(F2, F1), (F3, F1), (F3, None), (F3, F1)], strict=True):
+            fresh = OraclePredictor(K, config=cfg)
+            exp = fresh.pair(a, b) if b is not None else (fresh.mono(a),)
+            for p, q in zip(g if isinstance(g, tuple) else (g,), exp, strict=True):
+                for name in ("X", "C", "D", "Q"):
+                    assert torch.equal(getattr(p, name), getattr(q, name)), name
