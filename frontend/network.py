@@ -24,7 +24,7 @@ import model
 from frontend.errors import FrontendError
 from frontend.predictor import OraclePredictor, Prediction, ViewLike
 from model.prompt_io import load_prompt
-from model.run_config import ModelConfig, resolve_device
+from model.run_config import AUTOCAST, ModelConfig, resolve_device
 
 __all__ = ["NetworkPredictor", "load_network", "make_predictor", "view_to_prediction"]
 
@@ -108,10 +108,11 @@ class NetworkPredictor:
 
 
 def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, torch.Tensor, int]:
-    """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode) and its initial
-    prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved version), else
-    the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's ``tuning.n_tokens``, so that
-    the tracker and the tuner start from the same prompt; None = the network's own count). Raises
+    """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode, its ``autocast``
+    set) and its initial prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved
+    version), else the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's
+    ``tuning.n_tokens``, so that the tracker and the tuner start from the same prompt; None = the network's own
+    count). Raises
     ``model.errors.CheckpointError`` / ``model.errors.PromptError`` (``ValueError``s) for a bad checkpoint or prompt
     file."""
     if not m.checkpoint:
@@ -119,6 +120,7 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
                             "or run with --predictor oracle")
     net = model.load_checkpoint(m.checkpoint, device=resolve_device(m.device), dtype=torch.float32)
     net.eval()
+    net.set_autocast(AUTOCAST[m.autocast])
     zero = net.new_prompt(n_tokens)
     if m.prompt:
         pv = load_prompt(m.prompt, like=zero)

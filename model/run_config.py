@@ -8,6 +8,8 @@ from typing import Literal
 import torch
 
 PREDICTORS = ("network", "oracle")
+AUTOCAST: dict[str, torch.dtype | None] = {"none": None, "bfloat16": torch.bfloat16, "float16": torch.float16}
+"""``ModelConfig.autocast`` -> the dtype of ``model.MASt3R.set_autocast``."""
 
 
 @dataclass
@@ -26,10 +28,16 @@ class ModelConfig:
     """Network input size: 512 (long side), 224 (square crop), 0 (the source's own size cropped to multiples of 16;
     for small inputs) or None = automatic (0 for ``--demo``, whose network was trained at the demo's size, else
     512)."""
+    autocast: Literal["none", "bfloat16", "float16"] = "none"
+    """Run the network's encoder and decoders (not its heads, nor a prompt being tuned) under ``torch.autocast`` in
+    this dtype: a speed option that changes the predictions (bf16 on a CPU with AVX-512 BF16: a demo pair 0.91x the
+    time, pointmaps within 0.3 %; README, Speed). ``none`` = float32 throughout."""
 
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:
             raise ValueError(f"must be one of {', '.join(PREDICTORS)} (--predictor), got {self.predictor!r}")
+        if self.autocast not in AUTOCAST:
+            raise ValueError(f"autocast must be one of {', '.join(AUTOCAST)}, got {self.autocast!r}")
         if self.image_size not in (None, 0, 224, 512):
             raise ValueError(f"image_size must be 224 or 512 (or 0 = native size), got {self.image_size}")
 

@@ -89,3 +89,19 @@ def test_predictions_go_to_the_output_device(net):
     assert all(t.device == next(net.parameters()).device for p in here for t in (p.X, p.C, p.D, p.Q))
     assert [tuple(t.shape) for p in moved for t in (p.X, p.C, p.D, p.Q)] == \
         [tuple(t.shape) for p in here for t in (p.X, p.C, p.D, p.Q)]
+
+
+def test_load_network_applies_the_model_sections_autocast(shared_dir):
+    from frontend.network import load_network
+    from model.run_config import ModelConfig
+
+    ckpt = str(shared_dir / "fixtures" / "mast3r_tiny" / "checkpoint.pth")
+    plain, _, _ = load_network(ModelConfig(checkpoint=ckpt, device="cpu"))
+    half, _, _ = load_network(ModelConfig(checkpoint=ckpt, device="cpu", autocast="bfloat16"))
+    assert plain.autocast_dtype is None and half.autocast_dtype is torch.bfloat16
+    a = NetworkPredictor(plain).pair(_frame(0, 1), _frame(1, 2))[1].X
+    b = NetworkPredictor(half).pair(_frame(0, 1), _frame(1, 2))[1].X
+    assert b.dtype == torch.float32 and not torch.equal(a, b)  # a speed option that changes the predictions
+    assert (a - b).abs().max() < 0.1 * a.abs().max()
+    with pytest.raises(ValueError, match="autocast"):
+        ModelConfig(autocast="float8")  # type: ignore[arg-type]
