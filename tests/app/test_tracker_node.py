@@ -241,3 +241,30 @@ def test_the_frontend_reads_a_shared_keyframe_from_the_buffer(tmp_path):
     assert kf.img is None and kf.N == 1 and torch.equal(kf.average_conf(), before)
     assert np.shares_memory(kf.X.numpy(), buf.view(0, "pointmap")) and torch.equal(kf.rgb, rgb)
     buf.close()
+
+
+def test_the_frontend_compiles_its_kernels_before_the_first_frame_and_reports_them(tmp_path):
+    """The matcher's kernels are compiled when the tracker builds on the first frame (dynamo's cheap ``eager``
+    backend here); the time is reported as ``setup_seconds`` with the kernels, not as a per-frame stage."""
+    from frontend.config import FrontendConfig, MatchingConfig
+    from frontend.worker import FrontendFrameTracker
+    from model.run_config import ModelConfig
+
+    h, w = 24, 32
+    fe = FrontendConfig(matching=MatchingConfig(refine_compile="eager", match_compile="eager"))
+    node = TrackerNode(FrontendFrameTracker(model=ModelConfig(predictor="oracle"), frontend=fe),
+                       keyframe_dir=str(tmp_path))
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        f = FrameMsg(index=i, source_index=i, timestamp=0.1 * i, rgb=np.zeros((h, w, 3), np.uint8),
+                     depth=(2.0 + 0.1 * rng.random((h, w))).astype(np.float32), T_world_cam_gt=np.eye(4),
+                     intrinsics=[30.0, 30.0, w / 2 - 0.5, h / 2 - 0.5])
+        out = node.handle_frame(f)
+        assert any(isinstance(m, TrackingState) for m in out)
+    s = node.summary()
+    assert s["kernels"]["refine"] == "eager" and s["kernels"]["match"] == "eager"
+    assert s["kernels"]["seconds"] > 0 and s["setup_seconds"] >= s["kernels"]["seconds"]
+    st = s["stage_seconds"]
+    assert "setup" not in st and s["frames"] == 2
+    # the per-frame total is the frames' own work (network + track + the node's bookkeeping), not the set-up
+    assert st["tracker_total"] - st["network"] - st["track"] < 0.25 * s["setup_seconds"] + 0.05, (st, s)
