@@ -122,6 +122,13 @@ def main(argv: list[str] | None = None) -> int:
     # the network only when one is named, or the bundled one tracks (else its frames are all lost: no figure)
     use_net = args.checkpoint is not None or (DEMO_NETWORK_TRACKS and demo_checkpoint() is not None)
     predictor = args.predictor or ("network" if use_net else "oracle")
+    for case in args.cases:
+        parts = case.split("/")
+        if len(parts) not in (2, 3) or parts[0] not in ("off", "local", "global", "full") \
+                or parts[1] not in ("viewer", "noviewer") or parts[2:] not in ([], ["eager"]):
+            print(f"bench/app.py: bad case {case!r}: use TUNING/VIEWER[/eager], TUNING one of off, local, global, "
+                  "full and VIEWER viewer or noviewer (e.g. full/noviewer/eager)", file=sys.stderr)
+            return 2
     out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
     runs = []
     for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:

@@ -143,11 +143,11 @@ class OraclePredictor:
         return depth.float(), view.T_WC_gt.to(torch.float64)
 
     def _own_points(self, view: ViewLike, pair_key: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor,
-                                                                              torch.Tensor]:
-        """Noisy camera-frame points [HW, 3] (float64), C and Q."""
+                                                                              torch.Tensor, torch.Tensor]:
+        """Noisy camera-frame points [HW, 3] (float64), C, Q and the view's descriptors D."""
         cfg = self.config
         depth, T = self._inputs(view)
-        d, has, fill, _ = self._view(view, depth, T)
+        d, has, fill, desc = self._view(view, depth, T)
         g = self._gen(view.frame_id, *pair_key)
         noisy = d * (1.0 + cfg.depth_noise * torch.randn(d.shape, generator=g, dtype=torch.float64))
         if cfg.dropout > 0 or cfg.point_noise > 0:  # else the draws below change nothing (none come after them)
@@ -162,13 +162,13 @@ class OraclePredictor:
             X = X + cfg.point_noise * torch.randn(X.shape, generator=g, dtype=torch.float64)
         C = torch.where(good, torch.full_like(d, cfg.conf), torch.ones_like(d)).float()
         Q = torch.where(good, torch.full_like(d, cfg.desc_conf), torch.zeros_like(d)).float()
-        return X, C, Q
+        return X, C, Q, desc
 
     def _view(self, view: ViewLike, depth: torch.Tensor, T: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The view's noise-free part, cached: depth with holes filled by the median ``[HW]`` (float64), the hole
         mask, the fill value and the descriptors ``[HW, F]`` of its exact world points."""
-        key = (view.frame_id, view.depth.data_ptr() if view.depth is not None else 0)
+        key = (view.frame_id, view.depth.data_ptr())  # type: ignore[union-attr]  # _inputs checked it
         hit = self._views.get(key)
         if hit is not None:
             return hit
@@ -192,20 +192,16 @@ class OraclePredictor:
 
     def mono(self, view: ViewLike) -> Prediction:
         """View's own points in its own frame (depth-based, noisy)."""
-        X, C, Q = self._own_points(view, (-2,))
+        X, C, Q, D = self._own_points(view, (-2,))
         s = self._scale(view.frame_id)
-        return Prediction(X=(s * X).float(), C=C, D=self._desc(view), Q=Q)
-
-    def _desc(self, view: ViewLike) -> torch.Tensor:
-        depth, T = self._inputs(view)
-        return self._view(view, depth, T)[3]
+        return Prediction(X=(s * X).float(), C=C, D=D, Q=Q)
 
     def pair(self, view1: ViewLike, view2: ViewLike) -> tuple[Prediction, Prediction]:
         """``(view 1 in frame 1, view 2 in frame 1)`` using the true relative pose (plus the configured error)."""
         cfg = self.config
         key = (view1.frame_id, view2.frame_id)
-        X1, C1, Q1 = self._own_points(view1, key)
-        X2, C2, Q2 = self._own_points(view2, key)
+        X1, C1, Q1, D1 = self._own_points(view1, key)
+        X2, C2, Q2, D2 = self._own_points(view2, key)
         _, T1 = self._inputs(view1)
         _, T2 = self._inputs(view2)
         T12 = sim3.relative(T1, T2)
@@ -217,5 +213,5 @@ class OraclePredictor:
             T12 = sim3.retract(T12, xi)
         X21 = sim3.act(T12, X2)
         s = self._scale(*key)
-        return (Prediction(X=(s * X1).float(), C=C1, D=self._desc(view1), Q=Q1),
-                Prediction(X=(s * X21).float(), C=C2, D=self._desc(view2), Q=Q2))
+        return (Prediction(X=(s * X1).float(), C=C1, D=D1, Q=Q1),
+                Prediction(X=(s * X21).float(), C=C2, D=D2, Q=Q2))
