@@ -32,8 +32,8 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["AUTO", "KERNELS_ENV", "compiler_available", "failed", "projective_step", "refine_levels", "resolve_backend",
-           "run_compiled"]
+__all__ = ["AUTO", "KERNELS_ENV", "compiler_available", "failed", "padded_width", "projective_step", "refine_levels",
+           "resolve_backend", "run_compiled"]
 
 AUTO = "auto"
 """``MatchingConfig.refine_compile`` / ``match_compile`` value: the fastest kernel this machine can run."""
@@ -137,6 +137,18 @@ def projective_step(img: torch.Tensor, t: torch.Tensor, state: torch.Tensor, wid
     conv = torch.where(accept, cost_new < convergence_thresh, cost < convergence_thresh).to(u.dtype)
     return torch.stack([torch.where(accept, cu, u), torch.where(accept, cv, v),
                         torch.where(accept, lam * 0.1, lam * 10.0), torch.where(accept, cost_new, cost), conv, *G])
+
+
+def padded_width(n: int, dtype: torch.dtype, device: torch.device | str) -> int:
+    """Descriptor width the compiled refinement stores ``n`` channels in: ``n`` rounded up to whole 512-bit vectors
+    for float32 on a CPU whose kernels use AVX-512 (24 -> 32), else ``n``. The extra channels are zeros in both
+    descriptor sets, so every score is the same float sum (``x + 0`` is exact); the dot product then has no masked
+    tail and rows start on vector boundaries (24 channels at 512x384, one thread: the refinement alone 0.80-0.90x
+    the time, inside ``Tracker.step`` about 0.95x)."""
+    if dtype != torch.float32 or torch.device(device).type != "cpu" or torch.backends.cpu.get_cpu_capability() \
+            not in ("AVX512", "AVX512_BF16", "AMX"):
+        return n
+    return -(-n // 16) * 16
 
 
 def compiler_available() -> bool:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from frontend.compiled import failed, projective_step, refine_levels, resolve_backend, run_compiled
+from frontend.compiled import failed, padded_width, projective_step, refine_levels, resolve_backend, run_compiled
 from frontend.config import MatchingConfig
 from frontend.errors import FrontendError
 from frontend.kernels import select
@@ -262,7 +262,8 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     write the score row of a ``[K, chunk]`` buffer; one max over the K rows picks the level's winner. Memory:
     ``chunk x (K + F)`` floats plus the padded table. ``compile_backend`` (e.g. ``"inductor"``) instead runs all
     levels of a chunk as one ``torch.compile``-fused gather-dot-argmax loop (:func:`frontend.compiled.refine_levels`;
-    ``chunk x K`` floats; the eager path if compilation fails). Both equal :func:`_refine_matches_reference` except
+    ``chunk x K`` floats; table rows padded with zero channels to whole vectors, :func:`frontend.compiled.padded_width`;
+    the eager path if compilation fails). Both equal :func:`_refine_matches_reference` except
     where two candidates' scores differ only by float round-off (the dot products are summed in another order).
 
     ``table_dtype`` (``torch.float16`` / ``torch.bfloat16``; None = the descriptors' float dtype) stores both
@@ -278,18 +279,21 @@ def refine_matches(D11: torch.Tensor, D21: torch.Tensor, idx: torch.Tensor, *, r
     store = dt if table_dtype is None else table_dtype
     pad = radius * dilation_max
     Hp, Wp = H + 2 * pad, W + 2 * pad
-    table = torch.zeros((B, Hp, Wp, Fd), dtype=store, device=D11.device)
-    table[:, pad:pad + H, pad:pad + W] = D11
-    table = table.reshape(B * Hp * Wp, Fd)
+    Fp = Fd if compile_backend is None else padded_width(Fd, store, D11.device)
+    table = torch.zeros((B, Hp, Wp, Fp), dtype=store, device=D11.device)
+    table[:, pad:pad + H, pad:pad + W, :Fd] = D11
+    table = table.reshape(B * Hp * Wp, Fp)
     k = 2 * radius + 1
     offsets = [(i - radius) + Wp * (j - radius) for i in range(k) for j in range(k)]  # i (u offset) outer
     c_all = idx.to(torch.long)
     pos_all = (c_all // W + pad) * Wp + (c_all % W + pad) + (torch.arange(B, device=idx.device) * (Hp * Wp))[:, None]
     if compile_backend is not None:
-        out = _refine_compiled(table, D21.to(store), pos_all, offsets, dilation_max, chunk, compile_backend, dt)
+        q = D21.to(store) if Fp == Fd else F.pad(D21.to(store), (0, Fp - Fd))
+        out = _refine_compiled(table, q, pos_all, offsets, dilation_max, chunk, compile_backend, dt)
         if out is not None:
             p = out - (torch.arange(B, device=idx.device) * (Hp * Wp))[:, None]
             return ((p // Wp - pad) * W + (p % Wp - pad)).to(idx.dtype)
+        table = table[:, :Fd].contiguous() if Fp != Fd else table  # the eager kernel below, unpadded
     itype = torch.int32 if B * Hp * Wp < 2**31 else torch.int64
     off_t = torch.tensor(offsets, dtype=itype, device=idx.device)
     ones = torch.ones(Fd, dtype=dt, device=D11.device)

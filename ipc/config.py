@@ -140,6 +140,10 @@ def leaf_specs(cls: type, *, path: str = "") -> dict[str, tuple[Any, str]]:
     return out
 
 
+_YAML_BOOL_WORDS = {True: ("yes", "on", "true", "y"), False: ("no", "off", "false", "n")}
+"""Words YAML 1.1 (PyYAML) reads as ``True`` / ``False``; a ``Literal`` leaf that has one of them takes it back."""
+
+
 def accepts_str(tp: Any) -> bool:
     """True when a leaf of annotation ``tp`` takes free text (``str``, ``str | None``)."""
     return tp is str or (typing.get_origin(tp) in (typing.Union, types.UnionType) and str in typing.get_args(tp))
@@ -173,6 +177,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if origin is Literal:
         if value in args and not isinstance(value, bool):
             return value
+        if isinstance(value, bool):  # YAML 1.1 reads off/on/no/yes as booleans: take the literal spelled so
+            words = [a for a in args if isinstance(a, str) and a.lower() in _YAML_BOOL_WORDS[value]]
+            if len(words) == 1:
+                return words[0]
         raise bad
     if tp is bool:
         if isinstance(value, bool):

@@ -83,6 +83,19 @@ def test_numbers_yaml_reads_as_strings_are_numbers(tmp_path):
         config_from_dict({"tuning": {"lr": "fast"}})
 
 
+def test_words_yaml_reads_as_booleans_are_choices(tmp_path):
+    """YAML 1.1 reads ``off`` as False: ``--tuning.mode off`` (and ``mode: off`` in a file) is the mode ``off``; a
+    boolean that no choice spells is still refused."""
+    cfg = config_from_args(build_parser().parse_args(["--demo", "--tuning.mode", "off"]))
+    assert cfg.tuning.mode == "off"
+    (tmp_path / "c.yaml").write_text("tuning: {mode: off}\n")
+    assert load_config(tmp_path / "c.yaml").tuning.mode == "off"
+    with pytest.raises(ConfigError, match="tuning.mode.*got True"):
+        config_from_dict({"tuning": {"mode": True}})
+    with pytest.raises(ConfigError, match="step_control"):
+        config_from_dict({"backend": {"solver": {"step_control": False}}})
+
+
 @pytest.mark.parametrize(("argv", "calibrated"), [
     (["--demo"], True), (["--demo", "--uncalibrated"], False), (["--demo", "--calibrated"], True),
     (["--video", "v.mp4"], False), (["--video", "v.mp4", "--calibrated"], True)])

@@ -113,6 +113,32 @@ def test_inductor_refinement_equals_eager():
     assert torch.equal(out, ref)
 
 
+def test_padded_width_rounds_float32_up_to_avx512_vectors(monkeypatch):
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    assert [fc.padded_width(n, torch.float32, "cpu") for n in (24, 16, 1, 33)] == [32, 16, 16, 48]
+    assert fc.padded_width(24, torch.float16, "cpu") == 24  # half-precision tables are left as they are
+    assert fc.padded_width(24, torch.float64, "cpu") == 24
+    assert fc.padded_width(24, torch.float32, "cuda:0") == 24
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")  # 8-wide: 24 is whole vectors
+    assert fc.padded_width(24, torch.float32, "cpu") == 24
+
+
+@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None, reason="no C++ compiler")
+def test_inductor_refinement_on_padded_descriptors_is_the_unpadded_one(monkeypatch):
+    """Zero channels added for whole vectors (24 -> 32) leave every score's float sum, so every match, unchanged."""
+    import frontend.matching as fm
+
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    D11, D21, idx = _random_desc(1, 24, 32, F=24, seed=5)
+    idx = (idx[:, :1] * 0 + torch.arange(24 * 32)).clone()  # start at the same pixel: many close candidates
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        padded = refine_matches(D11, D21, idx, compile_backend="inductor")
+        monkeypatch.setattr(fm, "padded_width", lambda n, dtype, device: n)
+        plain = refine_matches(D11, D21, idx, compile_backend="inductor")
+    assert torch.equal(padded, plain) and not torch.equal(padded, idx)
+
+
 def test_auto_is_inductor_on_a_cpu_with_a_compiler(monkeypatch):
     monkeypatch.delenv(fc.KERNELS_ENV, raising=False)
     monkeypatch.setattr(fc, "compiler_available", lambda: True)
