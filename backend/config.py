@@ -138,6 +138,11 @@ class BackendConfig:
     """Loop-closure retrieval."""
     reloc: RelocConfig = field(default_factory=RelocConfig)
     """Relocalisation."""
+    max_batch: int = 1
+    """Read by the backend worker: when keyframes queued while it worked (it is behind the tracker), join up to this
+    many of them to the graph before one global solve (1: a solve after every keyframe, as MASt3R-SLAM). A larger
+    value lets a backend that falls behind (every frame a keyframe, a slow CPU) catch up, and shortens the drain at
+    the end of a run, at the cost of fewer intermediate solves."""
     cpu_max_pixels_per_edge: int | None = 1024
     """Read by the backend worker (``backend/worker.py``), not by ``Backend``: on a CPU device, when
     ``solver.max_pixels_per_edge`` is None, the solve uses at most this many correspondences per directed edge
@@ -145,6 +150,8 @@ class BackendConfig:
     as accurate as 2048 (pose error to the truth 1.7e-3 vs 2.0e-3) at half the cost; 512 is clearly worse."""
 
     def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise BackendError(f"max_batch must be >= 1, got {self.max_batch}")
         if self.cpu_max_pixels_per_edge is not None and self.cpu_max_pixels_per_edge < 1:
             raise BackendError(f"cpu_max_pixels_per_edge must be >= 1 or None (all), got "
                                f"{self.cpu_max_pixels_per_edge}")

@@ -14,7 +14,9 @@
   announces it with ``KeyframeAdded``; the node recognises the frame index and joins that keyframe to the verified
   candidates instead of to the previous keyframe.
 
-Relocalisation is answered before queued keyframes (the tracker is waiting for it); one unit of work per ``step``.
+Relocalisation is answered before queued keyframes (the tracker is waiting for it); one unit of work per ``step``:
+one keyframe and a solve, or, when ``BackendConfig.max_batch`` > 1 and keyframes queued while the backend worked,
+up to that many keyframes and one solve.
 The predictor comes from ``frontend.network.make_predictor`` (network or oracle, built as the tracker builds it); the
 oracle needs each keyframe's depth (the buffer's ``depth`` field, or the message's) and ground-truth pose (the
 message's ``T_world_cam_gt``); without them the node keeps the poses as tracked and says so in its summary (it never
@@ -84,6 +86,8 @@ class BackendNode:
         self.oracle = False
         """True for ``--predictor oracle`` runs (keyframes then need depth and ground truth)."""
         self.version = 0
+        self.batched = 0
+        """Keyframes joined in a batch with an earlier one (no solve of their own; ``config.max_batch``)."""
         self.info: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ setup
@@ -152,22 +156,28 @@ class BackendNode:
         return []
 
     def step(self) -> list[Message]:
-        """One unit of work: answer the pending relocalisation, else join and optimise one queued keyframe."""
+        """One unit of work: answer the pending relocalisation, else join the queued keyframes (up to
+        ``config.max_batch``, oldest first) to the graph and optimise once."""
         if self.pending_reloc is not None:
             req, self.pending_reloc = self.pending_reloc, None
             return self._reloc(req)
         if not self.queue:
             return []
-        kf_id = self.queue.popleft()
+        batch = [self.queue.popleft() for _ in range(min(self.config.max_batch, len(self.queue)))]
         if self.backend is None:
             return []
-        frame_index = self.store[kf_id].frame_id
-        rep = self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
+        added = {}
+        for kf_id in batch:
+            frame_index = self.store[kf_id].frame_id
+            rep = self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
+            added[kf_id] = rep.added
+        if len(batch) > 1:
+            self.batched += len(batch) - 1
         res = self.backend.optimise()
         if res is None:
             return []  # nothing to optimise yet (the first keyframe)
-        log.debug("backend: keyframe %d: edges to %s; solve %d iterations, cost %s, step norms %s", kf_id,
-                  rep.added, res.n_iters, " ".join(f"{c:.4g}" for c in res.costs),
+        log.debug("backend: keyframe(s) %s: edges to %s; solve %d iterations, cost %s, step norms %s", batch,
+                  added, res.n_iters, " ".join(f"{c:.4g}" for c in res.costs),
                   " ".join(f"{s:.3g}" for s in res.step_norms))
         return [self._poses()]
 
@@ -202,6 +212,7 @@ class BackendNode:
     def summary(self) -> dict[str, Any]:
         """Counts and seconds (``summary.json``)."""
         s: dict[str, Any] = {"poses_versions": self.version, "keyframes_received": len(self.store),
+                             "keyframes_batched": self.batched,
                              "keyframe_store": "shared buffer" if self.reader.shared else "messages"}
         if self.backend is not None:
             s.update(self.backend.summary())

@@ -48,10 +48,18 @@ class ReconstructionMetrics:
         return asdict(self)
 
 
-def nearest_distances(query: np.ndarray, reference: np.ndarray, *, workers: int = 1) -> np.ndarray:
-    """Distance from each ``query [N, 3]`` point to its nearest ``reference [M, 3]`` point, ``[N]``."""
+def nearest_distances(query: np.ndarray, reference: np.ndarray, *, workers: int = 1,
+                      max_distance: float | None = None) -> np.ndarray:
+    """Distance from each ``query [N, 3]`` point to its nearest ``reference [M, 3]`` point, ``[N]``.
+
+    ``max_distance``: only neighbours this close are searched for (``inf`` where there is none). The metrics
+    discard distances above their threshold anyway, and the bound keeps the search fast for points far outside
+    the reference cloud (for such a point an unbounded k-d tree search visits almost every node: a 1.4 M-point map
+    with a third of its points metres away took minutes instead of seconds).
+    """
     tree = cKDTree(np.asarray(reference, dtype=np.float64))
-    d, _ = tree.query(np.asarray(query, dtype=np.float64), k=1, workers=workers)
+    bound = np.inf if max_distance is None else float(np.nextafter(max_distance, np.inf))  # keep d == max_distance
+    d, _ = tree.query(np.asarray(query, dtype=np.float64), k=1, workers=workers, distance_upper_bound=bound)
     return d
 
 
@@ -81,8 +89,8 @@ def reconstruction_metrics(est: np.ndarray, gt: np.ndarray, *, threshold: float 
         raise ValueError(f"threshold must be > 0, got {threshold}")
     e = _clean(est, "estimated")
     g = _clean(gt, "ground-truth")
-    acc, acc_in = _inlier_mean(nearest_distances(e, g, workers=workers), threshold)
-    comp, comp_in = _inlier_mean(nearest_distances(g, e, workers=workers), threshold)
+    acc, acc_in = _inlier_mean(nearest_distances(e, g, workers=workers, max_distance=threshold), threshold)
+    comp, comp_in = _inlier_mean(nearest_distances(g, e, workers=workers, max_distance=threshold), threshold)
     return ReconstructionMetrics(accuracy=acc, completion=comp, chamfer=0.5 * (acc + comp), accuracy_inliers=acc_in,
                                  completion_inliers=comp_in, threshold=float(threshold), n_est=len(e), n_gt=len(g))
 

@@ -5,9 +5,11 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from backend.config import BackendConfig
+from backend.errors import BackendError
 from backend.worker import BackendNode, make_node
 from frontend.config import FrontendConfig, MatchingConfig
 from frontend.keyframes import KeyframeStore
@@ -98,6 +100,48 @@ def test_node_optimises_keyframes_and_relocalises():
     s = node.summary()
     assert s["relocalisations"] == 1 and s["reloc_failures"] == 1
     node.close()
+
+
+def test_a_node_behind_the_tracker_joins_queued_keyframes_before_one_solve():
+    """max_batch: keyframes that queued while the backend worked join the graph together and are solved once; the
+    graph is the one-at-a-time node's (same edges), its poses come from fewer solves."""
+    frames = make_frames(circle_poses(48, turns=0.8))
+    K = default_intrinsics(48, 36)
+    oracle = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
+    store = KeyframeStore()
+    tr = Tracker(oracle, keyframes=store, intrinsics=K)
+    for f in frames:
+        tr.step(f)
+    n = len(store)
+    assert n >= 5
+    by_id = _ByFrameId(oracle, frames)
+
+    def node_with(max_batch):
+        return BackendNode(make_predictor=lambda _K: by_id, config=BackendConfig(max_batch=max_batch),
+                           tokens=lambda _p: _TokensByFrameId(OracleTokens(K), by_id.frames))
+
+    one, batched = node_with(1), node_with(3)
+    out_one, out_b = [], []
+    for i in range(n):  # one-at-a-time: a step after every keyframe
+        one.handle(_added(store[i], i))
+        out_one += one.step()
+    for i in range(n):  # batched: every keyframe arrives before the backend gets to work
+        batched.handle(_added(store[i], i))
+    while (msgs := batched.step()):
+        out_b += msgs
+    assert len(out_one) == n - 1  # keyframe 0 alone: nothing solved
+    assert len(out_b) == -(-n // 3)  # batches [0, 1, 2], [3, 4, 5], ...: one solve each
+    assert batched.summary()["keyframes_batched"] == n - -(-n // 3)
+    assert one.summary()["keyframes_batched"] == 0
+    edges = lambda m: sorted(map(tuple, m.edges.tolist()))  # noqa: E731
+    assert edges(out_b[-1]) == edges(out_one[-1]) and out_b[-1].kf_ids.tolist() == list(range(n))
+    assert batched.backend.n_solves == len(out_b) < one.backend.n_solves
+    gap = np.abs(out_b[-1].T_world_cam[:, :3] - out_one[-1].T_world_cam[:, :3]).max()  # positions, path ~3 units
+    assert gap < 1e-2  # the same graph solved to the same poses (measured 3e-4)
+    one.close()
+    batched.close()
+    with pytest.raises(BackendError, match="max_batch"):
+        BackendConfig(max_batch=0)
 
 
 def test_node_without_predictor_keeps_tracked_poses():

@@ -80,3 +80,26 @@ def test_ply_round_trip_and_ascii(tmp_path):
         read_ply(tmp_path / "e.ply")
     with pytest.raises(PlyError, match="does not exist"):
         read_ply(tmp_path / "nope.ply")
+
+
+def test_far_outliers_give_the_brute_force_figures_and_a_point_at_the_threshold_counts():
+    """The bounded neighbour search (only neighbours within the threshold) gives exactly the brute-force metrics:
+    far points are outliers, a point at exactly the threshold is an inlier."""
+    rng = np.random.default_rng(3)
+    gt = np.concatenate([rng.uniform(0.0, 1.0, (400, 3)), [[10.0, 10.0, 10.0]]])
+    near = gt[:150] + rng.normal(0.0, 0.02, (150, 3))
+    far = rng.normal(0.0, 1.0, (250, 3)) * 1e4  # a third of a bad map, kilometres away
+    on_edge = np.array([[10.0, 10.0, 10.5]])  # exactly 0.5 from the lone ground-truth point, and it from it
+    est = np.concatenate([near, far, on_edge])
+
+    def brute(q, r):
+        return np.sqrt(((q[:, None, :] - r[None, :, :]) ** 2).sum(-1)).min(1)
+
+    m = reconstruction_metrics(est, gt, threshold=0.5)
+    d_acc, d_comp = brute(est, gt), brute(gt, est)
+    assert m.accuracy_inliers == pytest.approx((d_acc <= 0.5).mean(), abs=0)
+    assert m.accuracy == pytest.approx(d_acc[d_acc <= 0.5].mean(), rel=1e-12)
+    assert m.completion_inliers == pytest.approx((d_comp <= 0.5).mean(), abs=0)
+    assert m.completion == pytest.approx(d_comp[d_comp <= 0.5].mean(), rel=1e-12)
+    assert 0.3 < m.accuracy_inliers < 0.5 and d_acc[-1] == 0.5 and d_comp[-1] == 0.5
+    assert m.accuracy_inliers == 151 / 401 and m.completion_inliers > (d_comp < 0.5).mean()  # the 0.5 ones count
