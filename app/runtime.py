@@ -374,16 +374,27 @@ def _doing(w: Worker, now: float) -> str:
     return f"{w.busy or 'busy'} (for {now - w.busy_since:.0f} s; last heartbeat {now - w.last_beat:.1f} s ago)"
 
 
+DRAIN_CUT_S = 10.0
+"""Seconds before the stop deadline at which workers still draining their queue (the backend behind the tracker)
+are told to stop draining (``Shutdown(drain=False)``): they finish the step they are in, report their summary and
+exit instead of being terminated with their summary lost."""
+
+
 def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain: bool, reason: str,
           timeout_s: float) -> None:
     bus.publish(Shutdown(reason=reason, drain=drain))
     deadline = time.monotonic() + timeout_s
+    cut_at = deadline - min(DRAIN_CUT_S, timeout_s / 2)
     last = 0.0
     while time.monotonic() < deadline:
         pending = [w for w in workers.values() if not w.finished and not w.dead_reported
                    and (w.process is None or w.process.exitcode is None)]
         if not pending:
             break
+        if drain and time.monotonic() >= cut_at:
+            log.warning("%s still draining after %.0f s; asking it to stop after its current step",
+                        ", ".join(w.role for w in pending), timeout_s - (deadline - time.monotonic()))
+            drain, last = False, 0.0
         if time.monotonic() - last > 1.0:  # repeat: a worker still in its handshake may have missed it
             bus.publish(Shutdown(reason=reason, drain=drain))
             last = time.monotonic()

@@ -251,7 +251,8 @@ def run_node(spec: WorkerSpec, node: Node, *, info: dict[str, Any] | None = None
 
     Handshake, then until Shutdown: deliver bus messages to ``node.handle``, run ``node.step`` when no message is
     waiting, publish what both return, heartbeat. On ``Shutdown(drain=True)`` the node's ``step`` runs until it
-    returns ``[]`` before Finished is sent. An exception is reported as a WorkerError and gives exit code 1.
+    returns ``[]`` (or a ``Shutdown(drain=False)`` arrives: the app's deadline) before Finished is sent. An
+    exception is reported as a WorkerError and gives exit code 1.
     """
     log = logging.getLogger(f"online3r.{spec.role}")
     link = WorkerLink(spec, subscribe=node.SUBSCRIBE)
@@ -267,8 +268,7 @@ def run_node(spec: WorkerSpec, node: Node, *, info: dict[str, Any] | None = None
             for msg in msgs:
                 if isinstance(msg, Shutdown):
                     if msg.drain:
-                        while _publish_all(link, node.step()):
-                            link.heartbeat(busy="draining")
+                        _drain(link, node, log)
                     break
                 _publish_all(link, node.handle(msg))
             if link.stopping:
@@ -294,6 +294,21 @@ def run_node(spec: WorkerSpec, node: Node, *, info: dict[str, Any] | None = None
         finally:
             link.finish(summary=summary)
     return code
+
+
+def _drain(link: WorkerLink, node: Node, log: logging.Logger) -> None:
+    """Run ``node.step`` until it returns ``[]`` (the pending work is done), handing the node the messages that
+    still arrive; stop early when the app sends ``Shutdown(drain=False)`` (its stop deadline is near)."""
+    while _publish_all(link, node.step()):
+        link.heartbeat(busy="draining")
+        for msg in link.poll(timeout_s=0.0):
+            if isinstance(msg, Shutdown):
+                if not msg.drain:
+                    log.warning("%s: stopped draining at the app's request (%s); pending work dropped",
+                                link.spec.role, msg.reason)
+                    return
+                continue
+            _publish_all(link, node.handle(msg))
 
 
 def _publish_all(link: WorkerLink, msgs: list[Message]) -> bool:

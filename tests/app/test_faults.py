@@ -279,3 +279,21 @@ def test_single_process_sigint_writes_outputs_and_exits_130(tmp_path, kitchen, c
     assert 0 < s["frames"] < 60 and s["exit_code"] == 130
     assert len(tum_lines(out / "trajectory.txt")) == s["frames"]
     _no_traceback(err)
+
+
+@pytest.mark.slow
+def test_a_backend_still_draining_at_the_deadline_is_asked_to_stop_and_reports(tmp_path, kitchen, capfd):
+    """A backend that never finishes its queue at the end of the input is told to stop draining shortly before
+    the stop deadline (app.runtime.DRAIN_CUT_S, at most half of it): it ends its step and sends its summary
+    instead of being terminated; the run ends normally."""
+    out = tmp_path / "out"
+    endless = {role: "tests.app.app_doubles_endless" for role in ("tracker", "backend", "tuner")}
+    cfg = write_config(tmp_path / "c.yaml", modules=endless, stop_timeout_s=4.0)
+    code = run_app(_run_args(kitchen, out, cfg, n=20), env={})
+    err = capfd.readouterr().err
+    assert code == 0, err
+    assert "still draining" in err and "did not stop" not in err
+    s = summary(out)
+    assert s["frames"] == 20 and s["workers"]["backend"]["endless"] is True
+    assert s["workers"]["backend"]["solves"] >= 1
+    _no_traceback(err)

@@ -40,16 +40,25 @@ class CountingNode:
         pass
 
 
-def _entry(spec: WorkerSpec, fail_on: int) -> None:
-    raise SystemExit(run_node(spec, CountingNode(fail_on)))
+class EndlessNode(CountingNode):
+    """Always has more work: each step publishes one TuningStats (a backend far behind the tracker)."""
+
+    def step(self) -> list[Message]:
+        time.sleep(0.02)
+        self.seen += 1
+        return [TuningStats(version=0, step=1000 + self.seen)]
 
 
-def _start(tmp_path, fail_on=-1):
+def _entry(spec: WorkerSpec, fail_on: int, endless: bool = False) -> None:
+    raise SystemExit(run_node(spec, EndlessNode(fail_on) if endless else CountingNode(fail_on)))
+
+
+def _start(tmp_path, fail_on=-1, endless=False):
     eps = Endpoints.ipc(make_runtime_dir(tmp_path))
     broker = Broker(eps)
     app = BusClient(eps)
     spec = WorkerSpec(role="tuner", run_id="r1", endpoints=eps, heartbeat_s=0.05, handshake_timeout_s=20)
-    proc = mp.get_context("spawn").Process(target=_entry, args=(spec, fail_on))
+    proc = mp.get_context("spawn").Process(target=_entry, args=(spec, fail_on, endless))
     proc.start()
     deadline = time.monotonic() + 30
     ready = None
@@ -110,6 +119,29 @@ def test_run_node_reports_errors_and_exits_1(tmp_path):
         assert errs and "boom" in errs[0].message and errs[0].fatal
         proc.join(20)
         assert proc.exitcode == 1
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        app.close()
+        broker.close()
+
+
+def test_a_drain_that_does_not_end_stops_at_the_apps_request(tmp_path):
+    """Shutdown(drain=True) runs the pending work; a later Shutdown(drain=False) (the app's stop deadline is near)
+    ends the drain after the current step: the worker still sends its summary and exits 0."""
+    broker, app, proc = _start(tmp_path, endless=True)
+    try:
+        app.publish(Shutdown(reason="done", drain=True))
+        got = _collect(app, lambda m: isinstance(m, Heartbeat) and m.busy == "draining")
+        assert any(isinstance(m, Heartbeat) and m.busy == "draining" for m in got)
+        time.sleep(0.3)
+        assert proc.is_alive()  # still draining: the node always has more work
+        app.publish(Shutdown(reason="done", drain=False))
+        got = _collect(app, lambda m: isinstance(m, Finished))
+        fin = [m for m in got if isinstance(m, Finished)]
+        assert fin and fin[0].summary["seen"] > 5
+        proc.join(20)
+        assert proc.exitcode == 0
     finally:
         if proc.is_alive():
             proc.kill()
