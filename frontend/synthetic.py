@@ -69,13 +69,17 @@ def fourier_descriptors(X: torch.Tensor, *, dim: int = 24, wavelength: float = 0
 
     ``<D(a), D(b)>`` is 1 at ``a = b`` and falls off over about ``wavelength`` metres, like a learnt descriptor that
     varies smoothly over a surface. ``dim`` must be even.
+
+    The phases are computed in float64 and reduced to ``[0, 2π)`` there, the cosines and sines in float32 (errors
+    ~1e-7, the precision the descriptors are used in; float64 trigonometry made these 60 % of the oracle's time at
+    512x384).
     """
     if dim % 2:
         raise ValueError(f"fourier_descriptors: dim must be even, got {dim}")
     g = torch.Generator().manual_seed(seed)
     Bm = torch.randn(3, dim // 2, generator=g, dtype=torch.float64) * (2 * math.pi / wavelength) / math.sqrt(3)
-    proj = X.to(torch.float64) @ Bm.to(X.device)
-    feat = torch.cat([torch.cos(proj), torch.sin(proj)], dim=-1) / math.sqrt(dim // 2)
+    phase = torch.remainder(X.to(torch.float64) @ Bm.to(X.device), 2 * math.pi).float()
+    feat = torch.cat([torch.cos(phase), torch.sin(phase)], dim=-1).mul_(1.0 / math.sqrt(dim // 2))
     return feat.to(X.dtype if X.dtype.is_floating_point else torch.float32)
 
 
