@@ -171,8 +171,7 @@ class BackendNode:
             frame_index = self.store[kf_id].frame_id
             rep = self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
             added[kf_id] = rep.added
-        if len(batch) > 1:
-            self.batched += len(batch) - 1
+        self.batched += len(batch) - 1
         res = self.backend.optimise()
         if res is None:
             return []  # nothing to optimise yet (the first keyframe)

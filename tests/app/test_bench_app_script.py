@@ -2,22 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.bench_scripts import load_bench
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_app", REPO / "bench" / "app.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_app"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("app")
 
 
 @pytest.mark.parametrize("case", ["full/noviewer/eagr", "full", "fast/noviewer", "off/headless", "off/viewer/eager/x"])

@@ -3,22 +3,14 @@ bad input into exit code 2."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.bench_scripts import load_bench
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_backend", REPO / "bench" / "backend.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_backend"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("backend")
 
 
 def test_tiny_run_with_reference(bench, capsys):

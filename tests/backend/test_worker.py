@@ -43,6 +43,19 @@ class _TokensByFrameId:
         return self.inner.tokens(self.frames[view.frame_id])
 
 
+def _tracked(n_frames: int | None = None):
+    """Frames of the test circle (the first ``n_frames``), their intrinsics, the oracle and the tracker's
+    keyframes after tracking them."""
+    frames = make_frames(circle_poses(48, turns=0.8))[:n_frames]
+    K = default_intrinsics(48, 36)
+    oracle = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
+    store = KeyframeStore()
+    tr = Tracker(oracle, keyframes=store, intrinsics=K)
+    for f in frames:
+        tr.step(f)
+    return frames, K, oracle, store
+
+
 def _added(kf, kf_id):
     H, W = kf.shape
     return KeyframeAdded(kf_id=kf_id, frame_index=kf.frame_id, timestamp=kf.timestamp, T_world_cam=kf.T_WC.numpy(),
@@ -51,13 +64,7 @@ def _added(kf, kf_id):
 
 
 def test_node_optimises_keyframes_and_relocalises():
-    frames = make_frames(circle_poses(48, turns=0.8))[:20]
-    K = default_intrinsics(48, 36)
-    oracle = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
-    store = KeyframeStore()
-    tr = Tracker(oracle, keyframes=store, intrinsics=K)
-    for f in frames:
-        tr.step(f)
+    frames, K, oracle, store = _tracked(20)
     assert len(store) >= 3
     by_id = _ByFrameId(oracle, frames)
     node = BackendNode(make_predictor=lambda _K: by_id,
@@ -105,13 +112,7 @@ def test_node_optimises_keyframes_and_relocalises():
 def test_a_node_behind_the_tracker_joins_queued_keyframes_before_one_solve():
     """max_batch: keyframes that queued while the backend worked join the graph together and are solved once; the
     graph is the one-at-a-time node's (same edges), its poses come from fewer solves."""
-    frames = make_frames(circle_poses(48, turns=0.8))
-    K = default_intrinsics(48, 36)
-    oracle = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
-    store = KeyframeStore()
-    tr = Tracker(oracle, keyframes=store, intrinsics=K)
-    for f in frames:
-        tr.step(f)
+    frames, K, oracle, store = _tracked()
     n = len(store)
     assert n >= 5
     by_id = _ByFrameId(oracle, frames)
@@ -169,13 +170,7 @@ def test_node_without_predictor_keeps_tracked_poses():
 def test_node_reads_maps_from_and_writes_poses_to_the_shared_buffer(tmp_path):
     from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 
-    frames = make_frames(circle_poses(48, turns=0.8))[:16]
-    K = default_intrinsics(48, 36)
-    oracle = OraclePredictor(K, config=OracleConfig(depth_noise=0.01))
-    store = KeyframeStore()
-    tr = Tracker(oracle, keyframes=store, intrinsics=K)
-    for f in frames:
-        tr.step(f)
+    frames, K, oracle, store = _tracked(16)
     (tmp_path / "kf").mkdir(mode=0o700)
     buf = KeyframeBuffer.create(tmp_path / "kf", fields=default_layout(height=36, width=48))
     by_id = _ByFrameId(oracle, frames)

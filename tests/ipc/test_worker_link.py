@@ -83,6 +83,13 @@ def _collect(app, until, timeout=20.0):
     return got
 
 
+def _close(broker, app, proc):
+    if proc.is_alive():
+        proc.kill()
+    app.close()
+    broker.close()
+
+
 def test_protocol_is_satisfied():
     assert isinstance(CountingNode(), Node)
 
@@ -104,10 +111,7 @@ def test_run_node_handshake_echo_heartbeat_and_finish(tmp_path):
         proc.join(20)
         assert proc.exitcode == 0
     finally:
-        if proc.is_alive():
-            proc.kill()
-        app.close()
-        broker.close()
+        _close(broker, app, proc)
 
 
 def test_run_node_reports_errors_and_exits_1(tmp_path):
@@ -120,10 +124,7 @@ def test_run_node_reports_errors_and_exits_1(tmp_path):
         proc.join(20)
         assert proc.exitcode == 1
     finally:
-        if proc.is_alive():
-            proc.kill()
-        app.close()
-        broker.close()
+        _close(broker, app, proc)
 
 
 def test_a_drain_that_does_not_end_stops_at_the_apps_request(tmp_path):
@@ -143,7 +144,4 @@ def test_a_drain_that_does_not_end_stops_at_the_apps_request(tmp_path):
         proc.join(20)
         assert proc.exitcode == 0
     finally:
-        if proc.is_alive():
-            proc.kill()
-        app.close()
-        broker.close()
+        _close(broker, app, proc)

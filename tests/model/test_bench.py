@@ -2,23 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests.bench_scripts import load_bench
+
 REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_model", REPO / "bench" / "model.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_model"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("model")
 
 
 def test_quick_small_preset_runs(bench, capsys):
