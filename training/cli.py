@@ -156,9 +156,11 @@ class CardCommand:
     hardware: str = "a shared 2-core CPU (torch 1 thread)"
     """Where training ran, in words."""
     notes: str | None = None
-    """A Markdown file appended to the card (what was tried, limitations)."""
+    """A Markdown file placed after the recipe (intended use, measured results, limitations)."""
     commands: str | None = None
     """A file with the commands that reproduce the network (shown in a code block)."""
+    evaluated: str = ""
+    """What the ``--evals`` and ``--tracks`` files measured, in words (shown above their tables)."""
     out: str = "docs/MODEL_CARD.md"
     """Output path."""
 
@@ -330,7 +332,7 @@ def _run_card(cmd: CardCommand) -> int:
         if not Path(path).is_file():
             raise BadInput(f"file not found: {path}")
     out = write_model_card(cmd.out, weights=cmd.weights, evals=evals, log=cmd.log, hardware=cmd.hardware,
-                           notes=cmd.notes, commands=cmd.commands, tracks=tracks)
+                           notes=cmd.notes, commands=cmd.commands, tracks=tracks, evaluated=cmd.evaluated)
     print(f"wrote {out}")
     return 0
 

@@ -1,9 +1,12 @@
 """The model card of the bundled demo network (``docs/MODEL_CARD.md``), written from measured files only.
 
 Inputs: the exported weights' JSON (architecture and training provenance), the evaluation JSONs written by
-``online3r-train-demo eval --json`` (one per held-out family), the run's ``log.jsonl`` (learning curves) and an
-optional free-text notes file (what was tried). The stage-1 and matching verdicts are computed here from the
-measured numbers against the issue's thresholds, never typed in by hand.
+``online3r-train-demo eval --json`` (one per held-out family), the run's ``log.jsonl`` (learning curves), an
+optional notes file (``training/card_notes.md``: intended use, the bundled network's measured results,
+limitations; placed after the recipe) and an optional commands file (``training/card_commands.sh``: the Reproduce
+section). The stage-1 and matching verdicts are computed here from the measured numbers against the issue's
+thresholds, never typed in by hand. ``tests/test_docs.py`` checks that ``docs/MODEL_CARD.md`` holds the notes and
+the commands verbatim and the "What it is" section this module writes for ``model/weights/demo.json``.
 """
 
 from __future__ import annotations
@@ -99,15 +102,56 @@ def _data_line(data: dict | None) -> str:
         return (f"- Training data: the project's synthetic scenes (`synth/`, `online3r-synth`), families "
                 f"{data.get('family')}: pairs of frames of one camera path at 30 frames/s, 1 to {data.get('max_gap')} "
                 "frames apart; exact ground-truth pointmaps and pixel correspondences.")
-    return ("- Training data: procedural box rooms of session 1's private renderer (since removed in favour of "
+    return ("- Training data: procedural box rooms of the first network's private renderer (since removed in favour of "
             "`synth/`; 3-6 m rooms, 3-8 boxes, tileable "
             "noise/stripe/checker/blob textures, Lambertian point light, pixel noise 0.01); pairs with camera 2 "
             "moved 0-30 cm and turned 0-15 degrees; exact ground-truth pointmaps and pixel correspondences.")
 
 
+def _descriptor_lines(cfg: dict) -> list[str]:
+    """What-it-is bullets for the demo-only descriptor parts, the refinement settings and the prompt size."""
+    out = []
+    if cfg.get("desc_patch"):
+        k = cfg["desc_patch"]
+        out.append(f"- Demo-only linear patch descriptor path (`desc_patch={k}`): a {k} x {k} convolution 3 -> "
+                   f"{cfg['desc_dim']} of the image, initialised from principal components of mean-subtracted "
+                   "training patches, added to the token path's descriptor times `desc_token_scale="
+                   f"{cfg.get('desc_token_scale', 1.0):.3f}` before the L2 norm.")
+    if cfg.get("desc_conf_head") == "detached":
+        out.append("- Demo-only descriptor-confidence head on detached inputs (`desc_conf_head='detached'`), trained "
+                   "with the official MASt3R confidence loss; it cannot move the descriptors.")
+    if cfg.get("refine_radius") is not None:
+        out.append(f"- Refinement settings made for it: `refine_radius={cfg['refine_radius']}`, "
+                   f"`refine_dilation_max={cfg.get('refine_dilation_max')}` (the tracker and the backend read them "
+                   "where the run sets none).")
+    if cfg.get("prompt_tokens") is not None:
+        out.append(f"- Prompt size: {cfg['prompt_tokens']} tokens per encoder layer (`prompt_tokens`; used when "
+                   "`tuning.n_tokens` is unset).")
+    return out
+
+
+def _descpath_line(dp: dict | None) -> list[str]:
+    """The recipe's bullet for an ``online3r-train-demo descpath`` fine-tune recorded in the export's JSON."""
+    if not dp:
+        return []
+    st = dp.get("settings", {})
+    last = dp.get("last", {})
+    what = ("the descriptors and the confidence head" if st.get("train_descriptors")
+            else "the confidence head alone")
+    minutes = f"; {_f(last['wall_s'] / 60, 1)} min" if isinstance(last.get("wall_s"), float) else ""
+    return [f"- Then the descriptor path (`online3r-train-demo descpath`, pool `{dp.get('pool')}`): patch filters "
+            f"from the principal components of {st.get('pca_images')} images, then {st.get('steps')} steps (batch "
+            f"{st.get('batch')}, lr {st.get('q_lr')}) of {what}, everything else frozen{minutes}."]
+
+
 def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict], log_rows: list[dict],
-                hardware: str, notes: str = "", commands: str = "", tracks: dict[str, dict] | None = None) -> str:
-    """The Markdown text of the model card."""
+                hardware: str, notes: str = "", commands: str = "", tracks: dict[str, dict] | None = None,
+                evaluated: str = "") -> str:
+    """The Markdown text of the model card.
+
+    ``notes`` (Markdown with its own ``##`` sections) goes after the recipe; ``evaluated`` says in words what the
+    evaluation and tracking files measured (e.g. a checkpoint before a later fine-tune), shown above their tables.
+    """
     cfg = weights_json["config"]
     tr = weights_json.get("training", {})
     tcfg = tr.get("train_config", {})
@@ -115,10 +159,12 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
     v = verdicts(first) if first else {}
     out = ["# Model card: the bundled Online3R demo network", ""]
     if first:
-        status = "reaches stage 1" if v["stage1"] else "does NOT reach stage 1 (blocked on compute; see below)"
-        out += [f"**Status: this network {status}.** Matching criterion (>= 80 % within 2 px): "
-                f"{'met' if v['matching'] else 'not met'}. It is not a tracking-grade network: no claim of tracking "
-                "is made for it anywhere in the project unless a stage-2 figure below says otherwise.", ""]
+        status = "reaches stage 1" if v["stage1"] else "does NOT reach stage 1"
+        out += [f"**Status: this network {status}** (mean rotation error <= {STAGE1_ROT_DEG} deg, view-2 error <= "
+                f"{STAGE1_VIEW2:.0%}, informative confidence). Matching criterion (>= {MATCH_FRACTION:.0%} within "
+                f"2 px): {'met' if v['matching'] else 'not met'}. It is a small network for the bundled synthetic "
+                "demo: it was trained on synthetic rooms only and does not reconstruct real footage (use the "
+                "official MASt3R checkpoint for that).", ""]
     out += ["## What it is", "",
             f"- Architecture: the project's MASt3R code (`model.MASt3R`, `catmlp+dpt` head, RoPE100, patch "
             f"{cfg['patch_size']}), encoder {cfg['enc_embed_dim']} x {cfg['enc_depth']} blocks "
@@ -139,6 +185,8 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
                       "(`desc_upsample='bilinear'`) instead of pixel-shuffled"
                       if cfg.get("desc_upsample") == "bilinear" else "")
                    + "; off in the official preset and in every other checkpoint.")
+    at = out.index("## Recipe") - 1
+    out[at:at] = _descriptor_lines(cfg)
     if tcfg:
         cur = tcfg.get("curriculum", {})
         out += [f"- Steps {tr.get('step')} x batch {tcfg.get('batch')} = {tr.get('pairs_seen')} pairs seen; wall "
@@ -161,7 +209,13 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
         phases = _phases(log_rows)
         if phases:
             out.append("- Phases (the `start` events of the run's log): " + "; ".join(phases) + ".")
-    out += ["", "## Measured accuracy (held-out pairs)", "",
+    out += _descpath_line(tr.get("descpath"))
+    if notes:
+        out += ["", notes.strip()]
+    out += ["", "## Measured accuracy (held-out pairs)", ""]
+    if evaluated:
+        out += [f"Measured on: {evaluated}", ""]
+    out += [
             "Scale: one median scale per pair over both views. Rotation: Umeyama Sim(3) between the swapped pass's "
             "view-2 map and view 2 in camera 1, on the pixel grid. Matching: `frontend.matching.match` on the "
             "predicted pointmaps and descriptors.", ""]
@@ -201,8 +255,6 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
     out += _curve(val_rows, ("step", "pairs", "view1_err", "plane_view1_err", "view2_err", "rot_err_mean",
                              "rot_identity_mean", "trans_dir_err_median", "err_high_conf", "err_low_conf",
                              "desc_top1"), 12)
-    if notes:
-        out += ["", notes.strip()]
     if commands:
         out += ["", "## Reproduce", "", "```sh", commands.strip(), "```"]
     return "\n".join(out) + "\n"
@@ -210,7 +262,7 @@ def render_card(*, weights_json: dict, weights_mb: float, evals: dict[str, dict]
 
 def write_model_card(out: str | Path, *, weights: str | Path, evals: dict[str, str | Path], log: str | Path,
                      hardware: str, notes: str | Path | None = None, commands: str | Path | None = None,
-                     tracks: dict[str, str | Path] | None = None) -> Path:
+                     tracks: dict[str, str | Path] | None = None, evaluated: str = "") -> Path:
     """Read the measured files and write the card to ``out``; returns its path."""
     w = Path(weights)
     meta = json.loads(w.with_suffix(".json").read_text())
@@ -219,7 +271,8 @@ def write_model_card(out: str | Path, *, weights: str | Path, evals: dict[str, s
     text = render_card(weights_json=meta, weights_mb=w.stat().st_size / 1e6, evals=ev, log_rows=rows,
                        hardware=hardware, notes=Path(notes).read_text() if notes else "",
                        commands=Path(commands).read_text() if commands else "",
-                       tracks={n: json.loads(Path(p).read_text()) for n, p in (tracks or {}).items()})
+                       tracks={n: json.loads(Path(p).read_text()) for n, p in (tracks or {}).items()},
+                       evaluated=evaluated)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)

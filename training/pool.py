@@ -11,8 +11,8 @@ Layout of a pool folder::
 
 Only the first ``count`` entries are valid; ``count`` is rewritten after every chunk, so generation stopped at
 any point resumes where it ended (chunk ``c`` of pairs always comes from the scene and path seeded by
-``seed * 1000003 + c``). Pools of session 1 (``synth: null``, pairs of the since-removed box-room renderer) are
-refused with a message.
+``seed * 1000003 + c``). Pools of the first demo network (``synth: null``, pairs of the since-removed box-room
+renderer) are refused with a message.
 """
 
 from __future__ import annotations

@@ -66,8 +66,9 @@ class TuningConfig:
     """Global loss (Eq. 5): compare the two predictions after dividing each by its own mean distance to the camera
     (times their detached mean, so the loss keeps the network's units): no gradient along a common scale, where
     Eq. 5 literally (False, the default and the paper) falls when both predictions shrink together. Measured on the
-    demo network it did not help (docs/MODEL_CARD.md, session 6): tuned prompts shrank the output with either form
-    (single-process demo run: 0.75x literal, 0.73x invariant) and the ATE was not lower, so it is opt-in."""
+    demo network it did not help (docs/demo_network_training.md, 2026-12-19): tuned prompts shrank the output with
+    either form (single-process demo run: 0.75x literal, 0.73x invariant) and the ATE was not lower, so it is
+    opt-in."""
     align_scale: bool = False
     """Local loss: rescale the fused pointmap by the detached median ratio ‖pred‖/‖fused‖ before the L1, so that a
     scale gap between the map and the network is not learned into the prompt. False is the paper."""

@@ -47,8 +47,9 @@ def test_model_card_is_written_from_measured_files(tiny_pool, tmp_path, capsys):
                  "--json", str(ev)]) == 0
     card = tmp_path / "CARD.md"
     assert main(["card", "--weights", str(weights), "--evals", f"train={ev}", "--log", str(run / "log.jsonl"),
-                 "--out", str(card)]) == 0
+                 "--evaluated", "a 2-step network", "--out", str(card)]) == 0
     text = card.read_text()
+    assert "Measured on: a 2-step network" in text
     res = json.loads(ev.read_text())
     assert "does NOT reach stage 1" in text  # a 2-step network cannot
     assert f"{res['rot_err_mean']:.3f}" in text and "| 2 | 4 |" in text  # measured figure, last curve row

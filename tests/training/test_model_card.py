@@ -67,3 +67,30 @@ def test_card_lists_the_run_phases_precision_and_the_matching_decomposition():
     assert "ground-truth pointmaps, projective only | 1.000 |" in text
     assert "projective only" not in render_card(weights_json=meta, weights_mb=18.0, evals={"synth": GOOD},
                                                 log_rows=log, hardware="cpu")
+
+
+def test_card_describes_the_descriptor_parts_and_the_descpath_recipe_from_the_json():
+    meta = {"config": {"patch_size": 16, "enc_embed_dim": 192, "enc_depth": 6, "enc_num_heads": 3,
+                       "dec_embed_dim": 128, "dec_depth": 6, "dec_num_heads": 2, "dpt_layer_dims": [32, 64, 96, 128],
+                       "dpt_feature_dim": 32, "desc_dim": 24, "desc_patch": 9, "desc_token_scale": 0.25,
+                       "desc_conf_head": "detached", "refine_radius": 3, "refine_dilation_max": 5,
+                       "prompt_tokens": 2},
+            "training": {"step": 10, "pairs_seen": 80, "wall_s": 60.0, "train_config": {"steps": 10, "lr": 3e-4},
+                         "descpath": {"pool": "runs/pool_ft", "settings": {"pca_images": 256, "steps": 200,
+                                                                           "batch": 8, "q_lr": 0.003,
+                                                                           "train_descriptors": False},
+                                      "last": {"wall_s": 120.0}}}}
+    text = render_card(weights_json=meta, weights_mb=14.2, evals={"synth": GOOD}, log_rows=[], hardware="cpu",
+                       notes="## Intended use\n\nthe demo only", evaluated="an earlier export")
+    assert "a 9 x 9 convolution 3 -> 24" in text and "`desc_token_scale=0.250`" in text
+    assert "`desc_conf_head='detached'`" in text and "`refine_radius=3`, `refine_dilation_max=5`" in text
+    assert "Prompt size: 2 tokens per encoder layer" in text
+    assert ("200 steps (batch 8, lr 0.003) of the confidence head alone, everything else frozen; 2.0 min" in text)
+    lines = text.splitlines()
+    # the notes follow the recipe and come before the measured tables, which say what they measured
+    assert lines.index("## Recipe") < lines.index("## Intended use") < lines.index(
+        "## Measured accuracy (held-out pairs)") < lines.index("Measured on: an earlier export")
+    bare = render_card(weights_json={"config": {k: v for k, v in meta["config"].items()
+                                                if not k.startswith(("desc_", "refine", "prompt"))} | {"desc_dim": 24}},
+                       weights_mb=14.2, evals={}, log_rows=[], hardware="cpu")
+    assert "desc_patch" not in bare and "Prompt size" not in bare and "Measured on" not in bare

@@ -112,7 +112,7 @@ def test_pools_of_the_removed_box_renderer_are_refused_and_old_pair_keys_ignored
     old = tmp_path / "old"
     shutil.copytree(tiny_pool, old)
     meta = json.loads((old / "meta.json").read_text())
-    meta["pairs"].update(max_baseline=0.3, max_angle_deg=15.0, pairs_per_scene=4)  # session-1 keys
+    meta["pairs"].update(max_baseline=0.3, max_angle_deg=15.0, pairs_per_scene=4)  # the box-room pools' keys
     (old / "meta.json").write_text(json.dumps(meta))
     assert PairPool(old).pairs == PairPool(tiny_pool).pairs
     assert generate_pool(old, capacity=6, pairs=synth_pair_config(), seed=7, synth=SRC) == 6  # same settings
