@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 _ORDINALS = "first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth"
 LABEL = re.compile(
-    r"\bsess" r"ions?[ -]?\d+"  # "session 9", "session-4 weights", "sessions 3 and 4" (split: this file is tracked)
+    r"\bsess" r"ions?[ -]?\d+"  # "session 9", "session-4 weights", "sessions 3 and 4"
     r"|\bS\d{1,2}\b(?!\.\d)"  # "S9", "S10" (case-sensitive; "s1" variables are fine)
     rf"|\b(?i:{_ORDINALS})\s+sess" r"ions?\b"  # "a fourth session"
     r"|\bper" r"iods? \d+",  # "period 3"
@@ -68,6 +68,8 @@ def _tracked_text_files() -> list[Path]:
 def test_no_tracked_file_carries_a_work_period_label():
     hits = []
     for path in _tracked_text_files():
+        if path == Path(__file__).resolve():
+            continue  # this file names labels on purpose, as the pattern's examples
         text = path.read_text(errors="replace")
         for lineno, line in enumerate(text.splitlines(), 1):
             for hit in _labels(line):
