@@ -30,8 +30,9 @@ EPILOG = """\
 outputs (in --out): trajectory.txt (every frame, TUM), keyframes.txt (TUM), map.ply, keyframes/,
 prompt.safetensors, summary.json, run.log.
 
-remote tuner or viewer: run with --bus tcp --bus-host 0.0.0.0 --bus-port P; a worker on another machine connects
-to tcp://HOST:P (publish) and tcp://HOST:P+1 (subscribe) and receives keyframe data in its messages.
+remote tuner or viewer: run with --bus tcp --bus-host 0.0.0.0 --bus-keys run --remote tuner; the app prints the
+scp command that copies the bus keys and the python -m app.remote command (with --keys) for the other machine,
+which connects to tcp://HOST:P and tcp://HOST:P+1 (CURVE: encrypted, unknown clients refused).
 
 exit codes: 0 ok, 1 internal error (or the tracker/backend died), 2 bad input, 130 interrupted (outputs written).
 """
@@ -94,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="message bus: ipc (default; private socket folder) or tcp (remote tuner / viewer)")
     run.add_argument("--bus-host", default=None, help="tcp bus interface (default 127.0.0.1)")
     run.add_argument("--bus-port", type=int, default=None, help="first tcp bus port (default 5750; uses P and P+1)")
+    run.add_argument("--bus-keys", default=None, metavar="DIR",
+                     help="CURVE keys of the tcp bus: run (new keys per run) or DIR (kept across runs, made when "
+                     "DIR does not exist; remote workers copy DIR/remote); default: per-run keys on loopback, "
+                     "required beyond it")
+    run.add_argument("--bus-insecure", action="store_true", default=None,
+                     help="plaintext tcp bus without authentication (trusted networks only)")
     run.add_argument("--remote", nargs="+", choices=("tuner", "viewer"), default=None, metavar="ROLE",
                      help="do not start these workers (tuner, viewer): they join from another machine with "
                      "python -m app.remote (needs --bus tcp)")
@@ -177,7 +184,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         "viewer": {"enabled": None if args.no_viewer is None else not args.no_viewer, "host": args.viewer_host,
                    "port": args.viewer_port, "wait_for_browser_s": args.viewer_wait},
         "runtime": {"single_process": args.single_process, "bus": args.bus, "bus_host": args.bus_host,
-                    "bus_port": args.bus_port, "remote_roles": args.remote},
+                    "bus_port": args.bus_port, "bus_keys": args.bus_keys, "bus_insecure": args.bus_insecure,
+                    "remote_roles": args.remote},
         "output": {"out": args.out},
         "log_level": args.log_level,
         "calibrated": True if (args.calibrated or args.calib) else (False if args.uncalibrated else None),

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from app import demo
+from app.bus import check_bus, open_bus
 from app.checks import check_checkpoint, check_file
 from app.config import RunConfig
 from app.lifecycle import (
@@ -32,7 +33,7 @@ from frontend.ingest import open_run_source
 from frontend.sources import SourceError
 from ipc.keyframe_buffer import default_buffer_dir
 from ipc.memory import MemoryProbe
-from ipc.transport import Endpoints, TransportError, make_runtime_dir
+from ipc.transport import TransportError, make_runtime_dir
 from model.run_config import resolve_device
 
 log = logging.getLogger("online3r.app")
@@ -144,6 +145,7 @@ def run(cfg: RunConfig) -> int:
 
     t_wall = time.perf_counter()
     cfg.validate()
+    check_bus(cfg)
     notes = resolve_inputs(cfg)
     out_dir = prepare_out_dir(cfg.output.out)
     if cfg.runtime.bus == "tcp" and not cfg.runtime.single_process:
@@ -197,14 +199,11 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
             outcome = run_single_process(cfg, roles=roles, keyframe_dir=str(keyframe_dir), stop=stop,
                                          expected_frames=expected)
         else:
-            if cfg.runtime.bus == "tcp":
-                eps = Endpoints.tcp(host=cfg.runtime.bus_host, port=cfg.runtime.bus_port, runtime_dir=runtime_dir)
-                log.info("bus on %s and %s (remote workers connect there)", eps.bus_in, eps.bus_out)
-            else:
-                eps = Endpoints.ipc(runtime_dir)
+            eps, bus_keys = open_bus(cfg, runtime_dir)
             try:
                 outcome = run_multiprocess(cfg, roles=roles, endpoints=eps, keyframe_dir=keyframe_dir,
-                                           log_file=log_file, stop=stop, expected_frames=expected, live=live)
+                                           log_file=log_file, stop=stop, expected_frames=expected, live=live,
+                                           bus_keys=bus_keys)
             except TransportError as exc:
                 raise BadInput(str(exc)) from exc
         code = outcome.exit_code

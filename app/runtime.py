@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.bus import remote_command
 from app.config import RunConfig
 from app.lifecycle import (
     ESSENTIAL_ROLES,
@@ -41,6 +42,7 @@ from app.lifecycle import (
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
+from ipc.bus_keys import BusKeys
 from ipc.schema import (
     BUSY_BLOCKED,
     BUSY_WAITING_FOR_END_ACK,
@@ -101,16 +103,18 @@ class RunOutcome:
 
 
 def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, keyframe_dir: Path, log_file: Path,
-                     stop: StopFlag, expected_frames: int | None, live: bool) -> RunOutcome:
+                     stop: StopFlag, expected_frames: int | None, live: bool,
+                     bus_keys: BusKeys | None = None) -> RunOutcome:
     """Run ``roles`` as processes on ``endpoints`` until the input ends, a stop is requested, or a worker fails.
 
-    ``cfg`` is the run's config tree (given to every worker in its ``WorkerSpec``). Raises
+    ``cfg`` is the run's config tree (given to every worker in its ``WorkerSpec``). ``bus_keys``: a CURVE tcp bus
+    (the broker's keys; ``endpoints.curve`` holds the local client pair the app and its workers connect with). Raises
     ``ipc.transport.TransportError`` when the bus cannot be bound (the caller turns that into exit code 2).
     """
     rt = cfg.runtime
     overrides = rt.worker_modules
     run_id = uuid.uuid4().hex[:12]
-    broker = Broker(endpoints)
+    broker = Broker(endpoints, server_keys=None if bus_keys is None else bus_keys.server)
     bus = BusClient(endpoints)
     rec = RunRecorder()
     workers: dict[str, Worker] = {}
@@ -129,8 +133,8 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             workers[role] = Worker(role, proc)
         for role in rt.remote_roles:
             workers[role] = Worker(role, None)
-            print(f"online3r: waiting for the remote {role}: on its machine run  python -m app.remote --role {role} "
-                  f"--connect {endpoints.bus_in.replace('0.0.0.0', '<this-host>')}", flush=True)
+            print(f"online3r: waiting for the remote {role}: on its machine run  "
+                  f"{remote_command(role, endpoints, bus_keys)}", flush=True)
         outcome = _handshake(bus, workers, run_id, rec, stop, timeout_s=rt.startup_timeout_s, info=info,
                              config=cfg.to_dict() if rt.remote_roles else {})
         wait_s = cfg.viewer.wait_for_browser_s

@@ -250,6 +250,15 @@ class RuntimeConfig:
     """Interface the tcp bus binds to."""
     bus_port: int = 5750
     """First tcp port of the bus (the second is ``bus_port + 1``)."""
+    bus_keys: str | None = None
+    """CURVE keys of the tcp bus (every tcp bus is encrypted and admits only clients with the run's keys).
+    ``null``: fresh keys made per run, the remote workers' copy in the run's private runtime folder (the app prints
+    the command that copies it); a tcp bus bound beyond loopback refuses to start without an explicit choice:
+    ``run`` (those per-run keys) or a directory DIR (keys kept across runs; made there when DIR does not exist,
+    the remote workers copy ``DIR/remote``). Ignored by the ``ipc`` bus."""
+    bus_insecure: bool = False
+    """Run the tcp bus in plaintext without authentication (anyone who reaches its ports can read the run and send
+    it messages): only on a trusted network. The app says so at start. Ignored by the ``ipc`` bus."""
     queue_size: int = 8
     """Frames queued between ingestion and the tracker."""
     heartbeat_s: float = 0.5
@@ -295,6 +304,9 @@ class RuntimeConfig:
             raise ConfigError(f"runtime.bus must be ipc or tcp (--bus), got {self.bus!r}")
         if not 0 < self.bus_port < 65535:
             raise ConfigError(f"runtime.bus_port must be in 1..65534 (--bus-port), got {self.bus_port}")
+        if self.bus_insecure and self.bus_keys:
+            raise ConfigError("runtime.bus_insecure (--bus-insecure) and runtime.bus_keys (--bus-keys) contradict "
+                              "each other: keep one")
         if self.queue_size < 1:
             raise ConfigError(f"runtime.queue_size must be >= 1, got {self.queue_size}")
         for name in ("heartbeat_s", "worker_timeout_s", "startup_timeout_s", "stop_timeout_s", "stall_timeout_s"):

@@ -57,6 +57,7 @@ frame; confidences ``float32 [H, W]``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
@@ -479,6 +480,54 @@ def _buffer(frame: Any) -> Any:
     return frame.buffer if hasattr(frame, "buffer") else frame
 
 
+def _array_meta(cls: type[Message], item: Any) -> tuple[str, np.dtype, tuple[int, ...]]:
+    """One array's (name, dtype, shape) from a header, checked: a declared array field, a plain numeric dtype, a
+    shape of non-negative ints."""
+    if not (isinstance(item, list | tuple) and len(item) == 3):
+        raise SchemaError(f"{cls.TYPE}: an array description is not (name, dtype, shape)")
+    name, dtype, shape = item
+    if name not in cls.ARRAYS:
+        raise SchemaError(f"{cls.TYPE}: {name!r} is not an array field")
+    try:
+        dt = np.dtype(dtype)
+    except (TypeError, ValueError) as exc:
+        raise SchemaError(f"{cls.TYPE}.{name}: {dtype!r} is not a dtype ({exc})") from None
+    if dt.hasobject or dt.kind not in "biufc":
+        raise SchemaError(f"{cls.TYPE}.{name}: dtype {dt} cannot be received")
+    if not (isinstance(shape, list | tuple) and all(type(x) is int and x >= 0 for x in shape)):
+        raise SchemaError(f"{cls.TYPE}.{name}: shape {shape!r} is not a list of non-negative ints")
+    return name, dt, tuple(shape)
+
+
+_SCALARS = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,)}
+"""Plain field annotations checked on decode, and the Python types a decoded value may have."""
+
+
+@functools.cache
+def _scalar_fields(cls: type[Message]) -> dict[str, tuple[tuple[type, ...], bool]]:
+    """Plain fields annotated ``int``, ``float``, ``str`` or ``bool`` (or ``X | None``): name -> (types, optional)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        ann = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        parts = [p.strip() for p in ann.split("|")]
+        optional = "None" in parts
+        parts = [p for p in parts if p != "None"]
+        if len(parts) == 1 and parts[0] in _SCALARS and f.name not in cls.ARRAYS:
+            out[f.name] = (_SCALARS[parts[0]], optional)
+    return out
+
+
+def _check_plain_types(cls: type[Message], kwargs: dict[str, Any]) -> None:
+    for name, (types, optional) in _scalar_fields(cls).items():
+        if name not in kwargs:
+            continue
+        v = kwargs[name]
+        if (v is None and optional) or isinstance(v, types):
+            continue
+        raise SchemaError(f"{cls.TYPE}.{name}: a {type(v).__name__} where the schema has "
+                          f"{' or '.join(t.__name__ for t in types)}")
+
+
 def decode(frames: list[Any]) -> Message:
     """Decode multipart frames (``bytes`` or ``zmq.Frame``) into a message; arrays are views on the frames."""
     if len(frames) < 2:
@@ -496,19 +545,22 @@ def decode(frames: list[Any]) -> Message:
     if cls is None:
         raise SchemaError(f"unknown message type {header.get('t')!r}")
     meta = header.get("a", [])
-    if len(frames) != 2 + len(meta):
-        raise SchemaError(f"{cls.TYPE}: header lists {len(meta)} arrays but {len(frames) - 2} array frames came")
-    kwargs: dict[str, Any] = dict(header.get("f", {}))
-    for (name, dtype, shape), frame in zip(meta, frames[2:], strict=True):
-        if name not in cls.ARRAYS:
-            raise SchemaError(f"{cls.TYPE}: {name!r} is not an array field")
-        dt = np.dtype(dtype)
+    if not isinstance(meta, list) or len(frames) != 2 + len(meta):
+        n = len(meta) if isinstance(meta, list) else "no"
+        raise SchemaError(f"{cls.TYPE}: header lists {n} arrays but {len(frames) - 2} array frames came")
+    fields = header.get("f", {})
+    if not isinstance(fields, dict):
+        raise SchemaError(f"{cls.TYPE}: header fields are not a mapping")
+    kwargs: dict[str, Any] = dict(fields)
+    for item, frame in zip(meta, frames[2:], strict=True):
+        name, dt, shape = _array_meta(cls, item)
         buf = _buffer(frame)
         n = int(np.prod(shape)) if shape else 1
         if len(memoryview(buf).cast("B")) != n * dt.itemsize:
             raise SchemaError(f"{cls.TYPE}.{name}: {len(buf)} bytes do not hold shape {shape} of {dt}")
         kwargs[name] = np.frombuffer(buf, dtype=dt).reshape(shape)
+    _check_plain_types(cls, kwargs)
     try:
         return cls(**kwargs)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise SchemaError(f"{cls.TYPE}: fields do not match the schema ({exc})") from exc

@@ -6,6 +6,13 @@ start the app with ``--bus tcp --bus-host 0.0.0.0`` (binds all interfaces; the d
 the remote worker's ``bus_in`` / ``bus_out`` at ``tcp://<app-host>:<port>`` and ``tcp://<app-host>:<port + 1>``.
 The frame pipe stays local (ingestion and tracker run beside the GPU).
 
+A tcp bus is secured with ZeroMQ CURVE (``ipc.bus_keys``): the broker is the CURVE server (its key pair in
+``Broker(server_keys=...)``) and an authenticator in the app accepts only the known client public keys; every client
+connects with the client keys its ``Endpoints.curve`` carries. A refused client (unknown key, no CURVE, not ZeroMQ
+at all) is logged by the broker and never reaches the bus. ``Endpoints.curve = None`` on tcp is the plaintext bus of
+``--bus-insecure``. A bus message that does not decode (``ipc.schema.decode``) is logged and skipped by the
+receiving client, never raised.
+
 The broker (:class:`Broker`) runs in the app process: publishers connect their PUB socket to ``bus_in`` (the
 broker's XSUB), subscribers connect their SUB socket to ``bus_out`` (the broker's XPUB). High-water marks on the bus
 are 0 (unbounded) so that no message is silently dropped; the only bounded queue is the frame pipe, where the
@@ -16,6 +23,7 @@ Bulk arrays travel as separate frames with ``copy=False`` (see ``ipc.schema``).
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import stat
 import tempfile
@@ -26,8 +34,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zmq
+import zmq.auth.thread
+from zmq.utils.monitor import recv_monitor_message
 
-from ipc.schema import Message, decode, encode, topic_of
+from ipc.bus_keys import ClientKeys, ServerKeys
+from ipc.schema import Message, SchemaError, decode, encode, topic_of
+
+log = logging.getLogger("online3r.bus")
 
 
 class TransportError(RuntimeError):
@@ -61,6 +74,8 @@ class Endpoints:
     """Where subscribers connect (the broker's XPUB binds here)."""
     frames: str
     """The frame pipe (the tracker's PULL binds here, ingestion's PUSH connects)."""
+    curve: ClientKeys | None = None
+    """CURVE client keys for the tcp bus (None: plaintext; ``ipc://`` endpoints ignore it)."""
 
     @classmethod
     def ipc(cls, runtime_dir: str | Path) -> Endpoints:
@@ -72,18 +87,31 @@ class Endpoints:
         return eps
 
     @classmethod
-    def tcp(cls, *, host: str = "127.0.0.1", port: int, runtime_dir: str | Path) -> Endpoints:
-        """Bus on ``tcp://host:port`` (in) and ``tcp://host:port+1`` (out); the frame pipe stays ``ipc://``."""
+    def tcp(cls, *, host: str = "127.0.0.1", port: int, runtime_dir: str | Path,
+            curve: ClientKeys | None = None) -> Endpoints:
+        """Bus on ``tcp://host:port`` (in) and ``tcp://host:port+1`` (out), CURVE with ``curve`` (None:
+        plaintext); the frame pipe stays ``ipc://``."""
         if not 0 < port < 65535:
             raise TransportError(f"bus port {port} is out of range; use 1..65534")
         local = cls.ipc(runtime_dir)
-        return cls(f"tcp://{host}:{port}", f"tcp://{host}:{port + 1}", local.frames)
+        return cls(f"tcp://{host}:{port}", f"tcp://{host}:{port + 1}", local.frames, curve)
 
     def for_connect(self) -> Endpoints:
         """The endpoints a client connects to (a bind on 0.0.0.0 / * is reached through 127.0.0.1 locally)."""
         def fix(ep: str) -> str:
             return ep.replace("tcp://0.0.0.0:", "tcp://127.0.0.1:").replace("tcp://*:", "tcp://127.0.0.1:")
-        return Endpoints(fix(self.bus_in), fix(self.bus_out), fix(self.frames))
+        return Endpoints(fix(self.bus_in), fix(self.bus_out), fix(self.frames), self.curve)
+
+    @property
+    def is_tcp(self) -> bool:
+        """The bus runs over tcp (so CURVE applies)."""
+        return self.bus_in.startswith("tcp://")
+
+
+def _curve_client(sock: zmq.Socket, keys: ClientKeys) -> None:
+    sock.curve_serverkey = keys.server_public
+    sock.curve_publickey = keys.public
+    sock.curve_secretkey = keys.secret
 
 
 def _bind(sock: zmq.Socket, endpoint: str) -> None:
@@ -103,30 +131,88 @@ def _connect(sock: zmq.Socket, endpoint: str) -> None:
         raise TransportError(f"cannot connect to {endpoint}: {exc}") from exc
 
 
+_REFUSALS = {
+    zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "the handshake failed",
+    zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "it does not speak CURVE ZeroMQ (no bus keys, or not a ZeroMQ client)",
+    zmq.EVENT_HANDSHAKE_FAILED_AUTH: "its key is not one of this run's (wrong bus keys)",
+}
+"""Handshake failures of the broker's CURVE sockets, as logged (the socket monitor's events)."""
+
+ZAP_DOMAIN = "online3r-bus"
+"""The ZAP domain of the broker's CURVE sockets (the authenticator's callback is registered for it)."""
+
+
+class _KeyCheck:
+    """The authenticator's CURVE callback: only the run's client keys; the first refusal of each key is logged."""
+
+    def __init__(self, allowed: Iterable[bytes]) -> None:
+        self.allowed = frozenset(allowed)
+        self.refused: dict[bytes, int] = {}
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        if key in self.allowed:
+            return True
+        n = self.refused[key] = self.refused.get(key, 0) + 1
+        (log.warning if n == 1 else log.debug)("bus: refused a client with an unknown CURVE key %s (not this run's "
+                                               "bus keys)", key.decode(errors="replace"))
+        return False
+
+
 class Broker:
     """The bus: an XSUB (``bus_in``) / XPUB (``bus_out``) proxy running in a background thread of the app.
 
-    Binding happens in the constructor, so a port in use raises :class:`TransportError` right away.
+    With ``server_keys`` (a tcp bus) both sockets are CURVE servers: the broker gets its own ZeroMQ context with a
+    ``zmq.auth`` authenticator that accepts only ``server_keys.allowed``, and a monitor thread logs every refused
+    connection (the first of each kind as a warning; the count at :meth:`close`). Binding happens in the
+    constructor, so a port in use raises :class:`TransportError` right away.
     """
 
-    def __init__(self, endpoints: Endpoints, *, context: zmq.Context | None = None) -> None:
-        self._ctx = context or zmq.Context.instance()
+    def __init__(self, endpoints: Endpoints, *, server_keys: ServerKeys | None = None,
+                 context: zmq.Context | None = None) -> None:
+        self._own_ctx = server_keys is not None and context is None
+        self._ctx = zmq.Context() if self._own_ctx else (context or zmq.Context.instance())
+        self._auth = None
+        self._check: _KeyCheck | None = None
+        self.refused: dict[str, int] = {}
+        """Refused connections so far, by reason (see ``_REFUSALS``)."""
+        if server_keys is not None:
+            self._check = _KeyCheck(server_keys.allowed)
+            self._auth = zmq.auth.thread.ThreadAuthenticator(self._ctx, log=logging.getLogger("online3r.bus.zap"))
+            self._auth.start()
+            self._auth.configure_curve_callback(domain=ZAP_DOMAIN, credentials_provider=self._check)
         self._xsub = self._ctx.socket(zmq.XSUB)
         self._xpub = self._ctx.socket(zmq.XPUB)
+        monitors = []
         for s in (self._xsub, self._xpub):
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.SNDHWM, 0)
             s.setsockopt(zmq.RCVHWM, 0)
+            if server_keys is not None:
+                s.curve_server = True
+                s.curve_publickey = server_keys.public
+                s.curve_secretkey = server_keys.secret
+                s.zap_domain = ZAP_DOMAIN.encode()
+                monitors.append(s.get_monitor_socket(sum(_REFUSALS)))
         try:
             _bind(self._xsub, endpoints.bus_in)
             _bind(self._xpub, endpoints.bus_out)
         except TransportError:
+            for m in monitors:
+                m.close(linger=0)
             self._xsub.close()
             self._xpub.close()
+            self._stop_auth()
             raise
         self._ctrl_addr = f"inproc://broker-ctrl-{id(self)}"
         self._ctrl = self._ctx.socket(zmq.PAIR)
         self._ctrl.bind(self._ctrl_addr)
+        self._watching = threading.Event()
+        self._monitor_thread = None
+        if monitors:
+            self._watching.set()
+            self._monitor_thread = threading.Thread(target=self._watch, args=(monitors,),
+                                                    name="online3r-bus-monitor", daemon=True)
+            self._monitor_thread.start()
         self._thread = threading.Thread(target=self._run, name="online3r-broker", daemon=True)
         self._thread.start()
 
@@ -142,12 +228,52 @@ class Broker:
             self._xsub.close(linger=0)
             self._xpub.close(linger=0)
 
+    def _watch(self, monitors: list[zmq.Socket]) -> None:
+        poller = zmq.Poller()
+        for m in monitors:
+            poller.register(m, zmq.POLLIN)
+        try:
+            while self._watching.is_set():
+                for m, _ in poller.poll(100):
+                    try:
+                        ev = recv_monitor_message(m, zmq.NOBLOCK)
+                    except (zmq.Again, zmq.ZMQError, ValueError):
+                        continue
+                    why = _REFUSALS.get(ev["event"])
+                    if why is None:
+                        continue
+                    n = self.refused[why] = self.refused.get(why, 0) + 1
+                    endpoint = ev["endpoint"].decode(errors="replace") if isinstance(ev["endpoint"], bytes) \
+                        else str(ev["endpoint"])
+                    (log.warning if n == 1 else log.debug)(
+                        "bus: refused a connection on %s: %s (code %s); further ones are counted", endpoint, why,
+                        ev["value"])
+        finally:
+            for m in monitors:
+                m.close(linger=0)
+
+    def _stop_auth(self) -> None:
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+        if self._own_ctx:
+            self._ctx.term()
+            self._own_ctx = False
+
     def close(self) -> None:
-        """Stop the proxy thread and close its sockets (idempotent)."""
+        """Stop the proxy thread and close its sockets (idempotent); logs how many connections were refused."""
         if self._thread.is_alive():
             self._ctrl.send(b"TERMINATE")
             self._thread.join(timeout=5.0)
         self._ctrl.close(linger=0)
+        if self._monitor_thread is not None:
+            self._watching.clear()
+            self._monitor_thread.join(timeout=5.0)
+            self._monitor_thread = None
+            if self.refused:
+                log.warning("bus: refused %d connection attempt(s) in this run: %s", sum(self.refused.values()),
+                            "; ".join(f"{n} x {why}" for why, n in self.refused.items()))
+        self._stop_auth()
 
 
 class BusClient:
@@ -166,6 +292,11 @@ class BusClient:
         self._sub = self._ctx.socket(zmq.SUB)
         self._sub.setsockopt(zmq.LINGER, 0)
         self._sub.setsockopt(zmq.RCVHWM, 0)
+        if eps.is_tcp and eps.curve is not None:
+            _curve_client(self._pub, eps.curve)
+            _curve_client(self._sub, eps.curve)
+        self.skipped = 0
+        """Messages received that did not decode (logged and skipped)."""
         _connect(self._pub, eps.bus_in)
         _connect(self._sub, eps.bus_out)
         topics = [b""] if subscribe is None else [topic_of(c) for c in subscribe]
@@ -179,11 +310,22 @@ class BusClient:
         self._pub.send_multipart(encode(msg), copy=False)
 
     def recv(self, timeout_s: float | None = 0.0) -> Message | None:
-        """Next message, waiting up to ``timeout_s`` seconds (None = forever); None on timeout."""
-        timeout_ms = None if timeout_s is None else max(0, int(timeout_s * 1000))
-        if not self._poller.poll(timeout_ms):
-            return None
-        return decode(self._sub.recv_multipart(copy=False))
+        """Next message, waiting up to ``timeout_s`` seconds (None = forever); None on timeout.
+
+        A message that does not decode (wrong schema version, unknown type, fields or arrays that do not fit the
+        schema, not a message at all) is logged and skipped: a bad peer never stops the receiving process."""
+        deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
+        while True:
+            timeout_ms = None if deadline is None else max(0, int((deadline - time.monotonic()) * 1000))
+            if not self._poller.poll(timeout_ms):
+                return None
+            frames = self._sub.recv_multipart(copy=False)
+            try:
+                return decode(frames)
+            except SchemaError as exc:
+                self.skipped += 1
+                (log.warning if self.skipped <= 3 else log.debug)("bus: skipped a message that does not decode "
+                                                                  "(%s)", exc)
 
     def drain(self, *, limit: int = 10000) -> list[Message]:
         """Every message already waiting (up to ``limit``), without blocking."""

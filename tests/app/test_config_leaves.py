@@ -38,6 +38,8 @@ NOT_VARIED = {
     "runtime.bus": "tcp: tests/app/test_remote.py",
     "runtime.bus_host": "binding another interface would expose the test's bus",
     "runtime.bus_port": "used with the tcp bus only",
+    "runtime.bus_keys": "used with the tcp bus only (tests/app/test_bus_auth.py, tests/app/test_remote.py)",
+    "runtime.bus_insecure": "used with the tcp bus only (tests/app/test_bus_auth.py)",
     "runtime.remote_roles": "needs workers on another machine (tests/app/test_remote.py)",
 }
 """Leaves the run below keeps at their defaults, and why."""
@@ -250,6 +252,8 @@ CLI_FLAGS = [
     (["--demo", "--bus", "tcp"], "runtime.bus", "tcp"),
     (["--demo", "--bus-host", "0.0.0.0"], "runtime.bus_host", "0.0.0.0"),
     (["--demo", "--bus-port", "6000"], "runtime.bus_port", 6000),
+    (["--demo", "--bus", "tcp", "--bus-keys", "run"], "runtime.bus_keys", "run"),
+    (["--demo", "--bus", "tcp", "--bus-insecure"], "runtime.bus_insecure", True),
     (["--demo", "--bus", "tcp", "--remote", "tuner"], "runtime.remote_roles", ["tuner"]),
     (["--demo", "--log-level", "DEBUG"], "log_level", "DEBUG"),
 ]
