@@ -18,8 +18,9 @@ work, both returning the messages to publish) and call :func:`run_node`. ``onlin
 the very same nodes in one process (``app.single``), routing each published message to the nodes whose
 ``SUBSCRIBE`` tuple lists its type, in a fixed order, so results are deterministic.
 
-A worker on another machine builds the same ``WorkerSpec`` with ``tcp://`` endpoints (``Endpoints.tcp``) and
-``keyframe_dir=None`` (it gets keyframe data from ``KeyframeAdded`` messages instead of shared memory).
+A worker on another machine builds the same ``WorkerSpec`` with ``tcp://`` endpoints (``Endpoints.tcp``; their
+``curve`` holds the client keys copied from the app, ``ipc.bus_keys``) and ``keyframe_dir=None`` (it gets keyframe
+data from ``KeyframeAdded`` messages instead of shared memory).
 """
 
 from __future__ import annotations

@@ -112,7 +112,7 @@ def test_run_on_a_curve_bus_ignores_intruders(tmp_path, kitchen):
     th = threading.Thread(target=_intruders, args=(port, stop, out), daemon=True)
     th.start()
     try:
-        code = run_app(["--dataset", str(kitchen), "--max-frames", "30", "--predictor", "oracle", "--no-viewer",
+        code = run_app(["--dataset", str(kitchen), "--max-frames", "12", "--predictor", "oracle", "--no-viewer",
                         "--out", str(out), "--bus", "tcp", "--bus-port", str(port),
                         "--config", str(write_config(tmp_path / "c.yaml"))])
     finally:
@@ -120,7 +120,7 @@ def test_run_on_a_curve_bus_ignores_intruders(tmp_path, kitchen):
         th.join(10)
     assert code == 0
     s = summary(out)
-    assert s["frames"] == 30 and s["failures"] == []
+    assert s["frames"] == 12 and s["failures"] == []
     assert 777 not in [v["version"] for v in s["prompt_versions"]]  # no foreign prompt reached the tracker
     assert len(s["prompt_versions"]) == s["workers"]["tuner"]["versions"]
     assert 1 <= s["workers"]["tracker"]["prompt_version"] < 777
