@@ -6,13 +6,17 @@ Files written into ``--out`` (every file is written even when the run stopped ea
 * ``trajectory.txt`` - every tracked frame, TUM (``timestamp tx ty tz qx qy qz qw``, ``T_world_cam``; the Sim(3)
   scale is not part of the TUM format and is dropped: camera centres and orientations are kept);
 * ``keyframes.txt`` - keyframes only, same format;
+* ``frames.txt`` - one line per row of ``trajectory.txt``, same order: ``index timestamp kf_id state`` (the frame's
+  position in the input after ``--stride``, its reference keyframe, its tracking state), so that a frame can be read
+  again from the input (``online3r-export --frames all``);
 * ``map.ply`` - binary PLY, float32 ``x y z`` + uint8 ``red green blue``: every keyframe pointmap moved into the world
   with its full Sim(3) pose, points with average confidence above ``conf_threshold`` only;
 * ``keyframes/`` - per keyframe ``NNNNNN.png`` (RGB image) and ``NNNNNN.npz`` (``pointmap [H, W, 3]`` float32 in the
   keyframe's camera frame, ``conf [H, W]`` float32, ``T_world_cam [8]``, ``timestamp``, ``frame_index``);
 * ``prompt.safetensors`` - the newest visual prompt (tensor ``prompt``), when the run used one;
-* ``summary.json`` - counts, frames/s, per-stage seconds, tuning statistics (``tuning_steps``: every update's
-  losses and seconds), prompt versions, failures,
+* ``summary.json`` - counts, frames/s, ``camera`` (source size, the resize and crop to the working images, the
+  intrinsics at the working size or null; ``frontend.ingest.Ingestor.camera``), per-stage seconds, tuning
+  statistics (``tuning_steps``: every update's losses and seconds), prompt versions, failures,
   relocalisations, device, wall time, exit code, and ``ate_rmse`` / ``trajectory_length`` with ground truth;
 * ``run.log`` - the log (written by ``app.lifecycle.setup_logging`` during the run).
 """
@@ -71,6 +75,7 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
     ts, poses = rec.frame_poses()
     write_tum(out_dir / "trajectory.txt", ts, _tum_rows(poses), header="online3r trajectory: every frame, "
               "T_world_cam")
+    _write_frames(out_dir / "frames.txt", rec)
     kf_ids, kf_ts, kf_poses = rec.keyframe_poses()
     write_tum(out_dir / "keyframes.txt", kf_ts, _tum_rows(kf_poses), header="online3r keyframes, T_world_cam")
     pose_of = {int(k): kf_poses[i] for i, k in enumerate(kf_ids)}
@@ -138,6 +143,7 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
         "map_points": n_points,
         "keyframe_files": n_kf_files,
         "workers": rec.finished,
+        "camera": (rec.finished.get("ingest") or {}).get("camera"),
     }
     if ground_truth is not None and n_frames >= 3:
         gt_t, gt_T = ground_truth
@@ -152,6 +158,15 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
     tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
     os.replace(tmp, out_dir / "summary.json")
     return summary
+
+
+def _write_frames(path: Path, rec: RunRecorder) -> None:
+    """``frames.txt``: ``index timestamp kf_id state`` per tracked frame, in the order of ``trajectory.txt``."""
+    lines = ["# online3r frames: index timestamp kf_id state (rows of trajectory.txt, same order)"]
+    for i in sorted(rec.frames):
+        f = rec.frames[i]
+        lines.append(f"{f.index} {f.timestamp:.6f} {f.kf_id} {f.state}")
+    path.write_text("\n".join(lines) + "\n")
 
 
 def _json_default(obj: Any) -> Any:

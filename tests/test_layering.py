@@ -25,6 +25,7 @@ LAYERS: dict[str, int] = {
     "frontend": 2,
     "evaluation": 3,
     "synth": 4,
+    "export": 4,
     "backend": 5,
     "tuner": 5,
     "viewer": 5,
