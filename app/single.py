@@ -146,5 +146,5 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
             finally:
                 node.close()
         rec.finished["ingest"] = {"sent": ing.stats.sent, "read_s": ing.stats.read_s,
-                                  "resize_s": ing.stats.resize_s, "error": ing.stats.error}
+                                  "resize_s": ing.stats.resize_s, "error": ing.stats.error, "camera": ing.camera}
     return RunOutcome(code, reason, rec, info)

@@ -126,6 +126,11 @@ class Ingestor:
         self.with_ground_truth = with_ground_truth
         self.stats = IngestStats()
         self._plan: Resize | None = None
+        self.camera: dict[str, Any] | None = None
+        """The source-to-working geometry, set with the first frame: ``source_size`` ``[w, h]``, ``resized``
+        ``[w, h]``, ``crop`` ``[left, top, w, h]`` (see :class:`Resize`), ``size`` ``[w, h]`` of the working images
+        and ``intrinsics`` ``[fx, fy, cx, cy]`` at the working size (None when the source has none). The app writes
+        it into ``summary.json`` (``camera``) so that a run's outputs can be exported without the input."""
 
     def expected_frames(self) -> int | None:
         """How many frames the source announces (None for a live stream)."""
@@ -154,6 +159,10 @@ class Ingestor:
                 self._plan = plan_resize(rec.width, rec.height, size=self.image_size)
             rgb, depth, k = apply_resize(rec.rgb, self._plan, depth=rec.depth if self.with_ground_truth else None,
                                          intrinsics=rec.intrinsics)
+            if self.camera is None:
+                self.camera = {"source_size": [rec.width, rec.height], "resized": list(self._plan.resized),
+                               "crop": list(self._plan.crop), "size": [rgb.shape[1], rgb.shape[0]],
+                               "intrinsics": None if k is None else [k.fx, k.fy, k.cx, k.cy]}
             t2 = time.perf_counter()
             self.stats.read_s += t1 - t0
             self.stats.resize_s += t2 - t1
@@ -226,7 +235,8 @@ def run_worker(spec: Any) -> int:
         s = ing.stats
         link.finish(summary={"sent": s.sent, "dropped": s.dropped, "read_s": s.read_s, "resize_s": s.resize_s,
                              "error": s.error, "end_acknowledged": ack is not None,
-                             "tracker_received": -1 if ack is None else ack.n_received, "pid": os.getpid()})
+                             "tracker_received": -1 if ack is None else ack.n_received, "pid": os.getpid(),
+                             "camera": ing.camera})
     return code
 
 
