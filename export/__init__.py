@@ -6,3 +6,6 @@ exported points and their tracks (:mod:`export.points`), the two writers (:mod:`
 :mod:`export.nerfstudio`), the whole export (:mod:`export.run_export`) and the CLI (:mod:`export.cli`).
 See ``docs/export.md``.
 """
+
+FORMATS = ("colmap", "nerfstudio")
+"""The export formats (here, so that the viewer's panel lists them without importing the export's dependencies)."""

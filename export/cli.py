@@ -11,8 +11,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from export import FORMATS
 from export.errors import ExportError
-from export.run_export import DEFAULT_MAX_POINTS, FORMATS, export_run
+from export.run_export import DEFAULT_MAX_POINTS, export_run
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 

@@ -15,6 +15,7 @@ from typing import Literal
 
 import cv2
 
+from export import FORMATS
 from export.colmap import import_pycolmap, write_colmap
 from export.errors import ExportError
 from export.nerfstudio import write_nerfstudio
@@ -23,7 +24,6 @@ from export.run_folder import read_run_folder
 from export.views import FramesMode, ImagesMode, Pinhole, load_images, pixel_map, select_views, working_intrinsics
 
 Format = Literal["colmap", "nerfstudio"]
-FORMATS = ("colmap", "nerfstudio")
 DEFAULT_MAX_POINTS = 200_000
 """``--max-points``: enough for a Gaussian-splat initialisation, small enough to write in seconds."""
 

@@ -98,8 +98,8 @@ class RunFolder:
         """
         traj, frames = self.path / "trajectory.txt", self.path / "frames.txt"
         if not frames.exists():
-            raise ExportError(f"{self.path} has no frames.txt (written by online3r-app since exports exist); "
-                              "--frames all needs it: rerun, or export --frames keyframes")
+            raise ExportError(f"{self.path} has no frames.txt (runs written before exports existed lack it); "
+                              "--frames all needs it: run again, or export --frames keyframes")
         try:
             ts, rows = read_tum(traj)
         except (TrajectoryFileError, OSError) as e:

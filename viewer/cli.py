@@ -55,7 +55,7 @@ def open_run(outdir: Path, *, config: ViewerConfig):
     from viewer.server import Viewer  # lazy: viser is heavy; --help and bad input answer without it
 
     run = read_run(outdir)
-    viewer = Viewer(config=config, title=f"Online3R: {Path(outdir).name}")
+    viewer = Viewer(config=config, title=f"Online3R: {Path(outdir).name}", run_dir=Path(outdir))
     try:
         for kf in run.keyframes:
             viewer.add_keyframe(kf)

@@ -11,6 +11,7 @@ import contextlib
 import io
 import logging
 from collections.abc import Callable, Mapping
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -18,6 +19,7 @@ import viser
 from viewer.config import ViewerConfig
 from viewer.controls import Command, Controls
 from viewer.errors import ViewerError
+from viewer.export_panel import ExportPanel
 from viewer.panels import Panels
 from viewer.scene import MapScene
 from viewer.state import FrameData, KeyframeData, RunStats, TuningSample
@@ -34,11 +36,12 @@ class Viewer:
     """A running browser viewer. Use as a context manager, or call :meth:`close`."""
 
     def __init__(self, *, config: ViewerConfig, on_command: Callable[[Command], None] | None = None,
-                 title: str = "Online3R") -> None:
+                 title: str = "Online3R", run_dir: Path | None = None) -> None:
         """Start serving on ``config.host:config.port`` (port 0 = any free port).
 
         ``on_command`` receives pause/resume and tuning on/off requests from browsers; None (a finished run)
-        disables those controls. Raises ``ViewerError`` if the port cannot be bound.
+        disables those controls. ``run_dir`` is the run's output folder, which the panel's export button writes
+        next to (None: no export). Raises ``ViewerError`` if the port cannot be bound.
         """
         self.config = config.validate()
         # viser prints a banner on stdout even with verbose=False; we print our own one-line URL instead.
@@ -54,6 +57,7 @@ class Viewer:
         self.scene = MapScene(self.server, config=config)
         self.controls = Controls(self.server, self.scene, config=config, on_command=on_command)
         self.panels = Panels(self.server, config=config)
+        self.export_panel = ExportPanel(self.server, run_dir=run_dir)
         self._trajectory: list[np.ndarray] = []
         self._last_traj_index = -1
         self._framed = False

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+from pathlib import Path
 
 from ipc.config import report
 from ipc.worker_link import WorkerLink, WorkerSpec, run_node
@@ -32,8 +33,9 @@ def make_node(spec: WorkerSpec) -> LiveViewer:
     """
     holder: list[LiveViewer] = []
     vcfg: ViewerConfig = spec.config.viewer
-    viewer = Viewer(config=vcfg.validate(),
-                    on_command=lambda c: holder[0].on_command(c) if holder else None)
+    out = getattr(getattr(spec.config, "output", None), "out", None)  # the run's output folder: the export button
+    viewer = Viewer(config=vcfg.validate(), on_command=lambda c: holder[0].on_command(c) if holder else None,
+                    run_dir=None if out is None else Path(out))
     node = LiveViewer(viewer, keyframe_buffer=spec.keyframe_dir, owns_viewer=True)
     node.config_report = report(spec.config, "runtime")
     holder.append(node)

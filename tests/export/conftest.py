@@ -1,0 +1,33 @@
+"""Fixtures of the export tests: one short demo run (single process, 20 frames: two keyframes) shared by the
+session, and pycolmap (the ``export`` extra; CI installs it, so there a missing pycolmap fails instead of
+skipping)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from tests.app.helpers import run_app
+
+DEMO_FRAMES = 20
+
+
+@pytest.fixture(scope="session")
+def pycolmap():
+    """The pycolmap module."""
+    if os.environ.get("CI"):
+        import pycolmap  # lazy: an optional dependency; CI must have it
+
+        return pycolmap
+    return pytest.importorskip("pycolmap")
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """Output folder of ``online3r-app --demo`` over its first 20 frames (calibrated, oracle predictor)."""
+    out = tmp_path_factory.mktemp("export-demo") / "run"
+    code = run_app(["--demo", "--no-viewer", "--single-process", "--max-frames", str(DEMO_FRAMES),
+                    "--out", str(out)])
+    assert code == 0, (out / "run.log").read_text() if (out / "run.log").exists() else "no run.log"
+    return out
