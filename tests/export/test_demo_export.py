@@ -17,7 +17,7 @@ from export.cli import main
 from export.nerfstudio import OPENCV_TO_OPENGL
 from tests.export.conftest import DEMO_FRAMES
 
-pytestmark = pytest.mark.slow  # the session's demo run (20 frames, single process)
+pytestmark = pytest.mark.slow  # the session's demo run (12 frames, single process)
 
 
 def _keyframes(run):
@@ -119,8 +119,9 @@ def test_all_frames_follow_the_trajectory(demo_run, tmp_path):
         M = np.asarray(fr["transform_matrix"])
         np.testing.assert_allclose(M[:3, 3], row[:3], atol=1e-5)
         np.testing.assert_allclose(M[:3, :3] @ OPENCV_TO_OPENGL, _rotation(row[3:7]), atol=1e-5)
-    # frames read again from the input are the images the run tracked: a keyframe's equals its saved image
-    first_kf = min(kfs)
-    again = cv2.imread(str(out / "images" / f"frame_{first_kf:06d}.png"))
-    kf_file = sorted((demo_run / "keyframes").glob("*.png"))[0]
-    np.testing.assert_array_equal(again, cv2.imread(str(kf_file)))
+    # frames read again from the input (with the run's stride) are the images the run tracked: every keyframe's
+    # equals its saved image
+    for kf_file, frame_index in zip(sorted((demo_run / "keyframes").glob("*.png")), sorted(kfs), strict=True):
+        again = cv2.imread(str(out / "images" / f"frame_{frame_index:06d}.png"))
+        np.testing.assert_array_equal(again, cv2.imread(str(kf_file)))
+    assert max(kfs) > 0
