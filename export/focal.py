@@ -17,13 +17,13 @@ from export.errors import ExportError
 
 
 def estimate_focal(pointmaps: np.ndarray, conf: np.ndarray, *, cx: float, cy: float, min_conf: float = 0.0,
-                   iterations: int = 20, stride: int = 2) -> float:
+                   iterations: int = 20, stride: int = 2, max_pixels: int = 500_000) -> float:
     """The focal length in pixels (``fx = fy``) that best explains ``pointmaps``.
 
     ``pointmaps`` is ``[K, H, W, 3]`` (or ``[H, W, 3]``), each in its own camera's frame (OpenCV axes, z forward);
     ``conf`` is ``[K, H, W]``; pixels with ``conf > min_conf`` and ``z > 0`` are used, every ``stride``-th row and
-    column. ``(cx, cy)`` is the principal point (integer pixel centres). Raises :class:`ExportError` when no pixel
-    can be used.
+    column, at most ``max_pixels`` of them. ``(cx, cy)`` is the principal point (integer pixel centres). Raises
+    :class:`ExportError` when no pixel can be used.
     """
     pm = np.asarray(pointmaps, np.float64)
     c = np.asarray(conf, np.float64)
@@ -44,6 +44,9 @@ def estimate_focal(pointmaps: np.ndarray, conf: np.ndarray, *, cx: float, cy: fl
     b = pm[ok][:, :2] / z[ok][:, None]
     a = a[ok]
     w = c[ok]
+    if len(w) > max_pixels:  # evenly spaced pixels: the estimate needs far fewer than a long run's keyframes hold
+        keep = np.linspace(0, len(w) - 1, max_pixels).astype(np.int64)
+        a, b, w = a[keep], b[keep], w[keep]
     ab = (a * b).sum(1)
     bb = (b * b).sum(1)
     if not np.any(bb > 0):

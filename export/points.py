@@ -94,20 +94,25 @@ def voxel_downsample(points: MapPoints, *, max_points: int) -> MapPoints:
     if extent <= 0:
         return points.take(order[:max_points], voxel=0.0)
 
-    def pick(voxel: float) -> np.ndarray:
-        _, first = np.unique(_voxel_keys(xyz, voxel), return_index=True)
-        return first
+    def count(pts: np.ndarray, voxel: float) -> int:
+        return len(np.unique(_voxel_keys(pts, voxel)))
 
+    # bisect the edge on at most 10 points per wanted voxel (a voxel that holds many points is occupied in a
+    # sample too), then check it on every point and widen it until the cap holds
+    step = max(1, len(xyz) // (10 * max_points))
+    sample = xyz[::step]
     lo, hi = extent * 1e-6, extent * 2.0  # counts: many at lo, one at hi
-    best = pick(hi)
-    best_voxel = hi
-    for _ in range(40):
+    for _ in range(60):
         mid = float(np.sqrt(lo * hi))
-        first = pick(mid)
-        if len(first) <= max_points:
-            hi, best, best_voxel = mid, first, mid
+        if count(sample, mid) <= max_points:
+            hi = mid
         else:
             lo = mid
         if hi / lo < 1.001:
             break
-    return points.take(order[np.sort(best)], voxel=best_voxel)
+    voxel = hi
+    while True:
+        _, first = np.unique(_voxel_keys(xyz, voxel), return_index=True)
+        if len(first) <= max_points:
+            return points.take(order[np.sort(first)], voxel=voxel)
+        voxel *= 1.02

@@ -119,9 +119,12 @@ def test_voxel_downsample_keeps_at_most_max_points_of_the_originals():
     n = 20000
     pts = MapPoints(rng.random((n, 3)), rng.integers(0, 255, (n, 3), dtype=np.uint8), np.zeros(n, np.int64),
                     np.arange(n), np.arange(n), rng.random(n).astype(np.float32))
-    out = voxel_downsample(pts, max_points=1000)
-    assert 500 < len(out) <= 1000 and out.voxel > 0
-    np.testing.assert_array_equal(pts.xyz[out.u], out.xyz)  # each kept point is one of the originals
+    for cap in (1000, 100):  # the edge is bisected on a sample of 2 and of 20 points per wanted voxel
+        out = voxel_downsample(pts, max_points=cap)
+        assert cap / 2 < len(out) <= cap and out.voxel > 0
+        np.testing.assert_array_equal(pts.xyz[out.u], out.xyz)  # each kept point is one of the originals
+        keys = np.floor((out.xyz - pts.xyz.min(0)) / out.voxel).astype(int)
+        assert len(np.unique(keys, axis=0)) == len(out)  # one point per voxel
     assert voxel_downsample(pts, max_points=n) is pts
 
 
