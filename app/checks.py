@@ -7,6 +7,8 @@ import struct
 from pathlib import Path
 
 from app.lifecycle import BadInput
+from model.errors import PromptError
+from model.prompt_io import load_prompt
 
 
 def check_checkpoint(path: str | Path) -> Path:
@@ -44,4 +46,17 @@ def check_file(path: str | Path, *, what: str) -> Path:
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"{what} {p} does not exist; pass an existing file")
+    return p
+
+
+def check_prompt_file(path: str | Path) -> Path:
+    """``path`` must be a prompt file (``prompt.safetensors`` of an earlier run: one finite ``[layers, tokens,
+    dim]`` tensor named ``prompt``). Checked whether or not the run's predictor uses a prompt; the workers check
+    its shape against the network when they load it."""
+    p = check_file(path, what="--prompt file")
+    try:
+        load_prompt(p)
+    except PromptError as exc:
+        raise BadInput(f"--prompt {p} is not a prompt file ({exc}); pass the prompt.safetensors an earlier run "
+                       "wrote") from None
     return p

@@ -7,7 +7,8 @@ here. Values of the generated flags are YAML scalars or flow lists; everything i
 ``ipc.config.from_plain`` (dotted path in the message, exit 2). Precedence: ``--config`` file < generated flags <
 short flags.
 
-Exit codes: 0 ok, 1 internal error (or the tracker / backend / ingestion died), 2 bad input, 130 interrupted.
+Exit codes: 0 ok, 1 internal error (or the tracker / backend / ingestion died), 2 bad input, 130 interrupted (a
+Ctrl-C while the viewer only serves a finished run, ``viewer.keep``, ends it with the run's own code, 0).
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ remote tuner or viewer: run with --bus tcp --bus-host 0.0.0.0 --bus-port P; a wo
 to tcp://HOST:P (publish) and tcp://HOST:P+1 (subscribe) and receives keyframe data in its messages.
 
 exit codes: 0 ok, 1 internal error (or the tracker/backend died), 2 bad input, 130 interrupted (outputs written).
+In a terminal the viewer keeps serving the finished run's map until Ctrl-C (--no-viewer-keep: end at once); that
+Ctrl-C ends a complete run with exit code 0. online3r-view OUTDIR shows a run again later.
 """
 
 
@@ -69,10 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--uncalibrated", action="store_true", default=None, help="uncalibrated mode (ray + distance "
                      "residuals) also for --demo")
     mdl = p.add_argument_group("network")
-    mdl.add_argument("--checkpoint", metavar="FILE", help="MASt3R checkpoint (default: the bundled demo network)")
-    mdl.add_argument("--image-size", type=int, choices=(0, 224, 512), default=None,
-                     help="network input: 512 (long side), 224 (square) or 0 (the source's own size, cropped to "
-                     "multiples of 16); default 512, and 0 for --demo")
+    mdl.add_argument("--checkpoint", metavar="FILE", help="MASt3R checkpoint (default: $ONLINE3R_CHECKPOINT, else "
+                     "checkpoints/MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth, else that file in "
+                     "~/.cache/online3r/, else the bundled demo network, which cannot reconstruct real footage)")
+    mdl.add_argument("--image-size", type=int, default=None, metavar="N",
+                     help="network input: 512 (long side; another multiple of 16 from 64 to 1024 is a long side "
+                     "too), 224 (square) or 0 (the source's own size, cropped to multiples of 16); default 512 with "
+                     "a MASt3R checkpoint, the demo network's own size (128) with the demo network, 0 for --demo")
     mdl.add_argument("--predictor", choices=("network", "oracle"), default=None,
                      help="network (default) or oracle (ground-truth depth and poses; testing only)")
     mdl.add_argument("--device", default=None, help="torch device: auto (default: cuda if available), cpu, cuda:N")
@@ -84,6 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--no-viewer", action="store_true", default=None, help="run headless (default: viewer on)")
     view.add_argument("--viewer-host", default=None, help="viewer interface (default 127.0.0.1; 0.0.0.0 = network)")
     view.add_argument("--viewer-port", type=int, default=None, help="viewer port (default 8080; next free if busy)")
+    keep = view.add_mutually_exclusive_group()
+    keep.add_argument("--viewer-keep", action="store_true", default=None, help="after the run, keep serving the "
+                      "final map until Ctrl-C (default: when stdin and stdout are a terminal)")
+    keep.add_argument("--no-viewer-keep", action="store_true", default=None, help="end when the run ends, even in "
+                      "a terminal")
     view.add_argument("--viewer-wait", type=float, default=None, metavar="SECONDS",
                       help="hold the start until a browser opens the viewer, at most SECONDS (default 0: no wait)")
     run = p.add_argument_group("run")
@@ -175,7 +186,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                   "prompt": args.prompt, "image_size": args.image_size},
         "tuning": {"mode": args.tuning},
         "viewer": {"enabled": None if args.no_viewer is None else not args.no_viewer, "host": args.viewer_host,
-                   "port": args.viewer_port, "wait_for_browser_s": args.viewer_wait},
+                   "port": args.viewer_port, "wait_for_browser_s": args.viewer_wait,
+                   "keep": True if args.viewer_keep else (False if args.no_viewer_keep else None)},
         "runtime": {"single_process": args.single_process, "bus": args.bus, "bus_host": args.bus_host,
                     "bus_port": args.bus_port, "remote_roles": args.remote},
         "output": {"out": args.out},

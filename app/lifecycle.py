@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import multiprocessing.util
 import os
 import signal
 import sys
@@ -141,6 +142,13 @@ def worker_main(module_name: str, spec: Any) -> None:
 
     t0 = time.monotonic()
     zmq.Context.instance().destroy(linger=2000)
+    # os._exit skips what multiprocessing does when a process's target returns (Process._bootstrap): running its
+    # exit finalizers, which unlink the named semaphores this process created. A worker forked by the fork server
+    # has forkserver as its default context, so a library's lock made here is a named semaphore: tqdm's process
+    # lock, created by the first progress bar (torch inductor shows one while it compiles the matching kernels).
+    # Left registered, the resource tracker unlinks it after the run and warns "leaked semaphore objects". Only the
+    # finalizers of priority >= 0 (the semaphores' is 0): no joining of child processes, unlike _exit_function.
+    multiprocessing.util._run_finalizers(0)
     log.debug("%s: sockets closed in %.2f s; exiting with %d", spec.role, time.monotonic() - t0, code)
     logging.shutdown()
     sys.stdout.flush()

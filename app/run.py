@@ -8,13 +8,24 @@ import shutil
 import socket
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from app import demo
-from app.checks import check_checkpoint, check_file
+from app.checkpoints import (
+    OFFICIAL_NAME,
+    OFFICIAL_URL,
+    CheckpointChoice,
+    bundled,
+    demo_input_size,
+    fallback_warning,
+    find_checkpoint,
+    kind_of,
+)
+from app.checks import check_checkpoint, check_file, check_prompt_file
 from app.config import RunConfig
+from app.keep_viewer import live_port, look_again_line, serve_final_map, should_keep
 from app.lifecycle import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -38,8 +49,25 @@ from model.run_config import resolve_device
 log = logging.getLogger("online3r.app")
 
 
+@dataclass
+class Resolved:
+    """What :func:`resolve` settled besides the config it completed in place."""
+
+    notes: list[str]
+    """Lines to tell the user first (console and log), in order."""
+    checkpoint: CheckpointChoice | None
+    """The network checkpoint of the run and how it was found (None: no network runs)."""
+
+
 def resolve_inputs(cfg: RunConfig) -> list[str]:
-    """Resolve ``--demo`` and the default checkpoint in place; returns notes to tell the user. Raises BadInput."""
+    """:func:`resolve`'s notes (the config completed in place). Raises BadInput."""
+    return resolve(cfg).notes
+
+
+def resolve(cfg: RunConfig) -> Resolved:
+    """Resolve ``--demo``, the checkpoint (``app.checkpoints``: ``--checkpoint``, else the official one where users
+    put it, else the bundled demo network, said loudly), the image size and the tuning mode in place, and check the
+    given files. Raises BadInput."""
     notes: list[str] = []
     src, model = cfg.source, cfg.model
     demo_run = src.demo
@@ -62,8 +90,6 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
             notes.insert(0, "demo: calibrated mode (the demo sequence ships its intrinsics); pass --uncalibrated to "
                          "track without them")
         cfg.validate()  # the derived use_calib leaves follow
-    if model.image_size is None:
-        model.image_size = 0 if demo_run else 512
     if cfg.tuning.mode == "auto":  # not given: tuning a prompt the oracle tracker never uses would only burn CPU
         cfg.tuning = replace(cfg.tuning, mode="off" if model.predictor == "oracle" else "full")
         if model.predictor == "oracle":
@@ -75,21 +101,42 @@ def resolve_inputs(cfg: RunConfig) -> list[str]:
         raise BadInput(f"dataset {src.dataset} does not exist; pass a dataset sequence folder")
     if src.calib is not None:
         check_file(src.calib, what="--calib file")
+    uses_network = model.predictor == "network" or cfg.tuning.mode != "off"
     if model.prompt is not None:
-        check_file(model.prompt, what="--prompt file")
-    if model.predictor == "network":
-        if model.checkpoint is None:
-            ck = demo.demo_checkpoint()
-            if ck is None:
-                raise BadInput("no --checkpoint given and the bundled demo network is not installed; pass "
-                               "--checkpoint FILE (a MASt3R checkpoint) or --predictor oracle")
-            model.checkpoint = str(ck)
-        model.checkpoint = str(check_checkpoint(model.checkpoint))
-    elif model.checkpoint is not None:  # oracle run: the checkpoint is the tuner's network
-        model.checkpoint = str(check_checkpoint(model.checkpoint))
-    elif cfg.tuning.mode != "off" and demo.demo_checkpoint() is not None:
-        model.checkpoint = str(demo.demo_checkpoint())  # the tuner's network: resolved here, workers never import app
-    return notes
+        check_prompt_file(model.prompt)  # read now, whether or not a worker reads it later
+        if not uses_network:
+            notes.append(f"--prompt {model.prompt} is a valid prompt but goes unused: the oracle predictor does not "
+                         "use a prompt and tuning is off; pass --tuning full to tune from it")
+    first: list[str] = []  # said before everything else
+    choice: CheckpointChoice | None = None
+    if model.checkpoint is not None:
+        p = check_checkpoint(model.checkpoint)
+        choice = CheckpointChoice(str(p.resolve()), kind_of(p), "--checkpoint")
+    elif uses_network:
+        choice = None if demo_run else find_checkpoint()
+        if choice is None:
+            choice = bundled()
+            if choice is not None and not demo_run and model.predictor == "network":
+                first = fallback_warning()
+        if choice is None and model.predictor == "network":
+            raise BadInput("no --checkpoint given and the bundled demo network is not installed; pass "
+                           f"--checkpoint FILE (a MASt3R checkpoint: {OFFICIAL_NAME}, from {OFFICIAL_URL}) or "
+                           "--predictor oracle")
+    if choice is not None:
+        # the tuner's too (workers never import app); a file the user named or put somewhere is checked now
+        model.checkpoint = choice.path if choice.found == "bundled" else str(check_checkpoint(choice.path))
+        if not first:
+            first = [choice.line()]
+    demo_net = choice is not None and choice.kind == "demo" and not demo_run
+    long_side = max(demo_input_size())
+    if model.image_size is None:
+        model.image_size = 0 if demo_run else (long_side if demo_net else 512)
+    elif demo_net and model.image_size != long_side:
+        w, h = demo_input_size()
+        size = {0: "the source's own size", 224: "224x224"}.get(model.image_size, f"long side {model.image_size}")
+        first.append(f"warning: the demo network was trained at {w}x{h}; --image-size {model.image_size} runs it "
+                     f"at {size}, where it is untested (leave --image-size out to run it at its own size)")
+    return Resolved(first + notes, choice)
 
 
 _NO_INTRINSICS = ("--calibrated needs the camera intrinsics and {what} has none; pass --calib FILE (a YAML with fx, "
@@ -144,7 +191,7 @@ def run(cfg: RunConfig) -> int:
 
     t_wall = time.perf_counter()
     cfg.validate()
-    notes = resolve_inputs(cfg)
+    resolved = resolve(cfg)
     out_dir = prepare_out_dir(cfg.output.out)
     if cfg.runtime.bus == "tcp" and not cfg.runtime.single_process:
         _probe_ports(cfg.runtime.bus_host, cfg.runtime.bus_port)
@@ -152,12 +199,13 @@ def run(cfg: RunConfig) -> int:
     log_file = out_dir / "run.log"
     restore_logging = setup_logging(log_file, level=cfg.log_level)
     try:
-        return _run_logged(cfg, notes, out_dir, log_file, t_wall)
+        return _run_logged(cfg, resolved, out_dir, log_file, t_wall)
     finally:
         restore_logging()
 
 
-def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path, t_wall: float) -> int:
+def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Path, t_wall: float) -> int:
+    notes = resolved.notes
     for n in notes:  # once on the console (the log file gets it too; the console handler shows warnings only)
         log.info("%s", n)
         print(f"online3r: {n}", file=sys.stderr, flush=True)
@@ -212,14 +260,18 @@ def _run_logged(cfg: RunConfig, notes: list[str], out_dir: Path, log_file: Path,
         stop.restore()
         if outcome is not None:
             code = _finish(cfg, outcome, out_dir=out_dir, keyframe_dir=keyframe_dir, ground_truth=ground_truth,
-                           t_wall=t_wall, roles=roles, notes=notes + role_notes)
+                           t_wall=t_wall, roles=roles, notes=notes + role_notes, checkpoint=resolved.checkpoint)
         shutil.rmtree(keyframe_dir, ignore_errors=True)
         shutil.rmtree(runtime_dir, ignore_errors=True)
+    if (out_dir / "summary.json").is_file():  # the outputs are written
+        if should_keep(cfg, roles=roles, code=code):
+            serve_final_map(cfg, out_dir=out_dir, port=live_port(outcome.info, cfg.viewer.port))
+        print(look_again_line(out_dir), flush=True)
     return code
 
 
 def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, ground_truth: Any,
-            t_wall: float, roles: list[str], notes: list[str]) -> int:
+            t_wall: float, roles: list[str], notes: list[str], checkpoint: CheckpointChoice | None) -> int:
     code, reason = outcome.exit_code, outcome.reason
     counts = frame_counts(outcome.recorder)
     sent, received = counts["frames_sent"], counts["frames_received"]
@@ -239,6 +291,7 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
         "roles": roles,
         "notes": notes,
         "predictor": cfg.model.predictor,
+        "checkpoint": None if checkpoint is None else checkpoint.to_dict(),
         "tuning_mode": cfg.tuning.mode if ("tuner" in roles or "tuner" in cfg.runtime.remote_roles) else "off",
         "device": cfg.model.device,
         "host": platform.node(),
@@ -291,4 +344,4 @@ def frame_counts(rec: Any) -> dict[str, int | None]:
     return {"frames_sent": sent, "frames_received": received, "frames_dropped": dropped}
 
 
-__all__ = ["BadInput", "OutputError", "choose_roles", "frame_counts", "resolve_inputs", "run"]
+__all__ = ["BadInput", "OutputError", "Resolved", "choose_roles", "frame_counts", "resolve", "resolve_inputs", "run"]

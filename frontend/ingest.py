@@ -38,6 +38,7 @@ from ipc.schema import (
 )
 from ipc.transport import FrameSender
 from ipc.worker_link import WorkerLink
+from model.run_config import valid_image_size
 
 log = logging.getLogger("online3r.ingest")
 
@@ -53,9 +54,10 @@ class Resize:
 
 
 def plan_resize(width: int, height: int, *, size: int = 512) -> Resize:
-    """The resize + crop that turns a ``width x height`` image into network input of ``size``: 512 (long side),
+    """The resize + crop that turns a ``width x height`` image into network input of ``size``: 512 (long side; any
+    other long side of ``model.run_config.valid_image_size`` the same way, e.g. 128 for the bundled demo network),
     224 (square), or 0 (the source size itself, centre-cropped to multiples of the 16-pixel patch; for small inputs
-    such as the bundled demo, whose network was trained at that size)."""
+    such as the bundled demo sequence, whose network was trained at that size)."""
     if width < 16 or height < 16:
         raise ValueError(f"image {width}x{height} is too small for the network (needs at least 16x16)")
     if size == 0:
@@ -66,8 +68,9 @@ def plan_resize(width: int, height: int, *, size: int = 512) -> Resize:
         w, h = max(224, round(width * scale)), max(224, round(height * scale))
         side = 224
         return Resize((w, h), ((w - side) // 2, (h - side) // 2, side, side))
-    if size != 512:
-        raise ValueError(f"network size must be 512, 224 or 0 (native), got {size}")
+    if not valid_image_size(size):
+        raise ValueError(f"network size must be 512 (or another long side, a multiple of 16), 224 or 0 (native), "
+                         f"got {size}")
     s = max(width, height)
     w, h = round(width * size / s), round(height * size / s)
     cx, cy = w // 2, h // 2

@@ -8,6 +8,18 @@ from typing import Literal
 import torch
 
 PREDICTORS = ("network", "oracle")
+MIN_LONG_SIDE, MAX_LONG_SIDE = 64, 1024
+"""Range of the long sides ``image_size`` accepts besides 224 (square) and 0 (native)."""
+
+
+def valid_image_size(size: int | None) -> bool:
+    """Whether ``size`` is a network input size: None (automatic), 0 (native), 224 (square) or a long side (a
+    multiple of 16 from :data:`MIN_LONG_SIDE` to :data:`MAX_LONG_SIDE`, 512 = MASt3R's)."""
+    if size is None or size in (0, 224):
+        return True
+    return isinstance(size, int) and size % 16 == 0 and MIN_LONG_SIDE <= size <= MAX_LONG_SIDE
+
+
 AUTOCAST: dict[str, torch.dtype | None] = {"none": None, "bfloat16": torch.bfloat16, "float16": torch.float16}
 """``ModelConfig.autocast`` -> the dtype of ``model.MASt3R.set_autocast``."""
 
@@ -25,9 +37,10 @@ class ModelConfig:
     prompt: str | None = None
     """Initial visual prompt (``.safetensors`` written by a previous run)."""
     image_size: int | None = None
-    """Network input size: 512 (long side), 224 (square crop), 0 (the source's own size cropped to multiples of 16;
-    for small inputs) or None = automatic (0 for ``--demo``, whose network was trained at the demo's size, else
-    512)."""
+    """Network input size: 512 (long side; any multiple of 16 from 64 to 1024 is a long side too), 224 (square
+    crop), 0 (the source's own size cropped to multiples of 16; for small inputs) or None = automatic: 0 for
+    ``--demo``, the demo network's training size (long side 128) when the bundled demo network runs on other input,
+    else 512 (MASt3R's)."""
     autocast: Literal["none", "bfloat16", "float16"] = "none"
     """Run the network's encoder and decoders (not its heads, nor a prompt being tuned) under ``torch.autocast`` in
     this dtype: a speed option that changes the predictions (bf16 on a CPU with AVX-512 BF16: a demo pair 0.91x the
@@ -38,8 +51,9 @@ class ModelConfig:
             raise ValueError(f"must be one of {', '.join(PREDICTORS)} (--predictor), got {self.predictor!r}")
         if self.autocast not in AUTOCAST:
             raise ValueError(f"autocast must be one of {', '.join(AUTOCAST)}, got {self.autocast!r}")
-        if self.image_size not in (None, 0, 224, 512):
-            raise ValueError(f"image_size must be 224 or 512 (or 0 = native size), got {self.image_size}")
+        if not valid_image_size(self.image_size):
+            raise ValueError(f"image_size must be 224 or 512 (or 0 = native size, or another long side: a multiple "
+                             f"of 16 from {MIN_LONG_SIDE} to {MAX_LONG_SIDE}), got {self.image_size}")
 
 
 def resolve_device(name: str | None) -> str:

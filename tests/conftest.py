@@ -19,6 +19,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 # runs the eager kernels unless a test asks for a compiled one by name (tests/frontend/test_compiled.py, the app
 # run of tests/app/test_config_leaves.py); "auto" itself is tested with this variable unset (monkeypatch).
 os.environ.setdefault("ONLINE3R_KERNELS", "eager")
+# Runs without --checkpoint look for the official MASt3R checkpoint in ./checkpoints/ and ~/.cache/online3r/
+# (app/checkpoints.py): a developer's download there must not turn the suite's runs into ViT-L runs. Naming the
+# bundled demo network here keeps them on it; the tests of the search unset it (monkeypatch).
+os.environ["ONLINE3R_CHECKPOINT"] = str(REPO_ROOT / "model" / "weights" / "demo.safetensors")
 
 
 def _shared_dir() -> Path:

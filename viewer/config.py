@@ -43,6 +43,12 @@ class ViewerConfig:
     wait_for_browser_s: float = 0.0
     """When > 0 the app holds the run's start until a browser connects (at most this long); the viewer then asks
     for the start (``Control(paused=False)``) as soon as the first browser has the page open."""
+    keep: bool | None = None
+    """After the run (outputs written, summary printed) keep serving its final map until Ctrl-C (read by the app,
+    which serves the run's outputs as ``online3r-view OUTDIR`` does, on the live viewer's port): true, false, or
+    null = when someone may be watching, i.e. stdin and stdout are terminals (``--viewer-keep`` /
+    ``--no-viewer-keep``). Never without the viewer, nor after a failed or interrupted run; ``online3r-view``
+    ignores it."""
     nice: int = 10
     """Niceness added to the viewer process (0..19): the OS then gives the tracker the CPU first, so the viewer
     cannot slow it down even on a machine with few cores."""
