@@ -15,6 +15,7 @@ from app import checkpoints, demo
 from app.config import config_from_dict
 from app.lifecycle import BadInput
 from app.run import resolve
+from frontend.ingest import plan_resize
 from tests.app.helpers import run_app, summary
 
 
@@ -96,6 +97,8 @@ def test_nothing_found_warns_first_and_keeps_the_demo_network_at_its_size(nowher
     assert "DEMO network" in first and "synthetic rooms at 128x96" in first and "will not reconstruct" in first
     assert checkpoints.OFFICIAL_NAME in first and checkpoints.OFFICIAL_URL in r.notes[1]
     assert cfg.model.image_size == 128 == max(checkpoints.demo_input_size())  # never 512
+    plan = plan_resize(640, 480, size=128)  # a long side, like 512
+    assert plan.resized == (128, 96) and plan.crop == (0, 0, 128, 96)
     cfg = _video_cfg(video, image_size=512)  # asked for: honoured, with a warning
     r = resolve(cfg)
     assert cfg.model.image_size == 512
