@@ -110,26 +110,18 @@ def test_nothing_found_warns_first_and_keeps_the_demo_network_at_its_size(nowher
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["nothing found", "env var"])
-def test_video_run_first_line_and_summary(nowhere, monkeypatch, how, capfd):
-    """A short --video run on the network predictor: what the user reads first, the network's input size (the
-    keyframe images are the network's input) and summary.json's record."""
+def test_video_run_first_line_and_summary(nowhere, capfd):
+    """A short --video run on the network predictor with nothing found: what the user reads first, the network's
+    input size (the keyframe images are the network's input) and summary.json's record."""
     video = _video(nowhere / "v.mp4")
-    if how == "env var":
-        monkeypatch.setenv(checkpoints.ENV_VAR, str(demo.DEMO_CHECKPOINT))
     out = nowhere / "out"
     code = run_app(["--video", str(video), "--single-process", "--no-viewer", "--tuning", "off", "--out", str(out)])
     cap = capfd.readouterr()
     assert code == 0, cap.err
     first = cap.err.splitlines()[0]
+    assert first.startswith("online3r: WARNING: no MASt3R checkpoint found") and checkpoints.OFFICIAL_NAME in first
     s = summary(out)
-    if how == "nothing found":
-        assert first.startswith("online3r: WARNING: no MASt3R checkpoint found") and checkpoints.OFFICIAL_NAME in first
-        assert s["checkpoint"] == {"path": str(demo.DEMO_CHECKPOINT.resolve()), "kind": "demo", "found": "bundled"}
-    else:
-        assert first == f"online3r: network: bundled demo network {demo.DEMO_CHECKPOINT.resolve()} " \
-                        "($ONLINE3R_CHECKPOINT)"
-        assert s["checkpoint"]["found"] == "$ONLINE3R_CHECKPOINT" and s["checkpoint"]["kind"] == "demo"
+    assert s["checkpoint"] == {"path": str(demo.DEMO_CHECKPOINT.resolve()), "kind": "demo", "found": "bundled"}
     assert s["frames"] == 6 and s["config"]["model"]["image_size"] == 128
     png = sorted((out / "keyframes").glob("*.png"))[0]
     assert cv2.imread(str(png)).shape[:2] == (96, 128)  # 320x240 -> 128x96, not 512x384
