@@ -5,10 +5,10 @@ are not interactive end at once. Every run's last line names ``online3r-view OUT
 from __future__ import annotations
 
 import os
-import pty
 import re
 import select
 import signal
+import subprocess
 import sys
 import time
 import urllib.request
@@ -54,16 +54,6 @@ def _drain(fd: int, buf: bytearray) -> None:
         buf.extend(chunk)
 
 
-def _wait(pid: int, timeout: float) -> int | None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        done, status = os.waitpid(pid, os.WNOHANG)
-        if done:
-            return os.waitstatus_to_exitcode(status)
-        time.sleep(0.1)
-    return None
-
-
 @pytest.mark.slow
 def test_in_a_terminal_the_viewer_serves_the_final_map_until_ctrl_c(tmp_path):
     if demo.demo_sequence() is None:
@@ -74,28 +64,25 @@ def test_in_a_terminal_the_viewer_serves_the_final_map_until_ctrl_c(tmp_path):
             "--config", str(cfg)]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")])
-    pid, fd = pty.fork()  # the child's stdin, stdout and stderr are the terminal, its controlling terminal
-    if pid == 0:
-        try:
-            os.chdir(REPO)
-            os.execve(sys.executable, args, env)
-        finally:
-            os._exit(127)
+    # stdin, stdout and stderr on a pseudo-terminal; the child in its own process group, which a terminal's Ctrl-C
+    # signals as a whole
+    fd, tty = os.openpty()
+    p = subprocess.Popen(args, cwd=REPO, env=env, stdin=tty, stdout=tty, stderr=tty, process_group=0)
+    os.close(tty)
     buf = bytearray()
-    code = None
     try:
         url = _read_until(fd, KEEP, buf, timeout=240).group(1)
         assert summary(out)["exit_code"] == 0  # the outputs are written before the viewer waits
-        assert _wait(pid, 0.5) is None  # still running: serving
+        assert p.poll() is None  # still running: serving
         with urllib.request.urlopen(url, timeout=20) as r:
             assert r.status == 200 and b"<html" in r.read().lower()
-        os.write(fd, b"\x03")  # Ctrl-C, as the terminal's user types it (SIGINT to the foreground group)
-        code = _wait(pid, 60)
+        os.killpg(p.pid, signal.SIGINT)  # Ctrl-C: SIGINT to the terminal's foreground process group
+        code = p.wait(timeout=60)
         _drain(fd, buf)
     finally:
-        if code is None:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
+        if p.poll() is None:
+            p.kill()
+            p.wait()
         os.close(fd)
     text = buf.decode(errors="replace")
     assert code == 0, text
