@@ -61,7 +61,7 @@ def serve_final_map(cfg: RunConfig, *, out_dir: Path, port: int) -> None:
     """Serve the finished run in ``out_dir`` on ``port`` (the next free one if it is taken) until SIGINT or
     SIGTERM. A run without keyframes, or a viewer that cannot start, is one line and no wait."""
     from viewer.cli import open_run  # lazy: viser is heavy and only needed here
-    from viewer.errors import ViewerError
+    from viewer.errors import ViewerError  # lazy: with the line above
 
     try:
         viewer, _ = open_run(out_dir, config=replace(cfg.viewer, port=port).validate())
