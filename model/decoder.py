@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 from torch import Tensor, nn
 
 from model.config import MASt3RConfig
@@ -9,7 +11,8 @@ from model.rope import grid_positions, rope_tables
 
 
 def decode_tokens(enc1: Tensor, enc2: Tensor, *, grid1: tuple[int, int], grid2: tuple[int, int],
-                  embed: nn.Linear, blocks1: nn.ModuleList, blocks2: nn.ModuleList, norm: nn.LayerNorm,
+                  embed: nn.Linear, blocks1: Sequence[Callable[..., Tensor]],
+                  blocks2: Sequence[Callable[..., Tensor]], norm: nn.LayerNorm,
                   cfg: MASt3RConfig) -> tuple[list[Tensor], list[Tensor]]:
     """The token lists the heads read, one per side.
 

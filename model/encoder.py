@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from functools import partial
 
 import torch
@@ -25,7 +26,7 @@ class PatchEmbed(nn.Module):
         return self.proj(img).flatten(2).transpose(1, 2)
 
 
-def encode_tokens(img: Tensor, *, patch_embed: PatchEmbed, blocks: nn.ModuleList, norm: nn.LayerNorm,
+def encode_tokens(img: Tensor, *, patch_embed: PatchEmbed, blocks: Sequence[Callable[..., Tensor]], norm: nn.LayerNorm,
                   cfg: MASt3RConfig, prompt: Tensor | None) -> Tensor:
     """Encoder tokens ``[B, N, D]`` (after ``norm``) of images ``[B, 3, H, W]``.
 

@@ -14,10 +14,13 @@ its outputs are inference tensors (``.clone()`` them to use them in autograd lat
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
+from functools import partial
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from model.blocks import DecoderBlock, EncoderBlock
 from model.config import MASt3RConfig
@@ -57,6 +60,9 @@ class MASt3R(nn.Module):
         if cfg.desc_patch:  # demo-only linear patch descriptor path (model.pixel_branch.PatchDescriptor)
             self.patch_desc = PatchDescriptor(cfg.desc_dim, cfg.desc_patch)
         self.autocast_dtype: torch.dtype | None = None
+        self.checkpointing = False
+        """Activation checkpointing of every encoder block, decoder block and DPT head when autograd records
+        (``set_checkpointing``); inference is unchanged."""
         self.requires_grad_(False)
         self.eval()
         self.optimise_layout()
@@ -88,6 +94,13 @@ class MASt3R(nn.Module):
         if dtype not in (None, torch.bfloat16, torch.float16):
             raise ModelInputError(f"autocast dtype must be torch.bfloat16, torch.float16 or None, got {dtype}")
         self.autocast_dtype = dtype
+        return self
+
+    def set_checkpointing(self, on: bool) -> MASt3R:
+        """Recompute each encoder block, decoder block and the DPT head in the backward pass instead of keeping
+        their activations (``torch.utils.checkpoint``, non-reentrant), whenever autograd records (prompt tuning).
+        Same gradients, less memory, about one more forward pass per backward. Returns ``self``."""
+        self.checkpointing = bool(on)
         return self
 
     def compile_stages(self, **compile_kwargs: object) -> MASt3R:
@@ -159,8 +172,10 @@ class MASt3R(nn.Module):
         head = self.downstream_head1
         head_dtype = head.dpt.head[0].weight.dtype
         with self._grad_context(None, feat1.tokens, feat2.tokens), self._no_autocast():
-            raw = head.raw_dpt([t.to(head_dtype) for t in dec1], grid=feat1.grid,
-                               pixels=feat1.pixels).permute(0, 2, 3, 1)
+            raw_dpt = head.raw_dpt
+            if self.checkpointing and torch.is_grad_enabled():
+                raw_dpt = partial(checkpoint, head.raw_dpt, use_reentrant=False)
+            raw = raw_dpt([t.to(head_dtype) for t in dec1], grid=feat1.grid, pixels=feat1.pixels).permute(0, 2, 3, 1)
             return reg_dense_depth(raw[..., :3], self.config.depth_mode), reg_dense_conf(raw[..., 3],
                                                                                            self.config.conf_mode)
 
@@ -186,13 +201,20 @@ class MASt3R(nn.Module):
 
     # ------------------------------------------------------------------ internals
     def _encode_tokens(self, img: Tensor, prompt: Tensor | None) -> Tensor:
-        return encode_tokens(img, patch_embed=self.patch_embed, blocks=self.enc_blocks, norm=self.enc_norm,
-                             cfg=self.config, prompt=prompt)
+        return encode_tokens(img, patch_embed=self.patch_embed, blocks=self._maybe_checkpointed(self.enc_blocks),
+                             norm=self.enc_norm, cfg=self.config, prompt=prompt)
 
     def _decode_tokens(self, t1: Tensor, t2: Tensor, grid1: tuple[int, int],
                        grid2: tuple[int, int]) -> tuple[list[Tensor], list[Tensor]]:
-        return decode_tokens(t1, t2, grid1=grid1, grid2=grid2, embed=self.decoder_embed, blocks1=self.dec_blocks,
-                             blocks2=self.dec_blocks2, norm=self.dec_norm, cfg=self.config)
+        return decode_tokens(t1, t2, grid1=grid1, grid2=grid2, embed=self.decoder_embed,
+                             blocks1=self._maybe_checkpointed(self.dec_blocks),
+                             blocks2=self._maybe_checkpointed(self.dec_blocks2), norm=self.dec_norm, cfg=self.config)
+
+    def _maybe_checkpointed(self, blocks: nn.ModuleList) -> list[Callable[..., Tensor]] | nn.ModuleList:
+        """``blocks`` as they are, or each wrapped in a non-reentrant checkpoint while autograd records."""
+        if not (self.checkpointing and torch.is_grad_enabled()):
+            return blocks
+        return [partial(checkpoint, block, use_reentrant=False) for block in blocks]
 
     def _decode(self, feat1: Features, feat2: Features) -> tuple[list[Tensor], list[Tensor]]:
         for name, f in (("feat1", feat1), ("feat2", feat2)):

@@ -20,6 +20,11 @@ Reduction = Literal["mean", "sum"]
 """How the per-pixel L1 distances of one pointmap pair are reduced: ``sum`` is Eq. 4/5 literally (Σ_z ‖·‖₁);
 ``mean`` divides by the number of valid pixels, so the loss does not depend on the resolution."""
 
+TunerAutocast = Literal["model", "none", "bfloat16", "float16"]
+"""Precision of the tuner's forward passes: ``model`` = the network's own setting (``model.autocast``, the precision
+the tracker runs the prompt in); ``none`` = float32; ``bfloat16`` / ``float16`` = ``torch.autocast`` of the encoder
+and decoders in that dtype (the heads, the losses and the prompt parameters stay float32)."""
+
 BacklogPolicy = Literal["newest", "fifo"]
 """``newest``: when keyframes arrive faster than tuning, train only on the newest pending keyframe and drop the
 others (the prompt follows the camera); ``fifo``: train on every pending keyframe in arrival order, dropping the
@@ -82,6 +87,15 @@ class TuningConfig:
     iteration is discarded as exploding."""
     max_grad_norm: float = math.inf
     """Safety: a step whose prompt gradient norm exceeds this is discarded. Non-finite gradients always are."""
+    autocast: TunerAutocast = "model"
+    """Precision of the update's forward passes: ``model`` (default) = the same autocast as the tracker's network
+    (``model.autocast``, off unless set), so the prompt is tuned in the precision it is used in; ``none`` = float32;
+    ``bfloat16`` / ``float16`` = encoder and decoders under ``torch.autocast`` (for a GPU). The prompt parameters,
+    their gradients, AdamW state, the heads and the losses stay float32."""
+    checkpointing: bool = False
+    """Activation checkpointing in the update: recompute every encoder block, decoder block and the DPT head in the
+    backward pass instead of keeping their activations (``model.MASt3R.set_checkpointing``). Same gradients, much
+    less GPU memory per update (docs/gpu_memory.md), about one more forward pass of time; off by default."""
     seed: int = 0
     """Seed of the tuner's own random generator (sampling of h1, h2); runs are reproducible for a given seed."""
 
@@ -102,6 +116,8 @@ class TuningConfig:
             raise TunerError(f"iters_per_keyframe must be >= 1, got {self.iters_per_keyframe}")
         if self.reduction not in ("mean", "sum"):
             raise TunerError(f"reduction must be 'mean' or 'sum', got {self.reduction!r}")
+        if self.autocast not in ("model", "none", "bfloat16", "float16"):
+            raise TunerError(f"autocast must be one of model|none|bfloat16|float16, got {self.autocast!r}")
         if self.backlog not in ("newest", "fifo"):
             raise TunerError(f"backlog must be 'newest' or 'fifo', got {self.backlog!r}")
         if self.max_backlog < 1:

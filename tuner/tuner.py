@@ -6,6 +6,9 @@ at least one iteration was accepted, publishes a new ``PromptVersion`` (to ``boa
 
 Algorithm 1, per new keyframe K^l: ``iters_per_keyframe`` iterations of
   forward passes (``tuner.objective``) → L_total → backward to the prompt only → safety checks → AdamW step.
+Precision and memory: the forward passes run under the network's own autocast (``tuning.autocast`` ``model``,
+the tracker's precision) or the one ``tuning.autocast`` names, and with activation checkpointing when
+``tuning.checkpointing`` is set; the prompt parameters stay float32.
 Safety (each iteration): a non-finite loss or gradient, a gradient norm above ``max_grad_norm``, or a step that
 leaves the prompt non-finite, above ``max_prompt_norm`` or grown by more than ``max_norm_growth`` is discarded: the
 prompt and the optimizer state are restored to the last good ones and a warning is issued. The network never
@@ -20,6 +23,8 @@ import random
 import time
 import warnings
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
@@ -115,6 +120,10 @@ class PromptTuner:
         freeze(net)
         self.net = net
         self.config = config
+        self._autocast = _autocast_override(net, config)
+        if config.checkpointing and not hasattr(net, "set_checkpointing"):
+            raise TunerError(f"tuning.checkpointing needs a network with set_checkpointing (model.MASt3R), got "
+                             f"{type(net).__name__}")
         zero = net.new_prompt(config.n_tokens)
         if initial is None:
             initial = PromptVersion.snapshot(zero, version=0)
@@ -323,18 +332,39 @@ class PromptTuner:
         stats.discarded += 1
         stats.warnings.append(msg)
 
+    @contextmanager
+    def network_options(self) -> Iterator[None]:
+        """The network set to the update's precision (``tuning.autocast``) and checkpointing
+        (``tuning.checkpointing``) for the duration of the block, then restored (the tracker may share it)."""
+        net = self.net
+        saved_cast = getattr(net, "autocast_dtype", None)
+        saved_ckpt = getattr(net, "checkpointing", False)
+        if self._autocast is not None:
+            net.set_autocast(self._autocast[0])  # type: ignore[attr-defined]
+        if self.config.checkpointing:
+            net.set_checkpointing(True)  # type: ignore[attr-defined]
+        try:
+            yield
+        finally:
+            if self._autocast is not None:
+                net.set_autocast(saved_cast)  # type: ignore[attr-defined]
+            if self.config.checkpointing:
+                net.set_checkpointing(saved_ckpt)  # type: ignore[attr-defined]
+
     def _iterate(self, sample: Sample, stats: StepStats) -> None:
         cfg = self.config
         stats.iters += 1
         self._opt.zero_grad(set_to_none=True)
-        terms = consistency_losses(self.net, self._prompt, sample, config=cfg)
-        vals = terms.floats()
-        if stats.total_first is None:
-            stats.local_first, stats.global_first, stats.total_first = vals["local"], vals["global"], vals["total"]
-        if any(v is not None and not math.isfinite(v) for v in vals.values()):
-            self._discard(stats, f"non-finite loss {vals}")
-            return
-        terms.total.backward()
+        with self.network_options():
+            terms = consistency_losses(self.net, self._prompt, sample, config=cfg)
+            vals = terms.floats()
+            if stats.total_first is None:
+                stats.local_first, stats.global_first, stats.total_first = (vals["local"], vals["global"],
+                                                                            vals["total"])
+            if any(v is not None and not math.isfinite(v) for v in vals.values()):
+                self._discard(stats, f"non-finite loss {vals}")
+                return
+            terms.total.backward()
         grad = self._prompt.grad
         gnorm = float(grad.norm()) if grad is not None else 0.0
         if grad is None or not math.isfinite(gnorm):
@@ -371,6 +401,11 @@ class PromptTuner:
         """Consistency losses of keyframe ``kf_id`` without updating anything: L_local against its predecessor's
         fused pointmap and L_global averaged over ``h_pairs`` (keyframe-id pairs; default: every pair of distinct
         earlier keyframes). ``prompt`` defaults to the latest version. Both terms are measured whatever the mode."""
+        with self.network_options():
+            return self._measure(kf_id, prompt=prompt, h_pairs=h_pairs)
+
+    def _measure(self, kf_id: int, *, prompt: Tensor | None, h_pairs: list[tuple[int, int]] | None,
+                 ) -> dict[str, float | None]:
         p = (self._latest.prompt if prompt is None else prompt).to(self._prompt)
         if not self._known(kf_id):
             raise TunerError(f"measure: keyframe {kf_id} is unknown")
@@ -393,3 +428,16 @@ class PromptTuner:
         if vals:
             out["global"] = float(sum(v for v in vals if v is not None) / len(vals))
         return out
+
+
+def _autocast_override(net: PromptableNet, config: TuningConfig) -> tuple[torch.dtype | None] | None:
+    """The autocast the update sets on the network (a 1-tuple), or None to keep the network's own (``model``)."""
+    if config.autocast == "model":
+        return None
+    dtype = {"none": None, "bfloat16": torch.bfloat16, "float16": torch.float16}[config.autocast]
+    if not hasattr(net, "set_autocast"):
+        if dtype is None:
+            return None
+        raise TunerError(f"tuning.autocast {config.autocast} needs a network with set_autocast (model.MASt3R), got "
+                         f"{type(net).__name__}")
+    return (dtype,)

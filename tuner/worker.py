@@ -33,7 +33,7 @@ from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptV
 from ipc.worker_link import WorkerLink, run_node
 from model.errors import ModelError
 from model.preprocess import rgb_to_input
-from model.run_config import ModelConfig, resolve_device
+from model.run_config import AUTOCAST, ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.objective import KeyframeData
 from tuner.prompt_io import load_prompt
@@ -169,6 +169,7 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTun
         raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
                          "--checkpoint FILE or run with --tuning off")
     net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
+    net.set_autocast(AUTOCAST[model_config.autocast])  # the tracker's precision: the prompt is tuned as it is used
     initial = None
     if model_config.prompt:
         initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))

@@ -51,6 +51,8 @@ VALUES: dict[str, typing.Any] = {
     "model.image_size": 0,
     "tuning.mode": "local",
     "tuning.lam": 0.25,
+    "tuning.autocast": "bfloat16",
+    "tuning.checkpointing": True,
     "frontend.matching.refine_compile": "inductor",
     "frontend.matching.match_compile": "inductor",
     "frontend.tracking.min_match_frac": 0.1,
