@@ -53,7 +53,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(REPO)
 PROJECT_PACKAGES = ("app", "frontend", "backend", "tuner", "viewer", "model", "geometry", "ipc", "synth", "evaluation",
                     "training", "bench", "tests")
-TOTAL_S = {"full": 480.0, "tiny": 1200.0}
+TOTAL_S = {"full": 480.0, "tiny": 1500.0}
 """The whole check's time limit (seconds): 8 minutes on an H100; for ``--tiny`` a safety net sized for a 2-core CPU
 shared with other jobs."""
 STEPS: dict[str, tuple[float, float]] = {
@@ -64,10 +64,10 @@ STEPS: dict[str, tuple[float, float]] = {
     "bench_frontend": (35, 240),
     "bench_backend": (35, 60),
     "app_prepare": (35, 60),
-    "app_multiprocess_full": (65, 120),
-    "app_multiprocess_off": (45, 90),
-    "app_single_process": (60, 120),
-    "demo_trajectory": (60, 240),
+    "app_multiprocess_full": (65, 180),
+    "app_multiprocess_off": (45, 150),
+    "app_single_process": (60, 240),
+    "demo_trajectory": (60, 400),
 }
 """Step name -> time limit in seconds (full check on an H100, ``--tiny`` on a 2-core CPU), in running order. The
 ``--tiny`` limits are generous: they catch hangs, not slowness, on a 2-core CPU shared with other jobs."""
