@@ -75,6 +75,8 @@ APP_PACKAGES = {"zmq": "pyzmq", "msgpack": "msgpack", "viser": "viser", "tyro": 
                 "evo": "evo", "yaml": "pyyaml", "safetensors": "safetensors", "cv2": "opencv-python-headless",
                 "scipy": "scipy", "tqdm": "tqdm", "websockets": "websockets", "numpy": "numpy"}
 """Import name -> package of every runtime dependency of the app (``pyproject.toml``), checked by ``environment``."""
+HEADLESS_APP = ("zmq", "msgpack", "evo", "yaml", "safetensors", "cv2", "scipy", "tqdm", "numpy")
+"""The ones a headless run (``--no-viewer``) imports: a missing one fails the app steps."""
 CARRY_HINT = "this step needs the app's dependencies: carry their wheels (docs/gpu_check.md)"
 TOL_FIXTURE = 1e-4
 """Fixture pass threshold: ``max|a - ref| <= TOL_FIXTURE * max|ref|`` per output array (float32, TF32 off)."""
@@ -202,6 +204,7 @@ def step_environment(ctx: Ctx) -> dict:
             missing.append(f"{pkg} ({type(exc).__name__})")
     figs["packages"] = packages
     figs["missing_packages"] = missing
+    figs["missing_for_headless_app"] = [APP_PACKAGES[m] for m in HEADLESS_APP if packages[APP_PACKAGES[m]] is None]
     if ctx.device.startswith("cuda") and not torch.cuda.is_available():
         raise StepFailed(f"--device {ctx.device} but torch {torch.__version__} sees no CUDA device", figs)
     torch.zeros(1, device=ctx.device)  # the device works
@@ -351,7 +354,7 @@ def step_app_prepare(ctx: Ctx) -> dict:
             raise StepFailed(f"online3r-synth exited {proc.returncode}: {_tail(proc.stderr)}")
     render_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    model.save_checkpoint(random_network(ctx.preset, "cpu"), ckpt)
+    model.save_checkpoint(random_network(ctx.preset, ctx.device), ckpt)  # built on the device: a fast init
     return {"sequence": str(seq), "frames": frames, "size": f"{w}x{h}", "render_s": round(render_s, 1),
             "checkpoint": str(ckpt), "checkpoint_mib": round(ckpt.stat().st_size / 2**20, 1), "preset": ctx.preset,
             "write_s": round(time.perf_counter() - t0, 1)}
@@ -423,12 +426,11 @@ def step_demo_trajectory(ctx: Ctx) -> dict:
     frames = "10" if ctx.tiny else "30"
     limit = STEPS["demo_trajectory"][ctx.tiny] / 2 - 3
     base = ["--demo", "--single-process", "--max-frames", frames]
-    runs = {}
-    for dev in (ctx.device, "cpu"):
-        runs[dev if dev == ctx.device else "cpu_reference"] = _run_app(
-            ctx, [*base, "--device", dev], ctx.work / f"demo_{dev.replace(':', '_')}", timeout=limit, eager=ctx.tiny)
-    names = list(runs)
-    trajs = [_tum(ctx.work / f"demo_{d.replace(':', '_')}" / "trajectory.txt") for d in (ctx.device, "cpu")]
+    runs, trajs = {}, []
+    for name, dev in (("device", ctx.device), ("cpu_reference", "cpu")):
+        out = ctx.work / f"demo_{name}"
+        runs[name] = _run_app(ctx, [*base, "--device", dev], out, timeout=limit, eager=ctx.tiny)
+        trajs.append(_tum(out / "trajectory.txt"))
     common = sorted(set(trajs[0]) & set(trajs[1]))
     figs: dict = {"frames": int(frames), "runs": runs, "matched_frames": len(common)}
     if len(common) < 3:
@@ -438,7 +440,7 @@ def step_demo_trajectory(ctx: Ctx) -> dict:
     R, t, s = umeyama(dev_xyz, cpu_xyz)
     res = alignment_residuals(dev_xyz, cpu_xyz, R, t, s)
     length = float((cpu_xyz[1:] - cpu_xyz[:-1]).norm(dim=-1).sum())
-    a_dev, a_cpu = runs[names[0]].get("ate_rmse"), runs[names[1]].get("ate_rmse")
+    a_dev, a_cpu = runs["device"].get("ate_rmse"), runs["cpu_reference"].get("ate_rmse")
     figs.update({"ate_device": a_dev, "ate_cpu": a_cpu,
                  "ate_difference": None if a_dev is None or a_cpu is None else abs(a_dev - a_cpu),
                  "device_vs_cpu_rmse": float(res.pow(2).mean().sqrt()), "device_vs_cpu_max": float(res.max()),
@@ -455,9 +457,12 @@ STEP_FUNCS: dict[str, Callable[[Ctx], dict]] = {name: globals()[f"step_{name}"] 
 def _tail(text: str, n: int = 6) -> str:
     """The last ``n`` non-empty lines of a process's output, on one line (with the wheel hint for a missing
     package)."""
+    import re  # lazy: only on failure
+
     lines = [line for line in (text or "").strip().splitlines() if line.strip()]
     tail = " | ".join(lines[-n:])[-1500:]
-    return f"{tail} ({CARRY_HINT})" if "No module named" in tail else tail
+    missing = re.search(r"No module named '([^']+)'", text or "")
+    return f"missing package {missing.group(1)}: {CARRY_HINT}; {tail}" if missing else tail
 
 
 def run_step(a: argparse.Namespace) -> int:
