@@ -338,3 +338,31 @@ def test_marquardt_refuses_steps_that_raise_the_cost():
     assert all(b <= a for a, b in zip(lm.costs, lm.costs[1:], strict=False))
     assert lm.costs[-1] == pytest.approx(cost(lm.poses))
     assert lm.n_iters == 5 and len(lm.step_norms) == 5
+
+
+def test_marquardt_damps_a_refused_gauss_newton_step_and_then_descends():
+    """A start (0.8 rad) where the undamped Gauss-Newton step overshoots: the safeguard refuses it, the damped retry
+    is accepted, and the solve ends far below the start (a safeguard that refused without damping would retry the
+    same step and stay at the start)."""
+    from backend.solver import robust_cost
+
+    sg = rectified_graph(n_keyframes=4, seed=5)
+    K = sg.intrinsics
+    init = perturb(sg.poses_gt, generator=torch.Generator().manual_seed(1), rot=0.8, trans=0.8 / 3,
+                   log_scale=0.8 / 3)
+    corr = sg.graph.correspondences()
+    cfg = SolverConfig(use_calib=True, max_iters=8)
+
+    def cost(T):
+        return robust_cost(poses=T, points=sg.points, conf=sg.conf, corr=corr, config=cfg, intrinsics=K)
+
+    gn = solve(poses=init, points=sg.points, conf=sg.conf, corr=corr, intrinsics=K,
+               config=replace(cfg, step_control="gauss-newton", max_iters=1))
+    assert cost(gn.poses) > cost(init)  # the plain first step overshoots
+    lm = solve(poses=init, points=sg.points, conf=sg.conf, corr=corr, config=cfg, intrinsics=K)
+    accepted = len(lm.costs) - 1
+    assert lm.costs[0] == pytest.approx(cost(init))
+    assert accepted >= 2  # the first try (the undamped step) was refused, so the first accepted one was damped
+    assert lm.n_iters - accepted >= 2  # the first refusal and at least one more
+    assert lm.costs[-1] < 0.1 * lm.costs[0]
+    assert all(b < a for a, b in zip(lm.costs, lm.costs[1:], strict=False))
