@@ -145,3 +145,24 @@ def test_a_drain_that_does_not_end_stops_at_the_apps_request(tmp_path):
         assert proc.exitcode == 0
     finally:
         _close(broker, app, proc)
+
+
+def test_a_message_sent_during_a_drain_reaches_handle(tmp_path):
+    """While a node drains its queue (``Shutdown(drain=True)``), the messages that still arrive are handed to its
+    ``handle``: the echo of one sent mid-drain comes back before the drain is cut."""
+    broker, app, proc = _start(tmp_path, endless=True)
+    try:
+        app.publish(Shutdown(reason="done", drain=True))
+        got = _collect(app, lambda m: isinstance(m, Heartbeat) and m.busy == "draining")
+        assert any(isinstance(m, Heartbeat) and m.busy == "draining" for m in got)
+        app.publish(TuningStats(version=0, step=7))
+        got = _collect(app, lambda m: isinstance(m, TuningStats) and m.step == 107, timeout=10.0)
+        assert any(isinstance(m, TuningStats) and m.step == 107 for m in got), "the mid-drain message was lost"
+        assert not any(isinstance(m, Finished) for m in got) and proc.is_alive()  # still draining when it came
+        app.publish(Shutdown(reason="done", drain=False))
+        fin = [m for m in _collect(app, lambda m: isinstance(m, Finished)) if isinstance(m, Finished)]
+        assert fin
+        proc.join(20)
+        assert proc.exitcode == 0
+    finally:
+        _close(broker, app, proc)
