@@ -10,6 +10,7 @@ from frontend.kernels import select
 from frontend.matching import (
     _projective_match_reference,
     _refine_matches_reference,
+    _sample,
     match,
     projective_match,
     ray_image,
@@ -18,6 +19,18 @@ from frontend.matching import (
 from frontend.synthetic import camera_points, default_intrinsics, fourier_descriptors
 from geometry import sim3
 from geometry.rays import safe_normalize
+from tests.frontend.near_ties import refinement_ties, rounding_sensitive
+
+TOL_PX = 1e-3
+"""Pixels two float32 projective matchers may differ by on a lane that is not a near tie (the round-off of a pixel
+coordinate, ~1e-5 at 96 px, carried through ten LM iterations; measured at most 3e-4)."""
+
+
+def _near_pixel_edge(uv: torch.Tensor) -> torch.Tensor:
+    """Lanes within ``TOL_PX`` of an integer pixel boundary, where round-off may change the truncated pixel (not on
+    it: a coordinate clamped to the border is that integer in every implementation)."""
+    d = (uv - uv.round()).abs()
+    return ((d > 0) & (d < TOL_PX)).any(-1)
 
 
 def _two_views(W: int, H: int, dtype: torch.dtype = torch.float32):
@@ -67,11 +80,19 @@ def test_projective_match_equals_reference(dtype):
         else:
             # float32: the two forms round the ray norms differently (how depends on the CPU's vector code: equal on
             # an AVX-512 Intel machine, not on an AVX2 AMD one), which can flip an accept-if-better test at a near
-            # tie and send that lane down another LM path; such lanes must stay rare
-            close = ((uv_a - uv_b).abs().amax(-1) <= 1e-4).float().mean().item()
-            assert close >= 0.995, close
-            assert (conv_a == conv_b).float().mean().item() >= 0.995
-            assert (uv_a.long() == uv_b.long()).all(-1).float().mean().item() >= 0.995
+            # tie and send that lane down another LM path. Those lanes are the ones whose answer moves when the
+            # inputs change by one float32 ulp (or run in float64): only they may differ; every other lane agrees
+            # to TOL_PX, with the same converged flag and the same integer pixel
+            def ref(r, t, u, it=it):
+                return _projective_match_reference(r, t, u, max_iter=it)
+
+            _, _, tie = rounding_sensitive(ref, rays9, tg, uv0, tol_px=TOL_PX)
+            tie = tie | _near_pixel_edge(uv_b)
+            assert tie.float().mean().item() < 0.01, tie.float().mean().item()  # the allowance stays narrow
+            far = (uv_a - uv_b).abs().amax(-1)
+            assert (far[~tie] <= TOL_PX).all(), (far[~tie].max().item(), (~tie & (far > TOL_PX)).nonzero()[:5])
+            assert torch.equal(conv_a[~tie], conv_b[~tie])
+            assert torch.equal(uv_a.long()[~tie], uv_b.long()[~tie])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -92,6 +113,13 @@ def test_projective_match_zero_points_equal_reference(dtype):
     assert torch.equal(a[0][:, real_targets], b[0][:, real_targets])
     if dtype == torch.float64:
         assert torch.equal(a[0], b[0])
+    # the other lanes aim at a zero ray, which every pixel matches equally well (all of them tie): their answers may
+    # differ, but only between pixels of equal cost (the cost |r - t|² evaluated in float64)
+    img = rays9.double().permute(0, 3, 1, 2)
+    cost = [((safe_normalize(_sample(img, uv.double(), 9, 8)[..., :3])[0] - tg.double()) ** 2).sum(-1)
+            for uv in (a[0], b[0])]
+    torch.testing.assert_close(cost[0], cost[1], rtol=0, atol=1e-6)
+    assert ((a[0] >= 1) & (a[0] <= a[0].new_tensor([7.0, 6.0]))).all()  # inside the clamp box
 
 
 @pytest.mark.parametrize("radius,dilation_max,chunk", [(3, 5, 1000), (3, 5, 1 << 20), (2, 3, 77), (1, 1, 13)])
@@ -137,4 +165,8 @@ def test_match_fast_equals_reference_pipeline():
     idx_proj = uv[..., 0].long() + W * uv[..., 1].long()
     assert torch.equal(r.idx_proj, idx_proj)
     ref = _refine_matches_reference(D11, D21, idx_proj)
-    assert (r.idx == ref).float().mean() >= 0.999  # float32 near-ties may resolve differently
+    # float32 near ties (two candidates' scores closer than the dot product's round-off, found on a float64 run)
+    # may resolve differently; every other lane is the reference's, and the float64 answer
+    ref64, tie = refinement_ties(D11, D21, idx_proj)
+    assert 0 < tie.sum() < 0.01 * tie.numel(), tie.sum()  # smooth descriptors make a few, not many
+    assert torch.equal(r.idx[~tie], ref[~tie]) and torch.equal(r.idx[~tie], ref64[~tie])
