@@ -16,8 +16,11 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # The matcher's default kernels ("auto") are compiled with inductor where a C++ compiler is found: about 5 s of
 # torch.compile start-up in every process that tracks, which hundreds of short test runs cannot afford. The suite
-# runs the eager kernels unless a test asks for a compiled one by name (tests/frontend/test_compiled.py, the app
-# run of tests/app/test_config_leaves.py); "auto" itself is tested with this variable unset (monkeypatch).
+# runs the eager kernels unless a test asks for a compiled one by name (tests/frontend/test_compiled.py compares
+# inductor's kernels with the eager ones); "auto" itself is tested with this variable unset: resolve_backend with
+# monkeypatch, and one app run with every real worker in a process of its own (tests/app/test_real_workers.py; the
+# workers of the other app tests fork from a fork server started with this environment). The config-leaves app
+# run (tests/app/test_config_leaves.py) uses test-double trackers, which never match.
 os.environ.setdefault("ONLINE3R_KERNELS", "eager")
 
 

@@ -1,12 +1,14 @@
 """The torch.compile-fused matching kernels (frontend.compiled) against the eager ones.
 
-Dynamo's cheap ``eager`` backend traces the same graphs that ``inductor`` compiles, so most tests use it; one test
-compiles the refinement with ``inductor`` for real when a C++ compiler is available.
+Dynamo's cheap ``eager`` backend traces the same graphs that ``inductor`` compiles, so most tests use it (bit for
+bit equal to the eager kernels); three tests compile with ``inductor`` for real (one shape per kernel, plus the padded
+refinement's), which may differ from eager only on the near-tie lanes. They need a C++ compiler: skipped without one,
+except under CI, where that is a failure.
 """
 
 from __future__ import annotations
 
-import shutil
+import os
 import warnings
 
 import pytest
@@ -17,7 +19,8 @@ from frontend.config import MatchingConfig
 from frontend.errors import FrontendConfigError
 from frontend.matching import _refine_matches_reference, match, projective_match, ray_image, refine_matches
 from geometry.rays import safe_normalize
-from tests.frontend.test_matching_fast import _two_views
+from tests.frontend.near_ties import refinement_ties, rounding_sensitive
+from tests.frontend.test_matching_fast import TOL_PX, _near_pixel_edge, _two_views
 
 
 def _random_desc(B: int, H: int, W: int, F: int = 8, seed: int = 4):
@@ -101,16 +104,56 @@ def test_failed_compilation_warns_once_and_falls_back_to_eager(monkeypatch):
         assert torch.equal(refine_matches(D11, D21, idx, compile_backend="no_such_backend"), ref)
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None, reason="inductor needs a C++ compiler")
-def test_inductor_refinement_equals_eager():
-    """The real fused kernel (compiled once; the on-disk inductor cache makes later runs fast)."""
-    D11, D21, idx = _random_desc(2, 12, 16, F=24, seed=11)
+def _need_compiler() -> None:
+    """Skip without a C++ compiler, except under CI (``CI`` set), which installs g++: there it is a failure."""
+    if not fc.compiler_available():
+        if os.environ.get("CI"):
+            pytest.fail("no C++ compiler on PATH: inductor's kernels cannot be tested (CI installs g++)")
+        pytest.skip("inductor needs a C++ compiler")
+
+
+def test_inductor_refinement_equals_eager_except_at_near_ties():
+    """The real fused refinement kernel (inductor sums the dot products in its own order) on smooth descriptors,
+    which make near ties: the matches equal the eager kernel's on every lane whose two best candidate scores are
+    further apart than float32 round-off (tests/frontend/near_ties.py), and the float64 answer there."""
+    _need_compiler()
+    W, H = 40, 30  # the shapes of the other tests here: one compilation
+    X11, X21, D11, D21 = _two_views(W, H)
+    idx = match(X11, X21, None, None, config=MatchingConfig(radius=0)).idx_proj
     ref = refine_matches(D11, D21, idx)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would hide a broken kernel
         out = refine_matches(D11, D21, idx, compile_backend="inductor")
-    assert torch.equal(out, ref)
+    assert not fc.failed(fc.refine_levels, "inductor")
+    ref64, tie = refinement_ties(D11, D21, idx)
+    assert tie.sum() < 0.01 * tie.numel()
+    assert torch.equal(out[~tie], ref[~tie]) and torch.equal(out[~tie], ref64[~tie])
+    assert not torch.equal(out, idx)  # the refinement moved matches: the comparison is not of two no-ops
+
+
+def test_inductor_projective_match_equals_eager_to_round_off():
+    """The real fused LM iteration (inductor may contract multiply-adds) against the eager kernel: every lane whose
+    answer does not depend on float32 rounding (tests/frontend/near_ties.py) agrees to TOL_PX pixels with the same
+    converged flag and integer pixel."""
+    _need_compiler()
+    W, H = 40, 30
+    X11, X21, _, _ = _two_views(W, H)
+    rays9 = ray_image(X11)
+    tg, _ = safe_normalize(X21.reshape(1, -1, 3))
+    g = torch.Generator().manual_seed(2)
+    uv0 = (torch.rand(1, H * W, 2, generator=g) * torch.tensor([W + 4.0, H + 4.0]) - 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        uv_a, conv_a = projective_match(rays9, tg, uv0, compile_backend="inductor")
+    assert not fc.failed(fc.projective_step, "inductor")
+    _, _, tie = rounding_sensitive(lambda r, t, u: projective_match(r, t, u), rays9, tg, uv0, tol_px=TOL_PX)
+    uv_b, conv_b = projective_match(rays9, tg, uv0)
+    tie = tie | _near_pixel_edge(uv_b)
+    assert tie.float().mean() < 0.02, tie.float().mean()
+    far = (uv_a - uv_b).abs().amax(-1)
+    assert (far[~tie] <= TOL_PX).all(), far[~tie].max()
+    assert torch.equal(conv_a[~tie], conv_b[~tie]) and torch.equal(uv_a.long()[~tie], uv_b.long()[~tie])
+    assert conv_b.float().mean() > 0.5  # most lanes converge: the comparison covers real matches
 
 
 def test_padded_width_rounds_float32_up_to_avx512_vectors(monkeypatch):
@@ -123,11 +166,11 @@ def test_padded_width_rounds_float32_up_to_avx512_vectors(monkeypatch):
     assert fc.padded_width(24, torch.float32, "cpu") == 24
 
 
-@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None, reason="no C++ compiler")
 def test_inductor_refinement_on_padded_descriptors_is_the_unpadded_one(monkeypatch):
     """Zero channels added for whole vectors (24 -> 32) leave every score's float sum, so every match, unchanged."""
     import frontend.matching as fm
 
+    _need_compiler()
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
     D11, D21, idx = _random_desc(1, 24, 32, F=24, seed=5)
     idx = (idx[:, :1] * 0 + torch.arange(24 * 32)).clone()  # start at the same pixel: many close candidates

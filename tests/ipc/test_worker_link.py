@@ -149,8 +149,10 @@ def test_a_drain_that_does_not_end_stops_at_the_apps_request(tmp_path):
 
 def test_a_message_sent_during_a_drain_reaches_handle(tmp_path):
     """While a node drains its queue (``Shutdown(drain=True)``), the messages that still arrive are handed to its
-    ``handle``: the echo of one sent mid-drain comes back before the drain is cut."""
+    ``handle``: the echo of one sent mid-drain comes back before the drain is cut. The worker, alive for more than
+    ``MemoryProbe``'s 5 s, has handed free heap memory back at least once, and reports peaks of a small process."""
     broker, app, proc = _start(tmp_path, endless=True)
+    t0 = time.monotonic()  # the worker's memory probe started before it answered the handshake
     try:
         app.publish(Shutdown(reason="done", drain=True))
         got = _collect(app, lambda m: isinstance(m, Heartbeat) and m.busy == "draining")
@@ -159,9 +161,16 @@ def test_a_message_sent_during_a_drain_reaches_handle(tmp_path):
         got = _collect(app, lambda m: isinstance(m, TuningStats) and m.step == 107, timeout=10.0)
         assert any(isinstance(m, TuningStats) and m.step == 107 for m in got), "the mid-drain message was lost"
         assert not any(isinstance(m, Finished) for m in got) and proc.is_alive()  # still draining when it came
+        time.sleep(max(0.0, t0 + 5.6 - time.monotonic()))  # past the first due release of free heap memory
         app.publish(Shutdown(reason="done", drain=False))
         fin = [m for m in _collect(app, lambda m: isinstance(m, Finished)) if isinstance(m, Finished)]
         assert fin
+        mem = fin[0].summary["memory"]
+        assert mem["trims"] >= 1 and mem["trim_seconds"] < 1.0, mem
+        mib = 1 << 20
+        # a Python process with numpy and ZeroMQ, no model: tens of MiB private, not hundreds
+        assert 5 * mib < mem["peak_private_bytes"] < 400 * mib, mem
+        assert mem["peak_private_bytes"] <= mem["peak_rss_bytes"] < 1024 * mib, mem
         proc.join(20)
         assert proc.exitcode == 0
     finally:
