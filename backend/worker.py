@@ -39,6 +39,7 @@ from backend.keyframes import MessageKeyframeStore, SharedKeyframeStore
 from frontend.config import MatchingConfig
 from frontend.fusion import init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
+from frontend.matching import kernels_in_use
 from frontend.network import make_predictor
 from frontend.predictor import Predictor
 from geometry import sim3
@@ -215,6 +216,8 @@ class BackendNode:
                              "keyframe_store": "shared buffer" if self.reader.shared else "messages"}
         if self.backend is not None:
             s.update(self.backend.summary())
+            # the matcher kernels its edges ran (the run's frontend.matching, as the tracker's summary reports them)
+            s["kernels"] = kernels_in_use(self.backend.matching, device=self.device)
         if self.disabled_reason:
             s["disabled"] = self.disabled_reason
         return s

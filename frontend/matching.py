@@ -446,6 +446,19 @@ def match_quality(Q11: torch.Tensor, Q21: torch.Tensor, idx: torch.Tensor) -> to
     return torch.sqrt(torch.gather(q11, 1, idx) * q21)
 
 
+def kernels_in_use(config: MatchingConfig, *, device: torch.device | str = "cpu") -> dict[str, str | None]:
+    """The kernels :func:`match` runs with ``config`` on ``device`` in this process: ``{"refine": backend or None,
+    "match": backend or None}`` (None = eager: asked for, refinement off, or a compilation that failed here)."""
+    cfg = config.resolved()
+    dev = torch.device(device)
+    kernels = {"refine": resolve_backend(cfg.refine_compile, dev) if cfg.radius else None,
+               "match": resolve_backend(cfg.match_compile, dev)}
+    for name, fn in (("refine", refine_levels), ("match", projective_step)):
+        if kernels[name] is not None and failed(fn, kernels[name]):
+            kernels[name] = None
+    return kernels
+
+
 def warm_up(config: MatchingConfig, *, height: int, width: int, desc_dim: int | None,
             device: torch.device | str = "cpu") -> dict[str, object]:
     """Compile the kernels ``config`` resolves to for ``width x height`` images (descriptors of ``desc_dim``

@@ -24,6 +24,21 @@ def roots(tmp_path, shared_dir, kitchen):
     return t, s
 
 
+def _check_row_figures(r: dict, run_dir) -> None:
+    """Bounds on a bench row's figures that hold for the oracle's runs (the TUM case's ATE bound), and the per-frame
+    tracker time against the run's summary (its stage seconds over its frames, not the figure the row copied)."""
+    assert r["ate_rmse"] < 1e-3, r  # the oracle's exact depth and poses
+    if r.get("accuracy") is not None:
+        assert 0 <= r["accuracy"] < 0.02 and 0 <= r["completion"] < 0.3, r  # metres; six frames see part of the scene
+        assert r["chamfer"] == pytest.approx((r["accuracy"] + r["completion"]) / 2), r
+    summ = json.loads((run_dir / "summary.json").read_text())
+    tracker_s = summ["stage_seconds"]["tracker_total"]
+    assert r["tracker_ms"] == pytest.approx(1000 * tracker_s / summ["frames"], abs=0.02), (r["tracker_ms"], summ)
+    assert 0 < tracker_s <= summ["wall_seconds"]
+    for role, mib in r["peak_private_mib"].items():  # a Python process with torch: tens to hundreds of MiB
+        assert 30 < mib < 4096, (role, mib)
+
+
 def test_find_sequences_reports_missing(roots):
     tum, seven = roots
     present, missing = find_sequences(SUITES["tum"], tum)
@@ -51,9 +66,11 @@ def test_bench_tum_and_7scenes_tables(tmp_path, roots, capsys):
         for r in res["rows"]:  # single-process: the app process is the whole run
             assert r["tracker_ms"] > 0 and r["ms_per_frame"]["tracker_total"] == r["tracker_ms"]
             assert r["peak_private_mib"]["app"] > 0 and r["peak_mib"] == max(r["peak_private_mib"].values())
+            _check_row_figures(r, out / r["sequence"])
             assert f"- {r['sequence']}: ms/frame " in md
         if suite == "7scenes":
             assert "| Acc |" in md and "redkitchen" in md
+            assert all(r["accuracy"] is not None for r in res["rows"])  # scored against the ground-truth mesh
         else:
             assert "desk" in md and "not found under the root" in md
     printed = capsys.readouterr().out
@@ -98,6 +115,7 @@ def test_bench_modes_on_a_tiny_synthetic_suite(tmp_path, capsys):
             x["fps"] for x in res["rows"] if x["sequence"] == r["sequence"] and x["mode"] == "off"))
         assert {"accuracy", "completion", "chamfer"} <= set(r), r
         run = out / r["sequence"] / r["mode"]
+        _check_row_figures(r, run)
         summ = json.loads((run / "summary.json").read_text())
         assert summ["config"]["model"]["image_size"] == 0  # the suites' own size, the demo network's
         assert summ["config"]["tuning"]["mode"] == ("off" if r["mode"] == "off" else "full")

@@ -73,7 +73,7 @@ def test_demo_end_to_end_single_and_multiprocess(tmp_path, capfd):
         assert w["tracker"]["keyframes_shared"] == s["keyframes"] - 1  # the current keyframe stays private
         assert w["backend"]["keyframe_store"] == "shared buffer" and w["tuner"]["keyframes_held"] == 0
     assert {"app", "ingest", "tracker", "backend", "tuner"} <= set(s2["memory"])  # peaks per process
-    assert all(m["peak_private_bytes"] > 0 for m in s2["memory"].values())
+    assert all(30 << 20 < m["peak_private_bytes"] < 4 << 30 for m in s2["memory"].values()), s2["memory"]  # bytes
     # same frames and the oracle's poses: the two modes agree to well under the ATE bound
     assert np.array_equal(t1[:, 0], t2[:, 0])
     assert np.abs(t1[:, 1:4] - t2[:, 1:4]).max() < 0.01
