@@ -5,7 +5,10 @@ The YAML sets every leaf to a value other than its default (``_mutated``, overri
 cannot be varied in one cheap run are listed in ``NOT_VARIED`` with the reason. A new config field that is in
 neither fails :func:`test_every_leaf_is_varied_or_explained`. The run uses the test doubles (``app_doubles``), which
 report in their Ready info (``summary.json`` ``worker_info``) the typed sections their real counterparts read, the
-torch threads and the log level they were started with; ingestion is the real one.
+torch threads and the log level they were started with; ingestion is the real one. The doubles' tracker never
+matches, so the ``frontend.matching`` kernel leaves are only carried here (nothing is compiled); that a leaf takes
+effect in each real worker, and that the real backend matches with the tracker's kernels, is
+tests/app/test_real_workers.py's run.
 """
 
 from __future__ import annotations
@@ -211,7 +214,8 @@ def test_every_leaf_reaches_its_worker(tmp_path, demo_seq, single, capfd):
         assert info[role]["log_level"] == "DEBUG"
     assert info["tracker"]["config"]["frontend"]["use_calib"] is True  # calibrated
     assert info["backend"]["config"]["backend"]["solver"]["use_calib"] is True
-    # the backend matches its edges with the run's matcher settings (frontend.matching), as the tracker does
+    # the backend is handed the run's matcher settings (frontend.matching), as the tracker is (the doubles echo what
+    # they were handed; the real backend's use of them: tests/app/test_real_workers.py)
     assert info["backend"]["config"]["matching"] == info["tracker"]["config"]["frontend"]["matching"]
     assert info["tracker"]["threads"] == 1
     if not single:
