@@ -118,12 +118,14 @@ def worker_main(module_name: str, spec: Any) -> None:
     message); SIGTERM waits briefly for that Shutdown too (``ipc.worker_link.SigtermGrace``), so SIGTERM sent to
     the whole group stops the run as cleanly as Ctrl-C, while SIGTERM to one worker still ends it.
     """
+    from ipc import fake_cuda  # lazy: brings torch, kept out of the CLI's imports (as below)
     from ipc.worker_link import SIGTERM_GRACE  # lazy: brings zmq, kept out of the CLI's imports (as below)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     SIGTERM_GRACE.install(grace_s=2.0)
     setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
     log = logging.getLogger(f"online3r.{spec.role}")
+    fake_cuda.install_from_env(force=bool(getattr(spec, "fake_cuda", False)))  # test-only; see ipc/fake_cuda.py
     threads = set_worker_threads(spec.role, spec.config.runtime)
     niceness = set_worker_nice(spec.role, spec.config.runtime)
     log.debug("%s: %d torch threads, niceness %d", spec.role, threads, niceness)

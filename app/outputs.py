@@ -36,6 +36,7 @@ from app.recorder import RunRecorder
 from evaluation.ply import read_ply, write_ply  # noqa: F401  (read_ply re-exported)
 from evaluation.tum_io import write_tum
 from geometry import sim3
+from geometry.host import to_numpy
 from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError
 
 log = logging.getLogger("online3r.app")
@@ -97,7 +98,7 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
                 pts = d["pointmap"].reshape(-1, 3)
                 conf = d["conf"].reshape(-1)
                 keep = (conf > conf_threshold) & np.isfinite(pts).all(1)
-                world = sim3.act(torch.from_numpy(pose), torch.from_numpy(pts[keep].astype(np.float64))).numpy()
+                world = to_numpy(sim3.act(torch.from_numpy(pose), torch.from_numpy(pts[keep].astype(np.float64))))
                 xyz_all.append(world.astype(np.float32))
                 rgb_all.append(d["rgb"].reshape(-1, 3)[keep])
                 if keyframe_files:

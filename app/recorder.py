@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from backend.trajectory import all_frame_poses
+from geometry.host import to_numpy
 from ipc.schema import (
     EndOfStream,
     Finished,
@@ -159,7 +160,7 @@ class RunRecorder:
             kf_poses = torch.from_numpy(np.stack([self.keyframes[k].T_world_cam for k in kf_ids]))
             kf_index = torch.tensor([row_of[self.frames[idx[r]].kf_id] for r in rows], dtype=torch.long)
             rel = torch.from_numpy(np.stack([self.frames[idx[r]].T_kf_cam for r in rows]))
-            poses[rows] = all_frame_poses(kf_poses=kf_poses, kf_index=kf_index, T_kf_cam=rel).numpy()
+            poses[rows] = to_numpy(all_frame_poses(kf_poses=kf_poses, kf_index=kf_index, T_kf_cam=rel))
         return ts, poses
 
     def keyframe_poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

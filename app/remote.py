@@ -15,6 +15,7 @@ import time
 
 from app.config import ConfigError, config_from_dict
 from app.lifecycle import EXIT_BAD_INPUT, load_role, setup_logging
+from ipc import fake_cuda
 from ipc.schema import Hello
 from ipc.transport import BusClient, Endpoints, TransportError
 from ipc.worker_link import WorkerSpec
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the app (default 120)")
     args = p.parse_args(argv)
     setup_logging(None, level="INFO")
+    fake_cuda.install_from_env()  # test-only (ipc/fake_cuda.py): ONLINE3R_FAKE_CUDA=1
     try:
         eps = endpoints_from(args.connect)
         hello = wait_for_hello(eps, timeout_s=args.timeout)

@@ -30,10 +30,11 @@ from app.runtime import run_multiprocess
 from app.single import run_single_process
 from frontend.ingest import open_run_source
 from frontend.sources import SourceError
+from ipc import fake_cuda
 from ipc.keyframe_buffer import default_buffer_dir
 from ipc.memory import MemoryProbe
 from ipc.transport import Endpoints, TransportError, make_runtime_dir
-from model.run_config import resolve_device
+from model.run_config import DeviceError, resolve_device
 
 log = logging.getLogger("online3r.app")
 
@@ -143,12 +144,16 @@ def run(cfg: RunConfig) -> int:
     before anything starts (the CLI turns them into exit code 2)."""
 
     t_wall = time.perf_counter()
+    fake_cuda.install_from_env()  # test-only (ipc/fake_cuda.py): ONLINE3R_FAKE_CUDA=1
     cfg.validate()
+    try:  # this machine's device, checked before anything starts (remote workers resolve and check their own)
+        resolve_device(cfg.model.device)
+    except DeviceError as exc:
+        raise BadInput(str(exc)) from None
     notes = resolve_inputs(cfg)
     out_dir = prepare_out_dir(cfg.output.out)
     if cfg.runtime.bus == "tcp" and not cfg.runtime.single_process:
         _probe_ports(cfg.runtime.bus_host, cfg.runtime.bus_port)
-    cfg.model.device = resolve_device(cfg.model.device)
     log_file = out_dir / "run.log"
     restore_logging = setup_logging(log_file, level=cfg.log_level)
     try:
@@ -240,7 +245,7 @@ def _finish(cfg: RunConfig, outcome: Any, *, out_dir: Path, keyframe_dir: Path, 
         "notes": notes,
         "predictor": cfg.model.predictor,
         "tuning_mode": cfg.tuning.mode if ("tuner" in roles or "tuner" in cfg.runtime.remote_roles) else "off",
-        "device": cfg.model.device,
+        "device": resolve_device(cfg.model.device),
         "host": platform.node(),
         "wall_seconds": round(time.perf_counter() - t_wall, 3),
         "worker_info": outcome.info,

@@ -41,6 +41,7 @@ from app.lifecycle import (
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
+from ipc import fake_cuda
 from ipc.schema import (
     BUSY_BLOCKED,
     BUSY_WAITING_FOR_END_ACK,
@@ -121,7 +122,7 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             spec = WorkerSpec(role=role, run_id=run_id, endpoints=endpoints, keyframe_dir=str(keyframe_dir),
                               config=cfg, heartbeat_s=rt.heartbeat_s,
                               handshake_timeout_s=rt.startup_timeout_s, log_file=str(log_file),
-                              log_level=cfg.log_level)
+                              log_level=cfg.log_level, fake_cuda=fake_cuda.installed())
 
             proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
                                daemon=False)

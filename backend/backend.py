@@ -292,8 +292,8 @@ class Backend:
             jj = [kf_id] * len(cands)
             pm = self.match_pairs(ii, jj)
             fi, fj = pm.match_fractions(Q_conf=gcfg.Q_conf)
-            ok = accept_edges(ii=torch.tensor(ii), jj=torch.tensor(jj), matches=pm,
-                              min_match_frac=min_frac, Q_conf=gcfg.Q_conf, n_consec=n_consec)
+            ok = accept_edges(ii=torch.tensor(ii, device=self.device), jj=torch.tensor(jj, device=self.device),
+                              matches=pm, min_match_frac=min_frac, Q_conf=gcfg.Q_conf, n_consec=n_consec)
             for b, c in enumerate(cands):
                 fracs[c] = (float(fj[b]), float(fi[b]))
             if bool(ok.any()):

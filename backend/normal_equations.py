@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from geometry.host import to_numpy
+
 PIVOT_RTOL = 1e-12
 """Sparse path: the factorisation counts as failed (zero step) if a pivot is below this times the largest (a gauge
 freedom, e.g. part of the graph not tied to the fixed keyframe, leaves round-off-sized pivots; real problems have
@@ -56,8 +58,8 @@ def build_pattern(ii: torch.Tensor, jj: torch.Tensor, var_of: torch.Tensor, n_va
     """Pattern for directed edges ``(ii[e], jj[e])`` with ``var_of[id]`` the free position of a keyframe (-1:
     fixed)."""
     dev = ii.device
-    vi = var_of[ii].cpu().numpy()
-    vj = var_of[jj].cpu().numpy()
+    vi = to_numpy(var_of[ii])
+    vj = to_numpy(var_of[jj])
     br = np.concatenate([vi, vj, vi, vj])  # block rows of (H_ii, H_jj, H_ij, H_ji)
     bc = np.concatenate([vi, vj, vj, vi])
     keep = (br >= 0) & (bc >= 0)
@@ -113,10 +115,10 @@ def assemble(pattern: Pattern, adj: torch.Tensor, H_loc: torch.Tensor, g_loc: to
     """Global system from local edge blocks ``H_loc [E, 7, 7]``, ``g_loc [E, 7]`` and ``adj [E, 7, 7]`` =
     ``Adj(T_wi^-1)`` of each edge's measuring keyframe (all float64)."""
     if H_loc.device.type == "cpu":  # NumPy's batched 7x7 products are ~10x faster than torch's on strided views
-        A = adj.numpy()
+        A = to_numpy(adj)
         At = A.transpose(0, 2, 1)
-        Hjj = torch.from_numpy(np.ascontiguousarray(At @ H_loc.numpy() @ A))
-        gj = torch.from_numpy((At @ g_loc.numpy()[..., None])[..., 0])
+        Hjj = torch.from_numpy(np.ascontiguousarray(At @ to_numpy(H_loc) @ A))
+        gj = torch.from_numpy((At @ to_numpy(g_loc)[..., None])[..., 0])
     else:
         AdjT = adj.transpose(1, 2)
         Hjj = (AdjT @ H_loc @ adj).contiguous()
@@ -148,7 +150,7 @@ def solve_step(system: System, *, dense_max: int) -> torch.Tensor:
     import scipy.sparse.linalg  # lazy: as above
 
     p = system.pattern
-    S = scipy.sparse.csc_matrix((system.data.cpu().numpy(), p.indices, p.indptr), shape=(n, n))
+    S = scipy.sparse.csc_matrix((to_numpy(system.data), p.indices, p.indptr), shape=(n, n))
     try:
         lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                                       options={"SymmetricMode": True})
@@ -157,7 +159,7 @@ def solve_step(system: System, *, dense_max: int) -> torch.Tensor:
     piv = lu.U.diagonal()
     if not (piv.size and piv.min() > PIVOT_RTOL * piv.max()):
         return torch.zeros_like(g)
-    x = lu.solve(-g.cpu().numpy())
+    x = lu.solve(-to_numpy(g))
     if not np.all(np.isfinite(x)):
         return torch.zeros_like(g)
     return torch.from_numpy(x).to(g.device)

@@ -52,6 +52,7 @@ from backend.normal_equations import Pattern, System, assemble, build_pattern, s
 from backend.rows import WIDE_COLS, Problem, RowProgram, build_layout, mode_of, program_key, static_bytes
 from geometry import sim3
 from geometry.camera import Intrinsics
+from geometry.host import to_numpy
 from geometry.rays import constrain_to_rays, pixel_grid
 from geometry.robust import huber_weight
 
@@ -258,7 +259,7 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
         cs.cache[key] = program
     program.load(prob, config)
     return _Setup(prob=prob, program=program, scatter=_scatter_matrix(mode.narrow_cols, dev),
-                  ii_np=lay.ii.cpu().numpy(), jj_np=lay.jj.cpu().numpy(),
+                  ii_np=to_numpy(lay.ii), jj_np=to_numpy(lay.jj),
                   pattern=build_pattern(lay.ii, lay.jj, var_of.to(dev), len(free)),
                   fixed=fixed, free=free, var_of=var_of.to(dev), corr=cs)
 
@@ -283,7 +284,7 @@ def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, 
     config = config or SolverConfig()
     st = _setup(poses, points, conf, corr, config, intrinsics)
     try:
-        T64 = poses.detach().cpu().double().numpy()
+        T64 = to_numpy(poses.detach().cpu().double())
         H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
         system = _assemble(st, T64, H_loc, g_loc)
         return Linearisation(H=system.dense(), g=system.g, cost=cost, free=st.free)
@@ -455,7 +456,7 @@ def _levenberg_marquardt(st: _Setup, T64: np.ndarray, config: SolverConfig, dtyp
     costs.append(cost)
     lam = 0.0
     for _ in range(config.max_iters):
-        delta = solve_step(system.damped(lam) if lam > 0 else system, dense_max=config.dense_solve_max).cpu().numpy()
+        delta = to_numpy(solve_step(system.damped(lam) if lam > 0 else system, dense_max=config.dense_solve_max))
         steps.append(float(np.linalg.norm(delta)))
         if steps[-1] < config.delta_norm:
             break
@@ -493,7 +494,7 @@ def _solve(st: _Setup, poses: torch.Tensor, points: torch.Tensor, conf: torch.Te
     if not st.free:
         return SolveResult(poses=poses.clone(), n_iters=0, costs=[], step_norms=[], fixed=st.fixed, optimised=[])
     # The poses live in float64 NumPy during the solve (the per-iteration pose arithmetic is :mod:`posemath`).
-    T64 = poses.detach().cpu().double().numpy().copy()
+    T64 = to_numpy(poses.detach().cpu().double()).copy()
     free = np.asarray(st.free)
     costs: list[float] = []
     steps: list[float] = []
@@ -501,7 +502,7 @@ def _solve(st: _Setup, poses: torch.Tensor, points: torch.Tensor, conf: torch.Te
         for _ in range(config.max_iters):
             H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
             system = _assemble(st, T64, H_loc, g_loc)
-            delta = solve_step(system, dense_max=config.dense_solve_max).cpu().numpy()
+            delta = to_numpy(solve_step(system, dense_max=config.dense_solve_max))
             costs.append(cost)
             steps.append(float(np.linalg.norm(delta)))
             T64[free] = posemath.retract(T64[free], delta.reshape(-1, 7))

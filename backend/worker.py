@@ -43,6 +43,7 @@ from frontend.network import make_predictor
 from frontend.predictor import Predictor
 from geometry import sim3
 from geometry.camera import Intrinsics
+from geometry.host import to_numpy
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
 from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
@@ -183,7 +184,7 @@ class BackendNode:
     def _poses(self) -> PosesUpdated:
         assert self.backend is not None
         self.version += 1
-        T = self.store.poses().numpy()
+        T = to_numpy(self.store.poses())
         edges = np.array(self.backend.graph.edges, np.int64).reshape(-1, 2)
         return PosesUpdated(version=self.version, kf_ids=np.arange(len(self.store), dtype=np.int64),
                             T_world_cam=T, edges=edges, n_relocalisations=self.backend.n_relocs)
@@ -206,7 +207,7 @@ class BackendNode:
         self.backend.n_relocs += 1
         self.reloc_candidates[req.index] = out.candidates
         assert out.T_world_cam is not None
-        return [RelocResult(index=req.index, success=True, kf_id=out.anchor, T_world_cam=out.T_world_cam.numpy())]
+        return [RelocResult(index=req.index, success=True, kf_id=out.anchor, T_world_cam=to_numpy(out.T_world_cam))]
 
     def summary(self) -> dict[str, Any]:
         """Counts and seconds (``summary.json``)."""
@@ -238,7 +239,7 @@ def _predictor_factory(m: ModelConfig) -> Any:
     """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run's model section (the same
     builder the tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
     def make(K: Intrinsics | None) -> Predictor | None:
-        return make_predictor(m, K)
+        return make_predictor(m, K, output_device=resolve_device(m.device))  # the backend works on the same device
 
     return make
 

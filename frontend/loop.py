@@ -33,6 +33,7 @@ from frontend.errors import FrontendError
 from frontend.keyframes import Frame
 from frontend.tracker import FrameResult, Tracker
 from geometry import sim3
+from geometry.host import to_numpy
 from model.prompt_version import TrackerPrompt
 
 __all__ = ["KeyframeHook", "TrackingLoopResult", "rigid_trajectory", "track_frames"]
@@ -103,7 +104,7 @@ def rigid_trajectory(tracker: Tracker) -> tuple[list[float], np.ndarray]:
     _, ts, T = tracker.trajectory()
     if not ts:
         return [], np.zeros((0, 4, 4))
-    est = sim3.to_matrix(T.double()).numpy()
+    est = to_numpy(sim3.to_matrix(T.double()))
     R = est[:, :3, :3]
     est[:, :3, :3] = R / np.cbrt(np.linalg.det(R))[:, None, None]
     return ts, est

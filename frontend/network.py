@@ -26,7 +26,7 @@ from frontend.predictor import OraclePredictor, Prediction, ViewLike
 from model.prompt_io import load_prompt
 from model.run_config import AUTOCAST, ModelConfig, resolve_device
 
-__all__ = ["NetworkPredictor", "load_network", "make_predictor", "view_to_prediction"]
+__all__ = ["NetworkPredictor", "OnDevice", "load_network", "make_predictor", "view_to_prediction"]
 
 
 def view_to_prediction(view: object, b: int = 0, *, device: torch.device | str | None = None) -> Prediction:
@@ -107,6 +107,30 @@ class NetworkPredictor:
         return view_to_prediction(v1, device=self.output_device), view_to_prediction(v2, device=self.output_device)
 
 
+class OnDevice:
+    """A predictor whose predictions are moved to ``device`` (the oracle computes on the CPU)."""
+
+    def __init__(self, inner: Any, *, device: torch.device | str) -> None:
+        self.inner = inner
+        self.device = device
+
+    def _move(self, p: Prediction) -> Prediction:
+        d = self.device
+        return Prediction(X=p.X.to(d), C=p.C.to(d), D=None if p.D is None else p.D.to(d), Q=p.Q.to(d))
+
+    def mono(self, view: ViewLike) -> Prediction:
+        """The inner predictor's ``mono`` on ``device``."""
+        return self._move(self.inner.mono(view))
+
+    def pair(self, view1: ViewLike, view2: ViewLike) -> tuple[Prediction, Prediction]:
+        """The inner predictor's ``pair`` on ``device``."""
+        a, b = self.inner.pair(view1, view2)
+        return self._move(a), self._move(b)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
 def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, torch.Tensor, int]:
     """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode, its ``autocast``
     set) and its initial prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved
@@ -128,8 +152,11 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
     return net, zero, 0
 
 
-def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.Tensor, int] | None = None) -> Any:
-    """The predictor the run's model section asks for (``predictor``).
+def make_predictor(m: ModelConfig, K: Any = None, *, output_device: torch.device | str,
+                   network: tuple[Any, torch.Tensor, int] | None = None) -> Any:
+    """The predictor the run's model section asks for (``predictor``), whose predictions land on ``output_device``
+    (the caller's working device, named explicitly: a tracker or backend on ``cuda`` gets CUDA tensors, one on the
+    CPU host tensors, whatever device the network runs on).
 
     * ``oracle``: ``frontend.predictor.OraclePredictor(K)``; needs the working-resolution intrinsics ``K``
       (``geometry.camera.Intrinsics``) and, per view, depth and ground-truth pose.
@@ -142,8 +169,9 @@ def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.T
             raise FrontendError("the oracle predictor needs the working-resolution intrinsics; use a source with "
                                 "calibration, depth and ground truth (TUM RGB-D, 7-Scenes, synthetic)")
 
-        return OraclePredictor(K)
+        oracle = OraclePredictor(K)
+        return oracle if torch.device(output_device).type == "cpu" else OnDevice(oracle, device=output_device)
     if kind != "network":
         raise FrontendError(f"model.predictor must be 'network' or 'oracle', got {kind!r}")
     net, prompt, version = network if network is not None else load_network(m)
-    return NetworkPredictor(net, prompt=prompt, prompt_version=version)
+    return NetworkPredictor(net, prompt=prompt, prompt_version=version, output_device=output_device)

@@ -26,6 +26,7 @@ from frontend.matching import warm_up
 from frontend.network import load_network, make_predictor
 from geometry import sim3
 from geometry.camera import Intrinsics
+from geometry.host import to_numpy
 from ipc.config import report
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
@@ -50,7 +51,7 @@ from ipc.worker_link import WorkerLink
 from model.errors import CheckpointError
 from model.prompt_version import PromptVersion as ModelPromptVersion
 from model.prompt_version import TrackerPrompt
-from model.run_config import ModelConfig
+from model.run_config import ModelConfig, resolve_device
 
 log = logging.getLogger("online3r.tracker")
 
@@ -349,7 +350,7 @@ class TrackerNode:
             return
         new = self.prompt_state.swap()
         if new is not None:
-            self.tracker.set_prompt(new.prompt.numpy(), new.version)
+            self.tracker.set_prompt(to_numpy(new.prompt), new.version)
             self.prompt_version = new.version
 
     def step(self) -> list[Message]:
@@ -505,7 +506,7 @@ class FrontendFrameTracker:
                 K is None or frame.depth is None or frame.T_world_cam_gt is None):
             raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
                              "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
-        inner = make_predictor(self.model, K, network=self.network)
+        inner = make_predictor(self.model, K, network=self.network, output_device=resolve_device(self.model.device))
         self.predictor = _TimedPredictor(inner)
         if self.frontend.use_calib and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
@@ -558,10 +559,10 @@ class FrontendFrameTracker:
         if not res.lost and not first:
             k = res.kf_index - 1 if res.new_keyframe else res.kf_index
             kf = self.tracker.keyframes[k]
-            fused = FusedKeyframe(kf_id=k, pointmap=kf.X.reshape(self.H, self.W, 3).numpy(),
-                                  conf=kf.average_conf().reshape(self.H, self.W).float().numpy(), n_fused=kf.N)
-        return TrackResult(state=state, T_world_cam=res.T_WC.numpy(), kf_id=res.kf_index,
-                           T_kf_cam=T_kf.numpy(), new_keyframe=new, fused=fused,
+            fused = FusedKeyframe(kf_id=k, pointmap=to_numpy(kf.X.reshape(self.H, self.W, 3)),
+                                  conf=to_numpy(kf.average_conf().reshape(self.H, self.W).float()), n_fused=kf.N)
+        return TrackResult(state=state, T_world_cam=to_numpy(res.T_WC), kf_id=res.kf_index,
+                           T_kf_cam=to_numpy(T_kf), new_keyframe=new, fused=fused,
                            match_fraction=float(res.match_frac),
                            timings={"network": net, "track": dt - net, **({"setup": setup} if setup else {})})
 
@@ -616,9 +617,9 @@ class FrontendFrameTracker:
 
 def _new_keyframe(kf: Keyframe, h: int, w: int) -> NewKeyframe:
     """The node's view of a frontend keyframe (arrays shared with it, not copied)."""
-    return NewKeyframe(rgb=kf.rgb.numpy(), pointmap=kf.X.reshape(h, w, 3).numpy(),
-                       conf=kf.average_conf().reshape(h, w).float().numpy(), T_world_cam=kf.T_WC.numpy(),
-                       depth=None if kf.depth is None else kf.depth.reshape(h, w).float().numpy())
+    return NewKeyframe(rgb=to_numpy(kf.rgb), pointmap=to_numpy(kf.X.reshape(h, w, 3)),
+                       conf=to_numpy(kf.average_conf().reshape(h, w).float()), T_world_cam=to_numpy(kf.T_WC),
+                       depth=None if kf.depth is None else to_numpy(kf.depth.reshape(h, w).float()))
 
 
 def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
@@ -631,12 +632,12 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
         raise TrackerUnavailable("the frontend tracker (frontend/tracker.py) is not in this installation; "
                                  "online3r-app cannot track without it") from exc
     m: ModelConfig = config.model
-    info: dict[str, Any] = {"predictor": m.predictor, "device": m.device}
+    info: dict[str, Any] = {"predictor": m.predictor, "device": resolve_device(m.device)}
     network = None
     if m.predictor == "network":
         network = load_network(m, n_tokens=config.tuning.n_tokens)  # the tuner's prompt shape
         net, prompt, version = network
-        info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
+        info["initial_prompt"] = (to_numpy(prompt.detach().cpu().float()), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
     fft = FrontendFrameTracker(model=m, frontend=config.frontend, network=network)
     info["config"] = report(config, "model", "runtime", frontend=fft.frontend)

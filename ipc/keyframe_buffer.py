@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry.host import to_numpy
+
 BUFFER_VERSION = 1
 """Version of the on-disk layout; a buffer written by another version is refused."""
 
@@ -283,7 +285,7 @@ class KeyframeBuffer:
 
     def _coerce(self, name: str, value) -> np.ndarray:
         f = self.fields[name]
-        arr = value.detach().cpu().numpy() if hasattr(value, "detach") else np.asarray(value)
+        arr = to_numpy(value) if hasattr(value, "detach") else np.asarray(value)
         if tuple(arr.shape) != f.shape:
             raise KeyframeBufferError(f"keyframe field {name}: shape {tuple(arr.shape)} != layout {f.shape}")
         return arr.astype(f.dtype, copy=False)
@@ -306,7 +308,7 @@ class KeyframeBuffer:
 
     def write_poses(self, slots, poses) -> None:
         """Backend: write ``T_world_cam`` for ``slots`` (``[K]``) from ``poses`` (``[K, 8]``)."""
-        poses = np.asarray(poses.detach().cpu().numpy() if hasattr(poses, "detach") else poses, np.float64)
+        poses = np.asarray(to_numpy(poses) if hasattr(poses, "detach") else poses, np.float64)
         slots = [int(s) for s in np.asarray(slots).reshape(-1)]
         if poses.shape != (len(slots), 8):
             raise KeyframeBufferError(f"poses must be [{len(slots)}, 8], got {list(poses.shape)}")

@@ -63,6 +63,9 @@ class WorkerSpec:
     """Log file the worker appends to (None: stderr only)."""
     log_level: str = "INFO"
     """Logging level name."""
+    fake_cuda: bool = False
+    """Test-only: install the fake CUDA device (``ipc.fake_cuda``) in the worker before it starts (the app sets it
+    when it runs under the fake device itself, so that workers forked from an older fork server get it too)."""
 
 
 class SigtermGrace:

@@ -42,8 +42,43 @@ class ModelConfig:
             raise ValueError(f"image_size must be 224 or 512 (or 0 = native size), got {self.image_size}")
 
 
+class DeviceError(ValueError):
+    """The requested torch device does not exist on this machine (bad input: exit 2)."""
+
+
 def resolve_device(name: str | None) -> str:
-    """``auto`` (or None / empty) -> ``cuda`` when available, else ``cpu``; any other name unchanged."""
+    """The device ``name`` means on *this* machine: ``auto`` (or None / empty) -> ``cuda`` when available, else
+    ``cpu``; any other name is checked (:func:`check_device`) and returned unchanged. Every process resolves its own
+    (a remote worker on its own machine). Raises :class:`DeviceError` for a device this machine lacks."""
     if name in (None, "", "auto"):
         return "cuda" if torch.cuda.is_available() else "cpu"
+    check_device(str(name))
     return str(name)
+
+
+def check_device(name: str) -> None:
+    """Raise :class:`DeviceError` (one line, naming the device and what to use instead) unless ``name`` is a torch
+    device present on this machine: ``cpu``; ``cuda`` / ``cuda:N`` with CUDA available and ``N`` below the GPU count;
+    ``mps`` where available. ``auto`` passes."""
+    if name in ("", "auto"):
+        return
+    instead = "use --device cpu or auto"
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise DeviceError(f"--device {name}: not a torch device (cpu, cuda, cuda:N, mps, auto)") from None
+    if dev.type == "cpu":
+        return
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"--device {name}: CUDA is not available on this machine (torch {torch.__version__}); "
+                              f"{instead}")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise DeviceError(f"--device {name}: this machine has {n} CUDA device(s) (cuda:0 to cuda:{n - 1}); "
+                              f"{instead}")
+        return
+    if dev.type == "mps" and torch.backends.mps.is_available():
+        return
+    raise DeviceError(f"--device {name}: {dev.type} is not available on this machine (torch {torch.__version__}); "
+                      f"{instead}")

@@ -14,6 +14,8 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from geometry.host import to_numpy
+
 
 @runtime_checkable
 class PromptableNet(Protocol):
@@ -53,5 +55,5 @@ def parameter_digest(net: torch.nn.Module) -> str:
         h.update(name.encode())
         h.update(str(data.dtype).encode())
         h.update(str(tuple(data.shape)).encode())
-        h.update(data.reshape(-1).view(torch.uint8).numpy().tobytes() if data.numel() else b"")
+        h.update(to_numpy(data.reshape(-1).view(torch.uint8)).tobytes() if data.numel() else b"")
     return h.hexdigest()

@@ -34,6 +34,7 @@ from frontend.tracker import FrameResult, Tracker
 from geometry import sim3
 from geometry.align import umeyama
 from geometry.camera import depth_to_points
+from geometry.host import to_numpy
 from model import normalize_rgb, preprocess_image
 from tuner.config import TunerError, TuningConfig
 from tuner.swap import PromptVersion, TrackerPrompt
@@ -76,7 +77,7 @@ def _gt_cloud(frames: Sequence, intrinsics, *, every: int, max_points: int, seed
             continue
         P = depth_to_points(f.depth.float(), intrinsics).reshape(-1, 3)
         P = P[f.depth.reshape(-1) > 0].double()
-        pts.append(sim3.act(f.T_WC_gt.double(), P).numpy())
+        pts.append(to_numpy(sim3.act(f.T_WC_gt.double(), P)))
     if not pts:
         return np.zeros((0, 3))
     cloud = np.concatenate(pts)
@@ -111,7 +112,7 @@ def _map_accuracy(tracker, frames: Sequence, intrinsics, *, conf_threshold: floa
         R, t, s = umeyama(est_all[ok], ref_all[ok])
     except ValueError:
         return float("nan")
-    world = (s * est_all @ R.T + t).numpy()
+    world = to_numpy(s * est_all @ R.T + t)
     cloud = _gt_cloud(frames, intrinsics, every=max(1, len(frames) // 20), max_points=max_points, seed=seed)
     if len(cloud) == 0:
         return float("nan")
@@ -153,7 +154,7 @@ def track_with_tuning(net: torch.nn.Module, frames: Sequence, *, config: TuningC
     n = run.frames
     ts, est = rigid_trajectory(tracker)  # rotation + centre; the scale is aligned
     ate = acc = float("nan")
-    gt = [(float(f.timestamp), sim3.to_matrix(f.T_WC_gt.double()).numpy()) for f in frames[:n]
+    gt = [(float(f.timestamp), to_numpy(sim3.to_matrix(f.T_WC_gt.double()))) for f in frames[:n]
           if f.T_WC_gt is not None]
     if len(ts) >= 3 and len(gt) >= 3:
         m = evaluate_arrays(np.array([g[0] for g in gt]), np.stack([g[1] for g in gt]), np.asarray(ts), est,

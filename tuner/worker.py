@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 import model
+from geometry.host import to_numpy
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
@@ -122,7 +123,7 @@ class TunerNode:
         if stats.published:
             v = self.tuner.latest
             sample_ids = [i for i in (prev, kf_id) if i is not None]
-            out.append(PromptVersion(version=v.version, prompt=v.prompt.detach().cpu().to(torch.float32).numpy(),
+            out.append(PromptVersion(version=v.version, prompt=to_numpy(v.prompt.detach().cpu().to(torch.float32)),
                                      kf_ids=sample_ids))
             self.n_published += 1
         out.append(stats_message(stats, step=self.n_steps))

@@ -169,15 +169,15 @@ def test_make_predictor_builds_the_oracle_and_the_network():
     from geometry.camera import Intrinsics
 
     K = Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)
-    assert isinstance(make_predictor(ModelConfig(predictor="oracle"), K), OraclePredictor)
+    assert isinstance(make_predictor(ModelConfig(predictor="oracle"), K, output_device="cpu"), OraclePredictor)
     with pytest.raises(ValueError, match="intrinsics"):
-        make_predictor(ModelConfig(predictor="oracle"), None)
+        make_predictor(ModelConfig(predictor="oracle"), None, output_device="cpu")
     with pytest.raises(ValueError, match="checkpoint"):
-        make_predictor(ModelConfig(predictor="network", checkpoint=None), K)
+        make_predictor(ModelConfig(predictor="network", checkpoint=None), K, output_device="cpu")
     if demo.demo_checkpoint() is None:
         pytest.skip("bundled demo network not installed")
     cfg = ModelConfig(predictor="network", checkpoint=str(demo.demo_checkpoint()), device="cpu")
-    p = make_predictor(cfg, K)
+    p = make_predictor(cfg, K, output_device="cpu")
     assert isinstance(p, NetworkPredictor) and p.prompt_version == 0
     assert p.prompt.shape == p.net.new_prompt().shape and float(p.prompt.abs().sum()) == 0.0
 
@@ -200,7 +200,7 @@ def test_prompt_swap_drops_the_network_feature_cache():
     cfg = ModelConfig(predictor="network", checkpoint=str(demo.demo_checkpoint()), device="cpu")
     network = load_network(cfg)
     fft = FrontendFrameTracker(model=cfg, frontend=FrontendConfig(), network=network)
-    fft.predictor = _TimedPredictor(make_predictor(cfg, None, network=network))
+    fft.predictor = _TimedPredictor(make_predictor(cfg, None, network=network, output_device="cpu"))
     inner = fft.predictor.inner
     inner._cache[7] = object()  # features of frame 7 under prompt version 0
     new = np.full(tuple(network[1].shape), 0.5, np.float32)
