@@ -85,6 +85,8 @@ class Worker:
     """monotonic time its heartbeats first reported the current state (:func:`ipc.schema.busy_state` of ``busy``)."""
     last_beat: float = 0.0
     """monotonic time of its newest Heartbeat (0: none yet)."""
+    died: bool = False
+    """It died (a non-zero exit, or a remote worker that went silent): the run cannot exit 0."""
 
 
 @dataclass
@@ -142,7 +144,12 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
         _stop(bus, workers, rec, drain=outcome[0] == EXIT_OK, reason=outcome[1],
               timeout_s=rt.stop_timeout_s)
-        return RunOutcome(outcome[0], outcome[1], rec, info)
+        code, reason = outcome
+        failed = _failed(workers, rec)
+        if code == EXIT_OK and failed:  # a worker that died (even while draining at the end) fails the run
+            log.error("%s; the run's exit code is %d", failed, EXIT_INTERNAL)
+            code, reason = EXIT_INTERNAL, failed
+        return RunOutcome(code, reason, rec, info)
     finally:
         for w in workers.values():
             if w.process is None:
@@ -207,6 +214,7 @@ def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | Non
             continue
         if w.role == "ingest" and code == 0:
             continue  # it sends EndOfStream on the frame pipe, then exits
+        w.died = True
         what = f"the {w.role} process died (exit code {code})"
         if w.role in ESSENTIAL_ROLES:
             if code == EXIT_BAD_INPUT:
@@ -221,6 +229,17 @@ def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | Non
             log.warning("%s; the run goes on without it", what)
         rec.note_failure(w.role, what, fatal=False)
     return None
+
+
+def _failed(workers: dict[str, Worker], rec: RunRecorder) -> str | None:
+    """Why the run failed although it reached its end, or None: a worker died (a non-zero exit the app did not
+    cause by terminating it at the stop deadline, noticed now or during the run) or reported a fatal error."""
+    while _dead(workers, rec) is not None:  # deaths during the stop (the backend failing while draining)
+        pass
+    died = [f"the {w.role} process died" + ("" if w.process is None else f" (exit code {w.process.exitcode})")
+            for w in workers.values() if w.died]
+    fatal = [f"{f['role']}: {f['message']}" for f in rec.failures if f.get("fatal") and f["role"] in workers]
+    return "; ".join(died + fatal) or None
 
 
 def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: RunRecorder, stop: StopFlag, *,
@@ -335,7 +354,7 @@ def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop:
                         if out is not None:
                             return out
                     elif w.process is None:  # remote: only heartbeats tell
-                        w.dead_reported = True
+                        w.dead_reported = w.died = True
                         what = f"the remote {w.role} sent nothing for {timeout:.0f} s; going on without it"
                         log.warning("%s", what)
                         rec.note_failure(w.role, what, fatal=False)
@@ -411,6 +430,7 @@ def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain
             continue
         w.process.join(timeout=max(0.0, min(5.0, deadline - time.monotonic())) if w.finished else 0.5)
         if w.process.is_alive():
+            w.dead_reported = True  # terminated by the app: its exit code is not a death
             log.warning("%s did not stop within %.0f s; terminating it", w.role, timeout_s)
             w.process.terminate()
             w.process.join(3)

@@ -44,7 +44,7 @@ def test_kill_9_tuner_run_completes_with_warning(tmp_path, kitchen, capfd):
     code = run_app(_run_args(kitchen, out, write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES)), env=SLOW,
                    during=_kill("tuner", signal.SIGKILL))
     err = capfd.readouterr().err
-    assert code == 0, err
+    assert code == 1, err  # the run goes on to its end, but a run in which a worker died never exits 0
     assert "tuner process died" in err and "last prompt" in err
     s = summary(out)
     assert s["frames"] == 60 and len(tum_lines(out / "trajectory.txt")) == 60
@@ -249,7 +249,7 @@ def test_hung_tuner_is_noticed_by_heartbeats_and_killed(tmp_path, kitchen, capfd
     cfg = write_config(tmp_path / "c.yaml", modules=SLOW_DOUBLES, worker_timeout_s=5.0)
     code = run_app(_run_args(kitchen, out, cfg, n=80), env=SLOW, during=_kill("tuner", signal.SIGSTOP))
     err = capfd.readouterr().err
-    assert code == 0, err
+    assert code == 1, err  # the run reaches its end; a worker died, so it does not exit 0
     assert "tuner process sent nothing for 5 s" in err and "tuner process died" in err
     assert summary(out)["frames"] == 80
     _no_traceback(err)
