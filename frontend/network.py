@@ -24,7 +24,7 @@ import model
 from frontend.errors import FrontendError
 from frontend.predictor import OraclePredictor, Prediction, ViewLike
 from model.prompt_io import load_prompt
-from model.run_config import AUTOCAST, ModelConfig, resolve_device
+from model.run_config import AUTOCAST, ModelConfig, apply_precision, resolve_device
 
 __all__ = ["NetworkPredictor", "OnDevice", "load_network", "make_predictor", "view_to_prediction"]
 
@@ -142,7 +142,9 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
     if not m.checkpoint:
         raise FrontendError("the network predictor needs model.checkpoint (--checkpoint FILE); "
                             "or run with --predictor oracle")
-    net = model.load_checkpoint(m.checkpoint, device=resolve_device(m.device), dtype=torch.float32)
+    device = resolve_device(m.device)
+    apply_precision(m, device)
+    net = model.load_checkpoint(m.checkpoint, device=device, dtype=torch.float32)
     net.eval()
     net.set_autocast(AUTOCAST[m.autocast])
     zero = net.new_prompt(n_tokens)

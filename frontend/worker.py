@@ -446,25 +446,39 @@ class TrackerUnavailable(RuntimeError):
     """The frontend's tracking component is not available in this installation."""
 
 
-class _TimedPredictor:
-    """Wraps a predictor and adds up the seconds spent in it (the ``network`` stage)."""
+def stage_sync(device: torch.device | str | None) -> None:
+    """Wait for the work queued on ``device`` when it is a CUDA device (``torch.cuda.synchronize``), so that a stage
+    timer read next bills asynchronous GPU work to the stage that queued it; nothing on other devices."""
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
 
-    def __init__(self, inner: Any) -> None:
+
+class _TimedPredictor:
+    """Wraps a predictor and adds up the seconds spent in it (the ``network`` stage). On a CUDA ``device`` the
+    timer synchronises before and after each call (:func:`stage_sync`): kernels are asynchronous, and without it the
+    network's time would be billed to the tracking that waits for its outputs."""
+
+    def __init__(self, inner: Any, *, device: torch.device | str | None = None) -> None:
         self.inner = inner
+        self.device = device
         self.seconds = 0.0
 
     def mono(self, view):
+        stage_sync(self.device)
         t0 = time.perf_counter()
         try:
             return self.inner.mono(view)
         finally:
+            stage_sync(self.device)
             self.seconds += time.perf_counter() - t0
 
     def pair(self, view1, view2):
+        stage_sync(self.device)
         t0 = time.perf_counter()
         try:
             return self.inner.pair(view1, view2)
         finally:
+            stage_sync(self.device)
             self.seconds += time.perf_counter() - t0
 
     def __getattr__(self, name: str) -> Any:
@@ -489,6 +503,8 @@ class FrontendFrameTracker:
         """``(net, prompt, version)`` already loaded for ``network`` runs (else ``make_predictor`` loads it)."""
         self.tracker: Any = None
         self.predictor: _TimedPredictor | None = None
+        self.device: str | None = None
+        """The tracking device (the run's ``model.device`` resolved on this machine), set on the first frame."""
         self.H = self.W = 0
         self.kernels: dict[str, Any] | None = None
         """The matching kernels in use (``frontend.matching.warm_up``'s report), once the first frame came."""
@@ -506,8 +522,9 @@ class FrontendFrameTracker:
                 K is None or frame.depth is None or frame.T_world_cam_gt is None):
             raise ValueError("--predictor oracle needs a source with intrinsics, depth and ground-truth poses "
                              "(e.g. a TUM RGB-D, 7-Scenes or synthetic sequence)")
-        inner = make_predictor(self.model, K, network=self.network, output_device=resolve_device(self.model.device))
-        self.predictor = _TimedPredictor(inner)
+        self.device = resolve_device(self.model.device)
+        inner = make_predictor(self.model, K, network=self.network, output_device=self.device)
+        self.predictor = _TimedPredictor(inner, device=self.device)
         if self.frontend.use_calib and K is None:
             raise ValueError("calibrated mode needs intrinsics: the source has none; pass --calib FILE")
         fcfg = self.frontend
@@ -546,6 +563,7 @@ class FrontendFrameTracker:
                   depth=None if frame.depth is None else torch.from_numpy(np.array(frame.depth, np.float32)),
                   T_WC_gt=gt)
         res = self.tracker.step(f)
+        stage_sync(self.device)  # the tracking's own GPU work ends in its stage
         dt = time.perf_counter() - t0
         net = self.predictor.seconds - net0
         first = len(self.tracker.tracks) == 1

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import mmap
 import os
 import shutil
@@ -73,6 +74,8 @@ class FieldSpec:
         return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
 
 
+log = logging.getLogger("online3r.ipc")
+
 CHUNK_BYTES = 256 * 1024 * 1024
 """Default size of one chunk file (:func:`chunk_slots_for`). Files are sparse: only written slots take memory, so a
 large chunk costs nothing up front and keeps the slots of a typical run contiguous (zero-copy :meth:`slots`)."""
@@ -101,9 +104,32 @@ def chunk_slots_for(fields: tuple[FieldSpec, ...], *, chunk_bytes: int = CHUNK_B
     return max(32, chunk_bytes // per_slot)
 
 
-def default_buffer_dir(*, prefix: str = "online3r-kf-") -> Path:
-    """A fresh private (0700) directory on ``/dev/shm`` if it exists and is writable, else in the temp dir."""
-    base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+SHM_DIR = "/dev/shm"
+"""The RAM file system the buffer prefers."""
+SHM_MIN_FREE_BYTES = 2 * CHUNK_BYTES
+"""Free space ``/dev/shm`` must have for the buffer to use it (two chunk files); with less, a full RAM file system
+would kill the tracker with SIGBUS a few keyframes into the run (Docker gives containers 64 MB by default)."""
+
+
+def shm_free_bytes(path: str = SHM_DIR) -> int:
+    """Bytes free for an unprivileged writer on the file system of ``path`` (``os.statvfs``)."""
+    st = os.statvfs(path)
+    return int(st.f_bavail) * int(st.f_frsize)
+
+
+def default_buffer_dir(*, prefix: str = "online3r-kf-", min_free_bytes: int = SHM_MIN_FREE_BYTES) -> Path:
+    """A fresh private (0700) directory on ``/dev/shm`` if it exists, is writable and has ``min_free_bytes`` free
+    (:func:`shm_free_bytes`), else in the temp dir: a file-backed buffer (the same mapped files, on disk; the page
+    cache keeps them shared), with a warning saying so and how to give a Docker container more (``--shm-size``)."""
+    base = tempfile.gettempdir()
+    if os.path.isdir(SHM_DIR) and os.access(SHM_DIR, os.W_OK):
+        free = shm_free_bytes(SHM_DIR)
+        if free >= min_free_bytes:
+            base = SHM_DIR
+        else:
+            log.warning("only %.0f MiB free on %s (the keyframe buffer grows in %d MiB files); using a file-backed "
+                        "keyframe buffer in %s instead. In Docker, give the container more shared memory, e.g. "
+                        "docker run --shm-size=2g", free / 2**20, SHM_DIR, CHUNK_BYTES // 2**20, base)
     path = Path(tempfile.mkdtemp(prefix=prefix, dir=base))
     os.chmod(path, stat.S_IRWXU)
     return path

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -119,4 +120,18 @@ class MemoryProbe:
             if key in self._last:
                 out[key] = self._last[key]
         out["trims"], out["trim_seconds"] = self.trims, round(self.trim_seconds, 4)
+        out.update(gpu_peaks())
         return out
+
+
+def gpu_peaks() -> dict[str, float]:
+    """This process's CUDA memory peaks, ``gpu_peak_allocated_bytes`` (``torch.cuda.max_memory_allocated``: tensors)
+    and ``gpu_peak_reserved_bytes`` (``torch.cuda.max_memory_reserved``: the caching allocator's pool), summed over
+    the visible GPUs; ``{}`` where torch is not loaded or CUDA is not available. No CUDA context is created: a
+    process that never used the GPU reports 0."""
+    torch = sys.modules.get("torch")
+    if torch is None or not torch.cuda.is_available():
+        return {}
+    n = torch.cuda.device_count()
+    return {"gpu_peak_allocated_bytes": float(sum(torch.cuda.max_memory_allocated(i) for i in range(n))),
+            "gpu_peak_reserved_bytes": float(sum(torch.cuda.max_memory_reserved(i) for i in range(n)))}

@@ -33,6 +33,12 @@ class ModelConfig:
     this dtype: a speed option that changes the predictions (bf16 on a CPU with AVX-512 BF16: a demo pair 0.91x the
     time, pointmaps within 0.3 %; README, Speed). ``none`` = float32 throughout."""
 
+    tf32: bool = True
+    """On a CUDA device, let float32 matrix products and convolutions use TF32 tensor cores
+    (``torch.backends.cuda.matmul.allow_tf32``, ``torch.backends.cudnn.allow_tf32``; :func:`apply_precision`): the
+    speed of Ampere and newer GPUs at a 10-bit mantissa inside the products, float32 everywhere else. No effect on a
+    CPU (its results stay the exact float32 ones)."""
+
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:
             raise ValueError(f"must be one of {', '.join(PREDICTORS)} (--predictor), got {self.predictor!r}")
@@ -82,3 +88,14 @@ def check_device(name: str) -> None:
         return
     raise DeviceError(f"--device {name}: {dev.type} is not available on this machine (torch {torch.__version__}); "
                       f"{instead}")
+
+
+def apply_precision(m: ModelConfig, device: torch.device | str) -> bool:
+    """Set this process's CUDA matmul precision from ``m.tf32`` when ``device`` is a CUDA device (called by each
+    process that runs the network on it, before the first product); returns whether TF32 is on. On other devices it
+    changes nothing (CPU float32 results are untouched)."""
+    if torch.device(device).type != "cuda":
+        return False
+    torch.backends.cuda.matmul.allow_tf32 = bool(m.tf32)
+    torch.backends.cudnn.allow_tf32 = bool(m.tf32)
+    return bool(m.tf32)

@@ -34,7 +34,7 @@ from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptV
 from ipc.worker_link import WorkerLink, run_node
 from model.errors import ModelError
 from model.preprocess import rgb_to_input
-from model.run_config import ModelConfig, resolve_device
+from model.run_config import ModelConfig, apply_precision, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.objective import KeyframeData
 from tuner.prompt_io import load_prompt
@@ -169,7 +169,9 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTun
     if ckpt is None:
         raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
                          "--checkpoint FILE or run with --tuning off")
-    net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
+    device = resolve_device(model_config.device)
+    apply_precision(model_config, device)
+    net = model.load_checkpoint(ckpt, device=torch.device(device))
     initial = None
     if model_config.prompt:
         initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))

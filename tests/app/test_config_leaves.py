@@ -39,6 +39,7 @@ NOT_VARIED = {
     "runtime.bus_host": "binding another interface would expose the test's bus",
     "runtime.bus_port": "used with the tcp bus only",
     "runtime.remote_roles": "needs workers on another machine (tests/app/test_remote.py)",
+    "model.tf32": "acts on CUDA devices only: tests/app/test_gpu_path.py (fake CUDA)",
 }
 """Leaves the run below keeps at their defaults, and why."""
 
