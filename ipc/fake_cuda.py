@@ -155,6 +155,7 @@ _NUMPY_ERROR = ("can't convert cuda:0 device type tensor to numpy. Use Tensor.cp
                 "memory first. (fake CUDA)")
 _INDEXING = {torch.Tensor.__getitem__, torch.Tensor.__setitem__}
 _CROSS_DEVICE = {torch.Tensor.copy_, torch._has_compatible_shallow_copy_type}
+_AS_IS = {torch._C._nn._parse_to}  # parses a "cuda" argument of Module.to: it must come back as CUDA
 _NUMPY = {torch.Tensor.numpy, torch.Tensor.__array__}
 
 
@@ -163,6 +164,9 @@ class FakeCudaMode(TorchFunctionMode):
 
     def __torch_function__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
         kwargs = dict(kwargs or {})
+        if func in _AS_IS:
+            with _Inside():
+                return func(*args, **kwargs)
         if func in _NUMPY:
             if args and isinstance(args[0], FakeCudaTensor):
                 raise TypeError(_NUMPY_ERROR)
