@@ -1,7 +1,8 @@
 """Process lifecycle pieces shared by both run modes: exit codes, logging, signals, worker modules, the child entry.
 
 Exit codes (``online3r-app``, ``online3r-bench``): ``0`` ok; ``1`` internal error (a bug, the tracker / backend /
-ingestion died, the pipeline stalled, or a replay lost frames); ``2`` bad input (missing file, bad checkpoint,
+ingestion died, the pipeline stalled, or a replay lost frames; a tuner or viewer that died lets the run go on to
+its end, which then exits 1 too); ``2`` bad input (missing file, bad checkpoint,
 unwritable ``--out``, port in use, bad flag); ``130`` interrupted (Ctrl-C or SIGTERM; the outputs are still written).
 """
 

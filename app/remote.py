@@ -10,6 +10,7 @@ in the ``KeyframeAdded`` messages) and is otherwise the same worker the app woul
 from __future__ import annotations
 
 import argparse
+import platform
 import sys
 import time
 
@@ -18,7 +19,8 @@ from app.lifecycle import EXIT_BAD_INPUT, load_role, setup_logging
 from ipc import fake_cuda
 from ipc.schema import Hello
 from ipc.transport import BusClient, Endpoints, TransportError
-from ipc.worker_link import WorkerSpec
+from ipc.worker_link import WorkerLink, WorkerSpec
+from model.run_config import DeviceError, resolve_device
 
 
 def endpoints_from(connect: str) -> Endpoints:
@@ -79,6 +81,17 @@ def main(argv: list[str] | None = None) -> int:
     rt = cfg.runtime
     spec = WorkerSpec(role=args.role, run_id=hello.run_id, endpoints=eps, keyframe_dir=None, config=cfg,
                       heartbeat_s=rt.heartbeat_s, handshake_timeout_s=rt.startup_timeout_s, log_level=cfg.log_level)
+    if args.role == "tuner":  # the app sends the device as asked (``auto`` too): it is resolved on this machine
+        try:
+            device = resolve_device(cfg.model.device)
+        except DeviceError as exc:
+            msg = f"remote {args.role} on {platform.node()}: {exc}"
+            print(f"online3r remote: error: {msg}", file=sys.stderr)
+            link = WorkerLink(spec)  # the app stops the run with the same line (exit 2)
+            link.error(msg, bad_input=True)
+            link.finish(summary={})
+            return EXIT_BAD_INPUT
+        print(f"online3r remote: the {args.role} runs on {device} (model.device {cfg.model.device})", flush=True)
     return int(module.run_worker(spec) or 0)
 
 

@@ -10,12 +10,14 @@ Sequence of a run (``run_multiprocess``):
    report a browser (or that many seconds); then ``Control(paused=False)`` lets frames flow;
 4. monitor: record bus messages, show progress, watch process sentinels and heartbeats. The tracker forwards
    ``EndOfStream`` on the bus at the end of the input. A dead tuner or viewer is a warning (tracking goes on with the
-   last prompt); a dead tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
+   last prompt to the end of the input, which then exits 1: a run in which a worker died never exits 0); a dead
+   tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
    exit code 130. A pipeline that makes no progress (the tracker waiting for frames for ``stall_timeout_s`` while
    ingestion is blocked on a full queue, waits for the end acknowledgement, or has exited) is a stall: the app logs
    which process waits for what (the heartbeats' ``busy``) and stops the run with exit code 1;
 5. stop: ``Shutdown`` (``drain=True`` at the normal end, so the backend finishes its queue), wait for each worker's
-   ``Finished`` and exit (``stop_timeout_s``), then terminate whatever is left.
+   ``Finished`` and exit (``stop_timeout_s``), then terminate whatever is left. A worker that died or reported a
+   fatal error meanwhile (a backend failing while it drains) turns an exit code 0 into 1.
 """
 
 from __future__ import annotations
