@@ -85,6 +85,13 @@ class FakeCudaTensor(torch.Tensor):
     def get_device(self) -> int:  # type: ignore[override]
         return -1 if _inside() else 0
 
+    def __deepcopy__(self, memo: dict) -> FakeCudaTensor:
+        if id(self) in memo:
+            return memo[id(self)]
+        out = self.detach().clone().requires_grad_(self.requires_grad)  # through the mode: stays tagged
+        memo[id(self)] = out
+        return out
+
     def __repr__(self, *args: Any, **kwargs: Any) -> str:  # type: ignore[override]
         with _Inside():
             return f"FakeCuda({torch.Tensor.__repr__(self.as_subclass(torch.Tensor))})"

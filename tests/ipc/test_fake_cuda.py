@@ -3,6 +3,8 @@ conversion raise as on CUDA, ``.cpu()`` gives plain tensors, modules move, and t
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -67,6 +69,8 @@ def test_modules_move_and_train(fake):
     loss.backward()
     assert net.weight.grad.device.type == "cuda"
     opt.step()
+    state = copy.deepcopy(opt.state_dict())  # the tuner keeps a copy to roll a bad step back
+    assert next(iter(state["state"].values()))["exp_avg"].device.type == "cuda"
     with pytest.raises(RuntimeError, match="same device"):
         net(torch.randn(4, 3))
 
