@@ -1,7 +1,8 @@
 """Process lifecycle pieces shared by both run modes: exit codes, logging, signals, worker modules, the child entry.
 
 Exit codes (``online3r-app``, ``online3r-bench``): ``0`` ok; ``1`` internal error (a bug, the tracker / backend /
-ingestion died, the pipeline stalled, or a replay lost frames); ``2`` bad input (missing file, bad checkpoint,
+ingestion died, the pipeline stalled, or a replay lost frames; a tuner or viewer that died lets the run go on to
+its end, which then exits 1 too); ``2`` bad input (missing file, bad checkpoint,
 unwritable ``--out``, port in use, bad flag); ``130`` interrupted (Ctrl-C or SIGTERM; the outputs are still written).
 """
 
@@ -119,12 +120,14 @@ def worker_main(module_name: str, spec: Any) -> None:
     message); SIGTERM waits briefly for that Shutdown too (``ipc.worker_link.SigtermGrace``), so SIGTERM sent to
     the whole group stops the run as cleanly as Ctrl-C, while SIGTERM to one worker still ends it.
     """
+    from ipc import fake_cuda  # lazy: brings torch, kept out of the CLI's imports (as below)
     from ipc.worker_link import SIGTERM_GRACE  # lazy: brings zmq, kept out of the CLI's imports (as below)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     SIGTERM_GRACE.install(grace_s=2.0)
     setup_logging(Path(spec.log_file) if spec.log_file else None, level=spec.log_level, console=True)
     log = logging.getLogger(f"online3r.{spec.role}")
+    fake_cuda.install_from_env(force=bool(getattr(spec, "fake_cuda", False)))  # test-only; see ipc/fake_cuda.py
     threads = set_worker_threads(spec.role, spec.config.runtime)
     niceness = set_worker_nice(spec.role, spec.config.runtime)
     log.debug("%s: %d torch threads, niceness %d", spec.role, threads, niceness)

@@ -10,12 +10,14 @@ Sequence of a run (``run_multiprocess``):
    report a browser (or that many seconds); then ``Control(paused=False)`` lets frames flow;
 4. monitor: record bus messages, show progress, watch process sentinels and heartbeats. The tracker forwards
    ``EndOfStream`` on the bus at the end of the input. A dead tuner or viewer is a warning (tracking goes on with the
-   last prompt); a dead tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
+   last prompt to the end of the input, which then exits 1: a run in which a worker died never exits 0); a dead
+   tracker, backend or ingestion stops the run with exit code 1; SIGINT / SIGTERM stop it with
    exit code 130. A pipeline that makes no progress (the tracker waiting for frames for ``stall_timeout_s`` while
    ingestion is blocked on a full queue, waits for the end acknowledgement, or has exited) is a stall: the app logs
    which process waits for what (the heartbeats' ``busy``) and stops the run with exit code 1;
 5. stop: ``Shutdown`` (``drain=True`` at the normal end, so the backend finishes its queue), wait for each worker's
-   ``Finished`` and exit (``stop_timeout_s``), then terminate whatever is left.
+   ``Finished`` and exit (``stop_timeout_s``), then terminate whatever is left. A worker that died or reported a
+   fatal error meanwhile (a backend failing while it drains) turns an exit code 0 into 1.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from app.lifecycle import (
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
+from ipc import fake_cuda
 from ipc.bus_keys import BusKeys
 from ipc.schema import (
     BUSY_BLOCKED,
@@ -86,6 +89,8 @@ class Worker:
     """monotonic time its heartbeats first reported the current state (:func:`ipc.schema.busy_state` of ``busy``)."""
     last_beat: float = 0.0
     """monotonic time of its newest Heartbeat (0: none yet)."""
+    died: bool = False
+    """It died (a non-zero exit, or a remote worker that went silent): the run cannot exit 0."""
 
 
 @dataclass
@@ -125,7 +130,7 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             spec = WorkerSpec(role=role, run_id=run_id, endpoints=endpoints, keyframe_dir=str(keyframe_dir),
                               config=cfg, heartbeat_s=rt.heartbeat_s,
                               handshake_timeout_s=rt.startup_timeout_s, log_file=str(log_file),
-                              log_level=cfg.log_level)
+                              log_level=cfg.log_level, fake_cuda=fake_cuda.installed())
 
             proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
                                daemon=False)
@@ -145,7 +150,12 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
         _stop(bus, workers, rec, drain=outcome[0] == EXIT_OK, reason=outcome[1],
               timeout_s=rt.stop_timeout_s)
-        return RunOutcome(outcome[0], outcome[1], rec, info)
+        code, reason = outcome
+        failed = _failed(workers, rec)
+        if code == EXIT_OK and failed:  # a worker that died (even while draining at the end) fails the run
+            log.error("%s; the run's exit code is %d", failed, EXIT_INTERNAL)
+            code, reason = EXIT_INTERNAL, failed
+        return RunOutcome(code, reason, rec, info)
     finally:
         for w in workers.values():
             if w.process is None:
@@ -210,6 +220,7 @@ def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | Non
             continue
         if w.role == "ingest" and code == 0:
             continue  # it sends EndOfStream on the frame pipe, then exits
+        w.died = True
         what = f"the {w.role} process died (exit code {code})"
         if w.role in ESSENTIAL_ROLES:
             if code == EXIT_BAD_INPUT:
@@ -224,6 +235,17 @@ def _dead(workers: dict[str, Worker], rec: RunRecorder) -> tuple[int, str] | Non
             log.warning("%s; the run goes on without it", what)
         rec.note_failure(w.role, what, fatal=False)
     return None
+
+
+def _failed(workers: dict[str, Worker], rec: RunRecorder) -> str | None:
+    """Why the run failed although it reached its end, or None: a worker died (a non-zero exit the app did not
+    cause by terminating it at the stop deadline, noticed now or during the run) or reported a fatal error."""
+    while _dead(workers, rec) is not None:  # deaths during the stop (the backend failing while draining)
+        pass
+    died = [f"the {w.role} process died" + ("" if w.process is None else f" (exit code {w.process.exitcode})")
+            for w in workers.values() if w.died]
+    fatal = [f"{f['role']}: {f['message']}" for f in rec.failures if f.get("fatal") and f["role"] in workers]
+    return "; ".join(died + fatal) or None
 
 
 def _handshake(bus: BusClient, workers: dict[str, Worker], run_id: str, rec: RunRecorder, stop: StopFlag, *,
@@ -338,7 +360,7 @@ def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop:
                         if out is not None:
                             return out
                     elif w.process is None:  # remote: only heartbeats tell
-                        w.dead_reported = True
+                        w.dead_reported = w.died = True
                         what = f"the remote {w.role} sent nothing for {timeout:.0f} s; going on without it"
                         log.warning("%s", what)
                         rec.note_failure(w.role, what, fatal=False)
@@ -414,6 +436,7 @@ def _stop(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, *, drain
             continue
         w.process.join(timeout=max(0.0, min(5.0, deadline - time.monotonic())) if w.finished else 0.5)
         if w.process.is_alive():
+            w.dead_reported = True  # terminated by the app: its exit code is not a death
             log.warning("%s did not stop within %.0f s; terminating it", w.role, timeout_s)
             w.process.terminate()
             w.process.join(3)

@@ -46,6 +46,12 @@ class ModelConfig:
     this dtype: a speed option that changes the predictions (bf16 on a CPU with AVX-512 BF16: a demo pair 0.91x the
     time, pointmaps within 0.3 %; README, Speed). ``none`` = float32 throughout."""
 
+    tf32: bool = True
+    """On a CUDA device, let float32 matrix products and convolutions use TF32 tensor cores
+    (``torch.backends.cuda.matmul.allow_tf32``, ``torch.backends.cudnn.allow_tf32``; :func:`apply_precision`): the
+    speed of Ampere and newer GPUs at a 10-bit mantissa inside the products, float32 everywhere else. No effect on a
+    CPU (its results stay the exact float32 ones)."""
+
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:
             raise ValueError(f"must be one of {', '.join(PREDICTORS)} (--predictor), got {self.predictor!r}")
@@ -56,8 +62,54 @@ class ModelConfig:
                              f"of 16 from {MIN_LONG_SIDE} to {MAX_LONG_SIDE}), got {self.image_size}")
 
 
+class DeviceError(ValueError):
+    """The requested torch device does not exist on this machine (bad input: exit 2)."""
+
+
 def resolve_device(name: str | None) -> str:
-    """``auto`` (or None / empty) -> ``cuda`` when available, else ``cpu``; any other name unchanged."""
+    """The device ``name`` means on *this* machine: ``auto`` (or None / empty) -> ``cuda`` when available, else
+    ``cpu``; any other name is checked (:func:`check_device`) and returned unchanged. Every process resolves its own
+    (a remote worker on its own machine). Raises :class:`DeviceError` for a device this machine lacks."""
     if name in (None, "", "auto"):
         return "cuda" if torch.cuda.is_available() else "cpu"
+    check_device(str(name))
     return str(name)
+
+
+def check_device(name: str) -> None:
+    """Raise :class:`DeviceError` (one line, naming the device and what to use instead) unless ``name`` is a torch
+    device present on this machine: ``cpu``; ``cuda`` / ``cuda:N`` with CUDA available and ``N`` below the GPU count;
+    ``mps`` where available. ``auto`` passes."""
+    if name in ("", "auto"):
+        return
+    instead = "use --device cpu or auto"
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise DeviceError(f"--device {name}: not a torch device (cpu, cuda, cuda:N, mps, auto)") from None
+    if dev.type == "cpu":
+        return
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"--device {name}: CUDA is not available on this machine (torch {torch.__version__}); "
+                              f"{instead}")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise DeviceError(f"--device {name}: this machine has {n} CUDA device(s) (cuda:0 to cuda:{n - 1}); "
+                              f"{instead}")
+        return
+    if dev.type == "mps" and torch.backends.mps.is_available():
+        return
+    raise DeviceError(f"--device {name}: {dev.type} is not available on this machine (torch {torch.__version__}); "
+                      f"{instead}")
+
+
+def apply_precision(m: ModelConfig, device: torch.device | str) -> bool:
+    """Set this process's CUDA matmul precision from ``m.tf32`` when ``device`` is a CUDA device (called by each
+    process that runs the network on it, before the first product); returns whether TF32 is on. On other devices it
+    changes nothing (CPU float32 results are untouched)."""
+    if torch.device(device).type != "cuda":
+        return False
+    torch.backends.cuda.matmul.allow_tf32 = bool(m.tf32)
+    torch.backends.cudnn.allow_tf32 = bool(m.tf32)
+    return bool(m.tf32)

@@ -27,13 +27,14 @@ import numpy as np
 import torch
 
 import model
+from geometry.host import to_numpy
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
 from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
 from ipc.worker_link import WorkerLink, run_node
 from model.errors import ModelError
 from model.preprocess import rgb_to_input
-from model.run_config import AUTOCAST, ModelConfig, resolve_device
+from model.run_config import AUTOCAST, ModelConfig, apply_precision, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.objective import KeyframeData
 from tuner.prompt_io import load_prompt
@@ -122,7 +123,7 @@ class TunerNode:
         if stats.published:
             v = self.tuner.latest
             sample_ids = [i for i in (prev, kf_id) if i is not None]
-            out.append(PromptVersion(version=v.version, prompt=v.prompt.detach().cpu().to(torch.float32).numpy(),
+            out.append(PromptVersion(version=v.version, prompt=to_numpy(v.prompt.detach().cpu().to(torch.float32)),
                                      kf_ids=sample_ids))
             self.n_published += 1
         out.append(stats_message(stats, step=self.n_steps))
@@ -168,7 +169,9 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTun
     if ckpt is None:
         raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
                          "--checkpoint FILE or run with --tuning off")
-    net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
+    device = resolve_device(model_config.device)
+    apply_precision(model_config, device)
+    net = model.load_checkpoint(ckpt, device=torch.device(device))
     net.set_autocast(AUTOCAST[model_config.autocast])  # the tracker's precision: the prompt is tuned as it is used
     initial = None
     if model_config.prompt:

@@ -45,6 +45,7 @@ NOT_VARIED = {
     "runtime.bus_keys": "used with the tcp bus only (tests/app/test_bus_auth.py, tests/app/test_remote.py)",
     "runtime.bus_insecure": "used with the tcp bus only (tests/app/test_bus_auth.py)",
     "runtime.remote_roles": "needs workers on another machine (tests/app/test_remote.py)",
+    "model.tf32": "acts on CUDA devices only: tests/app/test_gpu_path.py (fake CUDA)",
 }
 """Leaves the run below keeps at their defaults, and why."""
 
