@@ -19,6 +19,7 @@ from export.errors import ExportError
 from export.run_folder import Keyframe
 from export.views import Pinhole
 from geometry import sim3
+from geometry.host import to_numpy
 
 
 @dataclass
@@ -60,7 +61,7 @@ def keyframe_points(keyframes: list[Keyframe], camera: Pinhole, *, conf_threshol
         v, u = np.nonzero(ok)
         zz = z[v, u]
         p = np.stack([(u + 0.5 - camera.cx) / camera.fx * zz, (v + 0.5 - camera.cy) / camera.fy * zz, zz], 1)
-        world = sim3.act(torch.from_numpy(kf.T_world_cam), torch.from_numpy(p)).numpy()
+        world = to_numpy(sim3.act(torch.from_numpy(kf.T_world_cam), torch.from_numpy(p)))
         xyz.append(world)
         rgb.append(kf.rgb[v, u])
         rows.append(np.full(len(u), row, np.int64))

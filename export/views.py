@@ -22,6 +22,7 @@ from export.run_folder import RunFolder
 from frontend.ingest import Resize, apply_resize, plan_resize
 from frontend.sources import SourceError, open_source
 from geometry import sim3
+from geometry.host import to_numpy
 
 FramesMode = Literal["keyframes", "all"]
 ImagesMode = Literal["working", "source"]
@@ -125,7 +126,7 @@ def _rigid(T8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(R [3, 3], t [3])`` of a Sim(3) ``[8]`` or TUM row ``[7]`` (the scale does not move the camera)."""
     T = np.asarray(T8, np.float64).reshape(-1)
     q = T[3:7] / np.linalg.norm(T[3:7])
-    return sim3.quat_to_rotmat(torch.from_numpy(q)).numpy(), T[:3].copy()
+    return to_numpy(sim3.quat_to_rotmat(torch.from_numpy(q))), T[:3].copy()
 
 
 def select_views(run: RunFolder, *, frames: FramesMode) -> list[View]:

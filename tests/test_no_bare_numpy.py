@@ -12,7 +12,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNTIME = ("app", "frontend", "backend", "tuner", "viewer", "model", "geometry", "ipc")
+RUNTIME = ("app", "frontend", "backend", "tuner", "viewer", "model", "geometry", "ipc", "export")
 
 ALLOWED: dict[str, str] = {
     "geometry/host.py": "the helper itself (.detach().cpu() first)",
