@@ -41,6 +41,7 @@ from app.lifecycle import (
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
+from app.weights import load_shared, network_users
 from ipc.schema import (
     BUSY_BLOCKED,
     BUSY_WAITING_FOR_END_ACK,
@@ -116,12 +117,16 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
     workers: dict[str, Worker] = {}
     ctx = _context([module_for(r, overrides) for r in roles])
     info: dict[str, Any] = {}
+    # one copy of the network for the tracker, the backend and the tuner, held here until they have ended (CPU shared
+    # memory or CUDA IPC: the workers map the app's buffer)
+    weights = load_shared(cfg, roles, across_processes=True)
+    users = network_users(cfg, roles) if weights is not None else []
     try:
         for role in roles:
             spec = WorkerSpec(role=role, run_id=run_id, endpoints=endpoints, keyframe_dir=str(keyframe_dir),
                               config=cfg, heartbeat_s=rt.heartbeat_s,
                               handshake_timeout_s=rt.startup_timeout_s, log_file=str(log_file),
-                              log_level=cfg.log_level)
+                              log_level=cfg.log_level, weights=weights if role in users else None)
 
             proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
                                daemon=False)
@@ -151,6 +156,7 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             w.process.join(timeout=5)
         bus.close()
         broker.close()
+        del weights  # only now: the workers' parameters were views of it
 
 
 def _context(modules: list[str]) -> Any:

@@ -25,6 +25,7 @@ from app.lifecycle import EXIT_INTERRUPTED, EXIT_OK, BadInput, StopFlag, load_ro
 from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
+from app.weights import load_shared, network_users
 from frontend.ingest import Ingestor, ingest_report, open_run_source
 from ipc.memory import MemoryProbe
 from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
@@ -80,6 +81,8 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")
     nodes: list[Any] = []
     info: dict[str, Any] = {}
+    weights = load_shared(cfg, roles, across_processes=False)  # one network module for the tracker, backend, tuner
+    users = network_users(cfg, roles) if weights is not None else []
     for role in ("tracker", "backend", "tuner", "viewer"):
         if role not in roles:
             continue
@@ -89,7 +92,7 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
             rec.note_failure(role, f"{role} not available in single-process mode", fatal=False)
             continue
         spec = WorkerSpec(role=role, run_id="single", endpoints=placeholder, keyframe_dir=keyframe_dir, config=cfg,
-                          log_level=cfg.log_level)
+                          log_level=cfg.log_level, weights=weights if role in users else None)
         try:
             node = module.make_node(spec)
         except ValueError as exc:  # project errors for bad input are ValueErrors

@@ -78,6 +78,9 @@ class BackendNode:
         self.store: SharedKeyframeStore | MessageKeyframeStore = (
             SharedKeyframeStore(self.reader) if self.reader.shared else MessageKeyframeStore())
         self.backend: Backend | None = None
+        self.weights: Any = None
+        """The run's shared network weights (``model.shared_weights.SharedWeights``) the predictor is built on, or
+        None; its report goes into the summary (``in_use``: this process's network lies in the shared buffer)."""
         self.predictor: Predictor | None = None
         self.disabled_reason = ""
         self.queue: deque[int] = deque()
@@ -217,6 +220,8 @@ class BackendNode:
             s.update(self.backend.summary())
         if self.disabled_reason:
             s["disabled"] = self.disabled_reason
+        if self.weights is not None:
+            s["weights"] = self.weights.report()
         return s
 
     def close(self) -> None:
@@ -234,11 +239,12 @@ def _ground_truth(msg: Message) -> torch.Tensor | None:
     return sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
 
 
-def _predictor_factory(m: ModelConfig) -> Any:
+def _predictor_factory(m: ModelConfig, weights: Any = None) -> Any:
     """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run's model section (the same
-    builder the tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
+    builder the tracker uses: the network adapter around the run's shared weights ``weights``, or the backend's own
+    copy of the network when None, or the oracle)."""
     def make(K: Intrinsics | None) -> Predictor | None:
-        return make_predictor(m, K)
+        return make_predictor(m, K, weights=weights)
 
     return make
 
@@ -262,11 +268,13 @@ def make_node(spec: Any) -> BackendNode:
     # on a GPU every correspondence, as MASt3R-SLAM.
     bcfg: BackendConfig = spec.config.backend.for_device(device)
     matching: MatchingConfig = spec.config.frontend.matching
-    node = BackendNode(make_predictor=_predictor_factory(m), config=bcfg, keyframe_dir=spec.keyframe_dir,
+    node = BackendNode(make_predictor=_predictor_factory(m, spec.weights), config=bcfg, keyframe_dir=spec.keyframe_dir,
                        device=device, tokens=_tokens_for, matching=matching)
     node.oracle = m.predictor == "oracle"
     node.info = {"config": report(spec.config, "model", "runtime", backend=bcfg, matching=matching),
                  "device": str(device)}
+    if spec.weights is not None and m.predictor == "network":
+        node.weights = spec.weights  # the network is built on the first keyframe: the summary reports it
     log.info("backend: %s global solve (%s residuals)", "calibrated" if bcfg.solver.use_calib else "uncalibrated",
              "pixel + log-depth" if bcfg.solver.use_calib else "ray + distance")
     return node

@@ -107,20 +107,25 @@ class NetworkPredictor:
         return view_to_prediction(v1, device=self.output_device), view_to_prediction(v2, device=self.output_device)
 
 
-def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, torch.Tensor, int]:
+def load_network(m: ModelConfig, *, n_tokens: int | None = None,
+                 weights: Any = None) -> tuple[Any, torch.Tensor, int]:
     """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode, its ``autocast``
-    set) and its initial prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved
-    version), else the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's
+    set; built on ``weights``, the run's shared ``model.shared_weights.SharedWeights``, when given, else loaded
+    from the file) and its initial prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with
+    its saved version), else the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's
     ``tuning.n_tokens``, so that the tracker and the tuner start from the same prompt; None = the network's own
     count). Raises
     ``model.errors.CheckpointError`` / ``model.errors.PromptError`` (``ValueError``s) for a bad checkpoint or prompt
     file."""
-    if not m.checkpoint:
+    if weights is not None:
+        net = weights.network(autocast=AUTOCAST[m.autocast])
+    elif not m.checkpoint:
         raise FrontendError("the network predictor needs model.checkpoint (--checkpoint FILE); "
                             "or run with --predictor oracle")
-    net = model.load_checkpoint(m.checkpoint, device=resolve_device(m.device), dtype=torch.float32)
-    net.eval()
-    net.set_autocast(AUTOCAST[m.autocast])
+    else:
+        net = model.load_checkpoint(m.checkpoint, device=resolve_device(m.device), dtype=torch.float32)
+        net.eval()
+        net.set_autocast(AUTOCAST[m.autocast])
     zero = net.new_prompt(n_tokens)
     if m.prompt:
         pv = load_prompt(m.prompt, like=zero)
@@ -128,13 +133,15 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
     return net, zero, 0
 
 
-def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.Tensor, int] | None = None) -> Any:
+def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.Tensor, int] | None = None,
+                   weights: Any = None) -> Any:
     """The predictor the run's model section asks for (``predictor``).
 
     * ``oracle``: ``frontend.predictor.OraclePredictor(K)``; needs the working-resolution intrinsics ``K``
       (``geometry.camera.Intrinsics``) and, per view, depth and ground-truth pose.
     * ``network``: :class:`NetworkPredictor` around ``network`` = ``(net, prompt, version)`` when given (a caller
-      that already loaded it, e.g. to report its size), else around :func:`load_network` ``(m)``.
+      that already loaded it, e.g. to report its size), else around :func:`load_network` ``(m, weights=weights)``
+      (``weights``: the run's shared ``model.shared_weights.SharedWeights``, or None to load the checkpoint).
     """
     kind = m.predictor
     if kind == "oracle":
@@ -145,5 +152,5 @@ def make_predictor(m: ModelConfig, K: Any = None, *, network: tuple[Any, torch.T
         return OraclePredictor(K)
     if kind != "network":
         raise FrontendError(f"model.predictor must be 'network' or 'oracle', got {kind!r}")
-    net, prompt, version = network if network is not None else load_network(m)
+    net, prompt, version = network if network is not None else load_network(m, weights=weights)
     return NetworkPredictor(net, prompt=prompt, prompt_version=version)

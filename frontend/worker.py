@@ -621,10 +621,11 @@ def _new_keyframe(kf: Keyframe, h: int, w: int) -> NewKeyframe:
                        depth=None if kf.depth is None else kf.depth.reshape(h, w).float().numpy())
 
 
-def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
+def build_frame_tracker(config: Any, *, weights: Any = None) -> tuple[FrameTracker, dict[str, Any]]:
     """The frontend tracker for a run's config tree (``app.config.RunConfig``: its ``model`` and ``frontend``
-    sections; predictor ``network`` or ``oracle``), and facts for the log and the Ready message (``config``: the
-    frontend's effective config)."""
+    sections; predictor ``network`` or ``oracle``; ``weights``: the run's shared network weights,
+    ``model.shared_weights.SharedWeights``, or None to load the checkpoint), and facts for the log and the Ready
+    message (``config``: the frontend's effective config; ``weights``: the shared weights' report)."""
     try:
         import frontend.tracker  # noqa: F401  # lazy on purpose: probes whether the tracker is installed
     except ModuleNotFoundError as exc:
@@ -634,8 +635,10 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
     info: dict[str, Any] = {"predictor": m.predictor, "device": m.device}
     network = None
     if m.predictor == "network":
-        network = load_network(m, n_tokens=config.tuning.n_tokens)  # the tuner's prompt shape
+        network = load_network(m, n_tokens=config.tuning.n_tokens, weights=weights)  # the tuner's prompt shape
         net, prompt, version = network
+        if weights is not None:
+            info["weights"] = weights.report()
         info["initial_prompt"] = (prompt.detach().cpu().float().numpy(), version)
         info["network"] = {"enc_depth": net.config.enc_depth, "enc_dim": net.config.enc_embed_dim}
     fft = FrontendFrameTracker(model=m, frontend=config.frontend, network=network)
@@ -646,7 +649,7 @@ def build_frame_tracker(config: Any) -> tuple[FrameTracker, dict[str, Any]]:
 
 def make_node(spec: Any) -> TrackerNode:
     """Build the tracker node a run config asks for (predictor + frontend tracker)."""
-    tracker, info = build_frame_tracker(spec.config)
+    tracker, info = build_frame_tracker(spec.config, weights=spec.weights)
     node = TrackerNode(tracker, keyframe_dir=spec.keyframe_dir, initial_prompt=info.pop("initial_prompt", None),
                        send_keyframe_arrays=bool(spec.config.runtime.remote_roles))
     node.info = info  # type: ignore[attr-defined]

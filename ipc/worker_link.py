@@ -63,6 +63,10 @@ class WorkerSpec:
     """Log file the worker appends to (None: stderr only)."""
     log_level: str = "INFO"
     """Logging level name."""
+    weights: Any = None
+    """The run's one copy of the frozen network weights (``model.shared_weights.SharedWeights``, loaded by the app;
+    shared memory / CUDA IPC when pickled to a worker process); None: a worker that runs the network loads its own
+    copy (sharing off, a remote worker, a run without a checkpoint)."""
 
 
 class SigtermGrace:

@@ -32,6 +32,10 @@ class ModelConfig:
     """Run the network's encoder and decoders (not its heads, nor a prompt being tuned) under ``torch.autocast`` in
     this dtype: a speed option that changes the predictions (bf16 on a CPU with AVX-512 BF16: a demo pair 0.91x the
     time, pointmaps within 0.3 %; README, Speed). ``none`` = float32 throughout."""
+    share_weights: bool = True
+    """Load the frozen network once and let the tracker, the backend and the tuner use that one copy of its weights
+    (``model.shared_weights``: the same module in one process; shared memory on the CPU or CUDA IPC between worker
+    processes). False: each of them loads its own copy of the checkpoint."""
 
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:

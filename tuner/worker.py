@@ -161,14 +161,18 @@ def stats_message(s: StepStats, *, step: int) -> TuningStats:
 
 
 # ------------------------------------------------------------------------------------------------- building
-def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTuner:
-    """The tuner of a run from its ``model`` and ``tuning`` sections: its own copy of the frozen network
-    (``checkpoint`` or the bundled demo network) and the starting prompt (``prompt`` file or zeros)."""
+def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig, weights: Any = None) -> PromptTuner:
+    """The tuner of a run from its ``model`` and ``tuning`` sections: the frozen network (on ``weights``, the run's
+    shared ``model.shared_weights.SharedWeights``, when given, else its own copy of ``checkpoint`` or the bundled
+    demo network; float32, no autocast) and the starting prompt (``prompt`` file or zeros)."""
     ckpt = model_config.checkpoint  # the app resolves the default (the bundled demo network) before any worker starts
-    if ckpt is None:
+    if weights is not None:
+        net = weights.network(autocast=None)
+    elif ckpt is None:
         raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
                          "--checkpoint FILE or run with --tuning off")
-    net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
+    else:
+        net = model.load_checkpoint(ckpt, device=torch.device(resolve_device(model_config.device)))
     initial = None
     if model_config.prompt:
         initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))
@@ -177,9 +181,11 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTun
 
 def make_node(spec: Any) -> TunerNode:
     """Single-process entry: the node for a ``WorkerSpec``."""
-    node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning),
+    node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning, weights=spec.weights),
                      keyframe_dir=spec.keyframe_dir)
     node.info["config"] = report(spec.config, "model", "runtime", tuning=node.tuner.config)
+    if spec.weights is not None:
+        node.info["weights"] = spec.weights.report()
     return node
 
 
