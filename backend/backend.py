@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 
@@ -50,25 +50,35 @@ def _version(t: torch.Tensor) -> int | None:
 
 
 class _MapCache:
-    """The solver's stacked keyframe maps ``[n, HW, 3]`` and average confidences ``[n, HW]``, kept between solves.
+    """The solver's stacked keyframe maps ``[n, HW, 3]`` and average confidences ``[n, HW]``, kept between solves
+    (on the solve's device: a GPU solve does not copy every keyframe to the device again).
 
-    Only keyframes whose map changed since the last solve are copied again: a keyframe is current when its ``X`` and
-    ``C`` are the very tensor objects seen last time (references are held, so identities cannot be reused), with
-    unchanged in-place version counters and fusion count ``N`` (inference tensors have no counter and are always
-    copied). The buffers grow by doubling (no fixed cap).
+    Only keyframes whose map changed since the last solve are copied again. The key of a keyframe's map:
+
+    * for a store with ``map_version(i)`` (``backend.keyframes.SharedKeyframeStore``: the shared buffer's write
+      counter of the keyframe's map, None while a write is in progress) the keyframe id and that version; the map is
+      then read with ``map_arrays(i)`` (zero-copy views; no keyframe object, no network input is derived);
+    * otherwise the very ``X`` and ``C`` tensor objects seen last time (references are held, so identities cannot be
+      reused), with unchanged in-place version counters and fusion count ``N`` (inference tensors have no counter
+      and are always copied).
+
+    The buffers grow by doubling (no fixed cap).
     """
 
     def __init__(self) -> None:
         self.points: torch.Tensor | None = None
         self.conf: torch.Tensor | None = None
-        self.seen: list[tuple[torch.Tensor, int | None, torch.Tensor, int | None, int] | None] = []
+        self.seen: list[Any] = []
         self.n_copied = 0
         """Keyframe maps copied so far (for tests and reports)."""
 
-    def update(self, kfs: list[Keyframe], *, device: torch.device, dtype: torch.dtype
+    def update(self, store: Any, n: int, *, device: torch.device, dtype: torch.dtype
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        n = len(kfs)
-        hw = int(kfs[0].X.reshape(-1, 3).shape[0])
+        """The maps of keyframes ``0 .. n-1`` of ``store`` (``points [n, HW, 3]``, average confidences ``[n, HW]``),
+        copying only those that changed."""
+        versioned = hasattr(store, "map_version") and hasattr(store, "map_arrays")
+        first = store.map_arrays(0)[0] if versioned else store[0].X
+        hw = int(first.reshape(-1, 3).shape[0])
         if self.points is None or self.points.shape[1] != hw or self.points.device != device or \
                 self.points.dtype != dtype:
             self.points, self.conf, self.seen = None, None, []
@@ -81,17 +91,36 @@ class _MapCache:
                 pts[:m], cf[:m] = self.points[:m], self.conf[:m]
             self.points, self.conf = pts, cf
         self.seen += [None] * (n - len(self.seen))
-        for i, kf in enumerate(kfs):
-            s = self.seen[i]
-            vx, vc = _version(kf.X), _version(kf.C)
-            if s is not None and vx is not None and vc is not None and s[0] is kf.X and s[1] == vx and \
-                    s[2] is kf.C and s[3] == vc and s[4] == kf.N:
-                continue
-            self.points[i].copy_(kf.X.reshape(-1, 3))
-            self.conf[i].copy_(kf.average_conf().reshape(-1))
-            self.seen[i] = (kf.X, vx, kf.C, vc, kf.N)
-            self.n_copied += 1
+        for i in range(n):
+            if versioned:
+                self._update_versioned(store, i)
+            else:
+                self._update_object(store[i], i)
         return self.points[:n], self.conf[:n]
+
+    def _update_versioned(self, store: Any, i: int) -> None:
+        v = store.map_version(i)
+        if v is not None and isinstance(self.seen[i], int) and self.seen[i] == v:
+            return
+        X, C = store.map_arrays(i)
+        assert self.points is not None and self.conf is not None
+        self.points[i].copy_(X.reshape(-1, 3))
+        self.conf[i].copy_(C.reshape(-1))
+        self.n_copied += 1
+        # a write that began or ended during the copy may have torn it: copy again at the next solve
+        self.seen[i] = v if v is not None and store.map_version(i) == v else None
+
+    def _update_object(self, kf: Keyframe, i: int) -> None:
+        s = self.seen[i]
+        vx, vc = _version(kf.X), _version(kf.C)
+        if s is not None and vx is not None and vc is not None and s[0] is kf.X and s[1] == vx and \
+                s[2] is kf.C and s[3] == vc and s[4] == kf.N:
+            return
+        assert self.points is not None and self.conf is not None
+        self.points[i].copy_(kf.X.reshape(-1, 3))
+        self.conf[i].copy_(kf.average_conf().reshape(-1))
+        self.seen[i] = (kf.X, vx, kf.C, vc, kf.N)
+        self.n_copied += 1
 
 
 class TokenSource(Protocol):
@@ -322,8 +351,7 @@ class Backend:
         if shared is not None:
             points, conf = shared
         else:
-            points, conf = self._maps.update([self.keyframes[i] for i in range(n)], device=self.device,
-                                             dtype=self.dtype)
+            points, conf = self._maps.update(self.keyframes, n, device=self.device, dtype=self.dtype)
         poses64 = self.keyframes.poses().to(torch.float64)
         scfg = self.config.solver
         corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)

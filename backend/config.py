@@ -53,8 +53,12 @@ class SolverConfig:
     """Each directed edge's correspondences are cut into rows of at most this many (padded); rows are the unit of
     batching, so long and short edges batch alike."""
     chunk_pixels: int = 8192
-    """Correspondences (rows x segment) processed at once when building the normal equations; small enough that
-    the working buffers stay in the CPU's L2 cache, large enough to amortise per-operation overhead."""
+    """Correspondences (rows x segment) processed at once when building the normal equations on a CPU; small enough
+    that the working buffers stay in the CPU's L2 cache, large enough to amortise per-operation overhead."""
+    cuda_chunk_pixels: int = 1 << 18
+    """``chunk_pixels`` of a solve on a GPU (:meth:`chunk_pixels_for`): every chunk costs about 35 kernel launches per
+    iteration whatever its size, so a GPU takes many correspondences per chunk (262144: about 50 MB of working
+    buffers)."""
     cache_bytes: int = 1 << 30
     """Keep the gathered pointmap data of a solve in memory (at most 60 bytes per float32 correspondence slot) up
     to this size; larger problems regather it every iteration. The data, the row layout and their gather indices
@@ -65,7 +69,7 @@ class SolverConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "max_iters", "sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber",
-                  "segment_pixels", "chunk_pixels", "lm_lambda")
+                  "segment_pixels", "chunk_pixels", "cuda_chunk_pixels", "lm_lambda")
         if self.step_control not in ("levenberg-marquardt", "gauss-newton"):
             raise BackendError(f"solver.step_control must be 'levenberg-marquardt' or 'gauss-newton', got "
                                f"{self.step_control!r}")
@@ -73,6 +77,12 @@ class SolverConfig:
             raise BackendError(f"solver.n_fixed must be >= 1 (it fixes the gauge), got {self.n_fixed}")
         if self.max_pixels_per_edge is not None and self.max_pixels_per_edge < 1:
             raise BackendError(f"solver.max_pixels_per_edge must be >= 1 or None (all), got {self.max_pixels_per_edge}")
+
+
+    def chunk_pixels_for(self, device: object) -> int:
+        """Correspondences per chunk for a solve on ``device`` (a ``torch.device`` or its name): ``cuda_chunk_pixels``
+        on a CUDA device, else ``chunk_pixels`` (the CPU's)."""
+        return self.cuda_chunk_pixels if str(device).split(":")[0] == "cuda" else self.chunk_pixels
 
 
 @dataclass(frozen=True)

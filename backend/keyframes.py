@@ -99,6 +99,19 @@ class SharedKeyframeStore:
                         C=shared_tensor(self.reader.view(i, "conf")).reshape(-1), depth=depth, T_WC_gt=e.T_WC_gt,
                         index=i)
 
+    def map_version(self, i: int) -> int | None:
+        """The write counter of keyframe ``i``'s map in the buffer (the tracker's fields; it grows with every fusion),
+        or None while the tracker is writing it: equal counters mean an unchanged map (``backend.backend``'s map
+        cache keys on it)."""
+        v = self.buffer.version(i, "tracker")
+        return None if v % 2 else v
+
+    def map_arrays(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero-copy ``points [H*W, 3]`` and average confidence ``[H*W]`` of keyframe ``i`` (no keyframe object and
+        no network input are made)."""
+        return (shared_tensor(self.reader.view(i, "pointmap")).reshape(-1, 3),
+                shared_tensor(self.reader.view(i, "conf")).reshape(-1))
+
     def maps(self, n: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Zero-copy ``points [n, H*W, 3]`` and average confidences ``[n, H*W]`` of keyframes ``0 .. n-1``, or None
         when they span buffer chunks (the caller then gathers them keyframe by keyframe)."""

@@ -217,8 +217,11 @@ def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig, *, Xj: torch
                   ) -> torch.Tensor | None:
     """Gather the points of rows ``[a, b)`` into ``Xj [Rc, 3, S]`` and derive their measurements into ``meas``
     (contiguous outputs). Returns the ``[Rc, S]`` validity of the slots (mast3r_slam.md §7.2: measured point of norm
-    0, or depth at most ``depth_eps``; confidence gate), or None when all are valid."""
+    0, or depth at most ``depth_eps``; confidence gate), or None when all are valid. On a GPU the mask is always
+    returned: finding out that every slot is valid would wait for the device (a host sync per chunk), and an
+    all-valid mask drops nothing."""
     lay = prob.layout
+    no_sync = prob.points.device.type != "cpu"
     Rc, S = b - a, lay.segment
     flat_pts = prob.points.reshape(-1)
     torch.index_select(flat_pts, 0, _component_index(lay, "j", (0, 1, 2))[a:b].reshape(-1), out=Xj.view(-1))
@@ -227,12 +230,13 @@ def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig, *, Xj: torch
         di = meas[:, 3]
         torch.mul(Xi[:, 0], Xi[:, 0], out=di)
         di.addcmul_(Xi[:, 1], Xi[:, 1]).addcmul_(Xi[:, 2], Xi[:, 2]).sqrt_()
-        valid = None if (di.numel() == 0 or bool(di.min() > 0)) else di > 0
+        valid = di > 0 if no_sync else (None if (di.numel() == 0 or bool(di.min() > 0)) else di > 0)
         torch.div(Xi, (di if valid is None else torch.where(valid, di, torch.ones_like(di)))[:, None],
                   out=meas[:, :3])
     else:
         zi = flat_pts.index_select(0, _component_index(lay, "i", (2,))[a:b].reshape(-1)).view(Rc, S)
-        valid = None if (zi.numel() == 0 or bool(zi.min() > cfg.depth_eps)) else zi > cfg.depth_eps
+        valid = zi > cfg.depth_eps if no_sync else (
+            None if (zi.numel() == 0 or bool(zi.min() > cfg.depth_eps)) else zi > cfg.depth_eps)
         m, W = lay.m[a:b], prob.K.width
         meas[:, 0].copy_(m % W)
         meas[:, 1].copy_(torch.div(m, W, rounding_mode="floor"))
@@ -242,6 +246,8 @@ def gather_static(prob: Problem, a: int, b: int, cfg: SolverConfig, *, Xj: torch
         ok_c = ((prob.conf.index_select(0, fi) > cfg.C_conf) & (prob.conf.index_select(0, fj) > cfg.C_conf))
         ok_c = ok_c.reshape(Rc, S)
         valid = ok_c if valid is None else valid & ok_c
+    if no_sync:
+        return valid
     return None if valid is None or bool(valid.all()) else valid
 
 

@@ -240,11 +240,11 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
         pts = constrain_to_rays(pts, K)
         uv = pixel_grid(width=K.width, height=K.height, dtype=dtype, device=dev)
     cs = subsample(corr, max_per_edge=config.max_pixels_per_edge)
-    key = ("layout", hw, config.segment_pixels, config.chunk_pixels, dtype, str(dev))
+    chunk = config.chunk_pixels_for(dev)
+    key = ("layout", hw, config.segment_pixels, chunk, dtype, str(dev))
     lay = cs.cache.get(key)
     if lay is None:
-        lay = build_layout(cs, hw, segment=config.segment_pixels, chunk_pixels=config.chunk_pixels, dtype=dtype,
-                           device=dev)
+        lay = build_layout(cs, hw, segment=config.segment_pixels, chunk_pixels=chunk, dtype=dtype, device=dev)
         cs.cache.clear()  # one layout per correspondence set
         cs.cache[key] = lay
     mode = mode_of(config, K is not None)

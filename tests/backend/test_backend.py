@@ -139,7 +139,7 @@ def test_map_cache_copies_only_changed_keyframes():
                 torch.stack([store[i].average_conf().reshape(-1) for i in range(n)]).float())
 
     def check():
-        pts, cf = cache.update([store[i] for i in range(n)], device=torch.device("cpu"), dtype=torch.float32)
+        pts, cf = cache.update(store, n, device=torch.device("cpu"), dtype=torch.float32)
         ref_p, ref_c = fresh()
         assert torch.equal(pts, ref_p) and torch.equal(cf, ref_c)
 
@@ -159,6 +159,21 @@ def test_map_cache_copies_only_changed_keyframes():
     # Growing past the buffer keeps what was copied.
     cap = cache.points.shape[0]
     more = [store[i % n] for i in range(cap + 3)]
-    pts, _ = cache.update(more, device=torch.device("cpu"), dtype=torch.float32)
+    pts, _ = cache.update(more, len(more), device=torch.device("cpu"), dtype=torch.float32)
     assert pts.shape[0] == cap + 3 and cache.points.shape[0] >= cap + 3
     assert torch.equal(pts[cap + 2], store[(cap + 2) % n].X.reshape(-1, 3).float())
+
+
+def test_chunk_size_is_chosen_per_device():
+    """A CPU solve keeps its cache-sized chunks; a CUDA solve takes chunks of ``cuda_chunk_pixels`` (many fewer kernel
+    launches per iteration); the layout a solve builds uses the device's size."""
+    from backend.config import SolverConfig
+
+    cfg = SolverConfig()
+    assert cfg.chunk_pixels_for("cpu") == cfg.chunk_pixels == 8192
+    assert cfg.chunk_pixels_for(torch.device("cpu")) == 8192
+    assert cfg.chunk_pixels_for("cuda") == cfg.chunk_pixels_for("cuda:1") == cfg.cuda_chunk_pixels
+    assert cfg.cuda_chunk_pixels >= 32 * cfg.chunk_pixels
+    assert SolverConfig(cuda_chunk_pixels=4096).chunk_pixels_for(torch.device("cuda", 0)) == 4096
+    with pytest.raises(BackendError):
+        SolverConfig(cuda_chunk_pixels=0)

@@ -108,3 +108,65 @@ def test_a_solve_over_the_shared_buffer_equals_one_over_copies_and_copies_nothin
     assert copied_shared == 0 and copied_copies >= len(tracked)  # the solve read the buffer in place
     np.testing.assert_allclose(buf.poses(), p_shared.numpy())
     buf.close()
+
+
+def test_a_device_solve_copies_each_unchanged_map_once_and_derives_no_input(tmp_path: Path, monkeypatch) -> None:
+    """A solve that cannot read the buffer in place (float64 here; a GPU solve likewise) keeps every keyframe's map
+    in its cache under the keyframe id and the buffer's write counter: over a run of solves each unchanged map is
+    copied once and no network input is derived; a fusion into one keyframe recopies that one only; the poses equal
+    those of solves that copy every map afresh."""
+    import backend.backend as backend_mod
+    import backend.keyframes as keyframes_mod
+
+    frames, K, oracle, tracked = _tracked(16)
+    by_id = {f.frame_id: f for f in frames}
+
+    class ByFrameId:
+        def mono(self, view):
+            return oracle.mono(by_id[view.frame_id])
+
+        def pair(self, v1, v2):
+            return oracle.pair(by_id[v1.frame_id], by_id[v2.frame_id])
+
+    class Tokens:
+        def tokens(self, view):
+            return OracleTokens(K).tokens(by_id[view.frame_id])
+
+    buf = KeyframeBuffer.create(tmp_path, fields=default_layout(height=H, width=W, depth=True))
+    for i in range(len(tracked)):
+        _publish(buf, tracked[i])
+    stores, backends = [], []
+    for _ in range(2):  # cached; afresh (a new cache before every solve)
+        store = SharedKeyframeStore(KeyframeReader(tmp_path, role="backend"))
+        for i in range(len(tracked)):
+            store.register(i, frame_id=tracked[i].frame_id, timestamp=tracked[i].timestamp, T_WC=tracked[i].T_WC)
+        stores.append(store)
+        backends.append(Backend(predictor=ByFrameId(), keyframes=store, config=BackendConfig(), tokens=Tokens(),
+                                dtype=torch.float64))
+    cached, afresh = backends
+    n = len(tracked)
+    assert n >= 3
+    encodes = []
+    real = keyframes_mod.rgb_to_input
+
+    def solve_both() -> None:
+        monkeypatch.setattr(keyframes_mod, "rgb_to_input", lambda rgb: encodes.append(1) or real(rgb))
+        cached.optimise()
+        afresh._maps = backend_mod._MapCache()
+        afresh.optimise()
+        monkeypatch.setattr(keyframes_mod, "rgb_to_input", real)
+        torch.testing.assert_close(stores[0].poses(), stores[1].poses(), rtol=0, atol=0)
+
+    for i in range(n):
+        cached.add_keyframe(i)
+        afresh.add_keyframe(i)
+        solve_both()
+    solves = cached.n_solves
+    assert solves >= 2
+    assert cached._maps.n_copied == n  # each map once (copying every map at every solve: n x solves)
+    assert not encodes  # no keyframe object, no network input, in a solve
+    buf.write(1, pointmap=tracked[1].X.reshape(H, W, 3).numpy() * 1.01, n_fused=2)  # the tracker fuses into 1
+    solve_both()
+    assert cached._maps.n_copied == n + 1
+    torch.testing.assert_close(cached._maps.points[1].float(), tracked[1].X.reshape(-1, 3) * 1.01)
+    buf.close()
