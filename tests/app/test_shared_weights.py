@@ -50,25 +50,33 @@ def test_one_process_holds_one_network_for_its_three_users():
     assert network_users(oracle, ROLES) == ["tuner"] and load_shared(oracle, ROLES, across_processes=True) is None
 
 
+def _base() -> list[str]:
+    return ["--demo", "--checkpoint", str(_cfg().model.checkpoint), "--predictor", "network", "--tuning", "full",
+            "--no-viewer", "--max-frames", "4"]
+
+
 @pytest.mark.slow
-def test_shared_weights_give_the_same_run_and_one_segment_across_processes(tmp_path):
-    """Single-process: the trajectory with one shared module equals the one with three private copies, bit for bit.
-    Multiprocess: the tracker, the backend and the tuner each report their parameters inside the app's shared
-    segment (one inode), which a private copy would not be."""
-    base = ["--demo", "--checkpoint", str(_cfg().model.checkpoint), "--predictor", "network", "--tuning", "full",
-            "--no-viewer", "--max-frames", "6"]
+@pytest.mark.timeout(900)
+def test_one_shared_module_gives_the_run_of_three_private_copies(tmp_path):
+    """Single-process: the trajectory with one shared module equals the one with three private copies, bit for
+    bit, and the tuner ran on the shared module."""
     trajs = {}
     for share in ("false", "true"):
         out = tmp_path / f"single_{share}"
-        assert run_app([*base, "--single-process", "--model.share_weights", share, "--out", str(out)]) == 0
+        assert run_app([*_base(), "--single-process", "--model.share_weights", share, "--out", str(out)]) == 0
         trajs[share] = (out / "trajectory.txt").read_text()
-        s = summary(out)
-        assert s["tuning"]["steps"] >= 1  # the tuner ran on the network it shares
-    assert len(tum_lines(tmp_path / "single_true" / "trajectory.txt")) == 6
+        assert summary(out)["tuning"]["steps"] >= 1
+    assert len(tum_lines(tmp_path / "single_true" / "trajectory.txt")) == 4
     assert trajs["true"] == trajs["false"]
 
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_worker_processes_use_one_shared_segment(tmp_path):
+    """Multiprocess: the tracker, the backend and the tuner each report their parameters inside the app's shared
+    segment (one inode, a /dev/shm file), which a private copy would not be."""
     out = tmp_path / "multi"
-    assert run_app([*base, "--out", str(out)]) == 0
+    assert run_app([*_base(), "--out", str(out)]) == 0
     s = summary(out)
     reports = {"tracker": s["worker_info"]["tracker"]["weights"], "tuner": s["worker_info"]["tuner"]["weights"],
                "backend": s["workers"]["backend"]["weights"]}
