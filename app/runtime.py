@@ -44,6 +44,7 @@ from app.lifecycle import (
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
+from app.weights import load_shared, network_users
 from ipc import fake_cuda
 from ipc.bus_keys import BusKeys
 from ipc.schema import (
@@ -125,12 +126,17 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
     workers: dict[str, Worker] = {}
     ctx = _context([module_for(r, overrides) for r in roles])
     info: dict[str, Any] = {}
+    # one copy of the network for the tracker, the backend and the tuner, held here until they have ended (CPU shared
+    # memory or CUDA IPC: the workers map the app's buffer)
+    weights = load_shared(cfg, roles, across_processes=True)
+    users = network_users(cfg, roles) if weights is not None else []
     try:
         for role in roles:
             spec = WorkerSpec(role=role, run_id=run_id, endpoints=endpoints, keyframe_dir=str(keyframe_dir),
                               config=cfg, heartbeat_s=rt.heartbeat_s,
                               handshake_timeout_s=rt.startup_timeout_s, log_file=str(log_file),
-                              log_level=cfg.log_level, fake_cuda=fake_cuda.installed())
+                              log_level=cfg.log_level, fake_cuda=fake_cuda.installed(),
+                              weights=weights if role in users else None)
 
             proc = ctx.Process(target=worker_main, args=(module_for(role, overrides), spec), name=f"online3r-{role}",
                                daemon=False)
@@ -165,6 +171,7 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             w.process.join(timeout=5)
         bus.close()
         broker.close()
+        del weights  # only now: the workers' parameters were views of it
 
 
 def _context(modules: list[str]) -> Any:

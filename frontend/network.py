@@ -131,22 +131,27 @@ class OnDevice:
         return getattr(self.inner, name)
 
 
-def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, torch.Tensor, int]:
+def load_network(m: ModelConfig, *, n_tokens: int | None = None,
+                 weights: Any = None) -> tuple[Any, torch.Tensor, int]:
     """The network of the run's model section (``checkpoint`` on ``device``, float32, eval mode, its ``autocast``
-    set) and its initial prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with its saved
-    version), else the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's
+    set; built on ``weights``, the run's shared ``model.shared_weights.SharedWeights``, when given, else loaded
+    from the file) and its initial prompt ``[n_enc_layers, n_tokens, dim]``: the ``prompt`` file when given (with
+    its saved version), else the network's zero prompt of ``n_tokens`` tokens per layer (version 0; the run's
     ``tuning.n_tokens``, so that the tracker and the tuner start from the same prompt; None = the network's own
     count). Raises
     ``model.errors.CheckpointError`` / ``model.errors.PromptError`` (``ValueError``s) for a bad checkpoint or prompt
     file."""
-    if not m.checkpoint:
+    if weights is not None:
+        net = weights.network(autocast=AUTOCAST[m.autocast])
+    elif not m.checkpoint:
         raise FrontendError("the network predictor needs model.checkpoint (--checkpoint FILE); "
                             "or run with --predictor oracle")
     device = resolve_device(m.device)
     apply_precision(m, device)
-    net = model.load_checkpoint(m.checkpoint, device=device, dtype=torch.float32)
-    net.eval()
-    net.set_autocast(AUTOCAST[m.autocast])
+    if weights is None:
+        net = model.load_checkpoint(m.checkpoint, device=device, dtype=torch.float32)
+        net.eval()
+        net.set_autocast(AUTOCAST[m.autocast])
     zero = net.new_prompt(n_tokens)
     if m.prompt:
         pv = load_prompt(m.prompt, like=zero)
@@ -155,15 +160,17 @@ def load_network(m: ModelConfig, *, n_tokens: int | None = None) -> tuple[Any, t
 
 
 def make_predictor(m: ModelConfig, K: Any = None, *, output_device: torch.device | str,
-                   network: tuple[Any, torch.Tensor, int] | None = None) -> Any:
+                   network: tuple[Any, torch.Tensor, int] | None = None, weights: Any = None) -> Any:
     """The predictor the run's model section asks for (``predictor``), whose predictions land on ``output_device``
     (the caller's working device, named explicitly: a tracker or backend on ``cuda`` gets CUDA tensors, one on the
-    CPU host tensors, whatever device the network runs on).
+    CPU host tensors, whatever device the network runs on); ``weights``: the run's shared network weights
+    (``model.shared_weights.SharedWeights``) or None to load the checkpoint.
 
     * ``oracle``: ``frontend.predictor.OraclePredictor(K)``; needs the working-resolution intrinsics ``K``
       (``geometry.camera.Intrinsics``) and, per view, depth and ground-truth pose.
     * ``network``: :class:`NetworkPredictor` around ``network`` = ``(net, prompt, version)`` when given (a caller
-      that already loaded it, e.g. to report its size), else around :func:`load_network` ``(m)``.
+      that already loaded it, e.g. to report its size), else around :func:`load_network` ``(m, weights=weights)``
+      (``weights``: the run's shared ``model.shared_weights.SharedWeights``, or None to load the checkpoint).
     """
     kind = m.predictor
     if kind == "oracle":
@@ -175,5 +182,5 @@ def make_predictor(m: ModelConfig, K: Any = None, *, output_device: torch.device
         return oracle if torch.device(output_device).type == "cpu" else OnDevice(oracle, device=output_device)
     if kind != "network":
         raise FrontendError(f"model.predictor must be 'network' or 'oracle', got {kind!r}")
-    net, prompt, version = network if network is not None else load_network(m)
+    net, prompt, version = network if network is not None else load_network(m, weights=weights)
     return NetworkPredictor(net, prompt=prompt, prompt_version=version, output_device=output_device)

@@ -67,6 +67,10 @@ class WorkerSpec:
     fake_cuda: bool = False
     """Test-only: install the fake CUDA device (``ipc.fake_cuda``) in the worker before it starts (the app sets it
     when it runs under the fake device itself, so that workers forked from an older fork server get it too)."""
+    weights: Any = None
+    """The run's one copy of the frozen network weights (``model.shared_weights.SharedWeights``, loaded by the app;
+    shared memory / CUDA IPC when pickled to a worker process); None: a worker that runs the network loads its own
+    copy (sharing off, a remote worker, a run without a checkpoint)."""
 
 
 class SigtermGrace:
