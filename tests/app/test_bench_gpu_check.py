@@ -22,10 +22,10 @@ def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess:
 
 @pytest.mark.slow
 @pytest.mark.timeout(1700)
-def test_tiny_check_on_the_cpu_passes_every_step(tmp_path: Path) -> None:
+def test_tiny_check_on_the_cpu_passes_every_step(tmp_path: Path, shared_dir: Path) -> None:
     gpu_check = load_bench("gpu_check")
     out = tmp_path / "report"
-    proc = _run(["--tiny", "--device", "cpu", "--out", str(out)], timeout=1650)
+    proc = _run(["--tiny", "--device", "cpu", "--out", str(out), "--shared", str(shared_dir)], timeout=1650)
     report = json.loads((out / "report.json").read_text())
     failed = {s["name"]: s.get("error") for s in report["steps"] if not s["ok"]}
     assert proc.returncode == 0 and not failed, (failed, proc.stdout[-3000:])

@@ -18,12 +18,15 @@ import typing
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from app import demo
 from app.cli import build_parser, config_from_args, tree_flags
 from app.config import DERIVED, ConfigError, RunConfig, config_from_dict, load_config
 from ipc.config import leaf_specs
+from model.prompt_io import save_prompt
+from model.prompt_version import PromptVersion
 from tests.app.helpers import run_app, summary
 
 DOUBLES = {r: "tests.app.app_doubles" for r in ("tracker", "backend", "tuner", "viewer")}
@@ -157,8 +160,8 @@ def _get(tree: dict, path: str) -> typing.Any:
 def _varied_config(tmp_path: Path, seq: Path) -> tuple[dict[str, typing.Any], Path]:
     defaults = RunConfig().leaves()
     types = _types(RunConfig())
-    prompt = tmp_path / "prompt.safetensors"
-    prompt.write_bytes(b"not read by the doubles")
+    prompt = tmp_path / "prompt.safetensors"  # a valid prompt file (the app checks it before anything starts)
+    save_prompt(prompt, PromptVersion(version=0, prompt=torch.zeros(2, 2, 8)))
     flat = {"source.dataset": str(seq), "source.calib": str(seq / "calibration.yaml"),
             "model.checkpoint": str(demo.demo_checkpoint()), "model.prompt": str(prompt),
             "output.out": str(tmp_path / "out"), "viewer.host": "localhost", **VALUES}
