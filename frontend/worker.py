@@ -31,6 +31,7 @@ from ipc.config import report
 from ipc.keyframe_buffer import KeyframeBuffer, default_layout
 from ipc.schema import (
     BUSY_END_OF_STREAM,
+    BUSY_SETTING_UP,
     BUSY_TRACKING,
     BUSY_WAITING_FOR_FRAMES,
     Control,
@@ -404,7 +405,12 @@ def run_tracker_loop(spec: Any, node: TrackerNode, *, info: dict[str, Any] | Non
                 if state != BUSY_TRACKING:  # at once: the app must never take a long frame for an idle tracker
                     state = BUSY_TRACKING
                     link.heartbeat(busy=_tracker_busy(state, node), force=True)
-                for out in node.handle_frame(frame):
+                if node.n_received == 0:  # the set-up (loading, kernel compilation) may take minutes: keep beating
+                    with link.keep_alive(busy=BUSY_SETTING_UP):
+                        outs = node.handle_frame(frame)
+                else:
+                    outs = node.handle_frame(frame)
+                for out in outs:
                     link.publish(out)
                 idle_since = time.monotonic()
             elif node.end is not None:

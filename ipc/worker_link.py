@@ -32,7 +32,8 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
@@ -121,6 +122,10 @@ SIGTERM_GRACE = SigtermGrace()
 """This process's SIGTERM policy (see :class:`SigtermGrace`)."""
 
 
+KEEP_ALIVE_LIMIT_S = 1800.0
+"""Longest :meth:`WorkerLink.keep_alive` beats for: a first-frame set-up longer than 30 minutes is a hang."""
+
+
 class WorkerLink:
     """A worker's bus connection with the lifecycle protocol (handshake, heartbeats, shutdown, finish)."""
 
@@ -134,6 +139,7 @@ class WorkerLink:
         self._seq = 0
         self._last_beat = 0.0
         self._ready_sent = False
+        self._lock = threading.Lock()  # heartbeats may come from keep_alive's helper thread
         self.memory = MemoryProbe()
         """This process's memory, sampled with every heartbeat; its peaks go into the Finished summary."""
 
@@ -174,16 +180,40 @@ class WorkerLink:
 
     def heartbeat(self, *, busy: str = "", force: bool = False) -> None:
         """Publish a Heartbeat if ``spec.heartbeat_s`` passed since the last one (or ``force``)."""
-        now = time.monotonic()
-        if force or now - self._last_beat >= self.spec.heartbeat_s:
-            self.bus.publish(Heartbeat(role=self.spec.role, pid=os.getpid(), seq=self._seq, busy=busy))
-            self.memory.sample()
-            self._seq += 1
-            self._last_beat = now
+        with self._lock:
+            now = time.monotonic()
+            if force or now - self._last_beat >= self.spec.heartbeat_s:
+                self.bus.publish(Heartbeat(role=self.spec.role, pid=os.getpid(), seq=self._seq, busy=busy))
+                self.memory.sample()
+                self._seq += 1
+                self._last_beat = now
 
     def publish(self, msg: Message) -> None:
         """Publish on the bus."""
-        self.bus.publish(msg)
+        with self._lock:
+            self.bus.publish(msg)
+
+    @contextmanager
+    def keep_alive(self, *, busy: str, limit_s: float = KEEP_ALIVE_LIMIT_S) -> Iterator[None]:
+        """Heartbeats (``busy``) from a helper thread while the caller blocks in one long call that cannot beat
+        itself: the tracker's set-up on its first frame (loading, and compiling the matching kernels, which took
+        minutes on a loaded 2-core CPU's first run, past ``runtime.worker_timeout_s``). The beats stop after
+        ``limit_s``, so a set-up that hangs is still taken for a hang. Use it only around such calls: a hang inside
+        one is noticed ``limit_s`` late."""
+        stop = threading.Event()
+        t_end = time.monotonic() + limit_s
+
+        def beat() -> None:
+            while not stop.wait(self.spec.heartbeat_s) and time.monotonic() < t_end:
+                self.heartbeat(busy=busy, force=True)
+
+        helper = threading.Thread(target=beat, name=f"{self.spec.role}-keep-alive", daemon=True)
+        helper.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            helper.join()
 
     def error(self, message: str, *, fatal: bool = True, bad_input: bool = False) -> None:
         """Report an error (or a warning with ``fatal=False``) to the app.
