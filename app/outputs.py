@@ -120,6 +120,7 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
         prompt_file = "prompt.safetensors"
 
     n_frames = len(rec.frames)
+    trk, bk = rec.finished.get("tracker") or {}, rec.finished.get("backend") or {}
     summary: dict[str, Any] = {
         "frames": n_frames,
         "keyframes": len(kf_ids),
@@ -127,7 +128,14 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
         "stage_seconds": {k: round(v, 4) for k, v in sorted(rec.stage_s.items())},
         "stage_ms_per_frame": {k: round(1000 * v / max(n_frames, 1), 3) for k, v in sorted(rec.stage_s.items())},
         "tuning": {"steps": len(rec.tuning_steps), "last": rec.tuning_steps[-1] if rec.tuning_steps else None,
-                   "seconds": round(sum(s["seconds"] for s in rec.tuning_steps), 3)},
+                   "seconds": round(sum(s["seconds"] for s in rec.tuning_steps), 3),
+                   # frames the tracker tracked on a tuned prompt (version >= 1), and the version each process
+                   # that runs the network ended on (the backend's: the last it decoded edges with)
+                   "frames_on_tuned_prompt": trk.get("frames_on_tuned_prompt"),
+                   "tuned_frame_share": (round(trk["frames_on_tuned_prompt"] / n_frames, 4)
+                                         if n_frames and trk.get("frames_on_tuned_prompt") is not None else None),
+                   "final_prompt_version": {"tracker": trk.get("prompt_version"),
+                                            "backend": bk.get("prompt_version")}},
         "tuning_steps": rec.tuning_steps,
         "prompt_versions": rec.prompt_versions,
         "prompt_file": prompt_file,

@@ -2,11 +2,12 @@
 
 Every role module provides ``make_node(spec) -> Node`` (``ipc.worker_link.Node``); the tracker's node also has
 ``handle_frame``. Per frame: ingestion yields the frame, the tracker handles it, and each published message is
-delivered, in publication order, to the nodes subscribed to its type (the order of nodes is fixed: tracker, backend,
-tuner, viewer; a node receives its own messages, as on the bus); then every node's ``step`` runs until all of them
-return nothing (bounded by ``max_settle_steps``), so the backend's solve and the tuner's step for a new keyframe
-finish before the next frame. The result does not depend on timing, unlike the multiprocess run, which overlaps
-the same work.
+delivered, in publication order, to the nodes subscribed to its type (the order of nodes is fixed: tracker, tuner,
+backend, viewer; a node receives its own messages, as on the bus); then every node's ``step`` runs until all of them
+return nothing (bounded by ``max_settle_steps``), so the tuner's step and the backend's solve for a new keyframe
+finish before the next frame. The tuner steps before the backend, so the backend decodes the new keyframe's edges
+with the prompt version tuned on it, the version the tracker swaps in for the next frame. The result does not
+depend on timing, unlike the multiprocess run, which overlaps the same work.
 
 It does not use the evaluations' tracking loop (``frontend.loop.track_frames``, a bare ``Tracker``): its per-frame
 step is the tracker *node* and keyframes reach the backend and the tuner as messages, so that this run exercises
@@ -80,7 +81,7 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     placeholder = Endpoints("inproc://unused-in", "inproc://unused-out", "inproc://unused-frames")
     nodes: list[Any] = []
     info: dict[str, Any] = {}
-    for role in ("tracker", "backend", "tuner", "viewer"):
+    for role in ("tracker", "tuner", "backend", "viewer"):
         if role not in roles:
             continue
         module = load_role(role, overrides)

@@ -9,6 +9,13 @@
   current maps and holds no copy of them; without a buffer it keeps the arrays the messages carry;
 * ``KeyframeUpdated`` → with a buffer nothing to do (the views are current); without one, a message with arrays
   replaces the stored map;
+* ``PromptVersion`` → the tuner's new visual prompt (or the tracker's initial one) is validated and queued; ``step``
+  swaps it in between two units of work, as the tracker does between frames (``model.prompt_version.TrackerPrompt``:
+  whole, finite, newer versions of the same shape only), so every edge the backend decodes (consecutive, loop,
+  relocalisation) uses the tracker's prompt. The swap drops the predictor's cached encoder features (they were made
+  with the old prompt; ``frontend.network.NetworkPredictor.set_prompt``): a keyframe used again is re-encoded with
+  the new version. The retrieval tokens (``backend.backend.EncoderTokens``) are the encoder's without a prompt and
+  do not change. Edges already in the graph keep the correspondences they were matched with;
 * ``RelocRequest`` → only the newest request is kept; ``step`` verifies it (retrieval + match fraction) and
   publishes ``RelocResult``. On success the tracker turns the frame into a keyframe (it is the only appender) and
   announces it with ``KeyframeAdded``; the node recognises the frame index and joins that keyframe to the verified
@@ -39,14 +46,17 @@ from backend.keyframes import MessageKeyframeStore, SharedKeyframeStore
 from frontend.config import MatchingConfig
 from frontend.fusion import init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
-from frontend.network import make_predictor
+from frontend.network import load_network, make_predictor
 from frontend.predictor import Predictor
 from geometry import sim3
 from geometry.camera import Intrinsics
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
-from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
+from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, PromptVersion, RelocRequest, RelocResult
 from ipc.worker_link import run_node
+from model.errors import PromptError
+from model.prompt_version import PromptVersion as ModelPromptVersion
+from model.prompt_version import TrackerPrompt
 from model.run_config import ModelConfig, resolve_device
 
 log = logging.getLogger("online3r.backend")
@@ -60,7 +70,7 @@ class BackendNode:
     """The runtime's backend (see the module docstring)."""
 
     ROLE: ClassVar[str] = "backend"
-    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest)
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest, PromptVersion)
 
     def __init__(self, *, make_predictor: Any, config: BackendConfig | None = None, keyframe_dir: str | None = None,
                  tokens: Any = None, device: str = "cpu", matching: MatchingConfig | None = None) -> None:
@@ -89,6 +99,15 @@ class BackendNode:
         self.batched = 0
         """Keyframes joined in a batch with an earlier one (no solve of their own; ``config.max_batch``)."""
         self.info: dict[str, Any] = {}
+        self.prompt_state: TrackerPrompt | None = None
+        """The backend's prompt versions (``model.prompt_version.TrackerPrompt``): offered by ``PromptVersion``
+        messages, swapped in by ``step`` between two units of work."""
+        self.decoded_prompt_version: int | None = None
+        """Prompt version of the last step that ran the network on keyframe pairs or a lost frame (None: none yet)."""
+        self.prompt_swaps = 0
+        """Prompt versions swapped into the backend's predictor."""
+        self.prompts_refused = 0
+        """Prompt messages refused (non-finite, stale or of another shape than the backend's prompt)."""
 
     # ------------------------------------------------------------------ setup
     def _build(self, msg: KeyframeAdded, hw: tuple[int, int]) -> None:
@@ -113,6 +132,10 @@ class BackendNode:
         matching = self.matching.resolved(getattr(net, "config", None))
         self.backend = Backend(predictor=self.predictor, keyframes=self.store, config=cfg, intrinsics=K,
                                tokens=tokens, device=self.device, matching=matching)
+        prompt = getattr(self.predictor, "prompt", None)
+        if self.prompt_state is None and prompt is not None and hasattr(self.predictor, "set_prompt"):
+            version = int(getattr(self.predictor, "prompt_version", None) or 0)
+            self.prompt_state = TrackerPrompt(_prompt_version(prompt.detach().float().cpu().numpy(), version))
 
     # ------------------------------------------------------------------ messages
     def handle(self, msg: Message) -> list[Message]:
@@ -153,24 +176,71 @@ class BackendNode:
                     torch.from_numpy(np.array(msg.conf)).reshape(-1).float()))
         elif isinstance(msg, RelocRequest):
             self.pending_reloc = msg
+        elif isinstance(msg, PromptVersion):
+            self._offer_prompt(msg)
         return []
+
+    # ------------------------------------------------------------------ prompts
+    def _offer_prompt(self, msg: PromptVersion) -> None:
+        """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
+        try:
+            v = _prompt_version(np.array(msg.prompt, np.float32), int(msg.version))
+        except PromptError as exc:
+            self.prompts_refused += 1
+            log.warning("backend: prompt version %s refused: %s", msg.version, exc)
+            return
+        if self.prompt_state is None:  # before the first keyframe: the first valid message sets the shape
+            self.prompt_state = TrackerPrompt(_prompt_version(np.zeros_like(v.prompt.numpy()), 0))
+        before = self.prompt_state.refused
+        if not self.prompt_state.offer(v) and self.prompt_state.refused > before:
+            self.prompts_refused += 1
+            log.warning("backend: prompt version %d refused (stale or of another shape)", msg.version)
+
+    def _swap_prompt(self) -> None:
+        """Between two units of work: adopt the newest offered prompt in the predictor, which drops the encoder
+        features it cached with the old one (keyframes are re-encoded when next decoded)."""
+        if self.prompt_state is None or self.predictor is None:
+            return
+        setter = getattr(self.predictor, "set_prompt", None)
+        if setter is None:  # the oracle: no network, no prompt
+            return
+        new = self.prompt_state.swap()
+        if new is None:
+            return
+        net = getattr(self.predictor, "net", None)
+        t = new.prompt
+        if net is not None:
+            t = t.to(device=next(net.parameters()).device, dtype=next(net.parameters()).dtype)
+        setter(t, new.version)
+        self.prompt_swaps += 1
+
+    @property
+    def prompt_version(self) -> int | None:
+        """The version the backend's predictor holds (None without a prompt, e.g. the oracle)."""
+        if self.prompt_state is None or self.predictor is None or not hasattr(self.predictor, "set_prompt"):
+            return None
+        return self.prompt_state.current.version
 
     def step(self) -> list[Message]:
         """One unit of work: answer the pending relocalisation, else join the queued keyframes (up to
         ``config.max_batch``, oldest first) to the graph and optimise once."""
         if self.pending_reloc is not None:
             req, self.pending_reloc = self.pending_reloc, None
+            self._swap_prompt()
             return self._reloc(req)
         if not self.queue:
             return []
         batch = [self.queue.popleft() for _ in range(min(self.config.max_batch, len(self.queue)))]
         if self.backend is None:
             return []
+        self._swap_prompt()
         added = {}
         for kf_id in batch:
             frame_index = self.store[kf_id].frame_id
             rep = self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
             added[kf_id] = rep.added
+            if rep.candidates:  # keyframe pairs were decoded
+                self.decoded_prompt_version = self.prompt_version
         self.batched += len(batch) - 1
         res = self.backend.optimise()
         if res is None:
@@ -194,6 +264,7 @@ class BackendNode:
         rgb = torch.from_numpy(np.array(req.rgb))
         depth, gt = None, _ground_truth(req)
         frame = Frame(frame_id=req.index, timestamp=req.timestamp, rgb=rgb, depth=depth, T_WC_gt=gt)
+        self.decoded_prompt_version = self.prompt_version
         try:
             p = self.predictor.mono(frame)
         except Exception as exc:
@@ -212,7 +283,9 @@ class BackendNode:
         """Counts and seconds (``summary.json``)."""
         s: dict[str, Any] = {"poses_versions": self.version, "keyframes_received": len(self.store),
                              "keyframes_batched": self.batched,
-                             "keyframe_store": "shared buffer" if self.reader.shared else "messages"}
+                             "keyframe_store": "shared buffer" if self.reader.shared else "messages",
+                             "prompt_version": self.decoded_prompt_version, "prompt_version_held": self.prompt_version,
+                             "prompt_swaps": self.prompt_swaps, "prompts_refused": self.prompts_refused}
         if self.backend is not None:
             s.update(self.backend.summary())
         if self.disabled_reason:
@@ -222,6 +295,12 @@ class BackendNode:
     def close(self) -> None:
         """Unmap the keyframe buffer."""
         self.reader.close()
+
+
+def _prompt_version(prompt: np.ndarray, version: int) -> ModelPromptVersion:
+    """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt`` (raises
+    ``model.errors.PromptError`` for a non-finite or mis-shaped tensor or a negative version)."""
+    return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
 
 def _ground_truth(msg: Message) -> torch.Tensor | None:
@@ -234,11 +313,14 @@ def _ground_truth(msg: Message) -> torch.Tensor | None:
     return sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
 
 
-def _predictor_factory(m: ModelConfig) -> Any:
+def _predictor_factory(m: ModelConfig, *, n_tokens: int | None = None) -> Any:
     """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run's model section (the same
-    builder the tracker uses: the network adapter around the backend's own copy of the network, or the oracle)."""
+    builder the tracker uses: the network adapter around the backend's own copy of the network, or the oracle),
+    with the tracker's starting prompt (``--prompt`` file, else zeros of ``n_tokens`` = ``tuning.n_tokens`` tokens
+    per layer, the tuner's shape, so that its versions fit)."""
     def make(K: Intrinsics | None) -> Predictor | None:
-        return make_predictor(m, K)
+        network = load_network(m, n_tokens=n_tokens) if m.predictor == "network" else None
+        return make_predictor(m, K, network=network)
 
     return make
 
@@ -262,8 +344,8 @@ def make_node(spec: Any) -> BackendNode:
     # on a GPU every correspondence, as MASt3R-SLAM.
     bcfg: BackendConfig = spec.config.backend.for_device(device)
     matching: MatchingConfig = spec.config.frontend.matching
-    node = BackendNode(make_predictor=_predictor_factory(m), config=bcfg, keyframe_dir=spec.keyframe_dir,
-                       device=device, tokens=_tokens_for, matching=matching)
+    node = BackendNode(make_predictor=_predictor_factory(m, n_tokens=spec.config.tuning.n_tokens), config=bcfg,
+                       keyframe_dir=spec.keyframe_dir, device=device, tokens=_tokens_for, matching=matching)
     node.oracle = m.predictor == "oracle"
     node.info = {"config": report(spec.config, "model", "runtime", backend=bcfg, matching=matching),
                  "device": str(device)}

@@ -176,9 +176,13 @@ def main(argv: list[str] | None = None) -> int:
                      "browsers_seen": (s.get("workers", {}).get("viewer") or {}).get("clients_max"),
                      "ms_per_frame": s["stage_ms_per_frame"], "device": s["device"],
                      "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse"),
+                     "tuned_frame_share": s["tuning"].get("tuned_frame_share"),
+                     "final_prompt_version": s["tuning"].get("final_prompt_version"),
                      "browser_cpu_s": None if browser_cpu is None else round(browser_cpu, 2),
                      "peak_private_mib": summary_row(s)["peak_private_mib"]})
-        print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}"
+        print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}, ATE {s.get('ate_rmse')}, "
+              f"tuned frames {runs[-1]['tuned_frame_share']}, final prompt versions "
+              f"{runs[-1]['final_prompt_version']}"
               + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else "")
               + (f", browser CPU {browser_cpu:.1f} s in {wall:.1f} s" if browser_cpu is not None else ""),
               flush=True)

@@ -192,6 +192,10 @@ class TrackerNode:
             self.prompt_version = int(initial_prompt[1])
         self.prompts_refused = 0
         """Prompt messages refused (stale, non-finite or of another shape)."""
+        self.n_tuned = 0
+        """Frames tracked on a tuned prompt (version >= 1) by a tracker whose predictor uses the prompt."""
+        self.first_tuned_frame: int | None = None
+        """Index of the first such frame."""
         self.n_frames = 0
         self.n_received = 0
         """Frames received from ingestion (counted before tracking; forwarded in the EndOfStream)."""
@@ -237,6 +241,10 @@ class TrackerNode:
         timings.setdefault("tracker_total", time.perf_counter() - t0 - setup)
         for k, v in timings.items():
             self.stage_s[k] = self.stage_s.get(k, 0.0) + float(v)
+        if self.prompt_state is not None and self.prompt_version >= 1 and getattr(self.tracker, "uses_prompt", True):
+            self.n_tuned += 1
+            if self.first_tuned_frame is None:
+                self.first_tuned_frame = int(msg.index)
         kf_id, T_kf_cam = res.kf_id, np.asarray(res.T_kf_cam, np.float64)
         if res.new_keyframe is not None:
             kf_id = self._append(msg.index, msg.timestamp, msg.intrinsics, res.new_keyframe)
@@ -361,6 +369,7 @@ class TrackerNode:
         s: dict[str, Any] = {"frames": self.n_frames, "received": self.n_received, "keyframes": self.n_keyframes,
                              "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
                              "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
+                             "frames_on_tuned_prompt": self.n_tuned, "first_tuned_frame": self.first_tuned_frame,
                              "prompts_refused": self.prompts_refused, "keyframes_shared": self.n_shared,
                              "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()},
                              "setup_seconds": round(self.setup_s, 3)}
@@ -572,6 +581,13 @@ class FrontendFrameTracker:
         keep = [i for i, k in enumerate(np.asarray(kf_ids).tolist()) if 0 <= k < n]
         if keep:
             self.tracker.keyframes.set_poses([int(kf_ids[i]) for i in keep], torch.from_numpy(np.asarray(poses)[keep]))
+
+    @property
+    def uses_prompt(self) -> bool:
+        """True when the predictor runs a network that takes the prompt (False for the oracle, or before the first
+        frame)."""
+        inner = self.predictor.inner if self.predictor is not None else None
+        return getattr(inner, "set_prompt", None) is not None
 
     def set_prompt(self, prompt: np.ndarray, version: int) -> None:
         inner = self.predictor.inner if self.predictor is not None else None

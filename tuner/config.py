@@ -1,8 +1,10 @@
 """Configuration of the online prompt tuner (paper §3.2-3.3, Algorithm 1, Table 4).
 
 Defaults follow the paper where it says something (λ = 0.5, AdamW, lr 1e-4, 32 prompt tokens per encoder layer,
-zero initialisation, 32 iterations per keyframe) and state our own choice where it does not (per-pixel reduction,
-confidence masking, backlog policy, safety thresholds). ``TuningConfig.paper()`` gives the literal paper behaviour.
+zero initialisation) and state our own choice where it does not (per-pixel reduction, confidence masking, backlog
+policy, safety thresholds, the iteration schedule: Table 4's 32 iterations per keyframe were measured on an A100, so
+by default an update fills the measured time until the next keyframe, at most 32 iterations; ``schedule="fixed"`` is
+the paper's form). ``TuningConfig.paper()`` gives the literal paper behaviour.
 """
 
 from __future__ import annotations
@@ -24,6 +26,12 @@ BacklogPolicy = Literal["newest", "fifo"]
 """``newest``: when keyframes arrive faster than tuning, train only on the newest pending keyframe and drop the
 others (the prompt follows the camera); ``fifo``: train on every pending keyframe in arrival order, dropping the
 oldest once more than ``max_backlog`` are waiting."""
+
+
+Schedule = Literal["adaptive", "fixed"]
+"""Iterations per keyframe update (``tuner.schedule``): ``fixed`` = exactly ``iters_per_keyframe`` (the paper's
+form); ``adaptive`` = until a newer keyframe exists or ``keyframe_time_share`` x the measured time between keyframes
+is spent, between ``min_iters_per_keyframe`` and ``iters_per_keyframe``."""
 
 
 class TunerError(ValueError):
@@ -49,8 +57,22 @@ class TuningConfig:
     """Prompt tokens per encoder layer of the zero prompt (of the tuner and the tracker alike). None = the network's
     own count (``model.config.MASt3RConfig.prompt_tokens``: the paper's N_p = 32 for the official checkpoint, 2 for
     the demo network, the same share of its much shorter token sequence)."""
+    schedule: Schedule = "adaptive"
+    """How many iterations one keyframe update runs: ``adaptive`` (default) sizes each update to the measured time
+    until the next keyframe (it stops when a newer keyframe exists, or when one more iteration would overrun
+    ``keyframe_time_share`` x the mean keyframe interval), so that tuned versions arrive while the tracker runs on a
+    small CPU; ``fixed`` runs exactly ``iters_per_keyframe`` (the paper's form, Table 4, measured on an A100;
+    Algorithm 1 read literally is ``fixed`` with ``iters_per_keyframe=1``). ``adaptive`` depends on timing, also
+    with ``--single-process``: use ``fixed`` for a reproducible run."""
     iters_per_keyframe: int = 32
-    """Optimizer iterations triggered by one new keyframe (paper Table 4: 32)."""
+    """Optimizer iterations triggered by one new keyframe: exactly this many with ``schedule=fixed`` (paper Table
+    4: 32), at most this many with ``adaptive``."""
+    min_iters_per_keyframe: int = 1
+    """``adaptive`` schedule: iterations an update runs whatever the time (at most ``iters_per_keyframe``)."""
+    keyframe_time_share: float = 1.0
+    """``adaptive`` schedule: an update may take this share of the measured mean time between keyframes (on the
+    stream's clock: with ``--single-process`` the tuner's own update time is not counted). 1.0 = the whole interval;
+    lower leaves CPU time to the tracker and the backend."""
     resample_per_iter: bool = True
     """Draw a fresh pair (h1, h2) of earlier keyframes for the global loss at every iteration (True), or once per
     keyframe (False, Algorithm 1 read literally)."""
@@ -100,6 +122,12 @@ class TuningConfig:
             raise TunerError(f"n_tokens must be >= 1, got {self.n_tokens}")
         if self.iters_per_keyframe < 1:
             raise TunerError(f"iters_per_keyframe must be >= 1, got {self.iters_per_keyframe}")
+        if self.schedule not in ("adaptive", "fixed"):
+            raise TunerError(f"schedule must be 'adaptive' or 'fixed', got {self.schedule!r}")
+        if self.min_iters_per_keyframe < 1:
+            raise TunerError(f"min_iters_per_keyframe must be >= 1, got {self.min_iters_per_keyframe}")
+        if not (0.0 < self.keyframe_time_share <= 10.0 and math.isfinite(self.keyframe_time_share)):
+            raise TunerError(f"keyframe_time_share must lie in (0, 10], got {self.keyframe_time_share}")
         if self.reduction not in ("mean", "sum"):
             raise TunerError(f"reduction must be 'mean' or 'sum', got {self.reduction!r}")
         if self.backlog not in ("newest", "fifo"):
@@ -142,7 +170,7 @@ class TuningConfig:
     @classmethod
     def paper(cls, **overrides: object) -> TuningConfig:
         """The paper's literal behaviour: Σ_z reduction, all pixels, no confidence weighting, no scale alignment or
-        normalisation, one (h1, h2) draw per keyframe."""
+        normalisation, one (h1, h2) draw per keyframe, a fixed 32 iterations per keyframe (Table 4)."""
         base = cls(reduction="sum", local_min_conf=-math.inf, global_conf_weighted=False, align_scale=False,
-                   resample_per_iter=False, global_scale_invariant=False)
+                   resample_per_iter=False, global_scale_invariant=False, schedule="fixed", iters_per_keyframe=32)
         return replace(base, **overrides)  # type: ignore[arg-type]

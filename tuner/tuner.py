@@ -4,8 +4,11 @@ It is driven by plain method calls, so the asynchronous worker (``tuner.worker``
 it: ``add_keyframe`` / ``update_pointmap`` feed it keyframes, ``step`` trains on the next pending keyframe and, when
 at least one iteration was accepted, publishes a new ``PromptVersion`` (to ``board`` if one is attached).
 
-Algorithm 1, per new keyframe K^l: ``iters_per_keyframe`` iterations of
-  forward passes (``tuner.objective``) → L_total → backward to the prompt only → safety checks → AdamW step.
+Algorithm 1, per new keyframe K^l: iterations of
+  forward passes (``tuner.objective``) → L_total → backward to the prompt only → safety checks → AdamW step;
+as many as the :class:`tuner.schedule.IterationSchedule` given to the tuner allows (the app's tuner: the config's
+``schedule``, by default sized to the time until the next keyframe), else exactly ``iters_per_keyframe`` (the
+in-process harnesses, ``tuner.inline`` and ``tuner.tracking_run``, deterministic).
 Safety (each iteration): a non-finite loss or gradient, a gradient norm above ``max_grad_norm``, or a step that
 leaves the prompt non-finite, above ``max_prompt_norm`` or grown by more than ``max_norm_growth`` is discarded: the
 prompt and the optimizer state are restored to the last good ones and a warning is issued. The network never
@@ -20,6 +23,7 @@ import random
 import time
 import warnings
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
@@ -29,6 +33,7 @@ from torch import Tensor
 from tuner.config import TunerError, TuningConfig
 from tuner.net import PromptableNet, freeze
 from tuner.objective import KeyframeData, Sample, consistency_losses, has_global, has_local
+from tuner.schedule import IterationSchedule
 from tuner.swap import PromptBoard, PromptVersion, check_prompt
 
 
@@ -83,6 +88,8 @@ class StepStats:
     """Keyframes still pending after this update."""
     dropped: int = 0
     """Pending keyframes dropped by the backlog policy while choosing this one."""
+    budget_s: float | None = None
+    """Seconds the schedule allowed this update (None: no time limit, e.g. ``schedule=fixed``)."""
     skipped: str = ""
     """Why no iteration ran (e.g. 'first keyframe'), empty otherwise."""
     warnings: list[str] = field(default_factory=list)
@@ -106,10 +113,13 @@ class PromptTuner:
         keyframes: optional :class:`KeyframeSource`: keyframes are then read from it whenever a step needs them,
             and the tuner keeps only their ids (``add_keyframe`` registers an id; images and pointmaps are not
             stored). Default: the tuner keeps what ``add_keyframe`` / ``update_pointmap`` give it.
+        schedule: optional :class:`tuner.schedule.IterationSchedule` deciding how many iterations each update runs
+            (told of every new keyframe, iteration and update); default: exactly ``config.iters_per_keyframe``.
     """
 
     def __init__(self, net: PromptableNet, *, config: TuningConfig, initial: PromptVersion | None = None,
-                 board: PromptBoard | None = None, keyframes: KeyframeSource | None = None) -> None:
+                 board: PromptBoard | None = None, keyframes: KeyframeSource | None = None,
+                 schedule: IterationSchedule | None = None) -> None:
         if not isinstance(net, torch.nn.Module):
             raise TunerError(f"the tuner needs the torch network module, got {type(net).__name__}")
         freeze(net)
@@ -138,6 +148,11 @@ class PromptTuner:
         """Statistics of every update, in order."""
         self.dropped_total = 0
         """Keyframes dropped by the backlog policy so far."""
+        self.schedule = schedule
+        """Iterations per update (None: ``config.iters_per_keyframe``, always)."""
+        self.newer_keyframe: Callable[[int], bool] | None = None
+        """Optional ``(kf_id) -> bool``: a keyframe newer than ``kf_id`` exists even if not registered yet (e.g. the
+        shared buffer holds more keyframes than the messages handled so far); the schedule may then end an update."""
 
     # ----------------------------------------------------------------------------------------------- keyframes
     def add_keyframe(self, *, kf_id: int, image: Tensor | None = None, pts: Tensor | None = None,
@@ -233,6 +248,8 @@ class PromptTuner:
         return len(self._pending)
 
     def _enqueue(self, kf_id: int) -> None:
+        if self.schedule is not None:
+            self.schedule.note_keyframe()
         self._pending.append(kf_id)
         while len(self._pending) > self.config.max_backlog:
             self._pending.popleft()
@@ -284,8 +301,8 @@ class PromptTuner:
         return stats
 
     def tune_keyframe(self, kf_id: int) -> StepStats:
-        """Synchronously run the ``iters_per_keyframe`` iterations triggered by keyframe ``kf_id`` (the inline,
-        deterministic path of Algorithm 1) and publish a new version when at least one step was accepted."""
+        """Synchronously run the iterations triggered by keyframe ``kf_id`` (``config.iters_per_keyframe``, or as
+        many as the schedule allows) and publish a new version when at least one step was accepted."""
         cfg = self.config
         t0 = time.perf_counter()
         stats = StepStats(kf_id=kf_id, version=self.version, published=False)
@@ -297,10 +314,27 @@ class PromptTuner:
         elif not self._usable(sample):
             stats.skipped = f"no {cfg.effective_mode} term available yet"
         if not stats.skipped:
-            for it in range(cfg.iters_per_keyframe):
+            sched = self.schedule
+            budget = None if sched is None else sched.budget()
+            stats.budget_s = None if budget is None else budget.seconds
+            it = 0
+            while True:
+                if budget is None:
+                    if it >= cfg.iters_per_keyframe:
+                        break
+                else:
+                    assert sched is not None
+                    newer = self._order[-1] > kf_id or (self.newer_keyframe is not None and self.newer_keyframe(kf_id))
+                    if not sched.continue_update(budget, done=it, elapsed_s=time.perf_counter() - t0,
+                                                 newer_keyframe=newer):
+                        break
                 if it > 0 and cfg.resample_per_iter:
                     sample = self.sample_for(kf_id)
+                t_it = time.perf_counter()
                 self._iterate(sample, stats)
+                if sched is not None:
+                    sched.note_iteration(time.perf_counter() - t_it)
+                it += 1
             if stats.accepted:
                 self._latest = PromptVersion.snapshot(
                     self._prompt, version=self._latest.version + 1, kf_id=kf_id,
@@ -312,6 +346,8 @@ class PromptTuner:
         stats.version = self.version
         stats.prompt_norm = self._latest.norm
         stats.step_time_s = time.perf_counter() - t0
+        if self.schedule is not None:
+            self.schedule.note_update(stats.step_time_s)
         stats.backlog = self.backlog
         self.history.append(stats)
         return stats

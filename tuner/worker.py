@@ -12,6 +12,10 @@ map of the predecessor K^(l-1) is its final one (complete once K^l exists) and n
 ``KeyframeUpdated`` messages that carry arrays. The tuner never blocks the tracker: it only reads the buffer, and the
 tracker swaps prompts between frames when it handles the ``PromptVersion`` message.
 
+Iterations per update follow the config's ``schedule`` (``tuner.schedule``): by default an update ends when a newer
+keyframe exists (a local tuner sees it in the shared buffer, before its ``KeyframeAdded`` is handled) or when the
+measured time between keyframes is spent, so versions keep pace with the tracker.
+
 ``run_worker(spec)`` is the process entry (``app.lifecycle``); ``make_node(spec)`` the single-process one.
 """
 
@@ -37,6 +41,7 @@ from model.run_config import ModelConfig, resolve_device
 from tuner.config import TunerError, TuningConfig
 from tuner.objective import KeyframeData
 from tuner.prompt_io import load_prompt
+from tuner.schedule import IterationSchedule
 from tuner.tuner import PromptTuner, StepStats
 
 log = logging.getLogger("online3r.tuner")
@@ -73,10 +78,15 @@ class TunerNode:
         if self.reader.shared:
             p = tuner.latest.prompt
             tuner.read_keyframes_from(BufferKeyframes(self.reader, dtype=p.dtype, device=p.device))
+            tuner.newer_keyframe = self._newer_in_buffer
         self.n_steps = 0
         self.n_published = 0
         self.info: dict[str, Any] = {"tuning": tuner.config.effective_mode,
                                      "prompt_shape": list(tuner.latest.prompt.shape)}
+
+    def _newer_in_buffer(self, kf_id: int) -> bool:
+        """True when the shared buffer already holds a keyframe after ``kf_id`` (its message may still be queued)."""
+        return len(self.reader.buffer()) > kf_id + 1
 
     def _dtype(self) -> torch.dtype:
         return self.tuner.latest.prompt.dtype
@@ -132,7 +142,12 @@ class TunerNode:
         """Counts, losses per keyframe, prompt version and norm, step times, backlog drops."""
         hist = self.tuner.history
         times = [s.step_time_s for s in hist if not s.skipped]
+        iters = [s.iters for s in hist if not s.skipped]
+        sched = self.tuner.schedule
         return {"mode": self.tuner.config.effective_mode, "steps": self.n_steps, "published": self.n_published,
+                "schedule": self.tuner.config.schedule,
+                "mean_iters": (sum(iters) / len(iters)) if iters else 0.0,
+                "keyframe_interval_s": None if sched is None else sched.keyframe_interval_s,
                 "version": self.tuner.version, "prompt_norm": self.tuner.latest.norm,
                 "dropped_keyframes": self.tuner.dropped_total,
                 "keyframes_held": self.tuner.stored_keyframes,
@@ -161,9 +176,11 @@ def stats_message(s: StepStats, *, step: int) -> TuningStats:
 
 
 # ------------------------------------------------------------------------------------------------- building
-def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTuner:
+def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig, overlapped: bool = True) -> PromptTuner:
     """The tuner of a run from its ``model`` and ``tuning`` sections: its own copy of the frozen network
-    (``checkpoint`` or the bundled demo network) and the starting prompt (``prompt`` file or zeros)."""
+    (``checkpoint`` or the bundled demo network), the starting prompt (``prompt`` file or zeros) and the iteration
+    schedule (``tuning.schedule``; ``overlapped``: the tuner runs beside the tracker, else the stream waits for
+    each update, ``tuner.schedule.IterationSchedule``)."""
     ckpt = model_config.checkpoint  # the app resolves the default (the bundled demo network) before any worker starts
     if ckpt is None:
         raise TunerError("the tuner needs a network (model.checkpoint) and none is given or bundled; pass "
@@ -172,12 +189,14 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig) -> PromptTun
     initial = None
     if model_config.prompt:
         initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))
-    return PromptTuner(net, config=tuning, initial=initial)
+    return PromptTuner(net, config=tuning, initial=initial,
+                       schedule=IterationSchedule(tuning, overlapped=overlapped))
 
 
-def make_node(spec: Any) -> TunerNode:
-    """Single-process entry: the node for a ``WorkerSpec``."""
-    node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning),
+def make_node(spec: Any, *, overlapped: bool = False) -> TunerNode:
+    """The node for a ``WorkerSpec``: single-process entry (``overlapped=False``: the stream waits for each update),
+    and ``run_worker``'s (``overlapped=True``)."""
+    node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning, overlapped=overlapped),
                      keyframe_dir=spec.keyframe_dir)
     node.info["config"] = report(spec.config, "model", "runtime", tuning=node.tuner.config)
     return node
@@ -189,7 +208,7 @@ def run_worker(spec: Any) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the app owns Ctrl-C and sends Shutdown
     t0 = time.perf_counter()
     try:
-        node = make_node(spec)
+        node = make_node(spec, overlapped=True)
     except (ValueError, FileNotFoundError, ModelError) as exc:  # bad checkpoint, prompt file or tuning config
         link = WorkerLink(spec)
         link.error(str(exc), bad_input=True)
