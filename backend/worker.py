@@ -16,6 +16,8 @@
   with the old prompt; ``frontend.network.NetworkPredictor.set_prompt``): a keyframe used again is re-encoded with
   the new version. The retrieval tokens (``backend.backend.EncoderTokens``) are the encoder's without a prompt and
   do not change. Edges already in the graph keep the correspondences they were matched with;
+* ``EndOfStream`` (the tracker's, with the version of its last frame) → keyframes still queued are decoded with that
+  version: newer ones, which the tuner publishes for the saved prompt after the end, are not taken;
 * ``RelocRequest`` → only the newest request is kept; ``step`` verifies it (retrieval + match fraction) and
   publishes ``RelocResult``. On success the tracker turns the frame into a keyframe (it is the only appender) and
   announces it with ``KeyframeAdded``; the node recognises the frame index and joins that keyframe to the verified
@@ -52,7 +54,16 @@ from geometry import sim3
 from geometry.camera import Intrinsics
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
-from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, PromptVersion, RelocRequest, RelocResult
+from ipc.schema import (
+    EndOfStream,
+    KeyframeAdded,
+    KeyframeUpdated,
+    Message,
+    PosesUpdated,
+    PromptVersion,
+    RelocRequest,
+    RelocResult,
+)
 from ipc.worker_link import run_node
 from model.errors import PromptError
 from model.prompt_version import PromptVersion as ModelPromptVersion
@@ -70,7 +81,8 @@ class BackendNode:
     """The runtime's backend (see the module docstring)."""
 
     ROLE: ClassVar[str] = "backend"
-    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest, PromptVersion)
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest, PromptVersion,
+                                                      EndOfStream)
 
     def __init__(self, *, make_predictor: Any, config: BackendConfig | None = None, keyframe_dir: str | None = None,
                  tokens: Any = None, device: str = "cpu", matching: MatchingConfig | None = None) -> None:
@@ -108,6 +120,10 @@ class BackendNode:
         """Prompt versions swapped into the backend's predictor."""
         self.prompts_refused = 0
         """Prompt messages refused (non-finite, stale or of another shape than the backend's prompt)."""
+        self.stream_prompt_version: int | None = None
+        """The tracker's last version (its ``EndOfStream``): the backend takes no newer one after the end."""
+        self.prompts_after_end = 0
+        """Prompt versions newer than the tracker's last, published after the end of the stream, not used."""
 
     # ------------------------------------------------------------------ setup
     def _build(self, msg: KeyframeAdded, hw: tuple[int, int]) -> None:
@@ -178,6 +194,11 @@ class BackendNode:
             self.pending_reloc = msg
         elif isinstance(msg, PromptVersion):
             self._offer_prompt(msg)
+        elif isinstance(msg, EndOfStream) and msg.prompt_version is not None:
+            # the map is final: the keyframes still queued are decoded with the tracker's last version
+            self.stream_prompt_version = int(msg.prompt_version)
+            if self.prompt_state is not None and self.prompt_state.discard_newer_than(self.stream_prompt_version):
+                self.prompts_after_end += 1
         return []
 
     # ------------------------------------------------------------------ prompts
@@ -188,6 +209,9 @@ class BackendNode:
         except PromptError as exc:
             self.prompts_refused += 1
             log.warning("backend: prompt version %s refused: %s", msg.version, exc)
+            return
+        if self.stream_prompt_version is not None and v.version > self.stream_prompt_version:
+            self.prompts_after_end += 1
             return
         if self.prompt_state is None:  # before the first keyframe: the first valid message sets the shape
             self.prompt_state = TrackerPrompt(_prompt_version(np.zeros_like(v.prompt.numpy()), 0))
@@ -285,7 +309,8 @@ class BackendNode:
                              "keyframes_batched": self.batched,
                              "keyframe_store": "shared buffer" if self.reader.shared else "messages",
                              "prompt_version": self.decoded_prompt_version, "prompt_version_held": self.prompt_version,
-                             "prompt_swaps": self.prompt_swaps, "prompts_refused": self.prompts_refused}
+                             "prompt_swaps": self.prompt_swaps, "prompts_refused": self.prompts_refused,
+                             "prompts_after_end": self.prompts_after_end}
         if self.backend is not None:
             s.update(self.backend.summary())
         if self.disabled_reason:

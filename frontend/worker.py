@@ -217,7 +217,8 @@ class TrackerNode:
         """Track one frame (or forward the end of the stream, with the count of frames received: the
         acknowledgement ingestion waits for); returns the messages to publish."""
         if isinstance(msg, EndOfStream):
-            self.end = dataclasses.replace(msg, n_received=self.n_received)
+            self.end = dataclasses.replace(msg, n_received=self.n_received, prompt_version=(
+                self.prompt_version if self.prompt_state is not None else None))
             if not msg.error and self.n_received != msg.n_frames:
                 log.error("tracker: received %d frames, ingestion sent %d", self.n_received, msg.n_frames)
             return [self.end]

@@ -134,6 +134,14 @@ class TrackerPrompt:
         self._candidate = v
         return True
 
+    def discard_newer_than(self, version: int) -> bool:
+        """Drop the queued version if its number exceeds ``version`` (it will not be swapped in); returns whether one
+        was dropped. Offers stay open: the caller refuses newer ones itself."""
+        if self._candidate is not None and self._candidate.version > version:
+            self._candidate = None
+            return True
+        return False
+
     def swap(self) -> PromptVersion | None:
         """Between frames: switch to the queued version, if any, and return it (the caller then refreshes the cached
         features that depend on the prompt). Returns None when there is nothing newer."""

@@ -20,6 +20,7 @@ from ipc.schema import KeyframeAdded, KeyframeUpdated, PosesUpdated, RelocReques
 from ipc.worker_link import Node
 from model.run_config import ModelConfig
 from tests.backend.scenario import OracleTokens, circle_poses, make_frames
+from tuner.config import TuningConfig
 
 
 class _ByFrameId:
@@ -151,7 +152,7 @@ def test_node_without_predictor_keeps_tracked_poses():
 
     spec = WorkerSpec(role="backend", run_id="t", endpoints=Endpoints("inproc://a", "inproc://b", "inproc://c"),
                       config=SimpleNamespace(model=ModelConfig(predictor="oracle", device="cpu"),
-                                             backend=BackendConfig(),
+                                             backend=BackendConfig(), tuning=TuningConfig(),
                                              frontend=FrontendConfig(matching=MatchingConfig(radius=1))))
     node = make_node(spec)
     assert node.info["config"]["backend"]["solver"]["max_pixels_per_edge"] == 1024  # the CPU cap
