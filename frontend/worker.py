@@ -196,6 +196,9 @@ class TrackerNode:
         """Frames tracked on a tuned prompt (version >= 1) by a tracker whose predictor uses the prompt."""
         self.first_tuned_frame: int | None = None
         """Index of the first such frame."""
+        self.last_frame_prompt_version: int | None = None
+        """Prompt version of the last tracked frame (set at the end of the stream; ``prompt_version`` is then the
+        version the run ends on: the newest that arrived before the end)."""
         self.n_frames = 0
         self.n_received = 0
         """Frames received from ingestion (counted before tracking; forwarded in the EndOfStream)."""
@@ -217,6 +220,10 @@ class TrackerNode:
         """Track one frame (or forward the end of the stream, with the count of frames received: the
         acknowledgement ingestion waits for); returns the messages to publish."""
         if isinstance(msg, EndOfStream):
+            # between frames, for the last time: the version the run ends on (the backend decodes the keyframes it
+            # still has queued with it); the last frame's own version stays in last_frame_prompt_version
+            self.last_frame_prompt_version = self.prompt_version
+            self._swap_prompt()
             self.end = dataclasses.replace(msg, n_received=self.n_received, prompt_version=(
                 self.prompt_version if self.prompt_state is not None else None))
             if not msg.error and self.n_received != msg.n_frames:
@@ -371,6 +378,7 @@ class TrackerNode:
                              "reloc_requests": self.n_reloc_requests, "lost_frames": self.n_lost,
                              "relocalised": self.n_relocalised, "prompt_version": self.prompt_version,
                              "frames_on_tuned_prompt": self.n_tuned, "first_tuned_frame": self.first_tuned_frame,
+                             "last_frame_prompt_version": self.last_frame_prompt_version,
                              "prompts_refused": self.prompts_refused, "keyframes_shared": self.n_shared,
                              "stage_seconds": {k: round(v, 4) for k, v in self.stage_s.items()},
                              "setup_seconds": round(self.setup_s, 3)}

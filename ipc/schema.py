@@ -277,9 +277,10 @@ class EndOfStream(Message):
     """Frames the tracker received before this message: set by the tracker when it forwards the message on the bus
     (its acknowledgement of the end); -1 on the frame pipe. A replay with ``n_received != n_frames`` lost frames."""
     prompt_version: int | None = None
-    """Prompt version the tracker tracked its last frame with: set by the tracker when it forwards the message (None:
-    no prompt, or on the frame pipe). The backend then decodes its remaining keyframes with this version, not with
-    the versions the tuner publishes after the end (those go to the saved prompt)."""
+    """Prompt version the run ends on: set by the tracker when it forwards the message, after its last swap (the
+    newest version that reached it before the end; None: no prompt, or on the frame pipe). The backend decodes its
+    remaining keyframes with this version, not with the versions the tuner publishes later (those go to the saved
+    prompt)."""
 
 
 # --------------------------------------------------------------------------------------------------- tracker

@@ -26,3 +26,4 @@ def test_demo_network_tracks_on_tuned_prompts_and_the_backend_follows(tmp_path, 
     # the backend swapped every version in and decoded its last edges with the tracker's final version
     assert bk["prompt_swaps"] >= 1 and bk["prompts_refused"] == 0
     assert bk["prompt_version"] == trk["prompt_version"] == s["tuning"]["final_prompt_version"]["backend"] >= 1
+    assert 1 <= trk["last_frame_prompt_version"] <= trk["prompt_version"]  # the end-of-stream swap adds at most one
