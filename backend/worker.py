@@ -9,6 +9,15 @@
   current maps and holds no copy of them; without a buffer it keeps the arrays the messages carry;
 * ``KeyframeUpdated`` → with a buffer nothing to do (the views are current); without one, a message with arrays
   replaces the stored map;
+* ``PromptVersion`` → the tuner's new visual prompt (or the tracker's initial one) is validated and queued; ``step``
+  swaps it in between two units of work, as the tracker does between frames (``model.prompt_version.TrackerPrompt``:
+  whole, finite, newer versions of the same shape only), so every edge the backend decodes (consecutive, loop,
+  relocalisation) uses the tracker's prompt. The swap drops the predictor's cached encoder features (they were made
+  with the old prompt; ``frontend.network.NetworkPredictor.set_prompt``): a keyframe used again is re-encoded with
+  the new version. The retrieval tokens (``backend.backend.EncoderTokens``) are the encoder's without a prompt and
+  do not change. Edges already in the graph keep the correspondences they were matched with;
+* ``EndOfStream`` (the tracker's, with the version of its last frame) → keyframes still queued are decoded with that
+  version: newer ones, which the tuner publishes for the saved prompt after the end, are not taken;
 * ``RelocRequest`` → only the newest request is kept; ``step`` verifies it (retrieval + match fraction) and
   publishes ``RelocResult``. On success the tracker turns the frame into a keyframe (it is the only appender) and
   announces it with ``KeyframeAdded``; the node recognises the frame index and joins that keyframe to the verified
@@ -40,15 +49,27 @@ from frontend.config import MatchingConfig
 from frontend.fusion import init_map
 from frontend.keyframes import Frame, Keyframe, rgb_to_input
 from frontend.matching import kernels_in_use
-from frontend.network import make_predictor
+from frontend.network import load_network, make_predictor
 from frontend.predictor import Predictor
 from geometry import sim3
 from geometry.camera import Intrinsics
 from geometry.host import to_numpy
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
-from ipc.schema import KeyframeAdded, KeyframeUpdated, Message, PosesUpdated, RelocRequest, RelocResult
+from ipc.schema import (
+    EndOfStream,
+    KeyframeAdded,
+    KeyframeUpdated,
+    Message,
+    PosesUpdated,
+    PromptVersion,
+    RelocRequest,
+    RelocResult,
+)
 from ipc.worker_link import run_node
+from model.errors import PromptError
+from model.prompt_version import PromptVersion as ModelPromptVersion
+from model.prompt_version import TrackerPrompt
 from model.run_config import ModelConfig, resolve_device
 
 log = logging.getLogger("online3r.backend")
@@ -62,7 +83,8 @@ class BackendNode:
     """The runtime's backend (see the module docstring)."""
 
     ROLE: ClassVar[str] = "backend"
-    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest)
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, RelocRequest, PromptVersion,
+                                                      EndOfStream)
 
     def __init__(self, *, make_predictor: Any, config: BackendConfig | None = None, keyframe_dir: str | None = None,
                  tokens: Any = None, device: str = "cpu", matching: MatchingConfig | None = None) -> None:
@@ -94,6 +116,19 @@ class BackendNode:
         self.batched = 0
         """Keyframes joined in a batch with an earlier one (no solve of their own; ``config.max_batch``)."""
         self.info: dict[str, Any] = {}
+        self.prompt_state: TrackerPrompt | None = None
+        """The backend's prompt versions (``model.prompt_version.TrackerPrompt``): offered by ``PromptVersion``
+        messages, swapped in by ``step`` between two units of work."""
+        self.decoded_prompt_version: int | None = None
+        """Prompt version of the last step that ran the network on keyframe pairs or a lost frame (None: none yet)."""
+        self.prompt_swaps = 0
+        """Prompt versions swapped into the backend's predictor."""
+        self.prompts_refused = 0
+        """Prompt messages refused (non-finite, stale or of another shape than the backend's prompt)."""
+        self.stream_prompt_version: int | None = None
+        """The tracker's last version (its ``EndOfStream``): the backend takes no newer one after the end."""
+        self.prompts_after_end = 0
+        """Prompt versions newer than the tracker's last, published after the end of the stream, not used."""
 
     # ------------------------------------------------------------------ setup
     def _build(self, msg: KeyframeAdded, hw: tuple[int, int]) -> None:
@@ -118,6 +153,10 @@ class BackendNode:
         matching = self.matching.resolved(getattr(net, "config", None))
         self.backend = Backend(predictor=self.predictor, keyframes=self.store, config=cfg, intrinsics=K,
                                tokens=tokens, device=self.device, matching=matching)
+        prompt = getattr(self.predictor, "prompt", None)
+        if self.prompt_state is None and prompt is not None and hasattr(self.predictor, "set_prompt"):
+            version = int(getattr(self.predictor, "prompt_version", None) or 0)
+            self.prompt_state = TrackerPrompt(_prompt_version(prompt.detach().float().cpu().numpy(), version))
 
     # ------------------------------------------------------------------ messages
     def handle(self, msg: Message) -> list[Message]:
@@ -158,24 +197,79 @@ class BackendNode:
                     torch.from_numpy(np.array(msg.conf)).reshape(-1).float()))
         elif isinstance(msg, RelocRequest):
             self.pending_reloc = msg
+        elif isinstance(msg, PromptVersion):
+            self._offer_prompt(msg)
+        elif isinstance(msg, EndOfStream) and msg.prompt_version is not None:
+            # the map is final: the keyframes still queued are decoded with the tracker's last version
+            self.stream_prompt_version = int(msg.prompt_version)
+            if self.prompt_state is not None and self.prompt_state.discard_newer_than(self.stream_prompt_version):
+                self.prompts_after_end += 1
         return []
+
+    # ------------------------------------------------------------------ prompts
+    def _offer_prompt(self, msg: PromptVersion) -> None:
+        """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
+        try:
+            v = _prompt_version(np.array(msg.prompt, np.float32), int(msg.version))
+        except PromptError as exc:
+            self.prompts_refused += 1
+            log.warning("backend: prompt version %s refused: %s", msg.version, exc)
+            return
+        if self.stream_prompt_version is not None and v.version > self.stream_prompt_version:
+            self.prompts_after_end += 1
+            return
+        if self.prompt_state is None:  # before the first keyframe: the first valid message sets the shape
+            self.prompt_state = TrackerPrompt(_prompt_version(np.zeros_like(v.prompt.numpy()), 0))
+        before = self.prompt_state.refused
+        if not self.prompt_state.offer(v) and self.prompt_state.refused > before:
+            self.prompts_refused += 1
+            log.warning("backend: prompt version %d refused (stale or of another shape)", msg.version)
+
+    def _swap_prompt(self) -> None:
+        """Between two units of work: adopt the newest offered prompt in the predictor, which drops the encoder
+        features it cached with the old one (keyframes are re-encoded when next decoded)."""
+        if self.prompt_state is None or self.predictor is None:
+            return
+        setter = getattr(self.predictor, "set_prompt", None)
+        if setter is None:  # the oracle: no network, no prompt
+            return
+        new = self.prompt_state.swap()
+        if new is None:
+            return
+        net = getattr(self.predictor, "net", None)
+        t = new.prompt
+        if net is not None:
+            t = t.to(device=next(net.parameters()).device, dtype=next(net.parameters()).dtype)
+        setter(t, new.version)
+        self.prompt_swaps += 1
+
+    @property
+    def prompt_version(self) -> int | None:
+        """The version the backend's predictor holds (None without a prompt, e.g. the oracle)."""
+        if self.prompt_state is None or self.predictor is None or not hasattr(self.predictor, "set_prompt"):
+            return None
+        return self.prompt_state.current.version
 
     def step(self) -> list[Message]:
         """One unit of work: answer the pending relocalisation, else join the queued keyframes (up to
         ``config.max_batch``, oldest first) to the graph and optimise once."""
         if self.pending_reloc is not None:
             req, self.pending_reloc = self.pending_reloc, None
+            self._swap_prompt()
             return self._reloc(req)
         if not self.queue:
             return []
         batch = [self.queue.popleft() for _ in range(min(self.config.max_batch, len(self.queue)))]
         if self.backend is None:
             return []
+        self._swap_prompt()
         added = {}
         for kf_id in batch:
             frame_index = self.store[kf_id].frame_id
             rep = self.backend.add_keyframe(kf_id, reloc_candidates=self.reloc_candidates.pop(frame_index, None))
             added[kf_id] = rep.added
+            if rep.candidates:  # keyframe pairs were decoded
+                self.decoded_prompt_version = self.prompt_version
         self.batched += len(batch) - 1
         res = self.backend.optimise()
         if res is None:
@@ -199,6 +293,7 @@ class BackendNode:
         rgb = torch.from_numpy(np.array(req.rgb))
         depth, gt = None, _ground_truth(req)
         frame = Frame(frame_id=req.index, timestamp=req.timestamp, rgb=rgb, depth=depth, T_WC_gt=gt)
+        self.decoded_prompt_version = self.prompt_version
         try:
             p = self.predictor.mono(frame)
         except Exception as exc:
@@ -217,7 +312,10 @@ class BackendNode:
         """Counts and seconds (``summary.json``)."""
         s: dict[str, Any] = {"poses_versions": self.version, "keyframes_received": len(self.store),
                              "keyframes_batched": self.batched,
-                             "keyframe_store": "shared buffer" if self.reader.shared else "messages"}
+                             "keyframe_store": "shared buffer" if self.reader.shared else "messages",
+                             "prompt_version": self.decoded_prompt_version, "prompt_version_held": self.prompt_version,
+                             "prompt_swaps": self.prompt_swaps, "prompts_refused": self.prompts_refused,
+                             "prompts_after_end": self.prompts_after_end}
         if self.backend is not None:
             s.update(self.backend.summary())
             # the matcher kernels its edges ran (the run's frontend.matching, as the tracker's summary reports them)
@@ -233,6 +331,12 @@ class BackendNode:
         self.reader.close()
 
 
+def _prompt_version(prompt: np.ndarray, version: int) -> ModelPromptVersion:
+    """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt`` (raises
+    ``model.errors.PromptError`` for a non-finite or mis-shaped tensor or a negative version)."""
+    return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
+
+
 def _ground_truth(msg: Message) -> torch.Tensor | None:
     """The optional ``T_world_cam_gt`` of a message (Sim(3) ``[8]`` or ``[4, 4]``) as Sim(3) ``[8]``, for oracle
     runs (read only if the schema carries it)."""
@@ -243,13 +347,15 @@ def _ground_truth(msg: Message) -> torch.Tensor | None:
     return sim3.from_matrix(g) if g.shape == (4, 4) else g.reshape(8)
 
 
-def _predictor_factory(m: ModelConfig, weights: Any = None) -> Any:
+def _predictor_factory(m: ModelConfig, *, n_tokens: int | None = None, weights: Any = None) -> Any:
     """``(intrinsics) -> Predictor``: ``frontend.network.make_predictor`` for the run's model section (the same
     builder the tracker uses: the network adapter around the run's shared weights ``weights``, or the backend's own
-    copy of the network when None, or the oracle)."""
+    copy of the network when None, or the oracle), with the tracker's starting prompt (``--prompt`` file, else zeros
+    of ``n_tokens`` = ``tuning.n_tokens`` tokens per layer, the tuner's shape, so that its versions fit)."""
     def make(K: Intrinsics | None) -> Predictor | None:
+        network = load_network(m, n_tokens=n_tokens, weights=weights) if m.predictor == "network" else None
         # the backend works on the same device
-        return make_predictor(m, K, output_device=resolve_device(m.device), weights=weights)
+        return make_predictor(m, K, output_device=resolve_device(m.device), network=network)
 
     return make
 
@@ -273,8 +379,9 @@ def make_node(spec: Any) -> BackendNode:
     # on a GPU every correspondence, as MASt3R-SLAM.
     bcfg: BackendConfig = spec.config.backend.for_device(device)
     matching: MatchingConfig = spec.config.frontend.matching
-    node = BackendNode(make_predictor=_predictor_factory(m, spec.weights), config=bcfg, keyframe_dir=spec.keyframe_dir,
-                       device=device, tokens=_tokens_for, matching=matching)
+    node = BackendNode(make_predictor=_predictor_factory(m, n_tokens=spec.config.tuning.n_tokens, weights=spec.weights),
+                       config=bcfg, keyframe_dir=spec.keyframe_dir, device=device, tokens=_tokens_for,
+                       matching=matching)
     node.oracle = m.predictor == "oracle"
     node.info = {"config": report(spec.config, "model", "runtime", backend=bcfg, matching=matching),
                  "device": str(device)}
