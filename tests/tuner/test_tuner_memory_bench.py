@@ -26,8 +26,10 @@ def test_fake_count_equals_the_real_one_and_the_options_lower_it() -> None:
     torch.manual_seed(0)
     real = bench.measure_update(model.MASt3R(model.get_preset("test-small")).eval(), None, width=64, height=48,
                                 n_tokens=4, overrides={})
-    # the same bytes within 0.1 % (they differ by 3 KiB, the size of one 64x48 boolean mask)
-    assert real["saved_bytes"] == pytest.approx(fp32, rel=1e-3)
+    # the same bytes within 3 %: the losses' masked selections keep as many pixels as the confidences pass, which
+    # depends on the (random) values, so the post-processing's share moves by up to ~2 % between runs; the network's
+    # stages below are value-independent and must agree exactly
+    assert real["saved_bytes"] == pytest.approx(fp32, rel=3e-2)
     assert set(real["by_stage"]) == set(figs["fp32"]["by_stage"])
     for stage in ("encoder", "decoder", "dpt head"):
         assert real["by_stage"][stage] == figs["fp32"]["by_stage"][stage], stage
