@@ -16,6 +16,7 @@ import torch
 from app.config import RunConfig
 from app.lifecycle import BadInput
 from model.errors import CheckpointError
+from model.run_config import resolve_device
 from model.shared_weights import SharedWeights
 
 log = logging.getLogger("online3r.app")
@@ -54,7 +55,7 @@ def load_shared(cfg: RunConfig, roles: list[str], *, across_processes: bool) -> 
     users = network_users(cfg, roles)
     if not m.share_weights or not m.checkpoint or len(users) < 2:
         return None
-    device = torch.device(m.device)
+    device = torch.device(resolve_device(m.device))  # "auto" resolved on this machine
     if across_processes and device.type == "cpu":
         size = os.path.getsize(m.checkpoint)  # about the weights' size (float32 files)
         free = shm_free_bytes()

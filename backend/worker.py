@@ -156,7 +156,7 @@ class BackendNode:
         prompt = getattr(self.predictor, "prompt", None)
         if self.prompt_state is None and prompt is not None and hasattr(self.predictor, "set_prompt"):
             version = int(getattr(self.predictor, "prompt_version", None) or 0)
-            self.prompt_state = TrackerPrompt(_prompt_version(prompt.detach().float().cpu().numpy(), version))
+            self.prompt_state = TrackerPrompt(_prompt_version(to_numpy(prompt.float()), version))
 
     # ------------------------------------------------------------------ messages
     def handle(self, msg: Message) -> list[Message]:
@@ -219,7 +219,7 @@ class BackendNode:
             self.prompts_after_end += 1
             return
         if self.prompt_state is None:  # before the first keyframe: the first valid message sets the shape
-            self.prompt_state = TrackerPrompt(_prompt_version(np.zeros_like(v.prompt.numpy()), 0))
+            self.prompt_state = TrackerPrompt(_prompt_version(np.zeros_like(to_numpy(v.prompt)), 0))
         before = self.prompt_state.refused
         if not self.prompt_state.offer(v) and self.prompt_state.refused > before:
             self.prompts_refused += 1

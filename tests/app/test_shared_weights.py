@@ -27,7 +27,7 @@ def _cfg(share: bool = True):
 
 def _nets(cfg, weights):
     tracker, _ = build_frame_tracker(cfg, weights=weights)
-    backend_net = _predictor_factory(cfg.model, weights)(None).net
+    backend_net = _predictor_factory(cfg.model, weights=weights)(None).net
     tuner_net = build_tuner(model_config=cfg.model, tuning=cfg.tuning, weights=weights).net
     return tracker.network[0], backend_net, tuner_net
 
