@@ -34,6 +34,12 @@ def _seen(bus: BusClient, seconds: float) -> set[str]:
     return out
 
 
+def _plaintext_refused(text: str) -> bool:
+    """A refusal of a client without CURVE is in the log (libzmq reports it as a protocol error or, depending on
+    where the handshake broke off, without detail)."""
+    return "does not speak CURVE" in text or "the handshake failed" in text
+
+
 def test_known_keys_join_and_every_other_client_is_refused(tmp_path, caplog):
     keys = run_keys(tmp_path)
     assert stat.S_IMODE(os.stat(keys.bundle).st_mode) == 0o700
@@ -64,6 +70,10 @@ def test_known_keys_join_and_every_other_client_is_refused(tmp_path, caplog):
         assert seen - {"app"} == {"remote"}  # the app hears itself, and only the client with the keys
         assert "app" in _seen(clients["remote"], 0.5)
         assert not _seen(clients["stranger"], 0.3) and not _seen(clients["plaintext"], 0.3)
+        # the broker's monitor thread logs handshake failures asynchronously: give it time before closing
+        deadline = time.monotonic() + 10.0
+        while not _plaintext_refused(caplog.text) and time.monotonic() < deadline:
+            time.sleep(0.1)
     finally:
         for s in raw:
             s.close()
@@ -72,7 +82,7 @@ def test_known_keys_join_and_every_other_client_is_refused(tmp_path, caplog):
         broker.close()
     text = caplog.text
     assert f"unknown CURVE key {stranger.public.decode()}" in text
-    assert "does not speak CURVE" in text
+    assert _plaintext_refused(text), text  # the plaintext client and the raw bytes
     assert "refused" in text and "connection attempt(s) in this run" in text
 
 
