@@ -156,7 +156,7 @@ class BackendNode:
         prompt = getattr(self.predictor, "prompt", None)
         if self.prompt_state is None and prompt is not None and hasattr(self.predictor, "set_prompt"):
             version = int(getattr(self.predictor, "prompt_version", None) or 0)
-            self.prompt_state = TrackerPrompt(_prompt_version(to_numpy(prompt.float()), version))
+            self.prompt_state = TrackerPrompt(ModelPromptVersion.from_array(to_numpy(prompt.float()), version=version))
 
     # ------------------------------------------------------------------ messages
     def handle(self, msg: Message) -> list[Message]:
@@ -210,7 +210,7 @@ class BackendNode:
     def _offer_prompt(self, msg: PromptVersion) -> None:
         """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
         try:
-            v = _prompt_version(np.array(msg.prompt, np.float32), int(msg.version))
+            v = ModelPromptVersion.from_array(msg.prompt, version=int(msg.version))
         except PromptError as exc:
             self.prompts_refused += 1
             log.warning("backend: prompt version %s refused: %s", msg.version, exc)
@@ -219,7 +219,8 @@ class BackendNode:
             self.prompts_after_end += 1
             return
         if self.prompt_state is None:  # before the first keyframe: the first valid message sets the shape
-            self.prompt_state = TrackerPrompt(_prompt_version(np.zeros_like(to_numpy(v.prompt)), 0))
+            zero = ModelPromptVersion.from_array(np.zeros_like(to_numpy(v.prompt)), version=0)
+            self.prompt_state = TrackerPrompt(zero)
         before = self.prompt_state.refused
         if not self.prompt_state.offer(v) and self.prompt_state.refused > before:
             self.prompts_refused += 1
@@ -329,12 +330,6 @@ class BackendNode:
     def close(self) -> None:
         """Unmap the keyframe buffer."""
         self.reader.close()
-
-
-def _prompt_version(prompt: np.ndarray, version: int) -> ModelPromptVersion:
-    """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt`` (raises
-    ``model.errors.PromptError`` for a non-finite or mis-shaped tensor or a negative version)."""
-    return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
 
 def _ground_truth(msg: Message) -> torch.Tensor | None:

@@ -349,7 +349,8 @@ class TrackerNode:
         """Queue a prompt message for the next swap if it is a whole, finite, newer version of the right shape."""
         prompt = np.array(msg.prompt, np.float32)
         try:
-            v = _prompt_version(prompt, int(msg.version))  # model.prompts.check_prompt: a finite [L, N, D] array
+            # model.prompts.check_prompt: a finite [L, N, D] array
+            v = ModelPromptVersion.from_array(prompt, version=int(msg.version))
         except ValueError as exc:  # model.errors.PromptError
             self.prompts_refused += 1
             log.warning("tracker: prompt version %s refused: %s", msg.version, exc)
@@ -456,14 +457,8 @@ def _tracker_busy(state: str, node: TrackerNode) -> str:
     return f"{state} (received {node.n_received} frames)"
 
 
-def _prompt_version(prompt: np.ndarray, version: int) -> Any:
-    """A validated ``model.prompt_version.PromptVersion`` owning a float32 copy of ``prompt``."""
-
-    return ModelPromptVersion(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
-
-
 def _tracker_prompt(prompt: np.ndarray, version: int) -> Any:
-    return TrackerPrompt(_prompt_version(prompt, version))
+    return TrackerPrompt(ModelPromptVersion.from_array(prompt, version=version))
 
 
 class TrackerUnavailable(RuntimeError):

@@ -20,6 +20,8 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 
+import numpy as np
+import torch
 from torch import Tensor
 
 from model.errors import PromptError
@@ -52,6 +54,12 @@ class PromptVersion:
         copy = prompt.detach().clone()
         copy.requires_grad_(False)
         return cls(version=version, prompt=copy, kf_id=kf_id, meta=dict(meta or {}))
+
+    @classmethod
+    def from_array(cls, prompt: np.ndarray, *, version: int) -> PromptVersion:
+        """A validated version owning a float32 copy of the array ``prompt`` (a message's, a file's; raises
+        ``model.errors.PromptError`` for a non-finite or mis-shaped tensor or a negative version)."""
+        return cls(version=version, prompt=torch.from_numpy(np.array(prompt, np.float32)))
 
     @property
     def norm(self) -> float:
