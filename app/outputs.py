@@ -29,7 +29,6 @@ import os
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from safetensors.numpy import save_file
@@ -37,6 +36,7 @@ from safetensors.numpy import save_file
 from app.metrics import ate
 from app.outdir import OutputError, prepare_out_dir  # noqa: F401  (re-exported)
 from app.recorder import RunRecorder
+from evaluation.keyframe_files import write_keyframe_files
 from evaluation.ply import read_ply, write_ply  # noqa: F401  (read_ply re-exported)
 from evaluation.tum_io import write_tum
 from geometry import sim3
@@ -107,9 +107,9 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
                 xyz_all.append(world.astype(np.float32))
                 rgb_all.append(d["rgb"].reshape(-1, 3)[keep])
                 if keyframe_files:
-                    cv2.imwrite(str(kdir / f"{slot:06d}.png"), cv2.cvtColor(d["rgb"], cv2.COLOR_RGB2BGR))
-                    np.savez(kdir / f"{slot:06d}.npz", pointmap=d["pointmap"], conf=d["conf"], T_world_cam=pose,
-                             timestamp=d["timestamp"], frame_index=d["frame_index"])
+                    write_keyframe_files(kdir, slot, rgb=d["rgb"], pointmap=d["pointmap"], conf=d["conf"],
+                                         T_world_cam=pose, timestamp=float(d["timestamp"]),
+                                         frame_index=int(d["frame_index"]))
                     n_kf_files += 1
         finally:
             buf.close()

@@ -9,14 +9,13 @@ Read: ``summary.json`` (the run's ``config``: source, working size, ``calibrated
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
+from evaluation.keyframe_files import KeyframeFileError, keyframe_paths, read_keyframe_file
 from evaluation.tum_io import TrajectoryFileError, read_tum
 from export.errors import ExportError
 
@@ -135,27 +134,16 @@ def _read_summary(path: Path) -> dict[str, Any]:
 
 def _read_keyframe(npz: Path) -> Keyframe:
     try:
-        with np.load(npz, allow_pickle=False) as d:
-            missing = [k for k in ("pointmap", "conf", "T_world_cam") if k not in d.files]
-            if missing:
-                raise ExportError(f"{npz} lacks {missing}; was it written by online3r-app?")
-            pm = np.asarray(d["pointmap"], np.float32)
-            conf = np.asarray(d["conf"], np.float32)
-            T = np.asarray(d["T_world_cam"], np.float64).reshape(-1)
-            frame_index = int(d["frame_index"]) if "frame_index" in d.files else -1
-            timestamp = float(d["timestamp"]) if "timestamp" in d.files else float("nan")
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        if isinstance(e, ExportError):
-            raise
-        raise ExportError(f"cannot read keyframe file {npz}: {e}") from e
-    if pm.ndim != 3 or pm.shape[2] != 3 or conf.shape != pm.shape[:2] or T.shape != (8,):
-        raise ExportError(f"{npz}: unexpected shapes pointmap {pm.shape}, conf {conf.shape}, T_world_cam {T.shape}")
-    png = npz.with_suffix(".png")
-    bgr = cv2.imread(str(png), cv2.IMREAD_COLOR) if png.exists() else None
-    if bgr is None or bgr.shape[:2] != pm.shape[:2]:
-        raise ExportError(f"{png} is missing or does not match its pointmap {pm.shape[:2]}")
-    return Keyframe(kf_id=int(npz.stem), frame_index=frame_index, timestamp=timestamp, T_world_cam=T,
-                    rgb=np.ascontiguousarray(bgr[..., ::-1]), pointmap=pm, conf=conf)
+        f = read_keyframe_file(npz)
+    except KeyframeFileError as e:
+        raise ExportError(str(e)) from e
+    if f.T_world_cam.shape != (8,):
+        raise ExportError(f"{npz}: T_world_cam has shape {f.T_world_cam.shape}, not a Sim(3) [8]: a run written by "
+                          "an older online3r-app; run it again to export it")
+    if f.rgb is None:
+        raise ExportError(f"{npz.with_suffix('.png')} is missing or does not match its pointmap {f.pointmap.shape[:2]}")
+    return Keyframe(kf_id=f.kf_id, frame_index=f.frame_index, timestamp=f.timestamp, T_world_cam=f.T_world_cam,
+                    rgb=f.rgb, pointmap=f.pointmap, conf=f.conf)
 
 
 def _camera(summary: dict[str, Any]) -> Camera | None:
@@ -177,8 +165,7 @@ def read_run_folder(path: str | Path) -> RunFolder:
     run or a run without keyframe files."""
     path = Path(path)
     summary = _read_summary(path)
-    kdir = path / "keyframes"
-    files = sorted(p for p in kdir.glob("*.npz") if p.stem.isdigit()) if kdir.is_dir() else []
+    files = keyframe_paths(path / "keyframes")
     if not files:
         n = summary.get("keyframes", 0)
         why = ("it made no keyframe" if not n else

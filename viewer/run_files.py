@@ -9,13 +9,12 @@ run has no ``keyframes/`` folder, ``map.ply`` (world frame) is shown as a single
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from evaluation.keyframe_files import KeyframeFileError, keyframe_paths, read_keyframe_file
 from evaluation.tum_io import TrajectoryFileError, read_tum
 from viewer.convert import pose_from_matrix
 from viewer.errors import ViewerError
@@ -42,29 +41,16 @@ class RunFiles:
     """What was missing or skipped, for the user."""
 
 
-def _read_keyframe(npz: Path, kf_id: int) -> KeyframeData:
-    png = npz.with_suffix(".png")
+def _read_keyframe(npz: Path) -> KeyframeData:
     try:
-        with np.load(npz, allow_pickle=False) as d:
-            missing = [k for k in ("pointmap", "conf", "T_world_cam") if k not in d.files]
-            if missing:
-                raise ViewerError(f"{npz} lacks {missing}; was it written by online3r-app?")
-            pm = np.asarray(d["pointmap"], np.float32)
-            conf = np.asarray(d["conf"], np.float32)
-            T = np.asarray(d["T_world_cam"], np.float64).reshape(-1)
-            frame_index = int(d["frame_index"]) if "frame_index" in d.files else -1
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise ViewerError(f"cannot read keyframe file {npz}: {e}") from e
-    if T.shape == (16,):
-        T = pose_from_matrix(T.reshape(4, 4))
-    bgr = cv2.imread(str(png), cv2.IMREAD_COLOR) if png.exists() else None
-    if bgr is None or bgr.shape[:2] != pm.shape[:2]:
-        # no usable image: grey, so that the cloud still shows
-        rgb = np.full((*pm.shape[:2], 3), 160, np.uint8)
-    else:
-        rgb = np.ascontiguousarray(bgr[..., ::-1])
-    return KeyframeData(kf_id=kf_id, T_world_cam=T, points_cam=pm, conf=conf, rgb=rgb,
-                        frame_index=frame_index).validate()
+        f = read_keyframe_file(npz)
+    except KeyframeFileError as e:
+        raise ViewerError(str(e)) from e
+    T = pose_from_matrix(f.T_world_cam.reshape(4, 4)) if f.T_world_cam.shape == (16,) else f.T_world_cam
+    # no usable image: grey, so that the cloud still shows
+    rgb = np.full((*f.pointmap.shape[:2], 3), 160, np.uint8) if f.rgb is None else f.rgb
+    return KeyframeData(kf_id=f.kf_id, T_world_cam=T, points_cam=f.pointmap, conf=f.conf, rgb=rgb,
+                        frame_index=f.frame_index).validate()
 
 
 def _trajectory(path: Path, notes: list[str]) -> np.ndarray:
@@ -119,11 +105,8 @@ def read_run(out_dir: Path) -> RunFiles:
     if not out_dir.is_dir():
         raise ViewerError(f"{out_dir} is not a folder; pass the --out folder of an online3r-app run")
     run = RunFiles()
-    kdir = out_dir / "keyframes"
-    files = sorted(kdir.glob("*.npz")) if kdir.is_dir() else []
-    for i, f in enumerate(files):
-        kf_id = int(f.stem) if f.stem.isdigit() else i
-        run.keyframes.append(_read_keyframe(f, kf_id))
+    for f in keyframe_paths(out_dir / "keyframes"):
+        run.keyframes.append(_read_keyframe(f))
     if not run.keyframes:
         ply = out_dir / "map.ply"
         if not ply.exists():
