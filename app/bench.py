@@ -12,12 +12,14 @@ Suites and the layout of ROOT (as the official downloads unpack):
   --suite NAME --out ROOT`` writes it; ``--build`` renders the missing ones first. ``indomain`` also runs the bundled
   demo sequence (``app/demo_sequence``).
 
-``--modes off local global full second`` runs each sequence once per tuning mode, the modes of one sequence one
-after the other (so that load on the machine affects them alike); ``second`` is ``full`` started from the prompt
-the sequence's ``full`` run saved (``--prompt``). Each run goes to ``OUT/<sequence>/<mode>/`` and the table has one
+``--modes off local global full second upper`` runs each sequence once per tuning mode, the modes of one sequence
+one after the other (so that load on the machine affects them alike); ``second`` is ``full`` started from the prompt
+the sequence's ``full`` run saved (``--prompt``); ``upper`` is ``full`` tuned on the ground-truth pointmaps instead
+of the fused ones (``tuning.target ground_truth``, a diagnostic upper bound; only the suites with exact depth:
+``shift`` and ``indomain``). Each run goes to ``OUT/<sequence>/<mode>/`` and the table has one
 row per sequence and mode, ATE also in % of the ground-truth path length, the tracked fraction (frames not lost),
 frames/s and its ratio to ``off``, and per mode the averages and their change against ``off``. The synthetic suites
-run all five modes unless ``--modes`` or ``--tuning`` says otherwise.
+run all six modes unless ``--modes`` or ``--tuning`` says otherwise.
 
 Without ``--modes``, each sequence's run goes to ``OUT/<sequence>/`` (``online3r-app`` outputs); the table (per
 sequence and average ATE RMSE in m, frames/s, and Acc / Comp / Chamfer where the suite has geometry and the
@@ -48,8 +50,9 @@ SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "st
 NRGBD = ("breakfast_room", "complete_kitchen", "green_room", "grey_white_room", "kitchen", "morning_apartment",
          "staircase", "thin_geometry", "whiteroom")
 
-BENCH_MODES = ("off", "local", "global", "full", "second")
-"""Rows of ``--modes``: the tuning modes, and ``second``: ``full`` from the prompt of the sequence's ``full`` run."""
+BENCH_MODES = ("off", "local", "global", "full", "second", "upper")
+"""Rows of ``--modes``: the tuning modes, ``second``: ``full`` from the prompt of the sequence's ``full`` run, and
+``upper``: ``full`` on the ground-truth target (``tuning.target ground_truth``; suites with ``Suite.depth`` only)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,8 @@ class Suite:
     """Name of the ``synth.suites`` suite that ``--build`` renders under ROOT (None: a downloaded benchmark)."""
     extra: tuple[tuple[str, Path], ...] = ()
     """Sequences outside ROOT, ``(name, absolute path)``, run before the others (the bundled demo sequence)."""
+    depth: bool = False
+    """True when every sequence has exact ground-truth depth (rendered), so the ``upper`` row can run."""
 
     def short(self, seq: str) -> str:
         """Column name of a sequence (the paper's abbreviations)."""
@@ -80,9 +85,10 @@ SUITES = {
     "tum": Suite("tum", TUM_FR1, "{seq}", "tum", False),
     "7scenes": Suite("7scenes", SEVEN_SCENES, "{seq}/seq-01", "7scenes", True),
     "nrgbd": Suite("nrgbd", NRGBD, "{seq}", "nrgbd", True),
-    "shift": Suite("shift", tuple(q.name for q in SYNTH_SUITES["shift"]), "{seq}", "tum", True, synth="shift"),
+    "shift": Suite("shift", tuple(q.name for q in SYNTH_SUITES["shift"]), "{seq}", "tum", True, synth="shift",
+                   depth=True),
     "indomain": Suite("indomain", ("demo", *(q.name for q in SYNTH_SUITES["indomain"])), "{seq}", "tum", True,
-                      synth="indomain", extra=(("demo", DEMO_SEQUENCE),)),
+                      synth="indomain", extra=(("demo", DEMO_SEQUENCE),), depth=True),
 }
 
 
@@ -235,6 +241,9 @@ def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: li
         raise BadInput(f"--modes takes {', '.join(BENCH_MODES)}, got {modes}")
     if "second" in modes and "full" not in modes[:modes.index("second")]:
         raise BadInput("--modes: 'second' starts from the prompt of the sequence's full run; list full before it")
+    if "upper" in modes and not suite.depth:
+        raise BadInput(f"--modes upper tunes on exact ground-truth depth, which only the synthetic suites have "
+                       f"(shift, indomain), not {suite.name}")
     present, missing = find_sequences(suite, root, only)
     if not present:
         raise BadInput(f"no {suite.name} sequence found under {root} (expected e.g. "
@@ -246,7 +255,9 @@ def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: li
         fps_off = None
         for mode in modes:
             change: dict[str, Any] = {"source": {"dataset": str(path), "dataset_format": suite.fmt},
-                                      "tuning": {"mode": "full" if mode == "second" else mode}}
+                                      "tuning": {"mode": "full" if mode in ("second", "upper") else mode}}
+            if mode == "upper":
+                change["tuning"]["target"] = "ground_truth"
             run_dir = out / name / mode
             if mode == "second":
                 prompt = out / name / "full" / "prompt.safetensors"
@@ -309,7 +320,8 @@ def _mode_averages(rows: list[dict], modes: list[str], *, n_sequences: int) -> d
     return out
 
 
-MODE_LABELS = {"off": "off", "local": "local", "global": "global", "full": "full", "second": "full, 2nd pass"}
+MODE_LABELS = {"off": "off", "local": "local", "global": "global", "full": "full", "second": "full, 2nd pass",
+               "upper": "full on ground truth"}
 """Table labels of the ``--modes`` rows."""
 
 
@@ -439,7 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="results folder (default ./online3r-bench/<suite>)")
     p.add_argument("--modes", nargs="+", choices=BENCH_MODES, default=None,
                    help="one run per sequence and mode, interleaved per sequence (second: full from the prompt of "
-                   "the full run); default for shift / indomain: all five, else one run with --tuning")
+                   "the full run; upper: full on the ground-truth target, shift / indomain only); default for "
+                   "shift / indomain: all six, else one run with --tuning")
     p.add_argument("--build", action="store_true", help="shift / indomain: first render the sequences missing "
                    "under ROOT (online3r-synth --suite)")
     return p

@@ -47,6 +47,7 @@ from ipc.keyframe_buffer import default_buffer_dir
 from ipc.memory import MemoryProbe
 from ipc.transport import TransportError, make_runtime_dir
 from model.run_config import DeviceError, resolve_device
+from tuner.objective import NO_TRUTH
 
 log = logging.getLogger("online3r.app")
 
@@ -145,6 +146,18 @@ _NO_INTRINSICS = ("--calibrated needs the camera intrinsics and {what} has none;
                   "fy, cx, cy) or run uncalibrated (without --calibrated)")
 
 
+def _check_truth_target(cfg: RunConfig, probe: Any) -> None:
+    """The diagnostic ``tuning.target ground_truth`` needs ground-truth depth and intrinsics in the frames: the
+    probe's first frame must have both (BadInput, exit 2, before anything starts; the probe is closed)."""
+    if cfg.tuning.target != "ground_truth":
+        return
+    first = next(iter(probe), None)
+    if first is None or getattr(first, "depth", None) is None or getattr(first, "intrinsics", None) is None:
+        probe.close()
+        lacks = "no frame" if first is None else ("no depth" if first.depth is None else "no intrinsics")
+        raise BadInput(f"{NO_TRUTH} ({cfg.source.video or cfg.source.dataset}: {lacks})")
+
+
 def _probe_ports(host: str, port: int) -> None:
     """Fail early (before the slow imports) when a tcp bus port is taken; the broker's bind stays the real test."""
     for p in (port, port + 1):
@@ -234,6 +247,7 @@ def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Pat
                 raise BadInput(_NO_INTRINSICS.format(what=cfg.source.video or cfg.source.dataset))
             expected = len(probe)
             ground_truth = probe.ground_truth()
+            _check_truth_target(cfg, probe)
             probe.close()
         except SourceError:
             raise
@@ -241,6 +255,8 @@ def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Pat
             expected = None
     if cfg.model.predictor == "oracle" and cfg.source.camera is not None:
         raise BadInput("--predictor oracle needs a source with ground truth (a dataset), not a camera")
+    if cfg.tuning.target == "ground_truth" and cfg.source.camera is not None:
+        raise BadInput(f"{NO_TRUTH} (a camera has none)")
 
     runtime_dir = make_runtime_dir()
     keyframe_dir = default_buffer_dir()

@@ -27,7 +27,7 @@ from app.progress import Progress
 from app.recorder import RunRecorder
 from app.runtime import RunOutcome
 from app.weights import load_shared, network_users
-from frontend.ingest import Ingestor, ingest_report, open_run_source
+from frontend.ingest import Ingestor, ingest_report, open_run_source, wants_ground_truth
 from ipc.memory import MemoryProbe
 from ipc.schema import EndOfStream, FrameMsg, Message, Shutdown, TrackingState
 from ipc.transport import Endpoints
@@ -112,8 +112,7 @@ def run_single_process(cfg: RunConfig, *, roles: list[str], keyframe_dir: str, s
     source = open_run_source(cfg.source)
     info["ingest"] = {**process_info(WorkerSpec(role="ingest", run_id="single", endpoints=placeholder,
                                                 log_level=cfg.log_level)), "config": ingest_report(cfg)}
-    ing = Ingestor(source, image_size=int(cfg.model.image_size),
-                   with_ground_truth=cfg.model.predictor == "oracle")
+    ing = Ingestor(source, image_size=int(cfg.model.image_size), with_ground_truth=wants_ground_truth(cfg))
     code, reason = EXIT_OK, "end of input"
     memory = MemoryProbe()  # gives freed heap memory back every few seconds (ipc.memory)
     try:

@@ -193,6 +193,12 @@ def open_run_source(src: SourceConfig) -> Any:
     return open_source(path, kind=kind, stride=src.stride, max_frames=src.max_frames, calibration=src.calib)
 
 
+def wants_ground_truth(cfg: Any) -> bool:
+    """True when a run (``app.config.RunConfig``) needs the source's depth and poses in its frames: the oracle
+    predictor, or the tuner's diagnostic ``tuning.target ground_truth`` (the keyframes' depth)."""
+    return cfg.model.predictor == "oracle" or cfg.tuning.target == "ground_truth"
+
+
 def ingest_report(cfg: Any) -> dict[str, Any]:
     """The sections ingestion reads (``source``, ``model``, ``runtime``) as it tells the app (Ready info)."""
     return report(cfg, "source", "model", "runtime")
@@ -217,8 +223,7 @@ def run_worker(spec: Any) -> int:
         link.finish(summary={})
         sender.close(linger_s=0)
         return 2
-    ing = Ingestor(source, image_size=int(cfg.model.image_size),
-                   with_ground_truth=cfg.model.predictor == "oracle")
+    ing = Ingestor(source, image_size=int(cfg.model.image_size), with_ground_truth=wants_ground_truth(cfg))
     code = 0
     ack: EndOfStream | None = None
     try:

@@ -39,6 +39,12 @@ form); ``adaptive`` = until a newer keyframe exists or ``keyframe_time_share`` x
 is spent, between ``min_iters_per_keyframe`` and ``iters_per_keyframe``."""
 
 
+TuningTarget = Literal["fused", "ground_truth"]
+"""What the predictions are compared with (``tuning.target``): ``fused`` = the paper's self-supervision (local: the
+previous keyframe's fused pointmap; global: the other prediction of the new keyframe); ``ground_truth`` = a
+diagnostic upper bound on synthetic sequences: the exact pointmaps from the keyframes' ground-truth depth."""
+
+
 class TunerError(ValueError):
     """Bad tuner input or configuration; the message says what is wrong and what to do."""
 
@@ -119,6 +125,18 @@ class TuningConfig:
     """Activation checkpointing in the update: recompute every encoder block, decoder block and the DPT head in the
     backward pass instead of keeping their activations (``model.MASt3R.set_checkpointing``). Same gradients, much
     less GPU memory per update (docs/gpu_memory.md), about one more forward pass of time; off by default."""
+    target: TuningTarget = "fused"
+    """DIAGNOSTIC, never for real use: ``fused`` (default) is the paper's self-supervision; ``ground_truth`` tunes on
+    the exact pointmaps from the keyframes' ground-truth depth and intrinsics instead (an upper bound of what the
+    prompt can learn with this schedule, to separate the prompt's capacity from the pseudo ground truth). Local
+    term: the prediction of K^(l-1) against K^(l-1)'s true pointmap; global term: each of the two predictions of K^l
+    against K^l's true pointmap (the mean of the two L1s). Both in the keyframe's camera frame, the frame of its
+    fused map, and in the fused map's units: the true pointmap (metres) is multiplied by the detached median ratio
+    ‖fused‖/‖true‖ over the pixels both have, so the target keeps the scale the map holds for that keyframe (the
+    network's) and only its shape is exact. Masking: every pixel with ground-truth depth (the fused confidence
+    mask ``local_min_conf`` and the global weighting options ``global_conf_weighted`` / ``global_scale_invariant``
+    do not apply). Needs a sequence with ground-truth depth and intrinsics (synthetic suites, the demo); the app
+    refuses others (exit 2)."""
     seed: int = 0
     """Seed of the tuner's own random generator (sampling of h1, h2); runs are reproducible for a given seed."""
 
@@ -147,6 +165,8 @@ class TuningConfig:
             raise TunerError(f"reduction must be 'mean' or 'sum', got {self.reduction!r}")
         if self.autocast not in ("model", "none", "bfloat16", "float16"):
             raise TunerError(f"autocast must be one of model|none|bfloat16|float16, got {self.autocast!r}")
+        if self.target not in ("fused", "ground_truth"):
+            raise TunerError(f"target must be 'fused' or 'ground_truth', got {self.target!r}")
         if self.backlog not in ("newest", "fifo"):
             raise TunerError(f"backlog must be 'newest' or 'fifo', got {self.backlog!r}")
         if self.max_backlog < 1:

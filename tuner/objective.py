@@ -5,6 +5,9 @@ keyframes K^h1, K^h2:
 
 * local:  view 1 of ``decode(enc(K^(l-1)), enc(K^l))`` against the fused pointmap of K^(l-1)      (Eq. 4)
 * global: view 1 of ``decode(enc(K^l), enc(K^h1))`` against view 1 of ``decode(enc(K^l), enc(K^h2))`` (Eq. 5)
+* with ``tuning.target ground_truth`` (diagnostic upper bound, ``TuningConfig.target``): the local prediction
+  against K^(l-1)'s true pointmap and each global prediction against K^l's true pointmap (``KeyframeData.gt_pts``,
+  brought to the fused map's scale by :func:`truth_target`), the same L1 and the same weights;
 * total:  ``w_local·L_local + w_global·L_global`` with the mode's weights (``TuningConfig.weights``); a term that
   cannot be formed (no fused pointmap yet, fewer than two earlier keyframes) is left out.
 
@@ -15,14 +18,20 @@ four) images are encoded as one batch and the (up to three) pairs decoded as one
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from geometry.camera import Intrinsics, depth_to_points
 from tuner.config import TunerError, TuningConfig
-from tuner.losses import global_loss, local_loss
+from tuner.losses import global_loss, local_loss, median_scale
 from tuner.net import PromptableNet
+
+NO_TRUTH = ("tuning.target ground_truth needs a sequence with ground-truth depth and intrinsics (a synthetic suite "
+            "sequence or the demo); this run's keyframes have none. Use the default tuning.target fused")
+"""The refusal of a ground-truth target without depth (the app says it before the run starts, exit 2)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -31,13 +40,15 @@ class KeyframeData:
 
     ``image`` ``[3, H, W]`` float in [-1, 1] (network input); ``pts`` the fused pointmap ``[H, W, 3]`` in the
     keyframe's own camera frame (network units) or None while not fused; ``conf`` the fused confidence ``[H, W]``
-    or None.
+    or None; ``gt_pts`` the exact pointmap ``[H, W, 3]`` in the same frame, metres, NaN where the ground-truth depth
+    is invalid (:func:`true_pointmap`; only for ``tuning.target ground_truth``), or None.
     """
 
     kf_id: int
     image: Tensor
     pts: Tensor | None = None
     conf: Tensor | None = None
+    gt_pts: Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.image.ndim != 3 or self.image.shape[0] != 3:
@@ -50,6 +61,35 @@ class KeyframeData:
         if self.conf is not None and tuple(self.conf.shape) != hw:
             raise TunerError(f"keyframe {self.kf_id}: fused confidence must be [H, W] = {hw}, got "
                              f"{tuple(self.conf.shape)}")
+        if self.gt_pts is not None and tuple(self.gt_pts.shape) != (*hw, 3):
+            raise TunerError(f"keyframe {self.kf_id}: true pointmap must be [H, W, 3] = {(*hw, 3)}, got "
+                             f"{tuple(self.gt_pts.shape)}")
+
+
+def true_pointmap(depth: Tensor, intrinsics: tuple[float, float, float, float] | list[float]) -> Tensor:
+    """The exact pointmap ``[H, W, 3]`` (metres, the keyframe's camera frame, OpenCV axes) of ground-truth depth
+    ``[H, W]`` (metres along z, 0 = invalid) with pinhole ``intrinsics`` ``[fx, fy, cx, cy]`` at that resolution:
+    ``X(u, v) = d·((u-cx)/fx, (v-cy)/fy, 1)``; pixels without valid depth are NaN (masked by the losses)."""
+    if depth.ndim != 2:
+        raise TunerError(f"true_pointmap: depth must be [H, W], got {tuple(depth.shape)}")
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise TunerError(f"true_pointmap: needs finite intrinsics with fx, fy > 0, got {[fx, fy, cx, cy]}; "
+                         + NO_TRUTH)
+    h, w = depth.shape
+    d = depth.to(torch.float64)
+    pts = depth_to_points(d, Intrinsics(fx, fy, cx, cy, int(w), int(h)))
+    bad = ~(torch.isfinite(d) & (d > 0))
+    return torch.where(bad.unsqueeze(-1), torch.full((), float("nan"), dtype=pts.dtype), pts).to(depth.dtype)
+
+
+def truth_target(gt_pts: Tensor, ref: Tensor) -> Tensor:
+    """``gt_pts`` ``[..., H, W, 3]`` (metres) times the detached median ratio ``‖ref‖ / ‖gt_pts‖`` over the pixels
+    where both are finite: the exact shape in the units of ``ref`` (the keyframe's fused map, network units), as
+    ``TuningConfig.target`` states. Detached."""
+    ref = ref.detach().to(gt_pts.dtype)
+    both = torch.isfinite(gt_pts).all(dim=-1) & torch.isfinite(ref).all(dim=-1)
+    return (gt_pts * median_scale(ref, torch.nan_to_num(gt_pts), both)).detach()
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +161,8 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
     l_local = l_global = None
     total = torch.zeros((), dtype=dtype, device=prompt.device)
     k = 0
+    if config.target == "ground_truth":
+        return _truth_losses(sample, pts, config=config, do_local=do_local, do_global=do_global)
     if do_local:
         assert sample.prev is not None and sample.prev.pts is not None
         fused = sample.prev.pts.to(device=prompt.device, dtype=dtype)
@@ -133,6 +175,36 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
         l_global = global_loss(pts[k], pts[k + 1], conf_h1=confs[k], conf_h2=confs[k + 1],
                                conf_weighted=config.global_conf_weighted, reduction=config.reduction,
                                scale_invariant=config.global_scale_invariant)
+        total = total + w_global * l_global
+    return LossTerms(total=total, local=l_local, global_=l_global)
+
+
+def _truth_losses(sample: Sample, pts: list[Tensor], *, config: TuningConfig, do_local: bool,
+                  do_global: bool) -> LossTerms:
+    """The objective with ``tuning.target ground_truth``: view 1's predictions ``pts`` (local first, then the two
+    global ones) against the true pointmaps of K^(l-1) and K^l (:func:`truth_target`; the module docstring)."""
+    ref = pts[0]
+    w_local, w_global = config.weights
+    l_local = l_global = None
+    total = torch.zeros((), dtype=ref.dtype, device=ref.device)
+
+    def target(kf: KeyframeData, fallback: Tensor) -> Tensor:
+        if kf.gt_pts is None:
+            raise TunerError(f"keyframe {kf.kf_id}: no true pointmap; " + NO_TRUTH)
+        gt = kf.gt_pts.to(device=ref.device, dtype=ref.dtype)
+        return truth_target(gt, fallback if kf.pts is None else kf.pts.to(device=ref.device, dtype=ref.dtype))
+
+    k = 0
+    if do_local:
+        assert sample.prev is not None
+        l_local = local_loss(pts[0], target(sample.prev, pts[0]), None, reduction=config.reduction,
+                             align_scale=config.align_scale)
+        total = total + w_local * l_local
+        k = 1
+    if do_global:
+        gt = target(sample.cur, 0.5 * (pts[k] + pts[k + 1]))
+        l_global = 0.5 * (local_loss(pts[k], gt, None, reduction=config.reduction)
+                          + local_loss(pts[k + 1], gt, None, reduction=config.reduction))
         total = total + w_global * l_global
     return LossTerms(total=total, local=l_local, global_=l_global)
 

@@ -164,10 +164,11 @@ class PromptTuner:
 
     # ----------------------------------------------------------------------------------------------- keyframes
     def add_keyframe(self, *, kf_id: int, image: Tensor | None = None, pts: Tensor | None = None,
-                     conf: Tensor | None = None) -> None:
+                     conf: Tensor | None = None, gt_pts: Tensor | None = None) -> None:
         """Register keyframe ``kf_id`` (ids increase with time) with its image ``[3, H, W]`` in [-1, 1] and, if
         already known, its fused pointmap ``[H, W, 3]`` (own camera frame) and confidence ``[H, W]``. A new id is
         queued for tuning (Algorithm 1 is triggered by every new keyframe); a known id only updates its data.
+        ``gt_pts``: its exact pointmap (``tuner.objective.true_pointmap``), for ``tuning.target ground_truth``.
         With a :class:`KeyframeSource` only the id is registered (the arrays stay in the source)."""
         if self._source is not None:
             kf_id = int(kf_id)
@@ -182,7 +183,8 @@ class PromptTuner:
         dev = self._prompt.device  # stored where the network runs: no host-to-device copy per iteration
         kf = KeyframeData(kf_id=int(kf_id), image=image.detach().to(dev),
                           pts=None if pts is None else pts.detach().to(dev),
-                          conf=None if conf is None else conf.detach().to(dev))
+                          conf=None if conf is None else conf.detach().to(dev),
+                          gt_pts=None if gt_pts is None else gt_pts.detach().to(dev))
         if self._order and kf.kf_id not in self._keyframes:
             first = self._keyframes[self._order[0]]
             if tuple(first.image.shape) != tuple(kf.image.shape):
@@ -195,7 +197,8 @@ class PromptTuner:
             self._enqueue(kf.kf_id)
         elif kf.pts is None:  # a re-sent keyframe without a pointmap keeps the fused one it had
             old = self._keyframes[kf.kf_id]
-            kf = KeyframeData(kf_id=kf.kf_id, image=kf.image, pts=old.pts, conf=old.conf)
+            kf = KeyframeData(kf_id=kf.kf_id, image=kf.image, pts=old.pts, conf=old.conf,
+                              gt_pts=kf.gt_pts if kf.gt_pts is not None else old.gt_pts)
         self._keyframes[kf.kf_id] = kf
 
     def update_pointmap(self, *, kf_id: int, pts: Tensor, conf: Tensor | None = None) -> None:
@@ -208,7 +211,8 @@ class PromptTuner:
         old = self._keyframes[kf_id]
         dev = self._prompt.device
         self._keyframes[kf_id] = KeyframeData(kf_id=kf_id, image=old.image, pts=pts.detach().to(dev),
-                                              conf=None if conf is None else conf.detach().to(dev))
+                                              conf=None if conf is None else conf.detach().to(dev),
+                                              gt_pts=old.gt_pts)
 
     def keyframe(self, kf_id: int) -> KeyframeData:
         """The data of keyframe ``kf_id`` (stored, or read from the :class:`KeyframeSource` now)."""

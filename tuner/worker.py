@@ -6,7 +6,8 @@ returns a ``PromptVersion`` message (the whole tensor, published only when the u
 version) and a ``TuningStats`` message.
 
 Keyframes (``ipc.keyframe_reader``): a local tuner keeps only keyframe ids and reads image, fused pointmap and
-confidence from the shared keyframe buffer whenever an update needs them (:class:`BufferKeyframes`), so the fused
+confidence (and, with the diagnostic ``tuning.target ground_truth``, the ground-truth ``depth`` and ``intrinsics``)
+from the shared keyframe buffer whenever an update needs them (:class:`BufferKeyframes`), so the fused
 map of the predecessor K^(l-1) is its final one (complete once K^l exists) and nothing is held twice. A remote tuner
 (no buffer) keeps the arrays the ``KeyframeAdded`` messages carry (the keyframe's first map) and applies
 ``KeyframeUpdated`` messages that carry arrays. The tuner never blocks the tracker: it only reads the buffer, and the
@@ -40,7 +41,7 @@ from model.errors import ModelError
 from model.preprocess import rgb_to_input
 from model.run_config import AUTOCAST, ModelConfig, apply_precision, resolve_device
 from tuner.config import TunerError, TuningConfig
-from tuner.objective import KeyframeData
+from tuner.objective import NO_TRUTH, KeyframeData, true_pointmap
 from tuner.prompt_io import load_prompt
 from tuner.schedule import IterationSchedule
 from tuner.tuner import PromptTuner, StepStats
@@ -51,17 +52,27 @@ log = logging.getLogger("online3r.tuner")
 class BufferKeyframes:
     """The tuner's ``tuner.tuner.KeyframeSource`` over the shared keyframe buffer: keyframes read when needed."""
 
-    def __init__(self, reader: KeyframeReader, *, dtype: torch.dtype, device: torch.device) -> None:
+    def __init__(self, reader: KeyframeReader, *, dtype: torch.dtype, device: torch.device,
+                 truth: bool = False) -> None:
         self.reader = reader
         self.dtype = dtype
         self.device = device
+        self.truth = truth
+        """Also the true pointmap from the buffer's ``depth`` and ``intrinsics`` (``tuning.target ground_truth``)."""
 
     def get(self, kf_id: int) -> KeyframeData:
-        """Keyframe ``kf_id`` now: network input, current fused pointmap ``[H, W, 3]`` and confidence ``[H, W]``."""
+        """Keyframe ``kf_id`` now: network input, current fused pointmap ``[H, W, 3]`` and confidence ``[H, W]``
+        (and with ``truth`` its true pointmap, ``tuner.objective.true_pointmap``)."""
         d = self.reader.read(kf_id, "rgb", "pointmap", "conf")
+        gt = None
+        if self.truth:
+            if not self.reader.has("depth"):
+                raise TunerError(NO_TRUTH)
+            t = self.reader.read(kf_id, "depth", "intrinsics")
+            gt = true_pointmap(torch.from_numpy(t["depth"]), t["intrinsics"].tolist()).to(self.device, self.dtype)
         return KeyframeData(kf_id=kf_id, image=rgb_to_input(d["rgb"], dtype=self.dtype).to(self.device),
                             pts=torch.from_numpy(d["pointmap"]).to(device=self.device, dtype=self.dtype),
-                            conf=torch.from_numpy(d["conf"]).to(device=self.device, dtype=self.dtype))
+                            conf=torch.from_numpy(d["conf"]).to(device=self.device, dtype=self.dtype), gt_pts=gt)
 
 
 class TunerNode:
@@ -78,7 +89,8 @@ class TunerNode:
         """Resolves keyframe arrays (the shared buffer when ``keyframe_dir`` is given, else the messages)."""
         if self.reader.shared:
             p = tuner.latest.prompt
-            tuner.read_keyframes_from(BufferKeyframes(self.reader, dtype=p.dtype, device=p.device))
+            tuner.read_keyframes_from(BufferKeyframes(self.reader, dtype=p.dtype, device=p.device,
+                                                      truth=tuner.config.target == "ground_truth"))
             tuner.newer_keyframe = self._newer_in_buffer
         self.n_steps = 0
         self.n_published = 0
@@ -106,10 +118,15 @@ class TunerNode:
                 return []
             rgb = self.reader.read(msg.kf_id, "rgb", msg=msg)["rgb"]
             dt = self._dtype()
+            gt = None
+            if self.tuner.config.target == "ground_truth":  # a remote tuner: the message's depth and intrinsics
+                if msg.depth is None or msg.intrinsics is None:
+                    raise TunerError(NO_TRUTH)
+                gt = true_pointmap(torch.from_numpy(np.array(msg.depth, np.float32)), list(msg.intrinsics)).to(dt)
             self.tuner.add_keyframe(
                 kf_id=msg.kf_id, image=rgb_to_input(rgb, dtype=dt),
                 pts=None if msg.pointmap is None else torch.from_numpy(np.array(msg.pointmap)).to(dt),
-                conf=None if msg.conf is None else torch.from_numpy(np.array(msg.conf)).to(dt))
+                conf=None if msg.conf is None else torch.from_numpy(np.array(msg.conf)).to(dt), gt_pts=gt)
         elif isinstance(msg, KeyframeUpdated):
             if not self.reader.shared and msg.pointmap is not None and msg.kf_id in self.tuner.keyframe_ids:
                 dt = self._dtype()

@@ -163,3 +163,30 @@ def test_an_interrupted_run_stops_the_table(tmp_path, monkeypatch):
     assert main(["indomain", str(root), "--predictor", "oracle", "--out", str(tmp_path / "o"), "--modes", "off",
                  "full"]) == 130
     assert calls == ["off"]  # no further run after the interrupted one
+
+
+def test_bench_upper_row_tunes_full_on_the_ground_truth_target(tmp_path, monkeypatch, capsys):
+    import app.run
+    from synth.suites import write_suite
+
+    root = tmp_path / "shift"
+    write_suite("shift", root, frames=3, width=32, height=24)
+    runs = []
+
+    def record(cfg):
+        runs.append((cfg.tuning.mode, cfg.tuning.target))
+        return 0  # no summary.json: rows without figures
+
+    monkeypatch.setattr(app.run, "run", record)
+    out = tmp_path / "o"
+    assert main(["shift", str(root), "--predictor", "oracle", "--out", str(out), "--sequences", "neon-11",
+                 "--modes", "off", "full", "upper"]) == 0
+    assert runs == [("off", "fused"), ("full", "fused"), ("full", "ground_truth")]
+    res = json.loads((out / "results.json").read_text())
+    assert [r["mode"] for r in res["rows"]] == ["off", "full", "upper"] and set(res["average"]) == {"off", "full",
+                                                                                                     "upper"}
+    assert "| neon-11 | full on ground truth |" in (out / "results.md").read_text()
+    (tmp_path / "tum").mkdir()
+    capsys.readouterr()
+    assert main(["tum", str(tmp_path / "tum"), "--modes", "off", "upper"]) == 2  # no exact depth there
+    assert "--modes upper tunes on exact ground-truth depth" in capsys.readouterr().err

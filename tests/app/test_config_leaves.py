@@ -63,6 +63,7 @@ VALUES: dict[str, typing.Any] = {
     "tuning.lam": 0.25,
     "tuning.autocast": "bfloat16",
     "tuning.checkpointing": True,
+    "tuning.target": "ground_truth",
     "frontend.matching.refine_compile": "inductor",
     "frontend.matching.match_compile": "inductor",
     "frontend.tracking.min_match_frac": 0.1,
