@@ -52,10 +52,16 @@ class OutputConfig:
     """Average confidence a map point needs to be written to ``map.ply``."""
     keyframe_files: bool = True
     """Write ``keyframes/`` (image, pointmap, confidence per keyframe)."""
+    telemetry_every: int = 0
+    """Append a line of running figures to ``telemetry.jsonl`` every this many tracked frames (frames, keyframes,
+    backend solve seconds, every process's private memory, the keyframe buffer's bytes; ``app/telemetry.py``);
+    multiprocess runs only, 0 = off."""
 
     def __post_init__(self) -> None:
         if self.conf_threshold < 0:
             raise ConfigError(f"output.conf_threshold must be >= 0, got {self.conf_threshold}")
+        if self.telemetry_every < 0:
+            raise ConfigError(f"output.telemetry_every must be >= 0 (0 = off), got {self.telemetry_every}")
 
 
 

@@ -256,7 +256,7 @@ def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Pat
             try:
                 outcome = run_multiprocess(cfg, roles=roles, endpoints=eps, keyframe_dir=keyframe_dir,
                                            log_file=log_file, stop=stop, expected_frames=expected, live=live,
-                                           bus_keys=bus_keys)
+                                           bus_keys=bus_keys, out_dir=out_dir)
             except TransportError as exc:
                 raise BadInput(str(exc)) from exc
         code = outcome.exit_code

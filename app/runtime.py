@@ -44,6 +44,7 @@ from app.lifecycle import (
 )
 from app.progress import Progress
 from app.recorder import RunRecorder
+from app.telemetry import Telemetry
 from app.weights import load_shared, network_users
 from ipc import fake_cuda
 from ipc.bus_keys import BusKeys
@@ -110,11 +111,12 @@ class RunOutcome:
 
 def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, keyframe_dir: Path, log_file: Path,
                      stop: StopFlag, expected_frames: int | None, live: bool,
-                     bus_keys: BusKeys | None = None) -> RunOutcome:
+                     bus_keys: BusKeys | None = None, out_dir: Path | None = None) -> RunOutcome:
     """Run ``roles`` as processes on ``endpoints`` until the input ends, a stop is requested, or a worker fails.
 
     ``cfg`` is the run's config tree (given to every worker in its ``WorkerSpec``). ``bus_keys``: a CURVE tcp bus
-    (the broker's keys; ``endpoints.curve`` holds the local client pair the app and its workers connect with). Raises
+    (the broker's keys; ``endpoints.curve`` holds the local client pair the app and its workers connect with).
+    ``out_dir``: the run's output folder, where ``output.telemetry_every`` writes ``telemetry.jsonl``. Raises
     ``ipc.transport.TransportError`` when the bus cannot be bound (the caller turns that into exit code 2).
     """
     rt = cfg.runtime
@@ -153,7 +155,11 @@ def run_multiprocess(cfg: RunConfig, *, roles: list[str], endpoints: Endpoints, 
             outcome = _wait_for_browser(bus, workers, rec, stop, timeout_s=wait_s)
         if outcome is None:
             bus.publish(Control(paused=False))
-            outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live)
+            telemetry = Telemetry(out_dir if out_dir is not None else Path(cfg.output.out or "."),
+                                  every=cfg.output.telemetry_every if out_dir is not None else 0,
+                                  keyframe_dir=keyframe_dir)
+            outcome = _monitor(bus, workers, rec, stop, cfg, expected_frames=expected_frames, live=live,
+                               telemetry=telemetry)
         _stop(bus, workers, rec, drain=outcome[0] == EXIT_OK, reason=outcome[1],
               timeout_s=rt.stop_timeout_s)
         code, reason = outcome
@@ -317,7 +323,7 @@ def _wait_for_browser(bus: BusClient, workers: dict[str, Worker], rec: RunRecord
 
 
 def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop: StopFlag, cfg: RunConfig, *,
-             expected_frames: int | None, live: bool) -> tuple[int, str]:
+             expected_frames: int | None, live: bool, telemetry: Telemetry | None = None) -> tuple[int, str]:
     timeout = cfg.runtime.worker_timeout_s
     stall_s = cfg.runtime.stall_timeout_s
     beat_s = cfg.runtime.heartbeat_s
@@ -330,10 +336,14 @@ def _monitor(bus: BusClient, workers: dict[str, Worker], rec: RunRecorder, stop:
             msg = bus.recv(0.05)
             while msg is not None:
                 _note(rec, workers, msg)
+                if telemetry is not None:
+                    telemetry.handle(msg)
                 if isinstance(msg, TrackingState):
                     progress.update(msg)
                 elif isinstance(msg, EndOfStream):
                     progress.close()
+                    if telemetry is not None and telemetry.frames % max(telemetry.every, 1):
+                        telemetry.write()  # the last frames' line
                     if msg.n_dropped:
                         log.warning("live mode: %d frame(s) dropped because the tracker lagged", msg.n_dropped)
                     if msg.error:

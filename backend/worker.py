@@ -272,21 +272,24 @@ class BackendNode:
             if rep.candidates:  # keyframe pairs were decoded
                 self.decoded_prompt_version = self.prompt_version
         self.batched += len(batch) - 1
+        solve_s = self.backend.seconds["solve"]
         res = self.backend.optimise()
+        solve_s = self.backend.seconds["solve"] - solve_s
         if res is None:
             return []  # nothing to optimise yet (the first keyframe)
         log.debug("backend: keyframe(s) %s: edges to %s; solve %d iterations, cost %s, step norms %s", batch,
                   added, res.n_iters, " ".join(f"{c:.4g}" for c in res.costs),
                   " ".join(f"{s:.3g}" for s in res.step_norms))
-        return [self._poses()]
+        return [self._poses(solve_seconds=solve_s)]
 
-    def _poses(self) -> PosesUpdated:
+    def _poses(self, *, solve_seconds: float = 0.0) -> PosesUpdated:
         assert self.backend is not None
         self.version += 1
         T = to_numpy(self.store.poses())
         edges = np.array(self.backend.graph.edges, np.int64).reshape(-1, 2)
         return PosesUpdated(version=self.version, kf_ids=np.arange(len(self.store), dtype=np.int64),
-                            T_world_cam=T, edges=edges, n_relocalisations=self.backend.n_relocs)
+                            T_world_cam=T, edges=edges, n_relocalisations=self.backend.n_relocs,
+                            solve_seconds=float(solve_seconds))
 
     def _reloc(self, req: RelocRequest) -> list[Message]:
         if self.backend is None or self.predictor is None:

@@ -92,6 +92,11 @@ class MemoryProbe:
         self.trim_seconds = 0.0
         """Seconds spent in them."""
 
+    @property
+    def last(self) -> dict[str, int]:
+        """The figures of the newest sample (keys of ``read_status``; ``{}`` before one or without /proc)."""
+        return dict(self._last)
+
     def sample(self) -> None:
         """Read the current figures and keep the private peak; then release free heap memory when it is due."""
         now = read_status(self._path)

@@ -163,6 +163,11 @@ class Heartbeat(Message):
     busy: str = ""
     """What the worker is doing: a state, optionally followed by `` (details)``; the app's stall check reads the
     state (:func:`busy_state`) of the tracker and ingestion, which use the ``BUSY_*`` states below."""
+    private_bytes: int = 0
+    """The worker's private (anonymous) resident memory when it sent the beat (``ipc.memory``: ``RssAnon``; 0 where
+    ``/proc`` is missing); the app's telemetry (``output.telemetry_every``) reports it per process."""
+    shared_bytes: int = 0
+    """Its resident shared-memory pages at that moment (``RssShmem``: the keyframe buffer's pages it touched)."""
 
 
 BUSY_WAITING_FOR_FRAMES = "waiting for frames"
@@ -410,6 +415,8 @@ class PosesUpdated(Message):
     """``int64 [E, 2]`` keyframe-graph edges (i, j), for display."""
     n_relocalisations: int = 0
     """Successful relocalisations so far."""
+    solve_seconds: float = 0.0
+    """Wall seconds of the solve that produced these poses (``backend.backend.Backend.optimise``)."""
 
 
 # --------------------------------------------------------------------------------------------------- tuner

@@ -183,8 +183,11 @@ class WorkerLink:
         with self._lock:
             now = time.monotonic()
             if force or now - self._last_beat >= self.spec.heartbeat_s:
-                self.bus.publish(Heartbeat(role=self.spec.role, pid=os.getpid(), seq=self._seq, busy=busy))
                 self.memory.sample()
+                now_mem = self.memory.last
+                self.bus.publish(Heartbeat(role=self.spec.role, pid=os.getpid(), seq=self._seq, busy=busy,
+                                           private_bytes=int(now_mem.get("private_bytes", 0)),
+                                           shared_bytes=int(now_mem.get("shared_bytes", 0))))
                 self._seq += 1
                 self._last_beat = now
 

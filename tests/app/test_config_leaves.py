@@ -219,6 +219,8 @@ def test_every_leaf_reaches_its_worker(tmp_path, demo_seq, single, capfd):
             assert seen.get(leaf), f"{leaf}: no worker received it"
     # the effects of the leaves the app reads
     assert not (out / "keyframes").exists()  # output.keyframe_files: false
+    if not single:  # output.telemetry_every (1 here): a line per tracked frame, multiprocess runs only
+        assert len((out / "telemetry.jsonl").read_text().splitlines()) == s["frames"]
     for role in ("tracker", "backend", "tuner", "viewer"):
         assert info[role]["log_level"] == "DEBUG"
     assert info["tracker"]["config"]["frontend"]["use_calib"] is True  # calibrated
