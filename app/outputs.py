@@ -37,7 +37,7 @@ from safetensors.numpy import save_file
 from app.metrics import ate
 from app.outdir import OutputError, prepare_out_dir  # noqa: F401  (re-exported)
 from app.recorder import RunRecorder
-from evaluation.ply import read_ply, write_ply  # noqa: F401  (read_ply re-exported)
+from evaluation.ply import PlyWriter, read_ply, write_ply  # noqa: F401  (read_ply, write_ply re-exported)
 from evaluation.tum_io import write_tum
 from geometry import sim3
 from geometry.host import to_numpy
@@ -83,7 +83,8 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
 
     n_points = 0
     buf = _keyframe_data(keyframe_dir)
-    xyz_all, rgb_all = [], []
+    # map.ply is written keyframe by keyframe: the app holds one keyframe's points at a time, not the whole map
+    ply = PlyWriter(out_dir / "map.ply", colors=True)
     kdir = out_dir / "keyframes"
     if keyframe_files:
         kdir.mkdir(exist_ok=True)
@@ -104,8 +105,7 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
                 conf = d["conf"].reshape(-1)
                 keep = (conf > conf_threshold) & np.isfinite(pts).all(1)
                 world = to_numpy(sim3.act(torch.from_numpy(pose), torch.from_numpy(pts[keep].astype(np.float64))))
-                xyz_all.append(world.astype(np.float32))
-                rgb_all.append(d["rgb"].reshape(-1, 3)[keep])
+                ply.add(world.astype(np.float32), d["rgb"].reshape(-1, 3)[keep])
                 if keyframe_files:
                     cv2.imwrite(str(kdir / f"{slot:06d}.png"), cv2.cvtColor(d["rgb"], cv2.COLOR_RGB2BGR))
                     np.savez(kdir / f"{slot:06d}.npz", pointmap=d["pointmap"], conf=d["conf"], T_world_cam=pose,
@@ -113,10 +113,9 @@ def write_outputs(out_dir: Path, rec: RunRecorder, *, keyframe_dir: str | None, 
                     n_kf_files += 1
         finally:
             buf.close()
-    xyz = np.concatenate(xyz_all) if xyz_all else np.zeros((0, 3), np.float32)
-    rgb = np.concatenate(rgb_all) if rgb_all else np.zeros((0, 3), np.uint8)
-    write_ply(out_dir / "map.ply", xyz, rgb)
-    n_points = len(xyz)
+            ply.close()
+    ply.close()
+    n_points = ply.count
 
     prompt_file = None
     if rec.prompt is not None:

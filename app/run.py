@@ -43,7 +43,7 @@ from app.single import run_single_process
 from frontend.ingest import open_run_source
 from frontend.sources import SourceError
 from ipc import fake_cuda
-from ipc.keyframe_buffer import default_buffer_dir
+from ipc.keyframe_buffer import default_buffer_dir, folder_buffer_dir
 from ipc.memory import MemoryProbe
 from ipc.transport import TransportError, make_runtime_dir
 from model.run_config import DeviceError, resolve_device
@@ -243,7 +243,8 @@ def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Pat
         raise BadInput("--predictor oracle needs a source with ground truth (a dataset), not a camera")
 
     runtime_dir = make_runtime_dir()
-    keyframe_dir = default_buffer_dir()
+    keyframe_dir = (folder_buffer_dir(out_dir) if cfg.runtime.keyframe_buffer == "run-folder" else
+                    default_buffer_dir())
     stop = StopFlag().install()
     outcome: Any = None
     code = EXIT_INTERNAL

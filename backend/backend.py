@@ -14,8 +14,9 @@ driver run the very same object:
 
 Edge matching uses the predictor twice per pair (``pair(i, j)`` and ``pair(j, i)``, the symmetric decode) and the
 frontend's dense matcher. The keyframe store is shared with the tracker (``frontend.keyframes.KeyframeStoreLike``);
-it grows without a preallocated cap. Backend memory per keyframe: about ``12 bytes x usable pixels x 2 x
-edges-per-keyframe`` for the frozen correspondences (:mod:`backend.graph`) plus ``8·D`` bytes of retrieval
+it grows without a preallocated cap. Backend memory per keyframe: about ``8 bytes x kept correspondences x 2 x
+edges-per-keyframe`` for the frozen correspondences (:mod:`backend.graph`: at most ``solver.max_pixels_per_edge``
+per directed edge, 1024 on a CPU; 12 bytes above 32768 pixels per keyframe) plus ``8·D`` bytes of retrieval
 descriptor; the solver keeps ~110 bytes per (capped) correspondence cached for the last solved graph.
 :meth:`Backend.memory_report` states the current figures.
 """
@@ -227,7 +228,9 @@ class Backend:
         self.matching = matching or MatchingConfig()
         self.device = torch.device(device)
         self.dtype = dtype
-        self.graph = KeyframeGraph(Q_conf=self.config.solver.Q_conf)
+        # only the correspondences the solve takes are stored (solver.max_pixels_per_edge; all without a cap)
+        self.graph = KeyframeGraph(Q_conf=self.config.solver.Q_conf,
+                                   keep_per_edge=self.config.solver.max_pixels_per_edge)
         self.retrieval = RetrievalIndex(config=self.config.retrieval)
         self.n_solves = 0
         self.n_relocs = 0

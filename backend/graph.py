@@ -5,7 +5,8 @@ matches it, whether that match is valid and its quality ``Q``; and the same from
 indices are linear, ``n = u + W·v`` (mast3r_slam.md §0). Only the correspondences are frozen: the optimiser reads the
 keyframes' current pointmaps and poses every time (§7.1, §12.15).
 
-Memory: see :class:`KeyframeGraph` (only usable correspondences are kept, 12 bytes each).
+Memory: see :class:`KeyframeGraph` (only usable correspondences are kept, at most as many per directed edge as
+the solve uses, 8 bytes each up to 32768 pixels per keyframe, 12 above).
 """
 
 from __future__ import annotations
@@ -131,24 +132,42 @@ class _Edge:
         return sum(t.element_size() * t.numel() for t in (self.k_j, self.m_j, self.q_j, self.k_i, self.m_i, self.q_i))
 
 
-def _compact(idx: torch.Tensor, valid: torch.Tensor, quality: torch.Tensor, Q_conf: float
+def index_dtype(hw: int) -> torch.dtype:
+    """The smallest integer type that holds every linear pixel index of a keyframe of ``hw`` pixels (int16 up to
+    32768 pixels, e.g. 128x96 and 224x144; int32 above, e.g. 512x384)."""
+    return torch.int16 if hw <= 2**15 else torch.int32
+
+
+def _compact(idx: torch.Tensor, valid: torch.Tensor, quality: torch.Tensor, Q_conf: float, keep_per_edge: int | None
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     keep = valid & (quality > Q_conf)
     k = torch.nonzero(keep).reshape(-1)
-    return k.to(torch.int32), idx[k].to(torch.int32), quality[k].to(torch.float32)
+    if keep_per_edge is not None:  # the very stride correspondences(max_per_edge=keep_per_edge) takes
+        k = k[:: max(1, -(-int(k.numel()) // keep_per_edge))]
+    dt = index_dtype(int(idx.shape[0]))
+    return k.to(dt), idx[k].to(dt), quality[k].to(torch.float32)
 
 
 class KeyframeGraph:
     """Undirected keyframe edges with frozen correspondences; grows without a preallocated cap.
 
     Only the correspondences that can ever be used are kept: valid matches with quality above ``Q_conf`` (the
-    solver's gate, fixed at edge creation like the matches themselves). Memory per edge is
-    ``12 bytes x (usable pixels of i + usable pixels of j)`` (int32 pixel, int32 match, float32 quality), at most
-    0.86 MB at 224x160 and 4.7 MB at 512x384; the flattened view used by the solver doubles that while cached.
+    solver's gate, fixed at edge creation like the matches themselves), and with ``keep_per_edge`` (the solve's
+    ``solver.max_pixels_per_edge``, 1024 on a CPU) only the evenly strided ones the solve takes: at most that many per
+    directed edge, exactly the subset ``correspondences(max_per_edge=keep_per_edge)`` would pick from all of them.
+    Pixel indices are int16 up to 32768 pixels per keyframe (:func:`index_dtype`), int32 above; qualities float32.
+    Memory per edge is ``(2 x index bytes + 4) x`` the kept correspondences of both directions: with the CPU cap at
+    most 16 KiB (128x96) or 24 KiB (512x384); without a cap ``8 bytes x`` usable pixels at 128x96 (at most 192 KiB)
+    and ``12 bytes x`` at 512x384 (at most 4.5 MiB). The flattened view used by the solver (int32) adds as much
+    again while cached.
     """
 
-    def __init__(self, *, Q_conf: float = 1.5) -> None:
+    def __init__(self, *, Q_conf: float = 1.5, keep_per_edge: int | None = None) -> None:
+        if keep_per_edge is not None and keep_per_edge < 1:
+            raise BackendError(f"keep_per_edge must be >= 1 or None (all), got {keep_per_edge}")
         self.Q_conf = float(Q_conf)
+        self.keep_per_edge = keep_per_edge
+        """Correspondences kept per directed edge (None: every usable one)."""
         self._edges: list[_Edge] = []
         self._flat: tuple[int | None, Correspondences] | None = None
         self._hw: int | None = None
@@ -200,8 +219,10 @@ class KeyframeGraph:
         self._hw = hw
         cpu = {f: getattr(matches, f).to("cpu") for f in ("idx_i2j", "valid_j", "Q_j", "idx_j2i", "valid_i", "Q_i")}
         for b, (i, j) in enumerate(zip(ii_l, jj_l, strict=True)):
-            k_j, m_j, q_j = _compact(cpu["idx_i2j"][b], cpu["valid_j"][b].bool(), cpu["Q_j"][b], self.Q_conf)
-            k_i, m_i, q_i = _compact(cpu["idx_j2i"][b], cpu["valid_i"][b].bool(), cpu["Q_i"][b], self.Q_conf)
+            k_j, m_j, q_j = _compact(cpu["idx_i2j"][b], cpu["valid_j"][b].bool(), cpu["Q_j"][b], self.Q_conf,
+                                     self.keep_per_edge)
+            k_i, m_i, q_i = _compact(cpu["idx_j2i"][b], cpu["valid_i"][b].bool(), cpu["Q_i"][b], self.Q_conf,
+                                     self.keep_per_edge)
             self._edges.append(_Edge(i, j, k_j, m_j, q_j, k_i, m_i, q_i))
         self._flat = None
 
@@ -216,7 +237,9 @@ class KeyframeGraph:
     def correspondences(self, *, max_per_edge: int | None = None) -> Correspondences:
         """Both directions of every edge, flattened (cached until the graph changes).
 
-        ``max_per_edge`` keeps at most that many correspondences per directed edge, evenly strided (None: all).
+        ``max_per_edge`` keeps at most that many correspondences per directed edge, evenly strided (None: all), of
+        those stored (with ``keep_per_edge`` equal to it, the same as striding all usable ones; with a larger one, or
+        None, a stride of the stored subset).
         """
         if not self._edges:
             raise BackendError("KeyframeGraph.correspondences: the graph has no edges yet")
@@ -237,7 +260,8 @@ class KeyframeGraph:
             counts = torch.tensor([0] + [int(k.numel()) for k in ks], dtype=torch.long)
             self._flat = (max_per_edge, Correspondences(
                 ii=torch.tensor(ii, dtype=torch.long), jj=torch.tensor(jj, dtype=torch.long),
-                offsets=torch.cumsum(counts, 0), k=torch.cat(ks), m=torch.cat(ms), q=torch.cat(qs)))
+                offsets=torch.cumsum(counts, 0), k=torch.cat(ks).to(torch.int32), m=torch.cat(ms).to(torch.int32),
+                q=torch.cat(qs)))
         return self._flat[1]
 
     def memory_bytes(self) -> int:

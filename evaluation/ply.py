@@ -16,8 +16,8 @@ class PlyError(ValueError):
     """A PLY file is missing or malformed."""
 
 
-def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Write ``points [N, 3]`` (float32 on disk) and optional ``colors [N, 3]`` uint8 as a binary PLY."""
+def _records(points: np.ndarray, colors: np.ndarray | None) -> np.ndarray:
+    """The binary vertex records of ``points [N, 3]`` (float32) and optional ``colors [N, 3]`` (uint8)."""
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if colors is not None:
@@ -29,11 +29,65 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     data["x"], data["y"], data["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     if colors is not None:
         data["red"], data["green"], data["blue"] = (colors[:, k].astype(np.uint8) for k in range(3))
-    props = "".join(f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in fields)
-    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n{props}end_header\n"
+    return data
+
+
+def _header(count: str, *, colors: bool) -> bytes:
+    props = "".join(f"property float {n}\n" for n in "xyz")
+    if colors:
+        props += "".join(f"property uchar {n}\n" for n in ("red", "green", "blue"))
+    return f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n{props}end_header\n".encode("ascii")
+
+
+def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Write ``points [N, 3]`` (float32 on disk) and optional ``colors [N, 3]`` uint8 as a binary PLY."""
+    data = _records(points, colors)
     with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
+        f.write(_header(str(len(data)), colors=colors is not None))
         f.write(data.tobytes())
+
+
+class PlyWriter:
+    """A binary PLY written piece by piece (:meth:`add`), so that a large map is never held whole: the same records
+    as :func:`write_ply`; the header's vertex count is written when the file is closed, zero-padded to a fixed width
+    (``element vertex 000000000012345``, which every PLY reader parses as the number). Use as a context manager."""
+
+    WIDTH = 15
+    """Digits of the vertex count."""
+
+    def __init__(self, path: str | Path, *, colors: bool = True) -> None:
+        self.path = Path(path)
+        self.colors = colors
+        self.count = 0
+        """Vertices written so far."""
+        self._f = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+        head = _header("0" * self.WIDTH, colors=colors)
+        self._count_at = head.index(b"element vertex ") + len(b"element vertex ")
+        self._f.write(head)
+
+    def add(self, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+        """Append ``points [N, 3]`` (with ``colors [N, 3]`` uint8 when the file has colours)."""
+        if (colors is None) == self.colors:
+            raise ValueError("PlyWriter.add: colours must be given exactly when the file has them")
+        data = _records(points, colors)
+        self._f.write(data.tobytes())
+        self.count += len(data)
+
+    def close(self) -> None:
+        """Write the vertex count into the header and close the file (idempotent)."""
+        if self._f.closed:
+            return
+        if self.count >= 10**self.WIDTH:
+            raise ValueError(f"PlyWriter: {self.count} vertices do not fit the header's {self.WIDTH} digits")
+        self._f.seek(self._count_at)
+        self._f.write(f"{self.count:0{self.WIDTH}d}".encode("ascii"))
+        self._f.close()
+
+    def __enter__(self) -> PlyWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:

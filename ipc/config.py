@@ -259,6 +259,12 @@ class RuntimeConfig:
     bus_insecure: bool = False
     """Run the tcp bus in plaintext without authentication (anyone who reaches its ports can read the run and send
     it messages): only on a trusted network. The app says so at start. Ignored by the ``ipc`` bus."""
+    keyframe_buffer: Literal["shm", "run-folder"] = "shm"
+    """Where the shared keyframe buffer's files live (``ipc/keyframe_buffer.py``): ``shm`` on the RAM file system
+    ``/dev/shm`` (RAM for the whole run: at 128x96 about 276 KiB per keyframe, 4.4 MiB at 512x384), or
+    ``run-folder``: memory-mapped files in a private folder inside the run's output folder, on disk, whose pages the
+    kernel's page cache keeps while they are used and may drop (old keyframes) and read back when a loop closure or
+    the tuner needs them; removed at the end of the run like the ``shm`` one."""
     queue_size: int = 8
     """Frames queued between ingestion and the tracker."""
     heartbeat_s: float = 0.5

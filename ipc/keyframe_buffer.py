@@ -135,6 +135,14 @@ def default_buffer_dir(*, prefix: str = "online3r-kf-", min_free_bytes: int = SH
     return path
 
 
+def folder_buffer_dir(parent: str | Path, *, prefix: str = ".keyframe-buffer-") -> Path:
+    """A fresh private (0700) directory inside ``parent`` (the run's output folder) for a file-backed buffer: its
+    chunk files are memory-mapped from disk, so their pages are page cache the kernel may drop and read back."""
+    path = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    os.chmod(path, stat.S_IRWXU)
+    return path
+
+
 def _align(n: int, a: int = 64) -> int:
     return (n + a - 1) // a * a
 

@@ -55,7 +55,8 @@ def test_graph_keeps_only_usable_correspondences_frozen():
     # Direction (2 <- 0) of the first edge.
     a = int(c.offsets[2])
     assert c.m[a:a + 20].tolist() == m.idx_j2i[0, :20].tolist()
-    assert g.memory_bytes() == 12 * sum(counts)
+    assert g.memory_bytes() == 8 * sum(counts)  # int16 pixel + int16 match + float32 quality
+    assert c.k.dtype == torch.int32 and c.m.dtype == torch.int32  # the solver's view stays int32
     # Mutating the caller's tensors afterwards does not change the graph (frozen at creation).
     m.idx_i2j.zero_()
     assert g.correspondences().m[:20].tolist() == c.m[:20].tolist()
@@ -106,3 +107,34 @@ def test_graph_subsampling_matches_solver_subsampling():
         assert torch.equal(getattr(a, f), getattr(b, f)), f
     assert int((b.offsets[1:] - b.offsets[:-1]).max()) <= 37
     assert g.correspondences().k.numel() == full.k.numel()  # the cache follows the requested setting
+
+
+def test_kept_per_edge_is_exactly_what_the_solve_takes():
+    """``keep_per_edge`` stores only the strided subset ``correspondences(max_per_edge=...)`` picks from all usable
+    correspondences (the solve's input is unchanged) and bounds the bytes per edge."""
+    full, kept = KeyframeGraph(), KeyframeGraph(keep_per_edge=37)
+    for j in range(1, 6):
+        m = _matches(1, 300, frac_i=0.3 + 0.1 * j, frac_j=0.9, seed=j)
+        full.add(ii=[j - 1], jj=[j], matches=m)
+        kept.add(ii=[j - 1], jj=[j], matches=m)
+    a, b = full.correspondences(max_per_edge=37), kept.correspondences(max_per_edge=37)
+    for f in ("ii", "jj", "offsets", "k", "m", "q"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    assert kept.memory_bytes() <= len(kept) * 2 * 37 * 8 < full.memory_bytes() / 3
+
+
+@pytest.mark.parametrize(("hw", "index_bytes"), [(128 * 96, 2), (2**15, 2), (2**15 + 1, 4), (512 * 384, 4)])
+def test_bytes_per_edge_bounded_by_the_index_type(hw, index_bytes):
+    """Pixel indices take 2 bytes up to 32768 pixels per keyframe and 4 above (512x384), and still read back
+    exactly (the largest index included)."""
+    m = _matches(1, hw, frac_i=1.0, frac_j=1.0)
+    m.idx_i2j[0, -1] = hw - 1
+    g = KeyframeGraph(keep_per_edge=1024)
+    g.add(ii=[0], jj=[1], matches=m)
+    c = g.correspondences()
+    n = c.k.numel()
+    assert n == 2 * -(-hw // -(-hw // 1024))  # both directions, strided down to at most 1024 each
+    assert g.memory_bytes() == n * (2 * index_bytes + 4)
+    stride = -(-hw // 1024)
+    assert c.m[:n // 2].tolist() == m.idx_i2j[0, ::stride].tolist()
+    assert int(c.k[n // 2 - 1]) == (n // 2 - 1) * stride

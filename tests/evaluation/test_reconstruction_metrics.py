@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.ply import PlyError, read_ply, write_ply
+from evaluation.ply import PlyError, PlyWriter, read_ply, write_ply
 from evaluation.reconstruction import reconstruction_metrics
 
 
@@ -103,3 +103,24 @@ def test_far_outliers_give_the_brute_force_figures_and_a_point_at_the_threshold_
     assert m.completion == pytest.approx(d_comp[d_comp <= 0.5].mean(), rel=1e-12)
     assert 0.3 < m.accuracy_inliers < 0.5 and d_acc[-1] == 0.5 and d_comp[-1] == 0.5
     assert m.accuracy_inliers == 151 / 401 and m.completion_inliers > (d_comp < 0.5).mean()  # the 0.5 ones count
+
+
+def test_ply_writer_pieces_equal_the_whole_map(tmp_path):
+    """``PlyWriter`` written keyframe by keyframe reads back exactly as ``write_ply`` of the concatenated map (the
+    app's map.ply holds one keyframe at a time), empty pieces and an empty file included."""
+    rng = np.random.default_rng(0)
+    pieces = [(rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8))
+              for n in (5, 0, 17, 1)]
+    write_ply(tmp_path / "whole.ply", np.concatenate([p for p, _ in pieces]), np.concatenate([c for _, c in pieces]))
+    with PlyWriter(tmp_path / "pieces.ply") as w:
+        for p, c in pieces:
+            w.add(p, c)
+    assert w.count == 23
+    a, b = read_ply(tmp_path / "whole.ply"), read_ply(tmp_path / "pieces.ply")
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    with PlyWriter(tmp_path / "empty.ply", colors=False):
+        pass
+    pts, cols = read_ply(tmp_path / "empty.ply")
+    assert pts.shape == (0, 3) and cols is None
+    with PlyWriter(tmp_path / "x.ply") as w, pytest.raises(ValueError, match="colours"):
+        w.add(np.zeros((2, 3)))

@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import stat
 
 import numpy as np
 import pytest
 
-from ipc.keyframe_buffer import KeyframeBuffer, KeyframeBufferError, default_buffer_dir, default_layout
+from ipc.keyframe_buffer import (
+    KeyframeBuffer,
+    KeyframeBufferError,
+    default_buffer_dir,
+    default_layout,
+    folder_buffer_dir,
+)
+from ipc.memory import read_status
 
 H, W = 6, 8
 
@@ -100,3 +109,40 @@ def test_shared_between_processes(tmp_path):
     finally:
         import shutil
         shutil.rmtree(d, ignore_errors=True)
+
+
+def test_run_folder_buffer_is_file_backed_and_reads_back(tmp_path):
+    """``runtime.keyframe_buffer: run-folder``: a private folder in the run folder whose memory-mapped files hold
+    the keyframes on disk (their pages are page cache, not shared memory: touching 8 MiB of them leaves this
+    process's ``RssShmem`` as it was); a keyframe whose pages were handed back to the disk reads back equal."""
+    d = folder_buffer_dir(tmp_path)
+    assert d.parent == tmp_path and stat.S_IMODE(d.stat().st_mode) == 0o700
+    h, w = 96, 128
+    buf = KeyframeBuffer.create(d, fields=default_layout(height=h, width=w, depth=True), chunk_slots=8)
+    rng = np.random.default_rng(0)
+    kfs = [dict(rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                pointmap=rng.normal(size=(h, w, 3)).astype(np.float32), conf=rng.random((h, w), np.float32),
+                depth=rng.random((h, w), np.float32), n_fused=i, frame_index=10 * i, timestamp=0.1 * i,
+                intrinsics=np.array([100.0, 100.0, 63.5, 47.5]), T_world_cam=np.array([i, 0, 0, 0, 0, 0, 1, 1.0]))
+           for i in range(30)]
+    shm0 = read_status().get("shared_bytes", 0)
+    for kf in kfs:
+        buf.append(**kf)
+    shm1 = read_status().get("shared_bytes", 0)
+    buf.close()
+    if shm0 or shm1:  # /proc present: the 8 MiB written are not shared memory
+        assert shm1 - shm0 < 2**20
+    for f in d.glob("chunk_*.bin"):  # written back and dropped from the page cache
+        fd = os.open(f, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+    reader = KeyframeBuffer.attach(d, role="backend")
+    assert len(reader) == 30
+    for i in (0, 7, 8, 29):  # first and last slots of chunks
+        got = reader.read(i)
+        for name in ("rgb", "pointmap", "conf", "depth", "T_world_cam"):
+            np.testing.assert_array_equal(got[name], kfs[i][name])
+    reader.close()
