@@ -54,7 +54,7 @@ def test_edges_consecutive_always_and_unrelated_rejected():
     assert res.costs[-1] <= res.costs[0]
     rep = be.memory_report()
     assert rep["bytes_per_keyframe"] > 0 and rep["edges"] == len(be.graph)
-    n_corr = be.graph.memory_bytes() // 12  # both directions of every edge
+    n_corr = be.graph.correspondences().k.numel()  # both directions of every edge
     assert 60 * n_corr <= rep["solver_cache_bytes"] <= 400 * n_corr
 
 
