@@ -43,7 +43,7 @@ from app.single import run_single_process
 from frontend.ingest import open_run_source
 from frontend.sources import SourceError
 from ipc import fake_cuda
-from ipc.keyframe_buffer import default_buffer_dir
+from ipc.keyframe_buffer import default_buffer_dir, folder_buffer_dir
 from ipc.memory import MemoryProbe
 from ipc.transport import TransportError, make_runtime_dir
 from model.run_config import DeviceError, resolve_device
@@ -259,7 +259,8 @@ def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Pat
         raise BadInput(f"{NO_TRUTH} (a camera has none)")
 
     runtime_dir = make_runtime_dir()
-    keyframe_dir = default_buffer_dir()
+    keyframe_dir = (folder_buffer_dir(out_dir) if cfg.runtime.keyframe_buffer == "run-folder" else
+                    default_buffer_dir())
     stop = StopFlag().install()
     outcome: Any = None
     code = EXIT_INTERNAL
@@ -272,7 +273,7 @@ def _run_logged(cfg: RunConfig, resolved: Resolved, out_dir: Path, log_file: Pat
             try:
                 outcome = run_multiprocess(cfg, roles=roles, endpoints=eps, keyframe_dir=keyframe_dir,
                                            log_file=log_file, stop=stop, expected_frames=expected, live=live,
-                                           bus_keys=bus_keys)
+                                           bus_keys=bus_keys, out_dir=out_dir)
             except TransportError as exc:
                 raise BadInput(str(exc)) from exc
         code = outcome.exit_code
