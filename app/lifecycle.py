@@ -113,6 +113,24 @@ def set_worker_nice(role: str, runtime: RuntimeConfig) -> int:
     return os.nice(inc) if inc else os.nice(0)
 
 
+def set_worker_sched(role: str, runtime: RuntimeConfig) -> str:
+    """Put this process in the scheduling class ``runtime.tuner_sched`` asks for the tuner (``idle``: Linux
+    ``SCHED_IDLE``; where that is missing or refused, niceness 19 with a one-line warning) and return the class it
+    runs in (``ipc.worker_link.sched_policy``). Other roles, and ``normal``, are left as they are. Called once at
+    worker start, after :func:`set_worker_nice`."""
+    from ipc.worker_link import sched_policy  # lazy: brings zmq, kept out of the CLI's imports (as in worker_main)
+
+    if role == "tuner" and runtime.tuner_sched == "idle":
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (AttributeError, OSError) as exc:  # not Linux, or refused
+            logging.getLogger(f"online3r.{role}").warning(
+                "%s: SCHED_IDLE is not available here (%s); running at niceness 19 instead", role,
+                type(exc).__name__)
+            os.nice(max(0, 19 - os.nice(0)))
+    return sched_policy()
+
+
 def worker_main(module_name: str, spec: Any) -> None:
     """Entry point of every spawned worker process: logging, signals, torch threads, then ``module.run_worker(spec)``.
 
@@ -130,7 +148,8 @@ def worker_main(module_name: str, spec: Any) -> None:
     fake_cuda.install_from_env(force=bool(getattr(spec, "fake_cuda", False)))  # test-only; see ipc/fake_cuda.py
     threads = set_worker_threads(spec.role, spec.config.runtime)
     niceness = set_worker_nice(spec.role, spec.config.runtime)
-    log.debug("%s: %d torch threads, niceness %d", spec.role, threads, niceness)
+    policy = set_worker_sched(spec.role, spec.config.runtime)
+    log.debug("%s: %d torch threads, niceness %d, scheduling class %s", spec.role, threads, niceness, policy)
     try:
         module = importlib.import_module(module_name)
         code = int(module.run_worker(spec) or 0)

@@ -9,8 +9,13 @@
     python bench/app.py --dataset ../shared/data/7scenes_redkitchen/seq-01 --predictor oracle --max-frames 60 \
         --rounds 1 --cases off/noviewer/eager off/noviewer
 
-A case is ``TUNING/VIEWER`` or ``TUNING/VIEWER/eager`` (the matcher's eager kernels instead of the default compiled
-ones). Each case is one full multiprocess run of the app (``--single-process`` to compare the in-process driver);
+A case is ``TUNING/VIEWER``, then optionally ``/eager`` (the matcher's eager kernels instead of the default compiled
+ones) and any number of ``/LEAF=VALUE`` run-config overrides (VALUE in YAML syntax), e.g.
+``full/noviewer/tuning.duty_cycle=0.3/runtime.tuner_sched=idle``; the tuning schedule's levers, side by side:
+
+    python bench/app.py --checkpoint model/weights/demo.safetensors --max-frames 150 --rounds 2 \
+        --cases off/noviewer full/noviewer full/noviewer/tuning.duty_cycle=1.0 full/noviewer/runtime.tuner_sched=idle
+ Each case is one full multiprocess run of the app (``--single-process`` to compare the in-process driver);
 the figure is the tracked frames per second between the first and the last tracked frame (``summary.json`` ``fps``),
 so process start-up is excluded; the wall time including start-up is printed too. Cases run in turn, ``--rounds``
 times (alternating, so a change in the machine's load hits every case alike); the table shows the median over the
@@ -40,6 +45,8 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
+
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -76,6 +83,36 @@ def _open_when_up(browser, port: int, stop: threading.Event) -> None:
             time.sleep(0.1)
     if not stop.is_set():
         browser.open(url)
+
+
+def _parse_case(case: str) -> tuple[str, str, bool, dict[str, object]] | None:
+    """``TUNING/VIEWER[/eager][/LEAF=VALUE...]`` as (tuning, viewer, eager, {leaf: value}); None when malformed."""
+    parts = case.split("/")
+    if len(parts) < 2:
+        return None
+    tuning, viewer, *rest = parts
+    eager = bool(rest) and rest[0] == "eager"
+    overrides: dict[str, object] = {}
+    for part in rest[1:] if eager else rest:
+        leaf, eq, text = part.partition("=")
+        if not eq or not leaf or "." not in leaf:
+            return None
+        try:
+            overrides[leaf] = yaml.safe_load(text)
+        except yaml.YAMLError:
+            return None
+    if tuning not in ("off", "local", "global", "full") or viewer not in ("viewer", "noviewer"):
+        return None
+    return tuning, viewer, eager, overrides
+
+
+def _merge(tree: dict, leaf: str, value: object) -> None:
+    """Set the dotted ``leaf`` in the nested config dict ``tree``."""
+    *parents, last = leaf.split(".")
+    node = tree
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[last] = value
 
 
 def _median_or_dash(rows: list[dict], key: str, digits: int = 1) -> str:
@@ -123,21 +160,19 @@ def main(argv: list[str] | None = None) -> int:
     use_net = args.checkpoint is not None or (DEMO_NETWORK_TRACKS and demo_checkpoint() is not None)
     predictor = args.predictor or ("network" if use_net else "oracle")
     for case in args.cases:
-        parts = case.split("/")
-        if len(parts) not in (2, 3) or parts[0] not in ("off", "local", "global", "full") \
-                or parts[1] not in ("viewer", "noviewer") or parts[2:] not in ([], ["eager"]):
-            print(f"bench/app.py: bad case {case!r}: use TUNING/VIEWER[/eager], TUNING one of off, local, global, "
-                  "full and VIEWER viewer or noviewer (e.g. full/noviewer/eager)", file=sys.stderr)
+        if _parse_case(case) is None:
+            print(f"bench/app.py: bad case {case!r}: use TUNING/VIEWER[/eager][/LEAF=VALUE...], TUNING one of off, "
+                  "local, global, full, VIEWER viewer or noviewer, LEAF a dotted run-config leaf (e.g. "
+                  "full/noviewer/eager or full/noviewer/tuning.duty_cycle=0.3)", file=sys.stderr)
             return 2
     out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
     runs = []
     for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:
-        tuning, viewer, *kernels = case.split("/")
+        tuning, viewer, eager, overrides = _parse_case(case)  # eager: the matcher's eager kernels
         on = viewer == "viewer"
-        eager = kernels == ["eager"]  # the matcher's eager kernels (the default before compiled ones)
         # the demo as online3r-app --demo runs it (calibrated, its sequence's intrinsics); any other dataset as given
         source = {"demo": True} if on_demo else {"dataset": str(dataset)}
-        cfg = config_from_dict({
+        tree = {
             "source": {**source, "max_frames": args.max_frames},
             "model": {"predictor": predictor, "checkpoint": args.checkpoint, "device": args.device,
                       "image_size": args.image_size},
@@ -147,7 +182,14 @@ def main(argv: list[str] | None = None) -> int:
                        **({} if args.viewer_hz is None else {"max_update_hz": float(args.viewer_hz)})},
             "runtime": {"single_process": bool(args.single_process),
                         **({} if args.tracker_threads is None else {"tracker_threads": args.tracker_threads})},
-            "output": {"out": str(out_root / f"{case.replace('/', '_')}_r{rnd}")}})
+            "output": {"out": str(out_root / f"{case.replace('/', '_')}_r{rnd}")}}
+        for leaf, value in overrides.items():
+            _merge(tree, leaf, value)
+        try:
+            cfg = config_from_dict(tree)
+        except ValueError as exc:  # ConfigError: an override names an unknown leaf or a bad value
+            print(f"bench/app.py: case {case!r}: {exc}", file=sys.stderr)
+            return 2
         browser, opener, stop = None, None, threading.Event()
         if cfg.viewer.enabled and args.browser:
             cfg.viewer.wait_for_browser_s = args.browser_wait
@@ -178,10 +220,14 @@ def main(argv: list[str] | None = None) -> int:
                      "tuning_steps": s["tuning"]["steps"], "ate_rmse": s.get("ate_rmse"),
                      "tuned_frame_share": s["tuning"].get("tuned_frame_share"),
                      "final_prompt_version": s["tuning"].get("final_prompt_version"),
+                     "tuner_busy_share": (s.get("workers", {}).get("tuner") or {}).get("busy_share"),
+                     "tuner_sched_policy": (s.get("workers", {}).get("tuner") or {}).get("sched_policy"),
+                     "tuner_mean_iters": (s.get("workers", {}).get("tuner") or {}).get("mean_iters"),
                      "browser_cpu_s": None if browser_cpu is None else round(browser_cpu, 2),
                      "peak_private_mib": summary_row(s)["peak_private_mib"]})
         print(f"round {rnd} {case}: {s['fps']:.2f} frames/s, exit {code}, ATE {s.get('ate_rmse')}, "
-              f"tuned frames {runs[-1]['tuned_frame_share']}, final prompt versions "
+              f"tuned frames {runs[-1]['tuned_frame_share']}, tuner busy share {runs[-1]['tuner_busy_share']}, "
+              f"final prompt versions "
               f"{runs[-1]['final_prompt_version']}"
               + (f", browsers seen by the viewer: {runs[-1]['browsers_seen']}" if cfg.viewer.enabled else "")
               + (f", browser CPU {browser_cpu:.1f} s in {wall:.1f} s" if browser_cpu is not None else ""),
@@ -196,15 +242,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.image_size} px, {'single-process' if args.single_process else 'multiprocess'}, "
           f"device {runs[0]['device']}, {args.rounds} round(s), browser "
           f"{browser_note})")
-    print("| case | frames/s (median) | per round | ratio | s/frame | ATE m (median) | frames | keyframes | "
-          "tuning steps | wall s | browser CPU s | workers |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| case | frames/s (median) | per round | ratio | s/frame | ATE m (median) | tuned frames (median) | "
+          "tuner busy share (median) | frames | keyframes | tuning steps | wall s | browser CPU s | workers |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for c in args.cases:
         rs = [r for r in runs if r["case"] == c]
         ratio = fps[c] / base if base == base and base > 0 else float("nan")
         per_round = " ".join(f"{r['fps']:.2f}" for r in rs)
         spf = f"{1.0 / fps[c]:.3f}" if fps[c] > 0 else "-"
         print(f"| {c} | {fps[c]:.2f} | {per_round} | {ratio:.2f} | {spf} | {_median_or_dash(rs, 'ate_rmse', 4)} | "
+              f"{_median_or_dash(rs, 'tuned_frame_share', 2)} | {_median_or_dash(rs, 'tuner_busy_share', 2)} | "
               f"{rs[-1]['frames']} | {rs[-1]['keyframes']} | {rs[-1]['tuning_steps']} | "
               f"{statistics.median(r['wall_s'] for r in rs):.1f} | {_median_or_dash(rs, 'browser_cpu_s')} | "
               f"{'+'.join(rs[-1]['roles'])} |")

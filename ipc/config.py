@@ -238,6 +238,10 @@ NICE_ROLES = ("tuner", "backend")
 """Processes with a configurable niceness (``runtime.<role>_nice``; the viewer has its own, ``viewer.nice``)."""
 
 
+SchedClass = Literal["normal", "idle"]
+"""Scheduling class of a worker process (``runtime.tuner_sched``)."""
+
+
 @dataclass
 class RuntimeConfig:
     """Processes and transport (read by the app and by every worker process)."""
@@ -298,6 +302,11 @@ class RuntimeConfig:
     runs the components in turn in one process)."""
     backend_nice: int = 0
     """Niceness the backend process adds to itself at start (as ``tuner_nice``; 0 = unchanged)."""
+    tuner_sched: SchedClass = "normal"
+    """Scheduling class of the tuner process: ``normal`` = the ordinary time-sharing class at ``tuner_nice``;
+    ``idle`` = Linux ``SCHED_IDLE`` (the tuner runs only on CPU time the other processes leave; where the system
+    lacks it, niceness 19 and a one-line warning). Multiprocess runs only. ``summary.json``
+    ``workers.tuner.sched_policy`` reports the class the tuner ran in."""
 
     def __post_init__(self) -> None:
         if self.bus not in ("ipc", "tcp"):
@@ -320,6 +329,8 @@ class RuntimeConfig:
             if not 0 <= getattr(self, f"{role}_nice") <= 19:
                 raise ConfigError(f"runtime.{role}_nice must be in 0..19 (0 = unchanged), got "
                                   f"{getattr(self, f'{role}_nice')}")
+        if self.tuner_sched not in ("normal", "idle"):
+            raise ConfigError(f"runtime.tuner_sched must be normal or idle, got {self.tuner_sched!r}")
         bad = [x for x in self.remote_roles if x not in ("tuner", "viewer")]
         if bad:
             raise ConfigError(f"runtime.remote_roles (--remote) accepts tuner and viewer only, got {bad}")
@@ -344,5 +355,5 @@ class RuntimeConfig:
         return int(getattr(self, f"{role}_nice")) if role in NICE_ROLES else 0
 
 
-__all__ = ["NICE_ROLES", "ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "accepts_str", "field_docs",
-           "from_plain", "leaf_specs", "leaves", "report", "to_plain"]
+__all__ = ["NICE_ROLES", "ROLES", "THREAD_ROLES", "ConfigError", "RuntimeConfig", "SchedClass", "accepts_str",
+           "field_docs", "from_plain", "leaf_specs", "leaves", "report", "to_plain"]

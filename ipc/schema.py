@@ -33,9 +33,10 @@ WorkerError         any worker -> app                        bus; an error the w
 Finished            each worker -> app                       bus; last message of a worker, with its summary
 FrameMsg            ingestion -> tracker                     frames pipe; one decoded, resized frame
 EndOfStream         ingestion -> tracker                     frames pipe; the source is exhausted (or broken)
-                    tracker -> app, ingestion                bus; forwarded with ``n_received``: the tracker has
-                                                             every frame sent, so ingestion may close its end of
-                                                             the pipe (it waits for this, never for a timeout)
+                    tracker -> app, ingestion, backend,      bus; forwarded with ``n_received``: the tracker has
+                    tuner                                    every frame sent, so ingestion may close its end of
+                                                             the pipe (it waits for this, never for a timeout);
+                                                             the tuner stops idling between updates
 TrackingState       tracker -> app, viewer                   bus; one per processed frame
 KeyframeAdded       tracker -> backend, tuner, viewer, app   bus; a new keyframe (also in the keyframe buffer)
 KeyframeUpdated     tracker -> viewer                        bus; a keyframe's fused pointmap changed

@@ -243,10 +243,22 @@ class WorkerLink:
         self.bus.close()
 
 
+def sched_policy() -> str:
+    """This process's scheduling class: ``normal`` (time sharing, ``SCHED_OTHER``), ``idle`` (``SCHED_IDLE``),
+    ``batch``, ``fifo``, ``rr``, ``deadline``; ``unknown`` where the system does not say (not Linux)."""
+    if not hasattr(os, "sched_getscheduler"):
+        return "unknown"
+    names = {getattr(os, k): v for k, v in (("SCHED_OTHER", "normal"), ("SCHED_IDLE", "idle"),
+                                            ("SCHED_BATCH", "batch"), ("SCHED_FIFO", "fifo"), ("SCHED_RR", "rr"),
+                                            ("SCHED_DEADLINE", "deadline")) if hasattr(os, k)}
+    return names.get(os.sched_getscheduler(0), "unknown")
+
+
 def process_info(spec: WorkerSpec) -> dict[str, Any]:
-    """Facts of this process for the app: its log level, heartbeat period, niceness (``os.nice(0)``) and torch CPU
-    threads (when torch is loaded)."""
-    out: dict[str, Any] = {"log_level": spec.log_level, "heartbeat_s": spec.heartbeat_s, "nice": os.nice(0)}
+    """Facts of this process for the app: its log level, heartbeat period, niceness (``os.nice(0)``), scheduling
+    class (:func:`sched_policy`) and torch CPU threads (when torch is loaded)."""
+    out: dict[str, Any] = {"log_level": spec.log_level, "heartbeat_s": spec.heartbeat_s, "nice": os.nice(0),
+                           "sched_policy": sched_policy()}
     torch = sys.modules.get("torch")
     if torch is not None:
         out["threads"] = int(torch.get_num_threads())

@@ -78,6 +78,16 @@ class TuningConfig:
     """``adaptive`` schedule: an update may take this share of the measured mean time between keyframes (on the
     stream's clock: with ``--single-process`` the tuner's own update time is not counted). 1.0 = the whole interval;
     lower leaves CPU time to the tracker and the backend."""
+    duty_cycle: float = 1.0
+    """``adaptive`` schedule: the largest share of the time the tuner's updates may take. After an update of d
+    seconds the tuner idles d·(1-s)/s seconds (on the stream's clock) before it starts the next one; keyframes that
+    arrive meanwhile are not trained on one by one, the next update takes the newest (``backlog newest``). 1.0 = no
+    idling (the tuner works back to back). Ignored by ``fixed`` (the paper's form) and after the end of the stream.
+    ``summary.json`` ``workers.tuner.busy_share`` reports the share the updates took."""
+    tune_every: int = 1
+    """``adaptive`` schedule: an update starts only once the newest keyframe is this many keyframes after the one
+    the previous update trained on (1 = every keyframe may trigger one; 2 = every second keyframe, ...). Ignored by
+    ``fixed`` and after the end of the stream."""
     resample_per_iter: bool = True
     """Draw a fresh pair (h1, h2) of earlier keyframes for the global loss at every iteration (True), or once per
     keyframe (False, Algorithm 1 read literally)."""
@@ -143,6 +153,10 @@ class TuningConfig:
             raise TunerError(f"min_iters_per_keyframe must be >= 1, got {self.min_iters_per_keyframe}")
         if not (0.0 < self.keyframe_time_share <= 10.0 and math.isfinite(self.keyframe_time_share)):
             raise TunerError(f"keyframe_time_share must lie in (0, 10], got {self.keyframe_time_share}")
+        if not (0.0 < self.duty_cycle <= 1.0 and math.isfinite(self.duty_cycle)):
+            raise TunerError(f"duty_cycle must lie in (0, 1] (1 = no idling), got {self.duty_cycle}")
+        if self.tune_every < 1:
+            raise TunerError(f"tune_every must be >= 1, got {self.tune_every}")
         if self.reduction not in ("mean", "sum"):
             raise TunerError(f"reduction must be 'mean' or 'sum', got {self.reduction!r}")
         if self.autocast not in ("model", "none", "bfloat16", "float16"):

@@ -158,6 +158,7 @@ class PromptTuner:
         """Keyframes dropped by the backlog policy so far."""
         self.schedule = schedule
         """Iterations per update (None: ``config.iters_per_keyframe``, always)."""
+        self._last_tuned = -1  # arrival index of the keyframe the last update that ran iterations trained on
         self.newer_keyframe: Callable[[int], bool] | None = None
         """Optional ``(kf_id) -> bool``: a keyframe newer than ``kf_id`` exists even if not registered yet (e.g. the
         shared buffer holds more keyframes than the messages handled so far); the schedule may then end an update."""
@@ -249,6 +250,15 @@ class PromptTuner:
             raise TunerError(f"keyframe {kf_id} is unknown")
         i = self._order.index(kf_id)
         return self._order[i - 1] if i >= 1 else None
+
+    def may_start(self) -> bool:
+        """Whether the schedule lets the next update start now (``IterationSchedule.may_start``: the duty cycle's
+        idle time and ``tune_every``); always True without a schedule. The caller then waits and asks again; the
+        pending keyframes stay queued (``backlog newest``: the newest is trained when it may start)."""
+        if self.schedule is None:
+            return True
+        since = len(self._order) - 1 - self._last_tuned
+        return self.schedule.may_start(keyframes_since=since)
 
     @property
     def backlog(self) -> int:
@@ -343,6 +353,7 @@ class PromptTuner:
                 if sched is not None:
                     sched.note_iteration(time.perf_counter() - t_it)
                 it += 1
+            self._last_tuned = self._order.index(kf_id)
             if stats.accepted:
                 self._latest = PromptVersion.snapshot(
                     self._prompt, version=self._latest.version + 1, kf_id=kf_id,
@@ -355,7 +366,7 @@ class PromptTuner:
         stats.prompt_norm = self._latest.norm
         stats.step_time_s = time.perf_counter() - t0
         if self.schedule is not None:
-            self.schedule.note_update(stats.step_time_s)
+            self.schedule.note_update(stats.step_time_s, iterations=stats.iters)
         stats.backlog = self.backlog
         self.history.append(stats)
         return stats

@@ -14,7 +14,10 @@ tracker swaps prompts between frames when it handles the ``PromptVersion`` messa
 
 Iterations per update follow the config's ``schedule`` (``tuner.schedule``): by default an update ends when a newer
 keyframe exists (a local tuner sees it in the shared buffer, before its ``KeyframeAdded`` is handled) or when the
-measured time between keyframes is spent, so versions keep pace with the tracker.
+measured time between keyframes is spent, so versions keep pace with the tracker; between updates the tuner idles
+for its duty cycle (``tuning.duty_cycle``, ``tuning.tune_every``) until the ``EndOfStream`` the tracker forwards.
+The summary reports the share of the time the updates took (``busy_share``) and the process's scheduling class
+(``sched_policy``, ``runtime.tuner_sched``).
 
 ``run_worker(spec)`` is the process entry (``app.lifecycle``); ``make_node(spec)`` the single-process one.
 """
@@ -34,8 +37,8 @@ import model
 from geometry.host import to_numpy
 from ipc.config import report
 from ipc.keyframe_reader import KeyframeReader
-from ipc.schema import Control, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
-from ipc.worker_link import WorkerLink, run_node
+from ipc.schema import Control, EndOfStream, KeyframeAdded, KeyframeUpdated, Message, PromptVersion, TuningStats
+from ipc.worker_link import WorkerLink, run_node, sched_policy
 from model.errors import ModelError
 from model.preprocess import rgb_to_input
 from model.run_config import AUTOCAST, ModelConfig, apply_precision, resolve_device
@@ -68,7 +71,7 @@ class TunerNode:
     """The tuner as a bus node (no sockets, no threads); see the module docstring."""
 
     ROLE: ClassVar[str] = "tuner"
-    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, Control)
+    SUBSCRIBE: ClassVar[tuple[type[Message], ...]] = (KeyframeAdded, KeyframeUpdated, Control, EndOfStream)
 
     def __init__(self, tuner: PromptTuner, *, keyframe_dir: str | None = None) -> None:
         self.tuner = tuner
@@ -118,12 +121,15 @@ class TunerNode:
                     conf=None if msg.conf is None else torch.from_numpy(np.array(msg.conf)).to(dt))
         elif isinstance(msg, Control) and msg.tuning is not None:
             self.enabled = bool(msg.tuning) and self.tuner.config.mode != "off"
+        elif isinstance(msg, EndOfStream) and self.tuner.schedule is not None:
+            self.tuner.schedule.note_stream_end()  # the tracker is done: no more idling between updates
         return []
 
     def step(self) -> list[Message]:
-        """One keyframe update when tuning is on and a keyframe is pending; ``[]`` otherwise."""
+        """One keyframe update when tuning is on, a keyframe is pending and the schedule lets it start (the duty
+        cycle's idle time is over, ``tune_every``); ``[]`` otherwise (the pending keyframes wait)."""
         kf_id = self.tuner.next_pending()
-        if not self.enabled or kf_id is None:
+        if not self.enabled or kf_id is None or not self.tuner.may_start():
             return []
         prev = self.tuner.predecessor(kf_id)
         stats = self.tuner.step()
@@ -147,6 +153,9 @@ class TunerNode:
         sched = self.tuner.schedule
         return {"mode": self.tuner.config.effective_mode, "steps": self.n_steps, "published": self.n_published,
                 "schedule": self.tuner.config.schedule,
+                "duty_cycle": self.tuner.config.duty_cycle, "tune_every": self.tuner.config.tune_every,
+                "busy_share": None if sched is None else sched.busy_share(),
+                "sched_policy": sched_policy(),
                 "mean_iters": (sum(iters) / len(iters)) if iters else 0.0,
                 "keyframe_interval_s": None if sched is None else sched.keyframe_interval_s,
                 "version": self.tuner.version, "prompt_norm": self.tuner.latest.norm,

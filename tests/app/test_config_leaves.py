@@ -14,6 +14,7 @@ tests/app/test_real_workers.py's run.
 from __future__ import annotations
 
 import math
+import os
 import typing
 from pathlib import Path
 
@@ -81,7 +82,7 @@ VALUES: dict[str, typing.Any] = {
 MULTIPROCESS_ONLY = ("runtime.queue_size", "runtime.heartbeat_s", "runtime.worker_timeout_s",
                      "runtime.startup_timeout_s", "runtime.stop_timeout_s", "runtime.backend_threads",
                      "runtime.tuner_threads", "runtime.viewer_threads", "runtime.ingest_threads",
-                     "runtime.tuner_nice", "runtime.backend_nice")
+                     "runtime.tuner_nice", "runtime.backend_nice", "runtime.tuner_sched")
 """Process settings that do not apply to ``--single-process`` (one process, no bus): checked in the multiprocess
 run only."""
 
@@ -233,6 +234,10 @@ def test_every_leaf_reaches_its_worker(tmp_path, demo_seq, single, capfd):
         # runtime.<role>_nice: the worker processes run at that much more niceness than the tracker
         assert info["tuner"]["nice"] - info["tracker"]["nice"] == flat["runtime.tuner_nice"]
         assert info["backend"]["nice"] - info["tracker"]["nice"] == flat["runtime.backend_nice"]
+        # runtime.tuner_sched: the tuner process runs in that scheduling class (SCHED_IDLE on Linux), the others not
+        if hasattr(os, "SCHED_IDLE"):
+            assert info["tuner"]["sched_policy"] == flat["runtime.tuner_sched"] == "idle"
+            assert info["tracker"]["sched_policy"] == info["backend"]["sched_policy"] == "normal"
 
 
 CLI_FLAGS = [

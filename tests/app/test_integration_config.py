@@ -11,7 +11,7 @@ import torch
 
 from app import demo
 from app.config import ConfigError, RunConfig, RuntimeConfig, config_from_dict
-from app.lifecycle import set_worker_nice, set_worker_threads
+from app.lifecycle import set_worker_nice, set_worker_sched, set_worker_threads
 from app.run import choose_roles, resolve_inputs
 from frontend.config import FrontendConfig
 from frontend.ingest import plan_resize
@@ -228,3 +228,47 @@ def test_tracker_starts_from_the_tuners_prompt_shape():
     cfg.tuning = replace(cfg.tuning, n_tokens=None)  # unset: the network's own count, as the tuner's
     _, info = build_frame_tracker(cfg)
     assert info["prompt_tokens"] == 2
+
+
+def _sched_in_child(role: str, runtime: RuntimeConfig, *, refuse: bool = False) -> tuple[str, str, int, str]:
+    """(returned class, the tuner summary's ``sched_policy``, niceness, the class the kernel reports) of a forked
+    child after ``set_worker_nice`` and ``set_worker_sched``; ``refuse``: the system refuses SCHED_IDLE."""
+    import multiprocessing as mp  # lazy: only this test forks
+
+    from ipc.worker_link import sched_policy
+    from tests.tuner.tuner_toynet import ToyNet
+    from tuner.config import TuningConfig
+    from tuner.tuner import PromptTuner
+    from tuner.worker import TunerNode
+
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe()
+
+    def body() -> None:
+        if refuse:
+            def no(*args: object) -> None:
+                raise PermissionError("refused")
+            os.sched_setscheduler = no  # the child's own os module
+        set_worker_nice(role, runtime)
+        got = set_worker_sched(role, runtime)
+        node = TunerNode(PromptTuner(ToyNet(), config=TuningConfig(n_tokens=4)))
+        child.send((got, node.summary()["sched_policy"], os.nice(0), sched_policy()))
+
+    p = ctx.Process(target=body)
+    p.start()
+    out = parent.recv()
+    p.join(10)
+    assert p.exitcode == 0
+    return out
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux only")
+def test_the_tuner_runs_at_sched_idle_and_reports_it_in_its_summary():
+    assert _sched_in_child("tuner", RuntimeConfig(tuner_sched="idle"))[:2] == ("idle", "idle")
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the parent is untouched
+    assert _sched_in_child("tuner", RuntimeConfig())[:2] == ("normal", "normal")  # the default
+    assert _sched_in_child("backend", RuntimeConfig(tuner_sched="idle"))[0] == "normal"  # the tuner's setting only
+    got, reported, nice, _ = _sched_in_child("tuner", RuntimeConfig(tuner_sched="idle", tuner_nice=2), refuse=True)
+    assert (got, reported, nice) == ("normal", "normal", 19)  # refused: niceness 19 instead
+    with pytest.raises(ConfigError, match="tuner_sched"):
+        config_from_dict({"source": {"demo": True}, "runtime": {"tuner_sched": "realtime"}}).validate()

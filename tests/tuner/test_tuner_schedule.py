@@ -6,7 +6,7 @@ import pytest
 
 from tests.tuner.tuner_toynet import ToyNet
 from tuner.config import TunerError, TuningConfig
-from tuner.schedule import IterationSchedule
+from tuner.schedule import IterationSchedule, idle_after
 from tuner.tuner import PromptTuner
 
 
@@ -121,3 +121,95 @@ def test_the_tuner_follows_the_schedule_and_stops_for_a_newer_keyframe() -> None
     fixed.newer_keyframe = lambda kf_id: True
     fixed.step()
     assert fixed.history[-1].iters == 6
+
+
+def test_idle_after_is_the_duty_cycle_arithmetic() -> None:
+    assert idle_after(1.0, 0.3) == pytest.approx(0.7 / 0.3)  # 1 s busy, then 2.33 s idle: 30 % of the time busy
+    assert idle_after(2.0, 0.5) == pytest.approx(2.0)
+    assert idle_after(3.0, 1.0) == 0.0  # no duty cycle
+    assert idle_after(-1.0, 0.5) == 0.0
+    with pytest.raises(ValueError, match="duty_cycle"):
+        idle_after(1.0, 0.0)
+    with pytest.raises(TunerError, match="duty_cycle"):
+        TuningConfig(duty_cycle=1.5)
+    with pytest.raises(TunerError, match="tune_every"):
+        TuningConfig(tune_every=0)
+
+
+def test_duty_cycle_and_tune_every_hold_the_next_update_back() -> None:
+    clock = Clock()
+    s = IterationSchedule(TuningConfig(duty_cycle=0.25, tune_every=2), clock=clock)
+    assert s.may_start(keyframes_since=0) and s.busy_share() is None  # the first update waits for nothing
+    s.note_update(0.01, iterations=0)  # an update that ran nothing (the first keyframe) arms no wait
+    assert s.may_start(keyframes_since=0)
+    clock.t += 2.0  # an update of 2 s ends
+    s.note_update(2.0)
+    assert s.wait_s() == pytest.approx(6.0)  # 2 s busy at a 25 % duty cycle: 6 s idle
+    clock.t += 5.9
+    assert not s.may_start(keyframes_since=5)
+    clock.t += 0.2
+    assert s.may_start(keyframes_since=2) and not s.may_start(keyframes_since=1)  # tune_every 2
+    assert s.busy_share() == pytest.approx(2.0 / 8.1)
+    clock.t += 1.0
+    s.note_update(1.0)  # a second update right away: 3 s busy in 9.1 s
+    assert not s.may_start(keyframes_since=2)
+    s.note_stream_end()  # nothing left to make room for: no wait, and the share stops counting
+    assert s.may_start(keyframes_since=0) and s.wait_s() == 0.0
+    clock.t += 10.0
+    s.note_update(10.0)
+    assert s.busy_share() == pytest.approx(3.0 / 9.1)
+    # the paper's form never waits; neither does a duty cycle of 1
+    for cfg in (TuningConfig(schedule="fixed", duty_cycle=0.1, tune_every=3), TuningConfig(duty_cycle=1.0)):
+        f = IterationSchedule(cfg, clock=clock)
+        f.note_update(5.0)
+        assert f.may_start(keyframes_since=3 if cfg.schedule == "fixed" else 1) and f.wait_s() == 0.0
+
+
+def test_single_process_duty_cycle_waits_on_the_stream_clock() -> None:
+    clock = Clock()
+    s = IterationSchedule(TuningConfig(duty_cycle=0.5), overlapped=False, clock=clock)
+    clock.t += 3.0  # the stream waits for a 3 s update
+    s.note_update(3.0)
+    assert s.wait_s() == pytest.approx(3.0)  # tracking (not the update) must fill the next 3 s
+    clock.t += 2.0
+    assert not s.may_start(keyframes_since=1)
+    clock.t += 1.0
+    assert s.may_start(keyframes_since=1)
+
+
+def test_the_tuner_node_idles_between_updates_until_the_end_of_the_stream() -> None:
+    import numpy as np
+
+    from ipc.schema import EndOfStream, KeyframeAdded, PromptVersion
+    from tuner.worker import TunerNode
+
+    clock = Clock()
+    cfg = TuningConfig(mode="full", n_tokens=4, iters_per_keyframe=1, lr=1e-2, duty_cycle=0.01)
+    node = TunerNode(PromptTuner(ToyNet(), config=cfg, schedule=IterationSchedule(cfg, clock=clock)))
+    rng = np.random.default_rng(0)
+
+    def kf(k: int) -> KeyframeAdded:
+        return KeyframeAdded(kf_id=k, frame_index=k, timestamp=float(k), T_world_cam=np.eye(1, 8)[0],
+                             rgb=rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                             pointmap=np.ones((32, 32, 3), np.float32), conf=np.full((32, 32), 2.0, np.float32))
+
+    def published() -> bool:
+        return any(isinstance(m, PromptVersion) for m in node.step())
+
+    node.handle(kf(0))
+    node.step()  # keyframe 0: nothing to train
+    node.handle(kf(1))
+    assert published()  # the first update starts at once
+    d = node.tuner.history[-1].step_time_s
+    node.handle(kf(2))
+    node.handle(kf(3))
+    assert node.step() == [] and node.tuner.backlog == 2  # idling (99 x the update's time): the keyframes wait
+    clock.t += 99.5 * d
+    assert published() and node.tuner.history[-1].kf_id == 3 and node.tuner.history[-1].dropped == 1  # the newest
+    node.handle(kf(4))
+    assert node.step() == []
+    node.handle(EndOfStream(n_frames=5))
+    assert published()  # after the end no idling: the pending keyframe is trained at once
+    s = node.summary()
+    assert s["duty_cycle"] == 0.01 and s["sched_policy"] == "normal"
+    assert 0.0 < s["busy_share"] <= 1.0
