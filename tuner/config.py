@@ -78,12 +78,13 @@ class TuningConfig:
     """``adaptive`` schedule: an update may take this share of the measured mean time between keyframes (on the
     stream's clock: with ``--single-process`` the tuner's own update time is not counted). 1.0 = the whole interval;
     lower leaves CPU time to the tracker and the backend."""
-    duty_cycle: float = 1.0
+    duty_cycle: float = 0.3
     """``adaptive`` schedule: the largest share of the time the tuner's updates may take. After an update of d
     seconds the tuner idles d·(1-s)/s seconds (on the stream's clock) before it starts the next one; keyframes that
     arrive meanwhile are not trained on one by one, the next update takes the newest (``backlog newest``). 1.0 = no
-    idling (the tuner works back to back). Ignored by ``fixed`` (the paper's form) and after the end of the stream.
-    ``summary.json`` ``workers.tuner.busy_share`` reports the share the updates took."""
+    idling (the tuner works back to back: on a 2-core CPU the tracker then ran at 0.62 of ``off``'s frames/s).
+    The first update never waits. Ignored by ``fixed`` (the paper's form) and after the end of the stream.
+    ``summary.json`` ``workers.tuner.busy_share`` reports the share the updates took (docs/tuning.md)."""
     tune_every: int = 1
     """``adaptive`` schedule: an update starts only once the newest keyframe is this many keyframes after the one
     the previous update trained on (1 = every keyframe may trigger one; 2 = every second keyframe, ...). Ignored by
@@ -201,7 +202,9 @@ class TuningConfig:
     @classmethod
     def paper(cls, **overrides: object) -> TuningConfig:
         """The paper's literal behaviour: Σ_z reduction, all pixels, no confidence weighting, no scale alignment or
-        normalisation, one (h1, h2) draw per keyframe, a fixed 32 iterations per keyframe (Table 4)."""
+        normalisation, one (h1, h2) draw per keyframe, a fixed 32 iterations per keyframe (Table 4), every keyframe, no
+        idling between updates."""
         base = cls(reduction="sum", local_min_conf=-math.inf, global_conf_weighted=False, align_scale=False,
-                   resample_per_iter=False, global_scale_invariant=False, schedule="fixed", iters_per_keyframe=32)
+                   resample_per_iter=False, global_scale_invariant=False, schedule="fixed", iters_per_keyframe=32,
+                   duty_cycle=1.0, tune_every=1)
         return replace(base, **overrides)  # type: ignore[arg-type]
