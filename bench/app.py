@@ -159,15 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     # the network only when one is named, or the bundled one tracks (else its frames are all lost: no figure)
     use_net = args.checkpoint is not None or (DEMO_NETWORK_TRACKS and demo_checkpoint() is not None)
     predictor = args.predictor or ("network" if use_net else "oracle")
-    for case in args.cases:
-        if _parse_case(case) is None:
-            print(f"bench/app.py: bad case {case!r}: use TUNING/VIEWER[/eager][/LEAF=VALUE...], TUNING one of off, "
-                  "local, global, full, VIEWER viewer or noviewer, LEAF a dotted run-config leaf (e.g. "
-                  "full/noviewer/eager or full/noviewer/tuning.duty_cycle=0.3)", file=sys.stderr)
-            return 2
-    out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
-    runs = []
-    for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:
+
+    def config_for(case: str, out: Path):
         tuning, viewer, eager, overrides = _parse_case(case)  # eager: the matcher's eager kernels
         on = viewer == "viewer"
         # the demo as online3r-app --demo runs it (calibrated, its sequence's intrinsics); any other dataset as given
@@ -182,14 +175,26 @@ def main(argv: list[str] | None = None) -> int:
                        **({} if args.viewer_hz is None else {"max_update_hz": float(args.viewer_hz)})},
             "runtime": {"single_process": bool(args.single_process),
                         **({} if args.tracker_threads is None else {"tracker_threads": args.tracker_threads})},
-            "output": {"out": str(out_root / f"{case.replace('/', '_')}_r{rnd}")}}
+            "output": {"out": str(out)}}
         for leaf, value in overrides.items():
             _merge(tree, leaf, value)
+        return config_from_dict(tree)
+
+    for case in args.cases:  # every case checked before anything runs
+        if _parse_case(case) is None:
+            print(f"bench/app.py: bad case {case!r}: use TUNING/VIEWER[/eager][/LEAF=VALUE...], TUNING one of off, "
+                  "local, global, full, VIEWER viewer or noviewer, LEAF a dotted run-config leaf (e.g. "
+                  "full/noviewer/eager or full/noviewer/tuning.duty_cycle=0.3)", file=sys.stderr)
+            return 2
         try:
-            cfg = config_from_dict(tree)
+            config_for(case, Path("unused")).validate()
         except ValueError as exc:  # ConfigError: an override names an unknown leaf or a bad value
             print(f"bench/app.py: case {case!r}: {exc}", file=sys.stderr)
             return 2
+    out_root = args.out or Path(tempfile.mkdtemp(prefix="bench-app-"))
+    runs = []
+    for rnd, case in [(r, c) for r in range(args.rounds) for c in args.cases]:
+        cfg = config_for(case, out_root / f"{case.replace('/', '_')}_r{rnd}")
         browser, opener, stop = None, None, threading.Event()
         if cfg.viewer.enabled and args.browser:
             cfg.viewer.wait_for_browser_s = args.browser_wait
