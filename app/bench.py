@@ -24,7 +24,13 @@ sequence and average ATE RMSE in m, frames/s, and Acc / Comp / Chamfer where the
 evaluation package can score it) is printed as Markdown and written to ``OUT/results.md`` and
 ``OUT/results.json``. Sequences missing under ROOT are listed and skipped; ``--sequences`` picks a subset.
 Exit code 0 when every selected sequence ran, 1 when some run failed, 2 for bad input (no sequence found, bad
-flags).
+flags), 130 when interrupted (the table of the finished rows is written).
+
+Each row is a job (``app.executors.BenchJob``) run by an executor: by default one after the other in this process;
+with ``--ray ADDRESS`` as Ray tasks on a cluster (``local``: a Ray instance on this machine), a ``second`` row after
+its sequence's ``full`` row, each run retried once, the rows gathered into the same tables as they arrive
+(``app/executors.py``, ``docs/cluster.md``). ``results.json`` records the ``executor`` and per row the ``node`` that
+ran it and its ``attempts``.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from typing import Any
 
 from app.config import TUNING_MODES, ConfigError, RunConfig, config_from_dict, load_config
 from app.demo import DEMO_SEQUENCE
+from app.executors import BenchJob, Executor, RayExecutor, SequentialExecutor, failed_row, import_ray
 from app.lifecycle import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, BadInput
 from synth.suites import SUITES as SYNTH_SUITES
 from synth.suites import write_suite
@@ -121,46 +128,100 @@ def _geometry(out: Path, seq_path: Path) -> dict[str, Any] | None:
 
 
 def run_suite(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: list[str] | None = None,
-              modes: list[str] | None = None) -> dict:
+              modes: list[str] | None = None, executor: Executor | None = None) -> dict:
     """Run every present sequence (once per mode of ``modes``, see the module docstring; once with ``base`` when
-    None); returns the results (also written to ``out/results.json``)."""
+    None) with ``executor`` (default: :class:`app.executors.SequentialExecutor`); returns the results (also written
+    to ``out/results.json`` after every row)."""
+    executor = executor or SequentialExecutor()
     if modes is not None:
-        return _run_modes(suite, root, out=out, base=base, only=only, modes=modes)
-    from app.run import run  # lazy: the run machinery (zmq, frame sources) stays out of --help
-
+        return _run_modes(suite, root, out=out, base=base, only=only, modes=modes, executor=executor)
     present, missing = find_sequences(suite, root, only)
     if not present:
         raise BadInput(f"no {suite.name} sequence found under {root} (expected e.g. "
                        f"{root / suite.layout.format(seq=suite.sequences[0])})")
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    jobs = []
     for name, path in present:
-        cfg = load_config_copy(base)
-        cfg.source.dataset, cfg.source.dataset_format = str(path), suite.fmt
-        cfg.viewer.enabled = False
-        cfg.output.out = str(out / name)
-        print(f"online3r-bench: {suite.name}/{name} ...", file=sys.stderr, flush=True)
+        change = {"source": {"dataset": str(path.absolute()), "dataset_format": suite.fmt}}
+        jobs.append(_job(suite, name, path, None, change=change, base=base, run_dir=out / name))
+
+    def write(rows: list[dict]) -> dict:
+        results = {"suite": suite.name, "root": str(root), "tuning": base.tuning.mode,
+                   "calibrated": base.calibrated, "missing": missing, "executor": executor.name,
+                   **executor.describe(), "rows": rows, "average": _average(rows)}
+        (out / "results.json").write_text(json.dumps(results, indent=2))
+        (out / "results.md").write_text(markdown_table(suite, results))
+        return results
+
+    return _Table(jobs, write).run(executor)
+
+
+def _job(suite: Suite, name: str, path: Path, mode: str | None, *, change: dict, base: RunConfig, run_dir: Path,
+         needs: tuple[str, str | None] | None = None) -> BenchJob:
+    """The job of one row: ``base`` with ``change``, the viewer off and the run folder set."""
+    cfg = config_from_dict(change, base=load_config_copy(base))
+    cfg.viewer.enabled = False
+    cfg.output.out = str(run_dir.absolute())
+    return BenchJob(sequence=name, mode=mode, config=cfg.to_dict(), dataset=str(path.absolute()),
+                    out=str(run_dir.absolute()), geometry=suite.geometry, needs=needs)
+
+
+class _Table:
+    """The rows of a table as they arrive, in table order (the jobs'), rewritten after every row."""
+
+    def __init__(self, jobs: list[BenchJob], write) -> None:
+        self.jobs, self.write = jobs, write
+        self.rows: dict[tuple[str, str | None], dict[str, Any]] = {}
+        self.results: dict = {}
+
+    def add(self, job: BenchJob, row: dict[str, Any]) -> None:
+        self.rows[job.key] = {k: v for k, v in row.items() if not k.startswith("_")}  # _prompt: for `second` only
+        self.flush()
+
+    def flush(self) -> None:
+        self.results = self.write([self.rows[j.key] for j in self.jobs if j.key in self.rows])
+
+    def run(self, executor: Executor) -> dict:
         try:
-            code = run(cfg)
-        except (BadInput, ConfigError, ValueError) as exc:
-            print(f"online3r-bench: {name}: {exc}", file=sys.stderr)
-            rows.append({"sequence": name, "exit_code": EXIT_BAD_INPUT, "error": str(exc)})
-            continue
-        row: dict[str, Any] = {"sequence": name, "exit_code": code}
-        summ = out / name / "summary.json"
-        if summ.exists():
-            row.update(summary_row(json.loads(summ.read_text())))
-            if suite.geometry:
-                g = _geometry(out / name, path)
-                if g:
-                    row.update(g)
-        rows.append(row)
-    results = {"suite": suite.name, "root": str(root), "tuning": base.tuning.mode,
-               "calibrated": base.calibrated, "missing": missing, "rows": rows, "average": _average(rows)}
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    md = markdown_table(suite, results)
-    (out / "results.md").write_text(md)
-    return results
+            executor.run(self.jobs, run_job=run_job, on_row=self.add)
+        except KeyboardInterrupt:
+            self.flush()  # the table of the finished rows
+            raise
+        return self.results
+
+
+def run_job(job: BenchJob, prior: dict[str, Any] | None) -> dict[str, Any]:
+    """One row: the app run of ``job`` (on the machine that runs the job), its summary and scores. A ``second`` job
+    starts from the prompt in ``prior``, its ``full`` row (``_prompt``: the path and the bytes, written into this
+    run's folder when that path does not hold them here); a ``full`` row carries its prompt so."""
+    cfg = config_from_dict(job.config)
+    if job.mode == "second":
+        prompt = _start_prompt(job, prior)
+        if prompt is None:
+            return failed_row(job, "the full run saved no prompt "
+                              f"({Path(job.out).parent / 'full' / 'prompt.safetensors'})")
+        cfg = config_from_dict({"model": {"prompt": str(prompt)}}, base=cfg)
+    row = _run_one(cfg, name=job.sequence, path=Path(job.dataset), out=Path(job.out), geometry=job.geometry)
+    if job.mode is not None:
+        row = {"mode": job.mode, **row}
+    saved = Path(job.out) / "prompt.safetensors"
+    if job.mode == "full" and saved.is_file():
+        row["_prompt"] = {"path": str(saved), "bytes": saved.read_bytes()}
+    return row
+
+
+def _start_prompt(job: BenchJob, prior: dict[str, Any] | None) -> Path | None:
+    """Where a ``second`` job's starting prompt lies on this machine (None: its full run saved none)."""
+    got = (prior or {}).get("_prompt")
+    if not got:
+        return None
+    path = Path(got["path"])
+    if path.is_file() and path.read_bytes() == got["bytes"]:  # a shared folder, or the same machine
+        return path
+    local = Path(job.out) / "start_prompt.safetensors"
+    local.parent.mkdir(parents=True, exist_ok=True)
+    local.write_bytes(got["bytes"])
+    return local
 
 
 def summary_row(s: dict[str, Any]) -> dict[str, Any]:
@@ -229,7 +290,7 @@ def _run_one(cfg: RunConfig, *, name: str, path: Path, out: Path, geometry: bool
 
 
 def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: list[str] | None,
-               modes: list[str]) -> dict:
+               modes: list[str], executor: Executor) -> dict:
     bad = [m for m in modes if m not in BENCH_MODES]
     if bad or not modes:
         raise BadInput(f"--modes takes {', '.join(BENCH_MODES)}, got {modes}")
@@ -240,42 +301,40 @@ def _run_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, only: li
         raise BadInput(f"no {suite.name} sequence found under {root} (expected e.g. "
                        f"{root / suite.layout.format(seq=suite.sequences[0])})")
     out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
-    results: dict = {}
+    jobs = []
     for name, path in present:
-        fps_off = None
         for mode in modes:
-            change: dict[str, Any] = {"source": {"dataset": str(path), "dataset_format": suite.fmt},
+            change: dict[str, Any] = {"source": {"dataset": str(path.absolute()), "dataset_format": suite.fmt},
                                       "tuning": {"mode": "full" if mode == "second" else mode}}
-            run_dir = out / name / mode
-            if mode == "second":
-                prompt = out / name / "full" / "prompt.safetensors"
-                if not prompt.is_file():
-                    rows.append({"sequence": name, "mode": mode, "exit_code": EXIT_INTERNAL,
-                                 "error": f"the full run saved no prompt ({prompt})"})
-                    results = _write_modes(suite, root, out=out, base=base, modes=modes, rows=rows,
-                                           missing=missing, n_sequences=len(present))
-                    continue
-                change["model"] = {"prompt": str(prompt)}
-            cfg = config_from_dict(change, base=load_config_copy(base))
-            print(f"online3r-bench: {suite.name}/{name} tuning {mode} ...", file=sys.stderr, flush=True)
-            row = {"mode": mode, **_run_one(cfg, name=name, path=path, out=run_dir, geometry=suite.geometry)}
-            if mode == "off":
-                fps_off = row.get("fps")
-            if fps_off and row.get("fps") is not None:
-                row["fps_vs_off"] = row["fps"] / fps_off
-            rows.append(row)
-            results = _write_modes(suite, root, out=out, base=base, modes=modes, rows=rows, missing=missing,
-                                   n_sequences=len(present))  # after every run: an interrupted table keeps its rows
-    return results
+            needs = (name, "full") if mode == "second" else None  # run_job adds the full run's prompt
+            jobs.append(_job(suite, name, path, mode, change=change, base=base, run_dir=out / name / mode,
+                             needs=needs))
+    return _Table(jobs, lambda rows: _write_modes(suite, root, out=out, base=base, modes=modes, rows=rows,
+                                                  missing=missing, n_sequences=len(present),
+                                                  executor=executor)).run(executor)
+
+
+def _with_fps_vs_off(rows: list[dict]) -> list[dict]:
+    """``rows`` with ``fps_vs_off``: each row's frames/s over its sequence's ``off`` row's."""
+    off = {r["sequence"]: r.get("fps") for r in rows if r.get("mode") == "off"}
+    out = []
+    for r in rows:
+        r = dict(r)
+        r.pop("fps_vs_off", None)
+        if off.get(r["sequence"]) and r.get("fps") is not None:
+            r["fps_vs_off"] = r["fps"] / off[r["sequence"]]
+        out.append(r)
+    return out
 
 
 def _write_modes(suite: Suite, root: Path, *, out: Path, base: RunConfig, modes: list[str], rows: list[dict],
-                 missing: list[str], n_sequences: int) -> dict:
+                 missing: list[str], n_sequences: int, executor: Executor) -> dict:
+    rows = _with_fps_vs_off(rows)
     results = {"suite": suite.name, "root": str(root), "modes": modes, "calibrated": base.calibrated,
                "single_process": base.runtime.single_process, "tuner_nice": base.runtime.tuner_nice,
                "max_frames": base.source.max_frames, "image_size": base.model.image_size,
-               "missing": missing, "rows": rows, "average": _mode_averages(rows, modes, n_sequences=n_sequences)}
+               "missing": missing, "executor": executor.name, **executor.describe(), "rows": rows,
+               "average": _mode_averages(rows, modes, n_sequences=n_sequences)}
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(markdown_modes(suite, results))
     return results
@@ -442,7 +501,27 @@ def build_parser() -> argparse.ArgumentParser:
                    "the full run); default for shift / indomain: all five, else one run with --tuning")
     p.add_argument("--build", action="store_true", help="shift / indomain: first render the sequences missing "
                    "under ROOT (online3r-synth --suite)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run every (sequence, mode) as a Ray task: 'local' starts Ray on "
+                   "this machine, else the address of a running cluster (HOST:6379 on a cluster node, or "
+                   "ray://HOST:10001); ROOT and --out must be paths every node sees (docs/cluster.md; needs the "
+                   "cluster extra: pip install -e .[cluster])")
+    p.add_argument("--ray-cpus-per-task", type=float, metavar="N", help="CPUs each Ray task reserves (default 1 "
+                   "for --single-process runs, else 4, at most the largest node's)")
+    p.add_argument("--ray-gpus-per-task", type=float, metavar="N", help="GPUs each Ray task reserves (default 1 "
+                   "when --device is cuda, or auto and the cluster has GPUs; else 0)")
     return p
+
+
+def make_executor(args: argparse.Namespace, base: RunConfig) -> Executor:
+    """The executor the flags ask for: Ray with --ray, else sequential."""
+    if args.ray is None:
+        given = [f for f, v in (("--ray-cpus-per-task", args.ray_cpus_per_task),
+                                ("--ray-gpus-per-task", args.ray_gpus_per_task)) if v is not None]
+        if given:
+            raise BadInput(f"{' and '.join(given)} apply to --ray runs only; add --ray ADDRESS")
+        return SequentialExecutor()
+    return RayExecutor(args.ray, cpus_per_task=args.ray_cpus_per_task, gpus_per_task=args.ray_gpus_per_task,
+                       device=base.model.device, single_process=base.runtime.single_process)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -452,7 +531,10 @@ def main(argv: list[str] | None = None) -> int:
     from frontend.sources import SourceError
 
     args = build_parser().parse_args(argv)
+    executor: Executor | None = None
     try:
+        if args.ray is not None:
+            import_ray()  # before anything runs: without Ray, say how to install it
         suite = SUITES[args.suite]
         if args.build:
             if suite.synth is None:
@@ -475,13 +557,18 @@ def main(argv: list[str] | None = None) -> int:
         modes = args.modes
         if modes is None and suite.synth is not None and args.tuning is None:
             modes = list(BENCH_MODES)
-        results = run_suite(suite, args.root, out=out, base=base, only=args.sequences, modes=modes)
+        executor = make_executor(args, base)
+        results = run_suite(suite, args.root, out=out, base=base, only=args.sequences, modes=modes,
+                            executor=executor)
     except (BadInput, ConfigError, OutputError, SourceError) as exc:
         print(f"online3r-bench: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("online3r-bench: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    finally:
+        if isinstance(executor, RayExecutor):
+            executor.close()
     print(markdown_table(suite, results) if modes is None else markdown_modes(suite, results))
     print(f"online3r-bench: results in {out / 'results.md'} and {out / 'results.json'}", file=sys.stderr)
     return EXIT_OK if all(r.get("exit_code") == 0 for r in results["rows"]) else EXIT_INTERNAL
