@@ -21,7 +21,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev,export]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,export,cluster]'
 	touch $@
 
 install: $(VENV)/.installed

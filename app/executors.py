@@ -11,9 +11,10 @@ callback as it arrives, which rewrites ``results.json`` / ``results.md``:
   task's result as its argument, so Ray starts it when the ``full`` row is done. A task whose worker or node dies is
   run again once by Ray (``max_retries=1``); a run that raises or ends with a non-zero exit code is run again once
   in its task; after that the row is reported as failed and the table goes on. Ctrl-C cancels the outstanding tasks.
-  ``local`` starts a Ray instance on this machine (every core, no dashboard, a 100 MiB object store, bound to
-  127.0.0.1) for the time of the table; any other address joins an existing cluster (``ray://HOST:10001``
-  through the Ray client, ``HOST:6379`` from a node of the cluster; ``docs/cluster.md``).
+  ``local`` starts a Ray instance on this machine (every core, no dashboard, a 100 MiB object store; Ray
+  authenticates every connection with its token, ``~/.ray/auth_token``) for the time of the table; any other
+  address joins an existing cluster (``ray://HOST:10001`` through the Ray client, ``HOST:6379`` from a node of the
+  cluster; ``docs/cluster.md``).
 
 Ray is the optional ``cluster`` extra (``pip install -e .[cluster]``); this module imports it only when a Ray
 executor is made (:func:`import_ray`).
@@ -29,7 +30,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -242,7 +243,7 @@ class RayExecutor:
             if self.address == "local":
                 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # a local table reports nothing anywhere
                 ray.init(address="local", num_cpus=os.cpu_count() or 1, include_dashboard=False,
-                         object_store_memory=LOCAL_OBJECT_STORE_BYTES, _node_ip_address="127.0.0.1")
+                         object_store_memory=LOCAL_OBJECT_STORE_BYTES)
             else:
                 ray.init(address=self.address)
         except (ConnectionError, ValueError, RuntimeError, TimeoutError) as exc:
@@ -282,7 +283,7 @@ class RayExecutor:
         jobs_of: dict[Any, BenchJob] = {}
         ref_of: dict[tuple[str, str | None], Any] = {}
         for job in jobs:
-            job = BenchJob(**{**job.__dict__, "config": _task_threads(job.config, self.cpus)})
+            job = replace(job, config=_task_threads(job.config, self.cpus))
             # a job that needs another one's row gets that task's result as its argument: Ray starts it after
             prior = ref_of.get(job.needs) if job.needs else None
             ref = task.remote(run_job, job, prior, RAY_ATTEMPTS)
