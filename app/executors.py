@@ -183,6 +183,28 @@ def import_ray() -> Any:
     return ray
 
 
+CONNECT_TIMEOUT_S = 10.0
+"""How long :func:`check_address` waits for the cluster's port (``ray.init`` itself retries an unreachable address
+for minutes)."""
+
+
+def check_address(address: str) -> None:
+    """Raise :class:`BadInput` unless ``address`` is ``local``, ``auto``, or a ``[ray://]HOST:PORT`` whose port
+    accepts a connection now."""
+    if address in ("local", "auto"):
+        return
+    hostport = address.removeprefix("ray://")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise BadInput(f"--ray {address}: expected local, auto, HOST:PORT (a cluster's head, e.g. head:6379) or "
+                       "ray://HOST:PORT (the Ray client, e.g. ray://head:10001)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise BadInput(f"--ray {address}: cannot reach a Ray cluster there ({exc.strerror or exc}); start one "
+                       "with 'ray start --head' (docs/cluster.md) or use --ray local") from None
+
+
 def _ray_task(run_job: JobFn, job: BenchJob, prior: dict[str, Any] | None, attempts: int) -> dict[str, Any]:
     """The body of a bench Ray task, on the node that runs it."""
     import ray  # lazy: runs in a Ray worker, where Ray is installed
@@ -237,6 +259,7 @@ class RayExecutor:
 
     def _connect(self) -> None:
         ray = self.ray
+        check_address(self.address)
         if ray.is_initialized():  # a Ray this process started already (tests share one): use it, leave it running
             return
         try:

@@ -88,6 +88,16 @@ def test_without_ray_the_flag_says_how_to_install_it(tmp_path, monkeypatch, caps
     assert "--ray-cpus-per-task" in capsys.readouterr().err
 
 
+def test_an_address_without_a_cluster_is_bad_input(tmp_path, capsys):
+    pytest.importorskip("ray")
+    out = tmp_path / "out"
+    for address in ("127.0.0.1:1", "ray://127.0.0.1:1", "nowhere"):  # nothing listens on port 1; no port
+        assert main([*_args(tmp_path, out), "--ray", address]) == 2, address
+        err = capsys.readouterr().err
+        assert f"--ray {address}:" in err and "Traceback" not in err, err
+    assert not (out / "results.json").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_sequential_and_ray_tables_agree_and_a_failed_run_is_retried(tmp_path, ray_local):
