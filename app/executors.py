@@ -25,8 +25,10 @@ Every row records ``node`` (the host name of the machine that ran it) and ``atte
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -249,6 +251,7 @@ class RayExecutor:
         self.ray = import_ray()
         self.address = address
         self._owned = False
+        self._restore: tuple[Any, dict[str, str]] = (signal.SIG_DFL, {})
         self._connect()
         try:
             self.cpus, self.gpus = self._resources(cpus_per_task, gpus_per_task, device=device,
@@ -262,6 +265,8 @@ class RayExecutor:
         check_address(self.address)
         if ray.is_initialized():  # a Ray this process started already (tests share one): use it, leave it running
             return
+        # ray.init installs a SIGTERM handler and sets a few variables in this process: put them back in close()
+        self._restore = (signal.getsignal(signal.SIGTERM), dict(os.environ))
         try:
             if self.address == "local":
                 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # a local table reports nothing anywhere
@@ -339,6 +344,11 @@ class RayExecutor:
             self._owned = False
             t0 = time.monotonic()
             self.ray.shutdown()
+            handler, env = self._restore
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, handler)
+            for k in set(os.environ) - set(env):
+                del os.environ[k]
             print(f"online3r-bench: local Ray stopped ({time.monotonic() - t0:.1f} s)", file=sys.stderr, flush=True)
 
 
