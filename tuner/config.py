@@ -99,6 +99,25 @@ class TuningConfig:
     align_scale: bool = False
     """Local loss: rescale the fused pointmap by the detached median ratio ‖pred‖/‖fused‖ before the L1, so that a
     scale gap between the map and the network is not learned into the prompt. False is the paper."""
+    hold_weight: float = 0.0
+    """Feature hold (not in the paper): weight of a term that keeps the outputs the tracker matches with, besides
+    the pointmaps, near those of the starting prompt (version 0: zeros, or the ``--prompt`` file). For the pair
+    (K^(l-1), K^l), both views: the mean over pixels of ``Σ_c (D_c - D0_c)² + (log Q - log Q0)² + (log C - log
+    C0)²`` (descriptors D, descriptor confidence Q, point confidence C; ``·0`` = the same pair under the starting
+    prompt, one extra forward pass without gradient per keyframe). Its gradient is zero at the starting prompt, so
+    it only resists drift; the pointmaps stay free. 0 = off (the paper)."""
+    scale_hold_weight: float = 0.0
+    """Scale hold (not in the paper): weight of ``(log m - log m0)²`` averaged over both views of the pair (K^(l-1),
+    K^l), ``m`` the mean distance ``‖X‖₂`` of a view's pointmap to view 1's camera and ``m0`` the same under the
+    starting prompt: the losses cannot be lowered by shrinking the output. 0 = off (the paper)."""
+    gate: bool = False
+    """Acceptance gate (not in the paper; ``tuner/gate.py``): after an update, publish the new version only if, on
+    the newest keyframe pair (K^l as the frame, K^(l-1) as the keyframe, matched as the tracker matches with the
+    run's ``frontend`` settings), the tracker's keyframe quantity ``min(match_frac, unique_frac)`` is at least that
+    of the current version minus ``gate_tolerance``; else the update is undone (prompt and optimizer state). Two
+    extra forward passes and one dense match per update. False = publish every update with an accepted step."""
+    gate_tolerance: float = 0.0
+    """``gate``: how much lower (absolute, as a fraction of the pixels) the candidate's keyframe quantity may be."""
     backlog: BacklogPolicy = "newest"
     """What to train on when keyframes arrive faster than tuning (see ``BacklogPolicy``)."""
     max_backlog: int = 4
@@ -151,6 +170,10 @@ class TuningConfig:
             raise TunerError(f"backlog must be 'newest' or 'fifo', got {self.backlog!r}")
         if self.max_backlog < 1:
             raise TunerError(f"max_backlog must be >= 1, got {self.max_backlog}")
+        for name in ("hold_weight", "scale_hold_weight", "gate_tolerance"):
+            w = getattr(self, name)
+            if not (w >= 0.0 and math.isfinite(w)):
+                raise TunerError(f"{name} must be a finite number >= 0, got {w}")
         if not self.max_prompt_norm > 0.0:
             raise TunerError(f"max_prompt_norm must be > 0, got {self.max_prompt_norm}")
         if not self.max_norm_growth > 1.0:
@@ -187,7 +210,9 @@ class TuningConfig:
     @classmethod
     def paper(cls, **overrides: object) -> TuningConfig:
         """The paper's literal behaviour: Σ_z reduction, all pixels, no confidence weighting, no scale alignment or
-        normalisation, one (h1, h2) draw per keyframe, a fixed 32 iterations per keyframe (Table 4)."""
+        normalisation, no feature or scale hold, no acceptance gate, one (h1, h2) draw per keyframe, a fixed 32
+        iterations per keyframe (Table 4)."""
         base = cls(reduction="sum", local_min_conf=-math.inf, global_conf_weighted=False, align_scale=False,
-                   resample_per_iter=False, global_scale_invariant=False, schedule="fixed", iters_per_keyframe=32)
+                   resample_per_iter=False, global_scale_invariant=False, schedule="fixed", iters_per_keyframe=32,
+                   hold_weight=0.0, scale_hold_weight=0.0, gate=False)
         return replace(base, **overrides)  # type: ignore[arg-type]

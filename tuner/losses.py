@@ -142,3 +142,37 @@ def global_loss(pred_h1: Tensor, pred_h2: Tensor, *, conf_h1: Tensor | None = No
         w = torch.minimum(conf_h1.detach(), conf_h2.detach())
         weight = w / w.mean().clamp_min(torch.finfo(w.dtype).tiny)
     return masked_l1(pred_h1, pred_h2, weight=weight, reduction=reduction)
+
+
+def feature_hold_loss(outputs: dict[str, Tensor], reference: dict[str, Tensor]) -> Tensor:
+    """Feature hold (not in the paper): how far the outputs the tracker matches with moved from a reference.
+
+    ``outputs`` and ``reference`` map names to tensors of equal shapes: ``desc`` ``[..., H, W, F]`` descriptors,
+    ``log_conf`` and ``log_desc_conf`` ``[..., H, W]`` log confidences (any other key, e.g. ``pts``, is ignored).
+    Returns the mean over pixels of ``Σ_c (desc_c - ref_c)² + (log_conf - ref)² + (log_desc_conf - ref)²`` over the
+    keys both hold; the reference is detached. Squared, so the gradient is zero where nothing moved.
+    """
+    total: Tensor | None = None
+    for key in ("desc", "log_conf", "log_desc_conf"):
+        if key not in outputs or key not in reference:
+            continue
+        a, b = outputs[key], reference[key].detach().to(outputs[key].dtype)
+        if a.shape != b.shape:
+            raise TunerError(f"feature_hold_loss: {key} shapes differ: {tuple(a.shape)} and {tuple(b.shape)}")
+        sq = (a - b).square()
+        per_pixel = sq.sum(dim=-1) if key == "desc" else sq
+        total = per_pixel.mean() if total is None else total + per_pixel.mean()
+    if total is None:
+        raise TunerError("feature_hold_loss: no descriptor or confidence to hold (keys desc, log_conf, "
+                         "log_desc_conf)")
+    return total
+
+
+def scale_hold_loss(pts: Tensor, ref_pts: Tensor) -> Tensor:
+    """Scale hold (not in the paper): ``(log m - log m0)²`` averaged over the leading dims, ``m`` the
+    :func:`mean_distance` of pointmaps ``pts [..., H, W, 3]`` and ``m0`` that of ``ref_pts`` (detached)."""
+    _check_pointmaps(pts, ref_pts, "scale_hold_loss")
+    tiny = torch.finfo(pts.dtype).tiny
+    m = mean_distance(pts).clamp_min(tiny)
+    m0 = mean_distance(ref_pts.detach().to(pts.dtype)).clamp_min(tiny)
+    return (m.log() - m0.log()).square().mean()

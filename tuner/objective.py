@@ -7,6 +7,10 @@ keyframes K^h1, K^h2:
 * global: view 1 of ``decode(enc(K^l), enc(K^h1))`` against view 1 of ``decode(enc(K^l), enc(K^h2))`` (Eq. 5)
 * total:  ``w_local·L_local + w_global·L_global`` with the mode's weights (``TuningConfig.weights``); a term that
   cannot be formed (no fused pointmap yet, fewer than two earlier keyframes) is left out.
+* holds (not in the paper, ``TuningConfig.hold_weight`` / ``scale_hold_weight``): both views of the pair
+  (K^(l-1), K^l) decoded in full, their descriptors and confidences (feature hold) and their mean distance (scale
+  hold) against the same pair under the starting prompt (:func:`hold_reference`, computed once per pair without
+  gradient); added to the total with their weights.
 
 Every image is encoded once per evaluation with the same prompt (the prompt conditions both views of each pair), so
 the gradient reaches the prompt through all encoders on the path. With the model package's network, the (up to
@@ -21,7 +25,7 @@ import torch
 from torch import Tensor
 
 from tuner.config import TunerError, TuningConfig
-from tuner.losses import global_loss, local_loss
+from tuner.losses import feature_hold_loss, global_loss, local_loss, scale_hold_loss
 from tuner.net import PromptableNet
 
 
@@ -70,17 +74,60 @@ class LossTerms:
     total: Tensor
     local: Tensor | None
     global_: Tensor | None
+    hold: Tensor | None = None
+    """Feature hold (unweighted), None when off or not formed."""
+    scale: Tensor | None = None
+    """Scale hold (unweighted), None when off or not formed."""
 
     def floats(self) -> dict[str, float | None]:
-        """Plain floats ``{"total", "local", "global"}`` (None for a term left out)."""
-        return {"total": float(self.total.detach()),
-                "local": None if self.local is None else float(self.local.detach()),
-                "global": None if self.global_ is None else float(self.global_.detach())}
+        """Plain floats ``{"total", "local", "global", "hold", "scale"}`` (None for a term left out)."""
+        def f(t: Tensor | None) -> float | None:
+            return None if t is None else float(t.detach())
+        return {"total": f(self.total), "local": f(self.local), "global": f(self.global_), "hold": f(self.hold),
+                "scale": f(self.scale)}
 
 
 def has_local(sample: Sample) -> bool:
     """True when the sample can form the local term (predecessor with a fused pointmap)."""
     return sample.prev is not None and sample.prev.pts is not None
+
+
+def has_hold(sample: Sample) -> bool:
+    """True when the sample has the pair (K^(l-1), K^l) that the feature and scale holds use."""
+    return sample.prev is not None
+
+
+def uses_hold(config: TuningConfig) -> bool:
+    """True when the config weighs the feature hold or the scale hold."""
+    return config.hold_weight > 0.0 or config.scale_hold_weight > 0.0
+
+
+def tracked_outputs(view1: object, view2: object) -> dict[str, Tensor]:
+    """Both views of one decoded pair, stacked ``[2, ...]``: ``pts`` ``[2, H, W, 3]`` (both in view 1's frame),
+    ``log_conf`` ``[2, H, W]`` and, when the network gives them, ``desc`` ``[2, H, W, F]`` and ``log_desc_conf``
+    ``[2, H, W]``: what the tracker matches and weighs with (batch element 0 of each view)."""
+    out = {"pts": torch.stack([view1.pts3d[0], view2.pts3d[0]]),  # type: ignore[attr-defined]
+           "log_conf": torch.stack([view1.conf[0], view2.conf[0]]).clamp_min(1e-12).log()}  # type: ignore[attr-defined]
+    if hasattr(view1, "desc") and hasattr(view1, "desc_conf"):
+        out["desc"] = torch.stack([view1.desc[0], view2.desc[0]])  # type: ignore[attr-defined]
+        out["log_desc_conf"] = torch.stack([view1.desc_conf[0],  # type: ignore[attr-defined]
+                                            view2.desc_conf[0]]).clamp_min(1e-12).log()  # type: ignore[attr-defined]
+    return out
+
+
+def hold_reference(net: PromptableNet, prompt: Tensor, prev: KeyframeData, cur: KeyframeData) -> dict[str, Tensor]:
+    """:func:`tracked_outputs` of the pair (``prev``, ``cur``) under ``prompt`` (the starting prompt), without
+    gradient: the reference of the feature and scale holds (plain tensors, usable in a later graph)."""
+    with torch.no_grad():
+        imgs = torch.stack([prev.image, cur.image]).to(device=prompt.device, dtype=prompt.dtype)
+        feats = net.encode(imgs, prompt=prompt.detach())
+        if hasattr(feats, "select"):
+            v1, v2 = net.decode(feats.select(slice(0, 1)), feats.select(slice(1, 2)))
+        else:
+            v1, v2 = net.decode(net.encode(imgs[:1], prompt=prompt.detach()),
+                                net.encode(imgs[1:], prompt=prompt.detach()))
+        out = tracked_outputs(v1, v2)
+    return {k: v.clone() for k, v in out.items()}  # clone outside inference mode: not inference tensors
 
 
 def has_global(sample: Sample) -> bool:
@@ -89,12 +136,15 @@ def has_global(sample: Sample) -> bool:
 
 
 def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, config: TuningConfig,
-                       use_local: bool | None = None, use_global: bool | None = None) -> LossTerms:
+                       use_local: bool | None = None, use_global: bool | None = None,
+                       reference: dict[str, Tensor] | None = None) -> LossTerms:
     """Evaluate the objective for ``sample`` with ``prompt`` ``[L, N, D]``.
 
     ``use_local`` / ``use_global`` default to the config's mode and the sample's availability; pass True to force
     a term (it must then be available) or False to skip it. ``total`` always uses the mode's weights, so in mode
     ``off`` (weights 0) it is 0 while the forced terms are still measured.
+    ``reference``: :func:`hold_reference` of the pair (``sample.prev``, ``sample.cur``) under the starting prompt;
+    with it (and a hold weight > 0) the feature and scale holds enter the total. Without it they are left out.
     """
     want_local = config.uses_local if use_local is None else use_local
     want_global = config.uses_global if use_global is None else use_global
@@ -106,6 +156,7 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
         raise TunerError("global loss requested but two distinct earlier keyframes were not given")
     if not (do_local or do_global):
         raise TunerError("nothing to evaluate: neither the local nor the global term is available for this sample")
+    do_hold = reference is not None and uses_hold(config) and has_hold(sample)
 
     dtype = prompt.dtype
     pairs: list[tuple[KeyframeData, KeyframeData]] = []  # (view 1, view 2); view 1's pointmap enters the loss
@@ -115,7 +166,11 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
     if do_global:
         assert sample.h1 is not None and sample.h2 is not None
         pairs += [(sample.cur, sample.h1), (sample.cur, sample.h2)]
-    pts, confs = _view1_of_pairs(net, prompt, pairs)
+    full = None
+    if do_hold:
+        assert sample.prev is not None
+        full = (sample.prev, sample.cur)
+    pts, confs, held = _view1_of_pairs(net, prompt, pairs, full=full)
 
     w_local, w_global = config.weights
     l_local = l_global = None
@@ -134,17 +189,29 @@ def consistency_losses(net: PromptableNet, prompt: Tensor, sample: Sample, *, co
                                conf_weighted=config.global_conf_weighted, reduction=config.reduction,
                                scale_invariant=config.global_scale_invariant)
         total = total + w_global * l_global
-    return LossTerms(total=total, local=l_local, global_=l_global)
+    l_hold = l_scale = None
+    if do_hold:
+        assert held is not None and reference is not None
+        if config.hold_weight > 0.0:
+            l_hold = feature_hold_loss(held, reference)
+            total = total + config.hold_weight * l_hold
+        if config.scale_hold_weight > 0.0:
+            l_scale = scale_hold_loss(held["pts"], reference["pts"])
+            total = total + config.scale_hold_weight * l_scale
+    return LossTerms(total=total, local=l_local, global_=l_global, hold=l_hold, scale=l_scale)
 
 
-def _view1_of_pairs(net: PromptableNet, prompt: Tensor,
-                    pairs: list[tuple[KeyframeData, KeyframeData]]) -> tuple[list[Tensor], list[Tensor]]:
+def _view1_of_pairs(net: PromptableNet, prompt: Tensor, pairs: list[tuple[KeyframeData, KeyframeData]], *,
+                    full: tuple[KeyframeData, KeyframeData] | None = None,
+                    ) -> tuple[list[Tensor], list[Tensor], dict[str, Tensor] | None]:
     """View 1's pointmap ``[H, W, 3]`` and confidence ``[H, W]`` for each pair, with every distinct image encoded
     once. With the model's ``Features`` (``select`` / ``stack``) all images go through the encoder as one batch and
     all pairs through the decoder as one batch; ``pointmap1`` skips head 2 and the descriptor MLP, which the losses
-    do not use. Other networks take the plain ``encode`` / ``decode`` path."""
+    do not use. Other networks take the plain ``encode`` / ``decode`` path.
+    ``full``: one more pair decoded with both heads, returned as :func:`tracked_outputs` (else None); when it is
+    also ``pairs[0]`` that pair's view 1 is taken from this decode."""
     order: dict[int, KeyframeData] = {}
-    for a, b in pairs:
+    for a, b in pairs + ([full] if full is not None else []):
         order.setdefault(a.kf_id, a)
         order.setdefault(b.kf_id, b)
     ids = list(order)
@@ -152,14 +219,26 @@ def _view1_of_pairs(net: PromptableNet, prompt: Tensor,
     batched = net.encode(imgs, prompt=prompt)
     if hasattr(batched, "select") and hasattr(type(batched), "stack"):
         feats = {i: batched.select(j) for j, i in enumerate(ids)}
-        f1 = type(batched).stack([feats[a.kf_id] for a, _ in pairs])
-        f2 = type(batched).stack([feats[b.kf_id] for _, b in pairs])
-        if hasattr(net, "pointmap1"):
-            pts, conf = net.pointmap1(f1, f2)  # type: ignore[attr-defined]
-        else:
-            v, _ = net.decode(f1, f2)
-            pts, conf = v.pts3d, v.conf
-        return list(pts.unbind(0)), list(conf.unbind(0))
+        held = None
+        first: list[Tensor] = []
+        rest = pairs
+        if full is not None:
+            v1, v2 = net.decode(feats[full[0].kf_id], feats[full[1].kf_id])
+            held = tracked_outputs(v1, v2)
+            if pairs and (pairs[0][0].kf_id, pairs[0][1].kf_id) == (full[0].kf_id, full[1].kf_id):
+                first, rest = [v1.pts3d[0], v1.conf[0]], pairs[1:]
+        out_p, out_c = ([first[0]], [first[1]]) if first else ([], [])
+        if rest:
+            f1 = type(batched).stack([feats[a.kf_id] for a, _ in rest])
+            f2 = type(batched).stack([feats[b.kf_id] for _, b in rest])
+            if hasattr(net, "pointmap1"):
+                pts, conf = net.pointmap1(f1, f2)  # type: ignore[attr-defined]
+            else:
+                v, _ = net.decode(f1, f2)
+                pts, conf = v.pts3d, v.conf
+            out_p += list(pts.unbind(0))
+            out_c += list(conf.unbind(0))
+        return out_p, out_c, held
     single = {i: net.encode(order[i].image.to(device=prompt.device, dtype=prompt.dtype).unsqueeze(0),
                             prompt=prompt) for i in ids}
     out_p, out_c = [], []
@@ -167,4 +246,7 @@ def _view1_of_pairs(net: PromptableNet, prompt: Tensor,
         v, _ = net.decode(single[a.kf_id], single[b.kf_id])
         out_p.append(v.pts3d[0])
         out_c.append(v.conf[0])
-    return out_p, out_c
+    held = None
+    if full is not None:
+        held = tracked_outputs(*net.decode(single[full[0].kf_id], single[full[1].kf_id]))
+    return out_p, out_c, held

@@ -34,9 +34,20 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from frontend.config import FrontendConfig
 from tuner.config import TunerError, TuningConfig
+from tuner.gate import gate_settings, keyframe_score
 from tuner.net import PromptableNet, freeze
-from tuner.objective import KeyframeData, Sample, consistency_losses, has_global, has_local
+from tuner.objective import (
+    KeyframeData,
+    Sample,
+    consistency_losses,
+    has_global,
+    has_hold,
+    has_local,
+    hold_reference,
+    uses_hold,
+)
 from tuner.schedule import IterationSchedule
 from tuner.swap import PromptBoard, PromptVersion, check_prompt
 
@@ -84,6 +95,20 @@ class StepStats:
     """L_global at the last accepted iteration (before its step)."""
     total_last: float | None = None
     """L_total at the last accepted iteration (before its step)."""
+    hold_first: float | None = None
+    """Feature hold (unweighted) at the first iteration (None when ``hold_weight`` is 0)."""
+    hold_last: float | None = None
+    """Feature hold at the last accepted iteration (before its step)."""
+    scale_first: float | None = None
+    """Scale hold (unweighted) at the first iteration (None when ``scale_hold_weight`` is 0)."""
+    scale_last: float | None = None
+    """Scale hold at the last accepted iteration (before its step)."""
+    gate_current: float | None = None
+    """``gate``: the keyframe quantity of the newest pair with the current version (None: gate off or not run)."""
+    gate_candidate: float | None = None
+    """``gate``: the same with the updated prompt."""
+    refused: bool = False
+    """``gate``: the update was undone because the candidate scored lower."""
     prompt_norm: float = 0.0
     """Frobenius norm of the prompt after the update."""
     step_time_s: float = 0.0
@@ -119,11 +144,13 @@ class PromptTuner:
             stored). Default: the tuner keeps what ``add_keyframe`` / ``update_pointmap`` give it.
         schedule: optional :class:`tuner.schedule.IterationSchedule` deciding how many iterations each update runs
             (told of every new keyframe, iteration and update); default: exactly ``config.iters_per_keyframe``.
+        frontend: the run's frontend settings, which ``config.gate`` matches and scores with (default: the
+            frontend defaults).
     """
 
     def __init__(self, net: PromptableNet, *, config: TuningConfig, initial: PromptVersion | None = None,
                  board: PromptBoard | None = None, keyframes: KeyframeSource | None = None,
-                 schedule: IterationSchedule | None = None) -> None:
+                 schedule: IterationSchedule | None = None, frontend: FrontendConfig | None = None) -> None:
         if not isinstance(net, torch.nn.Module):
             raise TunerError(f"the tuner needs the torch network module, got {type(net).__name__}")
         freeze(net)
@@ -149,6 +176,11 @@ class PromptTuner:
         # Numbering continues from the starting version (0 for the zero prompt, the saved number for a loaded one),
         # so versions stay monotonic for a tracker that already holds the loaded prompt under either number.
         self._latest = PromptVersion.snapshot(self._prompt, version=initial.version)
+        self._start = self._prompt.detach().clone()  # the holds' reference prompt (version 0 of this run)
+        self._hold_refs: dict[tuple[int, int], dict[str, Tensor]] = {}
+        self._gate = gate_settings(frontend, net) if config.gate else None
+        self.refused_total = 0
+        """Updates undone by the acceptance gate (``config.gate``)."""
         self.board = board
         if board is not None and board.latest() is None:
             board.publish(self._latest)
@@ -325,6 +357,7 @@ class PromptTuner:
             sched = self.schedule
             budget = None if sched is None else sched.budget()
             stats.budget_s = None if budget is None else budget.seconds
+            saved_opt = copy.deepcopy(self._opt.state_dict()) if self._gate is not None else None
             it = 0
             while True:
                 if budget is None:
@@ -343,7 +376,21 @@ class PromptTuner:
                 if sched is not None:
                     sched.note_iteration(time.perf_counter() - t_it)
                 it += 1
-            if stats.accepted:
+            if stats.accepted and self._gate is not None and sample.prev is not None:
+                matching, q_conf = self._gate
+                with self.network_options():
+                    stats.gate_current = keyframe_score(self.net, self._latest.prompt.to(self._prompt), sample.cur,
+                                                        sample.prev, matching=matching, q_conf=q_conf)
+                    stats.gate_candidate = keyframe_score(self.net, self._prompt, sample.cur, sample.prev,
+                                                          matching=matching, q_conf=q_conf)
+                if stats.gate_candidate < stats.gate_current - cfg.gate_tolerance:
+                    with torch.no_grad():
+                        self._prompt.copy_(self._latest.prompt.to(self._prompt))
+                    assert saved_opt is not None
+                    self._opt.load_state_dict(saved_opt)
+                    stats.refused = True
+                    self.refused_total += 1
+            if stats.accepted and not stats.refused:
                 self._latest = PromptVersion.snapshot(
                     self._prompt, version=self._latest.version + 1, kf_id=kf_id,
                     meta={k: v for k, v in (("local", stats.local_last), ("global", stats.global_last),
@@ -386,16 +433,34 @@ class PromptTuner:
             if self.config.checkpointing:
                 net.set_checkpointing(saved_ckpt)  # type: ignore[attr-defined]
 
+    def hold_reference(self, sample: Sample) -> dict[str, Tensor] | None:
+        """The holds' reference for ``sample``: the pair (K^(l-1), K^l) under the starting prompt, computed once per
+        pair (the last 4 kept); None when no hold is weighted or the sample has no predecessor."""
+        if not (uses_hold(self.config) and has_hold(sample)):
+            return None
+        assert sample.prev is not None
+        key = (sample.prev.kf_id, sample.cur.kf_id)
+        ref = self._hold_refs.get(key)
+        if ref is None:
+            with self.network_options():
+                ref = hold_reference(self.net, self._start, sample.prev, sample.cur)
+            self._hold_refs[key] = ref
+            while len(self._hold_refs) > 4:
+                self._hold_refs.pop(next(iter(self._hold_refs)))
+        return ref
+
     def _iterate(self, sample: Sample, stats: StepStats) -> None:
         cfg = self.config
         stats.iters += 1
         self._opt.zero_grad(set_to_none=True)
+        reference = self.hold_reference(sample)
         with self.network_options():
-            terms = consistency_losses(self.net, self._prompt, sample, config=cfg)
+            terms = consistency_losses(self.net, self._prompt, sample, config=cfg, reference=reference)
             vals = terms.floats()
             if stats.total_first is None:
                 stats.local_first, stats.global_first, stats.total_first = (vals["local"], vals["global"],
                                                                             vals["total"])
+                stats.hold_first, stats.scale_first = vals["hold"], vals["scale"]
             if any(v is not None and not math.isfinite(v) for v in vals.values()):
                 self._discard(stats, f"non-finite loss {vals}")
                 return
@@ -428,6 +493,7 @@ class PromptTuner:
             return
         stats.accepted += 1
         stats.local_last, stats.global_last, stats.total_last = vals["local"], vals["global"], vals["total"]
+        stats.hold_last, stats.scale_last = vals["hold"], vals["scale"]
 
     # ----------------------------------------------------------------------------------------------- measuring
     @torch.no_grad()

@@ -153,6 +153,7 @@ class TunerNode:
                 "dropped_keyframes": self.tuner.dropped_total,
                 "keyframes_held": self.tuner.stored_keyframes,
                 "discarded_iterations": sum(s.discarded for s in hist),
+                "refused_updates": self.tuner.refused_total,
                 "mean_step_s": (sum(times) / len(times)) if times else 0.0,
                 "per_keyframe": [_plain_stats(s) for s in hist]}
 
@@ -178,12 +179,13 @@ def stats_message(s: StepStats, *, step: int) -> TuningStats:
 
 # ------------------------------------------------------------------------------------------------- building
 def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig, weights: Any = None,
-                overlapped: bool = True) -> PromptTuner:
+                overlapped: bool = True, frontend: Any = None) -> PromptTuner:
     """The tuner of a run from its ``model`` and ``tuning`` sections: the frozen network (on ``weights``, the run's
     shared ``model.shared_weights.SharedWeights``, when given, else its own copy of ``checkpoint`` or the bundled
     demo network; float32 weights under the run's ``model.autocast``), the starting prompt (``prompt`` file or
     zeros) and the iteration schedule (``tuning.schedule``; ``overlapped``: the tuner runs beside the tracker, else
-    the stream waits for each update, ``tuner.schedule.IterationSchedule``)."""
+    the stream waits for each update, ``tuner.schedule.IterationSchedule``); ``frontend``: the run's
+    ``frontend.config.FrontendConfig``, which ``tuning.gate`` matches with."""
     ckpt = model_config.checkpoint  # the app resolves the default (the bundled demo network) before any worker starts
     autocast = AUTOCAST[model_config.autocast]  # the tracker's precision: the prompt is tuned as it is used
     if weights is not None:
@@ -200,14 +202,14 @@ def build_tuner(*, model_config: ModelConfig, tuning: TuningConfig, weights: Any
     if model_config.prompt:
         initial = load_prompt(model_config.prompt, like=net.new_prompt(tuning.n_tokens))
     return PromptTuner(net, config=tuning, initial=initial,
-                       schedule=IterationSchedule(tuning, overlapped=overlapped))
+                       schedule=IterationSchedule(tuning, overlapped=overlapped), frontend=frontend)
 
 
 def make_node(spec: Any, *, overlapped: bool = False) -> TunerNode:
     """The node for a ``WorkerSpec``: single-process entry (``overlapped=False``: the stream waits for each update),
     and ``run_worker``'s (``overlapped=True``)."""
     node = TunerNode(build_tuner(model_config=spec.config.model, tuning=spec.config.tuning, weights=spec.weights,
-                                 overlapped=overlapped),
+                                 overlapped=overlapped, frontend=spec.config.frontend),
                      keyframe_dir=spec.keyframe_dir)
     node.info["config"] = report(spec.config, "model", "runtime", tuning=node.tuner.config)
     if spec.weights is not None:
