@@ -5,8 +5,11 @@ driver run the very same object:
 
 * :meth:`Backend.add_keyframe` — edges from a new keyframe to the previous ``n_consec`` keyframes (always kept) and
   to retrieved candidates that pass the match-fraction test in both directions; correspondences are frozen;
-* :meth:`Backend.optimise` — global Gauss-Newton over every keyframe pose (first keyframe fixed); the new poses are
-  written to the keyframe store and returned;
+* :meth:`Backend.optimise` — Gauss-Newton over the keyframe poses (first keyframe fixed): over every keyframe, or,
+  with ``solver.window`` (the default), over the most recent ``window`` keyframes and the old keyframes a new loop
+  edge joins, their neighbours outside held fixed (``backend/window.py``); a new loop edge to a keyframe outside the
+  window first runs a loop pass, a Sim(3) pose-graph solve over every keyframe (``backend/pose_graph.py``), so the
+  correction reaches the whole trajectory. The new poses are written to the keyframe store and returned;
 * :meth:`Backend.relocalise` — a lost frame is matched against retrieved keyframes (match fraction >= 0.3 in both
   directions; for every candidate when ``reloc.strict``, else for at least one); on success it becomes a keyframe at
   the pose of the best-scoring candidate that passed, joined by the passing edges, and the graph is re-optimised;
@@ -23,7 +26,7 @@ descriptor; the solver keeps ~110 bytes per (capped) correspondence cached for t
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import torch
@@ -31,13 +34,17 @@ import torch
 from backend.config import BackendConfig
 from backend.errors import BackendError
 from backend.graph import Correspondences, KeyframeGraph, PairMatches, accept_edges
+from backend.pose_graph import largest_shift, solve_pose_graph
 from backend.retrieval import RetrievalHit, RetrievalIndex
-from backend.solver import SolveResult, cached_bytes, solve
+from backend.solver import SolveResult, cached_bytes, robust_cost, solve
+from backend.window import WindowPlan, plan_window, select_edges
 from frontend.config import MatchingConfig
 from frontend.fusion import MapState
 from frontend.keyframes import Frame, Keyframe, KeyframeStoreLike
 from frontend.matching import match, match_quality
 from frontend.predictor import Predictor, ViewLike
+from geometry import sim3
+from geometry.align import umeyama_sim3
 from geometry.camera import Intrinsics
 
 
@@ -241,6 +248,12 @@ class Backend:
         self._solved_corr: Correspondences | None = None  # what the last solve ran on (the solver caches on it)
         self._processed: set[int] = set()
         self._maps = _MapCache()
+        self._new_edges: list[tuple[int, int]] = []  # edges added since the last solve (the window takes their ends)
+        self._sub: tuple[Correspondences, tuple[int, ...], Correspondences] | None = None  # last window's corr
+        self.window_stats: dict[str, float] = {"windowed_solves": 0, "solve_max_s": 0.0, "max_optimised": 0,
+                                               "max_in_solve": 0, "loop_passes": 0, "loop_s": 0.0,
+                                               "loop_max_s": 0.0, "loop_max_shift": 0.0, "loop_skipped": 0}
+        """What the windowed solves and loop passes did (``summary()["window"]``)."""
 
     @property
     def residuals(self) -> str:
@@ -330,6 +343,7 @@ class Backend:
                 self.graph.add(ii=[ii[b] for b in keep], jj=[kf_id] * len(keep), matches=pm.select(ok))
                 added = [cands[b] for b in keep]
                 self.loop_edges += [(c, kf_id) for c in added if c not in consec]
+                self._new_edges += [(c, kf_id) for c in added]
         self.retrieval.add(kf_id, tok)
         self._processed.add(kf_id)
         dt = time.perf_counter() - t0
@@ -339,9 +353,11 @@ class Backend:
 
     # ------------------------------------------------------------------ optimisation
     def optimise(self) -> SolveResult | None:
-        """Global Gauss-Newton over all keyframes in the graph; writes the poses to the store.
+        """Gauss-Newton over the keyframes in the graph (all of them, or the window: see the module docstring);
+        writes the poses to the store.
 
-        Returns None when there is nothing to optimise (fewer than two keyframes joined by edges).
+        Returns None when there is nothing to optimise (fewer than two keyframes joined by edges). The result's
+        ``poses`` are every keyframe's; ``fixed`` and ``optimised`` are keyframe ids.
         """
         if len(self.graph) == 0:
             return None
@@ -355,20 +371,147 @@ class Backend:
         poses64 = self.keyframes.poses().to(torch.float64)
         scfg = self.config.solver
         corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)
-        res = solve(poses=poses64.to(self.device, self.dtype), points=points, conf=conf, corr=corr, config=scfg,
-                    intrinsics=self.K)
-        self._solved_corr = corr
-        if res.optimised:
-            ids = res.optimised
-            new = res.poses[ids].to("cpu", torch.float64)
-            if not bool(torch.isfinite(new).all()):
-                raise BackendError("optimise: the solve produced non-finite poses (degenerate pointmaps?)")
-            self.keyframes.set_poses(ids, new)
+        plan = plan_window(corr=corr, window=scfg.window, new_edges=self._new_edges, n_fixed=scfg.n_fixed)
+        self._new_edges = []
+        if plan is None:
+            res = solve(poses=poses64.to(self.device, self.dtype), points=points, conf=conf, corr=corr, config=scfg,
+                        intrinsics=self.K)
+            self._solved_corr = corr
+            if res.optimised:
+                self._write_poses(res.optimised, res.poses[res.optimised])
+            self.window_stats["max_in_solve"] = max(self.window_stats["max_in_solve"], len(res.fixed) +
+                                                    len(res.optimised))
+        else:
+            if plan.loop_edges and scfg.loop_pass:
+                poses64 = self._loop_pass(plan, corr, points, conf, poses64)
+            res = self._solve_window(plan, corr, points, conf, poses64)
+        self.window_stats["max_optimised"] = max(self.window_stats["max_optimised"], len(res.optimised))
         self.n_solves += 1
         self.solves_by_residuals[self.residuals] = self.solves_by_residuals.get(self.residuals, 0) + 1
         self.last_solve = res
-        self.seconds["solve"] += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        self.seconds["solve"] += dt
+        self.window_stats["solve_max_s"] = max(self.window_stats["solve_max_s"], dt)
         return res
+
+    def _write_poses(self, ids: list[int], poses: torch.Tensor) -> None:
+        new = poses.to("cpu", torch.float64)
+        if not bool(torch.isfinite(new).all()):
+            raise BackendError("optimise: the solve produced non-finite poses (degenerate pointmaps?)")
+        self.keyframes.set_poses(ids, new)
+
+    def _sub_problem(self, corr: Correspondences, edges: torch.Tensor, ids: list[int], points: torch.Tensor,
+                     conf: torch.Tensor) -> tuple[Correspondences, torch.Tensor, torch.Tensor]:
+        """The correspondences of ``edges`` renumbered to positions in ``ids``, and those keyframes' maps (copies of
+        ``len(ids)`` maps only). The correspondences are reused while the graph and the selection are unchanged
+        (the solver caches its row layout on them)."""
+        key = (*ids, -1, *edges.tolist())
+        if self._sub is not None and self._sub[0] is corr and self._sub[1] == key:
+            sub = self._sub[2]
+        else:
+            sub = select_edges(corr, edges, ids=ids)
+            self._sub = (corr, key, sub)
+        sel = torch.tensor(ids, dtype=torch.long, device=points.device)
+        return sub, points.index_select(0, sel), conf.index_select(0, sel)
+
+    def _solve_window(self, plan: WindowPlan, corr: Correspondences, points: torch.Tensor, conf: torch.Tensor,
+                      poses64: torch.Tensor) -> SolveResult:
+        """The dense solve of the window ``plan`` (its outside neighbours fixed), written to the store."""
+        scfg = self.config.solver
+        sub, pts, cf = self._sub_problem(corr, plan.edges, plan.ids, points, conf)
+        ids_t = torch.tensor(plan.ids, dtype=torch.long)
+        r = solve(poses=poses64[ids_t].to(self.device, self.dtype), points=pts, conf=cf, corr=sub, config=scfg,
+                  intrinsics=self.K, fixed=plan.local(plan.fixed))
+        self._solved_corr = sub
+        optimised = [plan.ids[p] for p in r.optimised]
+        full = poses64.clone()
+        if optimised:
+            full[torch.tensor(optimised)] = r.poses[r.optimised].to("cpu", torch.float64)
+            self._write_poses(optimised, full[torch.tensor(optimised)])
+        self.window_stats["windowed_solves"] += 1
+        self.window_stats["max_in_solve"] = max(self.window_stats["max_in_solve"], len(plan.ids))
+        return SolveResult(poses=full.to(self.device, self.dtype), n_iters=r.n_iters, costs=r.costs,
+                           step_norms=r.step_norms, fixed=[plan.ids[p] for p in r.fixed], optimised=optimised)
+
+    def _measure_edge(self, corr: Correspondences, i: int, j: int, points: torch.Tensor, conf: torch.Tensor,
+                      poses64: torch.Tensor) -> torch.Tensor | None:
+        """``float64 [8]`` relative pose ``T_i_j`` that the correspondences of edge ``(i, j)`` alone give: the
+        two-keyframe dense solve (``i`` fixed), started from the better (by the robust cost) of the current relative
+        pose and the quality-weighted Umeyama alignment of the matched points; None if it is not finite."""
+        scfg = self.config.solver
+        n_und = corr.n_edges // 2
+        hit = torch.nonzero(((corr.ii[:n_und] == i) & (corr.jj[:n_und] == j)) |
+                            ((corr.ii[:n_und] == j) & (corr.jj[:n_und] == i))).reshape(-1)
+        if hit.numel() == 0:
+            return None
+        ids = sorted((i, j))
+        sub, pts, cf = self._sub_problem(corr, torch.cat([hit, hit + n_und]), ids, points, conf)
+        a, b = ids.index(i), ids.index(j)
+        cfg = replace(scfg, max_iters=scfg.loop_max_iters)
+        start = poses64[torch.tensor(ids)].clone()
+        # Umeyama: X_i[m] ~ T_i_j · X_j[k] over the directed edge that predicts j into i
+        e = 0 if int(sub.jj[0]) == b else 1
+        s0, s1 = int(sub.offsets[e]), int(sub.offsets[e + 1])
+        hw = pts.shape[1]
+        flat = pts.reshape(-1, 3).double()
+        Xj = flat[b * hw + sub.k[s0:s1].long()]
+        Xi = flat[a * hw + sub.m[s0:s1].long()]
+        cands = [start]
+        if s1 - s0 >= 3:
+            try:
+                T_ij = umeyama_sim3(Xj.cpu(), Xi.cpu(), weights=sub.q[s0:s1].double().cpu())
+                alt = start.clone()
+                alt[b] = sim3.compose(start[a], T_ij)
+                cands.append(alt)
+            except ValueError:  # degenerate point set: the current relative pose only
+                pass
+        costs = [robust_cost(poses=c.to(self.device, self.dtype), points=pts, conf=cf, corr=sub, config=cfg,
+                             intrinsics=self.K) for c in cands]
+        init = cands[min(range(len(cands)), key=lambda c: costs[c])]
+        r = solve(poses=init.to(self.device, self.dtype), points=pts, conf=cf, corr=sub, config=cfg,
+                  intrinsics=self.K, fixed=[a])
+        T = r.poses.to("cpu", torch.float64)
+        Z = sim3.normalize(sim3.relative(T[a], T[b]))
+        return Z if bool(torch.isfinite(Z).all()) else None
+
+    def _loop_pass(self, plan: WindowPlan, corr: Correspondences, points: torch.Tensor, conf: torch.Tensor,
+                   poses64: torch.Tensor) -> torch.Tensor:
+        """Correct every keyframe with a Sim(3) pose-graph solve (``backend/pose_graph.py``): the loop edges of
+        ``plan`` measured by :meth:`_measure_edge`, every other edge at its current relative pose. Writes and returns
+        the new poses (``float64 [N, 8]``)."""
+        t0 = time.perf_counter()
+        scfg = self.config.solver
+        n_und = corr.n_edges // 2
+        ii, jj = corr.ii[:n_und].clone(), corr.jj[:n_und].clone()
+        Z = sim3.relative(poses64[ii], poses64[jj])
+        measured = 0
+        for i, j in plan.loop_edges:
+            z = self._measure_edge(corr, i, j, points, conf, poses64)
+            if z is None:
+                continue
+            e = torch.nonzero(((ii == i) & (jj == j)) | ((ii == j) & (jj == i))).reshape(-1)
+            for k in e.tolist():  # the graph's orientation of the edge may be (j, i)
+                Z[k] = z if int(ii[k]) == i else sim3.inverse(z)
+            measured += 1
+        if measured == 0:
+            self.window_stats["loop_skipped"] += 1
+            return poses64
+        gauge = torch.unique(torch.cat([ii, jj]))[: scfg.n_fixed].tolist()
+        pg = solve_pose_graph(poses=poses64, ii=ii, jj=jj, measurements=Z, fixed=gauge,
+                              max_iters=scfg.loop_max_iters, dense_max=scfg.dense_solve_max)
+        moved = sorted(set(torch.cat([ii, jj]).tolist()) - set(gauge))
+        out = poses64.clone()
+        if moved:
+            m = torch.tensor(moved)
+            out[m] = pg.poses[m]
+            self._write_poses(moved, out[m])
+        dt = time.perf_counter() - t0
+        st = self.window_stats
+        st["loop_passes"] += 1
+        st["loop_s"] += dt
+        st["loop_max_s"] = max(st["loop_max_s"], dt)
+        st["loop_max_shift"] = max(st["loop_max_shift"], largest_shift(poses64, out))
+        return out
 
     def _shared_maps(self, n: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The store's maps as they are (zero-copy, e.g. ``backend.keyframes.SharedKeyframeStore.maps``) when the
@@ -437,6 +580,7 @@ class Backend:
         if idx != new_id:
             raise BackendError(f"relocalise: the store appended at {idx}, expected {new_id}")
         self.graph.add(ii=[new_id] * len(out.candidates), jj=out.candidates, matches=pm.select(ok))
+        self._new_edges += [(c, new_id) for c in out.candidates]
         self.retrieval.add(new_id, self.tokens.tokens(kf))
         self._processed.add(new_id)
         self.optimise()
@@ -462,4 +606,21 @@ class Backend:
                 "solves": self.n_solves, "residuals": self.residuals,
                 "solves_by_residuals": dict(self.solves_by_residuals), "relocalisations": self.n_relocs,
                 "reloc_failures": self.n_reloc_failures,
-                "seconds": {k: round(v, 4) for k, v in self.seconds.items()}, **self.memory_report()}
+                "seconds": {k: round(v, 4) for k, v in self.seconds.items()}, "window": self.window_report(),
+                **self.memory_report()}
+
+    def window_report(self) -> dict[str, object]:
+        """What the solves did (``summary.json`` ``backend.window``): the window size (None: every keyframe),
+        solves (windowed ones among them), mean and largest solve time, the most keyframes optimised and in one
+        solve (optimised + fixed), and the loop passes: count, mean/largest/total time, the largest keyframe
+        displacement one caused, and those skipped (no loop edge could be measured)."""
+        st = self.window_stats
+        n, loops = max(self.n_solves, 1), max(int(st["loop_passes"]), 1)
+        return {"size": self.config.solver.window, "loop_pass": self.config.solver.loop_pass,
+                "solves": self.n_solves, "windowed_solves": int(st["windowed_solves"]),
+                "solve_ms_mean": round(1e3 * self.seconds["solve"] / n, 2),
+                "solve_ms_max": round(1e3 * st["solve_max_s"], 2),
+                "max_keyframes_optimised": int(st["max_optimised"]), "max_keyframes_in_solve": int(st["max_in_solve"]),
+                "loop_passes": int(st["loop_passes"]), "loop_ms_mean": round(1e3 * st["loop_s"] / loops, 2),
+                "loop_ms_max": round(1e3 * st["loop_max_s"], 2), "loop_seconds": round(st["loop_s"], 4),
+                "loop_max_shift": round(st["loop_max_shift"], 6), "loop_skipped": int(st["loop_skipped"])}

@@ -66,6 +66,21 @@ class SolverConfig:
     dense_solve_max: int = 350
     """Solve the normal equations densely (torch Cholesky) up to this many unknowns (50 keyframes), above with
     SciPy's sparse LU in symmetric mode (measured on one core: equal at ~50 keyframes, 6x faster at 100)."""
+    window: int | None = 20
+    """Keyframes each backend solve optimises (``backend/window.py``): the ``window`` most recent keyframes of the
+    graph (by id), plus the old keyframes a new loop edge joins; keyframes outside it that share an edge with it
+    enter with their poses fixed (their correspondences are used, their poses not changed), so a solve costs the
+    same at keyframe 100 as at keyframe 10 000. None: every keyframe in every solve (MASt3R-SLAM's global
+    optimisation; its time grows with the map). A graph of at most ``window`` keyframes is solved whole, exactly as
+    with None."""
+    loop_pass: bool = True
+    """When a new edge joins a keyframe outside the window (a loop closure), first correct every keyframe with a
+    Sim(3) pose-graph pass (``backend/pose_graph.py``: one relative pose per graph edge, the loop edge's measured
+    from its correspondences), then run the windowed solve; False leaves the keyframes outside the window where
+    they are (only the window moves). Has no effect with ``window`` None."""
+    loop_max_iters: int = 20
+    """Maximum Gauss-Newton iterations of a loop pass's pose-graph solve (and of the two-keyframe solve that
+    measures the loop edge's relative pose)."""
 
     def __post_init__(self) -> None:
         _positive(self, "max_iters", "sigma_ray", "sigma_dist", "sigma_pixel", "sigma_depth", "huber",
@@ -77,6 +92,10 @@ class SolverConfig:
             raise BackendError(f"solver.n_fixed must be >= 1 (it fixes the gauge), got {self.n_fixed}")
         if self.max_pixels_per_edge is not None and self.max_pixels_per_edge < 1:
             raise BackendError(f"solver.max_pixels_per_edge must be >= 1 or None (all), got {self.max_pixels_per_edge}")
+        if self.window is not None and self.window < 2:
+            raise BackendError(f"solver.window must be >= 2 keyframes or None (all), got {self.window}")
+        if self.loop_max_iters < 1:
+            raise BackendError(f"solver.loop_max_iters must be >= 1, got {self.loop_max_iters}")
 
 
     def chunk_pixels_for(self, device: object) -> int:

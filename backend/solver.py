@@ -38,7 +38,7 @@ tensors directly; keyframes that no edge touches are left alone.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,7 +218,7 @@ class _Setup:
 
 
 def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
-           config: SolverConfig, intrinsics: Intrinsics | None) -> _Setup:
+           config: SolverConfig, intrinsics: Intrinsics | None, fixed_ids: Sequence[int] | None = None) -> _Setup:
     _check_inputs(poses, points, conf, corr)
     if config.use_calib and intrinsics is None:
         raise BackendError("solve: use_calib needs intrinsics; pass intrinsics= or set use_calib=False")
@@ -230,7 +230,14 @@ def _setup(poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: 
     dtype, dev = poses.dtype, poses.device
     n, hw = points.shape[0], points.shape[1]
     nodes = torch.unique(torch.cat([corr.ii, corr.jj])).tolist() if corr.n_edges else []
-    fixed, free = nodes[: config.n_fixed], nodes[config.n_fixed:]
+    if fixed_ids is None:
+        fixed, free = nodes[: config.n_fixed], nodes[config.n_fixed:]
+    else:
+        held = {int(v) for v in fixed_ids}
+        fixed, free = [v for v in nodes if v in held], [v for v in nodes if v not in held]
+        if nodes and not fixed:
+            raise BackendError("solve: none of the keyframes in fixed= is joined by an edge, so nothing fixes the "
+                               "gauge; hold at least one keyframe of the graph fixed")
     var_of = torch.full((n,), -1, dtype=torch.long)
     if free:
         var_of[torch.tensor(free)] = torch.arange(len(free))
@@ -279,10 +286,11 @@ class Linearisation:
 
 
 def linearise(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
-              config: SolverConfig | None = None, intrinsics: Intrinsics | None = None) -> Linearisation:
-    """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`)."""
+              config: SolverConfig | None = None, intrinsics: Intrinsics | None = None,
+              fixed: Sequence[int] | None = None) -> Linearisation:
+    """Normal equations of the global problem at ``poses`` (the inner step of :func:`solve`; ``fixed`` as there)."""
     config = config or SolverConfig()
-    st = _setup(poses, points, conf, corr, config, intrinsics)
+    st = _setup(poses, points, conf, corr, config, intrinsics, fixed)
     try:
         T64 = to_numpy(poses.detach().cpu().double())
         H_loc, g_loc, cost = _edge_blocks(st, T64, poses.dtype)
@@ -475,14 +483,18 @@ def _levenberg_marquardt(st: _Setup, T64: np.ndarray, config: SolverConfig, dtyp
 
 
 def solve(*, poses: torch.Tensor, points: torch.Tensor, conf: torch.Tensor, corr: Correspondences,
-          config: SolverConfig | None = None, intrinsics: Intrinsics | None = None) -> SolveResult:
+          config: SolverConfig | None = None, intrinsics: Intrinsics | None = None,
+          fixed: Sequence[int] | None = None) -> SolveResult:
     """Optimise the poses of every keyframe touched by ``corr`` (see the module docstring for shapes).
 
     ``intrinsics`` (of the ``W x H`` network image, ``W·H = HW``) is required when ``config.use_calib``. Computation
     runs in the dtype and on the device of ``poses``; the normal equations are solved in float64.
+    ``fixed``: the keyframe ids held fixed (their rows are used, their poses not updated; at least one must be
+    touched by ``corr``, it fixes the gauge); None holds the ``config.n_fixed`` smallest ids touched by ``corr``
+    (the windowed backend passes the keyframes outside its window here, :mod:`backend.window`).
     """
     config = config or SolverConfig()
-    st = _setup(poses, points, conf, corr, config, intrinsics)
+    st = _setup(poses, points, conf, corr, config, intrinsics, fixed)
     try:
         return _solve(st, poses, points, conf, config, intrinsics)
     finally:

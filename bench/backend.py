@@ -22,6 +22,15 @@ all-correspondence solve; ``err_gt`` the same against the truth.
     python bench/backend.py --threads 1 --clock cpu              # CPU time: steadier when others share the CPU
     python bench/backend.py --step-control both --threads 1      # the default (Marquardt-safeguarded) solve
                                                                  # against plain Gauss-Newton, side by side
+    python bench/backend.py --sizes 128x96 --keyframes 100 200 --max-pixels 1024 --window 20 --threads 1
+                                                                 # the backend's windowed solve beside the full one
+
+``--window W`` adds, after each full solve, the solve the backend runs with ``solver.window = W`` right after the
+last keyframe was added (``backend.window``: the last ``W`` keyframes optimised, the keyframes outside with an edge
+into them fixed; its sub-problem renumbered and its maps copied, as ``Backend.optimise`` does): its row shows
+``win`` = W, its edges and correspondences, its time (``ms/opt`` = ``fresh``: every windowed solve builds its row
+layout anew, as one after a new keyframe does) and ``x_full`` = the full solve's ``fresh`` time over it (its
+``err_gt`` and ``dev_vs_all`` are ``-``: the keyframes outside the window keep their perturbed start).
 
 ``--reference`` times the first implementation (``tests/backend/reference_solver.py``, with its own defaults:
 131072-correspondence chunks, dense Cholesky up to 1400 unknowns) on the same problem right after the fast one and
@@ -44,6 +53,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 from backend.config import SolverConfig  # noqa: E402
 from backend.solver import solve  # noqa: E402
+from backend.window import plan_window, select_edges  # noqa: E402
 from geometry import sim3  # noqa: E402
 from tests.backend import reference_solver  # noqa: E402
 from tests.backend.synthetic import perturb, ray_graph  # noqa: E402
@@ -88,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                     default="levenberg-marquardt",
                     help="the solver's step control (SolverConfig.step_control); 'both' times Gauss-Newton right "
                          "after the default and prints gn_ms and the ratio lm/gn side by side")
+    ap.add_argument("--window", nargs="+", type=int, default=[],
+                    help="also time the backend's windowed solve with these window sizes (see above)")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="wall time, or this process's CPU time (steadier on a shared machine with --threads 1)")
     args = ap.parse_args(argv)
@@ -102,10 +114,11 @@ def main(argv: list[str] | None = None) -> int:
     control = "levenberg-marquardt" if args.step_control == "both" else args.step_control
     print(f"device: {name}; torch {torch.__version__}; {args.iters} iterations per optimisation ({control}), "
           f"float32; {args.clock} clock")
-    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'ms/opt':>9} {'fresh':>9} "
+    print(f"{'size':>8} {'kf':>4} {'edges':>5} {'corr/iter':>10} {'max_px':>6} {'win':>4} {'ms/opt':>9} {'fresh':>9} "
           f"{'ms/iter':>8} {'err_gt':>8} {'dev_vs_all':>10}"
           + (f" {'ref_ms':>9} {'speedup':>8} {'ref_diff':>9}" if args.reference else "")
-          + (f" {'gn_ms':>9} {'lm/gn':>6} {'gn_diff':>9}" if args.step_control == "both" else ""))
+          + (f" {'gn_ms':>9} {'lm/gn':>6} {'gn_diff':>9}" if args.step_control == "both" else "")
+          + (f" {'x_full':>6}" if args.window else ""))
     for (w, h) in args.sizes:
         for n in args.keyframes:
             sg = ray_graph(n_keyframes=n, width=w, height=h, overlap=0.7, extra_edges=1, loop_every=10, seed=0,
@@ -142,9 +155,26 @@ def main(argv: list[str] | None = None) -> int:
                     rg, gbest, _ = _timed(solve, init, pts, conf, corr, gcfg, args.repeats, dev, clock)
                     diff = float(sim3.log(sim3.relative(rg.poses.double().cpu(), T)).abs().max())
                     extra += f" {gbest * 1e3:>9.1f} {best / gbest:>6.2f} {diff:>9.1e}"
-                print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {best * 1e3:>9.1f} "
+                print(f"{w}x{h:<4} {n:>4} {len(sg.graph):>5} {n_corr:>10} {mp:>6} {'all':>4} {best * 1e3:>9.1f} "
                       f"{fresh * 1e3:>9.1f} {best * 1e3 / max(r.n_iters, 1):>8.1f} {err:>8.1e} {dev_all:>10}{extra}",
                       flush=True)
+                for win in args.window:
+                    plan = plan_window(corr=corr, window=win, new_edges=[(n - 2, n - 1), (n - 3, n - 1)])
+                    if plan is None:
+                        continue
+                    sel = torch.tensor(plan.ids, device=dev)
+
+                    def windowed(poses, points, conf, corr, config, plan=plan, sel=sel):  # noqa: ANN001, ANN202
+                        sub = select_edges(corr, plan.edges, ids=plan.ids)
+                        return solve(poses=poses[sel], points=points.index_select(0, sel),
+                                     conf=conf.index_select(0, sel), corr=sub, config=config,
+                                     fixed=plan.local(plan.fixed))
+
+                    rw, wbest, _ = _timed(windowed, init, pts, conf, corr, cfg, args.repeats, dev, clock)
+                    n_w = int(select_edges(corr, plan.edges, ids=plan.ids).k.numel())
+                    print(f"{w}x{h:<4} {n:>4} {len(plan.edges) // 2:>5} {n_w:>10} {mp:>6} {win:>4} "
+                          f"{wbest * 1e3:>9.1f} {wbest * 1e3:>9.1f} {wbest * 1e3 / max(rw.n_iters, 1):>8.1f} "
+                          f"{'-':>8} {'-':>10}{' ' * len(extra)} {fresh / wbest:>6.1f}", flush=True)
             del sg, pts, conf
     return 0
 

@@ -19,6 +19,7 @@ import torch
 __all__ = [
     "act",
     "act_jacobian",
+    "ad",
     "adjoint",
     "compose",
     "exp",
@@ -31,6 +32,7 @@ __all__ = [
     "quat_to_rotmat",
     "relative",
     "retract",
+    "right_jacobian_inv",
     "rotmat_to_quat",
     "skew",
     "to_matrix",
@@ -377,6 +379,39 @@ def adjoint(T: torch.Tensor) -> torch.Tensor:
     out[..., 3:6, 3:6] = R
     out[..., 6, 6] = 1.0
     return out
+
+
+def ad(xi: torch.Tensor) -> torch.Tensor:
+    """Adjoint matrices ``[..., 7, 7]`` of tangents ``xi [..., 7]`` (the Lie bracket: ``ad(a) @ b = [a, b]``).
+
+    ``ad = [[[omega]x + sigma·I, [tau]x, -tau], [0, [omega]x, 0], [0, 0, 0]]``, the derivative of
+    :func:`adjoint` at the identity, so that ``adjoint(exp(xi)) = matrix_exp(ad(xi))``. To first order
+    ``log(exp(a)·exp(b)) = a + b + ad(a) @ b / 2``.
+    """
+    _check(xi, 7, "xi")
+    tau, omega, sigma = xi[..., :3], xi[..., 3:6], xi[..., 6]
+    W = skew(omega)
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(W)
+    out = xi.new_zeros(*xi.shape[:-1], 7, 7)
+    out[..., :3, :3] = W + sigma[..., None, None] * eye
+    out[..., :3, 3:6] = skew(tau)
+    out[..., :3, 6] = -tau
+    out[..., 3:6, 3:6] = W
+    return out
+
+
+def right_jacobian_inv(xi: torch.Tensor) -> torch.Tensor:
+    """``[..., 7, 7]`` inverse right Jacobians of the logarithm: ``log(exp(xi)·exp(b)) = xi + J @ b + O(|b|²)``.
+
+    The Bernoulli series ``I + ad/2 + ad²/12 - ad⁴/720 + ad⁶/30240`` of ``ad(xi)`` (:func:`ad`), truncated after the
+    sixth power: exact to ~1e-8 for rotations and log-scales up to 0.5, the size of a pose graph's residuals (use it
+    for small ``xi``; the series diverges at a rotation of 2π).
+    """
+    A = ad(xi)
+    A2 = A @ A
+    A4 = A2 @ A2
+    eye = torch.eye(7, dtype=xi.dtype, device=xi.device).expand_as(A)
+    return eye + A / 2 + A2 / 12 - A4 / 720 + (A4 @ A2) / 30240
 
 
 def act_jacobian(P: torch.Tensor) -> torch.Tensor:

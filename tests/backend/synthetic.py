@@ -58,13 +58,16 @@ def perturb(poses: torch.Tensor, *, generator: torch.Generator, rot: float, tran
 
 def ray_graph(*, n_keyframes: int, width: int, height: int, overlap: float = 0.7, extra_edges: int = 1,
               loop_every: int = 0, invalid_frac: float = 0.1, seed: int = 0,
+              extra_pairs: tuple[tuple[int, int], ...] = (),
               dtype: torch.dtype = torch.float64) -> SyntheticGraph:
     """Ray-mode graph: ``n_keyframes`` keyframes of ``width x height`` pixels.
 
     Keyframe ``i`` observes world points ``[i·shift, i·shift + HW)`` of a ring of ``N·shift`` points
     (``shift = (1 - overlap)·HW``). Edges: ``(i - d, i)`` for ``d = 1 .. 1 + extra_edges``, plus, if
     ``loop_every > 0``, an edge from every ``loop_every``-th keyframe to the keyframe across the ring's seam that
-    overlaps it most. A fraction ``invalid_frac`` of matches is marked invalid at random. Qualities lie in [2, 6].
+    overlaps it most, and the edges ``extra_pairs`` ``(i, j)`` (e.g. ``(0, N - 1)``: the last keyframe's window
+    wraps onto the first one's). A fraction ``invalid_frac`` of matches is marked invalid at random. Qualities lie
+    in [2, 6].
     """
     g = torch.Generator().manual_seed(seed)
     hw = width * height
@@ -92,6 +95,7 @@ def ray_graph(*, n_keyframes: int, width: int, height: int, overlap: float = 0.7
                     gap = min(gap, n_world - gap)
                     if gap < hw * 0.5:
                         pairs.add((min(i, j), max(i, j)))
+    pairs |= {(min(i, j), max(i, j)) for i, j in extra_pairs}
     graph = KeyframeGraph(Q_conf=1.5)
     for i, j in sorted(pairs, key=lambda p: (p[1], p[0])):
         m_i2j, ok_j = _lookup(pid, inv_perm, i, j, shift, n_world)

@@ -21,8 +21,18 @@ def test_tiny_run_with_reference(bench, capsys):
     assert "ms/opt" in out[1] and "ref_ms" in out[1]
     rows = [line.split() for line in out[2:]]
     assert [r[4] for r in rows] == ["all", "40"]
-    assert rows[0][9] == "-" and float(rows[1][9]) >= 0.0  # dev_vs_all of the capped solve
+    assert rows[0][10] == "-" and float(rows[1][10]) >= 0.0  # dev_vs_all of the capped solve
     assert all(float(r[-1]) < 1e-3 for r in rows)  # same poses as the reference solver
+
+
+def test_windowed_rows_solve_fewer_keyframes(bench, capsys):
+    rc = bench.main(["--sizes", "16x12", "--keyframes", "12", "--max-pixels", "40", "--iters", "2",
+                     "--repeats", "1", "--threads", "1", "--window", "4", "20", "--clock", "cpu"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0 and "x_full" in out[1]
+    rows = [line.split() for line in out[2:]]
+    assert [r[5] for r in rows] == ["all", "4"]  # a window of 20 covers the 12 keyframes: no row of its own
+    assert int(rows[1][2]) < int(rows[0][2]) and int(rows[1][3]) < int(rows[0][3])  # edges, correspondences
 
 
 @pytest.mark.parametrize("args", [["--sizes", "16by12"], ["--keyframes", "x"]])

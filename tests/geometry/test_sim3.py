@@ -240,3 +240,29 @@ def test_single_pose_retract_fast_path_equals_tensor_path(gen):
     # float32 or batched inputs keep the tensor path (dtype preserved)
     T32 = sim3.identity(dtype=torch.float32)
     assert sim3.retract(T32, xs[3].float()).dtype == torch.float32
+
+
+def test_ad_is_the_bracket_and_generates_the_adjoint(gen):
+    """``ad``: antisymmetric (``ad(a) b = -ad(b) a``), ``Adj(exp(xi)) = matrix_exp(ad(xi))``, and pypose's Adj of
+    ``exp(t·a)`` differentiated at ``t = 0`` applied to ``b`` equals ``ad(a) b``."""
+    a, b = random_xi(50, gen=gen), random_xi(50, gen=gen)
+    assert torch.allclose(sim3.ad(a) @ b[..., None], -(sim3.ad(b) @ a[..., None]), atol=1e-12)
+    assert torch.allclose(sim3.adjoint(sim3.exp(a)), torch.linalg.matrix_exp(sim3.ad(a)), atol=1e-10)
+    h = 1e-6
+    num = (pp.sim3(h * a).Exp().Adj(pp.sim3(b)).tensor() - pp.sim3(-h * a).Exp().Adj(pp.sim3(b)).tensor()) / (2 * h)
+    assert torch.allclose(num, (sim3.ad(a) @ b[..., None])[..., 0], atol=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-0.4, 0.4), min_size=7, max_size=7))
+def test_right_jacobian_inv_is_the_derivative_of_log(v):
+    """``log(exp(xi)·exp(b)) = xi + Jr^-1(xi) b`` to first order in ``b``: central differences of this module's
+    exp/log (float64-exact on every branch, matched to pypose above; pypose's own small-angle branches lose 1e-5,
+    which differences amplify) for residual-sized tangents."""
+    xi = torch.tensor(v, dtype=D)
+    J = sim3.right_jacobian_inv(xi)
+    h = 1e-6
+    X = sim3.exp(xi)
+    num = torch.stack([(sim3.log(sim3.compose(X, sim3.exp(h * e))) - sim3.log(sim3.compose(X, sim3.exp(-h * e))))
+                       / (2 * h) for e in torch.eye(7, dtype=D)], dim=1)
+    assert torch.allclose(num, J, atol=1e-6), (num - J).abs().max()
