@@ -272,9 +272,14 @@ class BackendNode:
             if rep.candidates:  # keyframe pairs were decoded
                 self.decoded_prompt_version = self.prompt_version
         self.batched += len(batch) - 1
+        loops = self.backend.window_stats["loop_passes"]
         res = self.backend.optimise()
         if res is None:
             return []  # nothing to optimise yet (the first keyframe)
+        if self.backend.window_stats["loop_passes"] > loops:
+            log.info("backend: loop closure at keyframe(s) %s: pose-graph pass over %d keyframes (%.0f ms so far in "
+                     "%d passes), then the windowed solve", batch, len(self.backend.graph.keyframes()),
+                     1e3 * self.backend.window_stats["loop_s"], self.backend.window_stats["loop_passes"])
         log.debug("backend: keyframe(s) %s: edges to %s; solve %d iterations, cost %s, step norms %s", batch,
                   added, res.n_iters, " ".join(f"{c:.4g}" for c in res.costs),
                   " ".join(f"{s:.3g}" for s in res.step_norms))

@@ -31,6 +31,9 @@ into them fixed; its sub-problem renumbered and its maps copied, as ``Backend.op
 ``win`` = W, its edges and correspondences, its time (``ms/opt`` = ``fresh``: every windowed solve builds its row
 layout anew, as one after a new keyframe does) and ``x_full`` = the full solve's ``fresh`` time over it (its
 ``err_gt`` and ``dev_vs_all`` are ``-``: the keyframes outside the window keep their perturbed start).
+``--loop-pass`` adds a line per graph with the time of the loop pass's pose-graph solve over every keyframe
+(``backend.pose_graph.solve_pose_graph``: every edge at its relative pose in the perturbed start, the seam's loop
+edges at their true relative pose, ``solver.loop_max_iters`` iterations at most).
 
 ``--reference`` times the first implementation (``tests/backend/reference_solver.py``, with its own defaults:
 131072-correspondence chunks, dense Cholesky up to 1400 unknowns) on the same problem right after the fast one and
@@ -52,6 +55,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 from backend.config import SolverConfig  # noqa: E402
+from backend.pose_graph import solve_pose_graph  # noqa: E402
 from backend.solver import solve  # noqa: E402
 from backend.window import plan_window, select_edges  # noqa: E402
 from geometry import sim3  # noqa: E402
@@ -100,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                          "after the default and prints gn_ms and the ratio lm/gn side by side")
     ap.add_argument("--window", nargs="+", type=int, default=[],
                     help="also time the backend's windowed solve with these window sizes (see above)")
+    ap.add_argument("--loop-pass", action="store_true", help="also time the loop pass's pose-graph solve (see above)")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="wall time, or this process's CPU time (steadier on a shared machine with --threads 1)")
     args = ap.parse_args(argv)
@@ -175,6 +180,20 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{w}x{h:<4} {n:>4} {len(plan.edges) // 2:>5} {n_w:>10} {mp:>6} {win:>4} "
                           f"{wbest * 1e3:>9.1f} {wbest * 1e3:>9.1f} {wbest * 1e3 / max(rw.n_iters, 1):>8.1f} "
                           f"{'-':>8} {'-':>10}{' ' * len(extra)} {fresh / wbest:>6.1f}", flush=True)
+            if args.loop_pass:
+                corr = sg.graph.correspondences()
+                n_und = corr.n_edges // 2
+                ii, jj = corr.ii[:n_und], corr.jj[:n_und]
+                T0 = init.double().cpu()
+                Z = sim3.relative(T0[ii], T0[jj])
+                seam = (jj - ii) > 2
+                Z[seam] = sim3.relative(sg.poses_gt.double()[ii[seam]], sg.poses_gt.double()[jj[seam]])
+                t0 = clock()
+                pg = solve_pose_graph(poses=T0, ii=ii, jj=jj, measurements=Z, fixed=[0],
+                                      max_iters=SolverConfig().loop_max_iters)
+                dt = clock() - t0
+                print(f"{w}x{h:<4} {n:>4} {n_und:>5} loop pass: {dt * 1e3:.1f} ms, {pg.n_iters} iterations, cost "
+                      f"{pg.costs[0]:.3g} -> {pg.costs[-1]:.3g}", flush=True)
             del sg, pts, conf
     return 0
 

@@ -116,6 +116,16 @@ def test_sub_problem_equals_the_full_solve_when_it_covers_the_graph():
     assert torch.allclose(part.poses.double(), full.poses.double(), atol=1e-5)
     with pytest.raises(BackendError, match="gauge"):
         solve(poses=T[mapping], points=P[mapping], conf=C[mapping], corr=sub, fixed=[99])
+    # the backend: a window of at least the graph's keyframes is today's full solve, pose for pose
+    got = {}
+    for window in (None, 12, 50):
+        be, store = backend_on(sg, init, window=window)
+        be._new_edges = [(10, 11), (0, 11)]
+        be.optimise()
+        got[window] = store.T
+        assert be.window_report()["windowed_solves"] == 0 and be.window_report()["loop_passes"] == 0
+    assert torch.equal(got[None], got[12]) and torch.equal(got[None], got[50])
+    assert torch.allclose(got[None], full.poses.double(), atol=1e-5)
 
 
 def test_window_solve_moves_only_the_window_and_its_size_is_bounded():
