@@ -7,9 +7,10 @@ driver run the very same object:
   to retrieved candidates that pass the match-fraction test in both directions; correspondences are frozen;
 * :meth:`Backend.optimise` — Gauss-Newton over the keyframe poses (first keyframe fixed): over every keyframe, or,
   with ``solver.window`` (the default), over the most recent ``window`` keyframes and the old keyframes a new loop
-  edge joins, their neighbours outside held fixed (``backend/window.py``); a new loop edge to a keyframe outside the
-  window first runs a loop pass, a Sim(3) pose-graph solve over every keyframe (``backend/pose_graph.py``), so the
-  correction reaches the whole trajectory. The new poses are written to the keyframe store and returned;
+  edge joins, their neighbours outside held fixed (``backend/window.py``); with ``solver.loop_pass`` a new loop
+  edge to a keyframe outside the window first runs a loop pass, a Sim(3) pose-graph solve over every keyframe
+  (``backend/pose_graph.py``), so the correction reaches the whole trajectory. The new poses are written to the
+  keyframe store and returned;
 * :meth:`Backend.relocalise` — a lost frame is matched against retrieved keyframes (match fraction >= 0.3 in both
   directions; for every candidate when ``reloc.strict``, else for at least one); on success it becomes a keyframe at
   the pose of the best-scoring candidate that passed, joined by the passing edges, and the graph is re-optimised;

@@ -73,11 +73,14 @@ class SolverConfig:
     same at keyframe 100 as at keyframe 10 000. None: every keyframe in every solve (MASt3R-SLAM's global
     optimisation; its time grows with the map). A graph of at most ``window`` keyframes is solved whole, exactly as
     with None."""
-    loop_pass: bool = True
+    loop_pass: bool = False
     """When a new edge joins a keyframe outside the window (a loop closure), first correct every keyframe with a
     Sim(3) pose-graph pass (``backend/pose_graph.py``: one relative pose per graph edge, the loop edge's measured
-    from its correspondences), then run the windowed solve; False leaves the keyframes outside the window where
-    they are (only the window moves). Has no effect with ``window`` None."""
+    from its correspondences, every edge weighted alike), then run the windowed solve; False leaves the keyframes
+    outside the window where they are (only the window moves). Has no effect with ``window`` None. Off by default:
+    on a 1200-frame oracle loop (docs/long_runs.md) the passes raised the ATE from 0.0103 to 0.0224 m (a
+    low-overlap retrieval edge weighs as much as a well-matched one); it helps where tracking drifted
+    (tests/backend/test_window.py)."""
     loop_max_iters: int = 20
     """Maximum Gauss-Newton iterations of a loop pass's pose-graph solve (and of the two-keyframe solve that
     measures the loop edge's relative pose)."""

@@ -67,7 +67,7 @@ VALUES: dict[str, typing.Any] = {
     "frontend.matching.match_compile": "inductor",
     "frontend.tracking.min_match_frac": 0.1,
     "backend.solver.window": 3,
-    "backend.solver.loop_pass": False,
+    "backend.solver.loop_pass": True,
     "backend.solver.loop_max_iters": 5,
     "runtime.tracker_threads": 1,
     "runtime.backend_threads": 2,
