@@ -78,6 +78,8 @@ class _MapCache:
         self.points: torch.Tensor | None = None
         self.conf: torch.Tensor | None = None
         self.seen: list[Any] = []
+        self.slot_of: dict[int, int] = {}
+        """:meth:`gather`'s slot of each keyframe id held, least recently asked first."""
         self.n_copied = 0
         """Keyframe maps copied so far (for tests and reports)."""
 
@@ -107,17 +109,61 @@ class _MapCache:
                 self._update_object(store[i], i)
         return self.points[:n], self.conf[:n]
 
-    def _update_versioned(self, store: Any, i: int) -> None:
+    def gather(self, store: Any, ids: list[int], *, device: torch.device, dtype: torch.dtype
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The maps of keyframes ``ids`` only (``points [len(ids), HW, 3]``, average confidences ``[len(ids), HW]``,
+        in that order), copying only those that changed; the windowed solve's maps, so that the backend holds the
+        maps of the keyframes it solves for and not of the whole run. Slots of keyframes not asked for are reused,
+        least recently asked first: the cache holds at most about twice the largest request."""
+        versioned = hasattr(store, "map_version") and hasattr(store, "map_arrays")
+        first = store.map_arrays(ids[0])[0] if versioned else store[ids[0]].X
+        hw = int(first.reshape(-1, 3).shape[0])
+        if self.points is None or self.points.shape[1] != hw or self.points.device != device or \
+                self.points.dtype != dtype:
+            self.points, self.conf, self.seen, self.slot_of = None, None, [], {}
+        missing = [i for i in dict.fromkeys(ids) if i not in self.slot_of]
+        cap = 0 if self.points is None else self.points.shape[0]
+        free = sorted(set(range(len(self.seen))) - set(self.slot_of.values()))
+        wanted = set(ids)
+        for k in list(self.slot_of):  # least recently asked first
+            if len(free) >= len(missing):
+                break
+            if k not in wanted:
+                free.append(self.slot_of.pop(k))
+        if len(free) < len(missing):
+            new_cap = max(len(self.slot_of) + len(missing), 2 * cap, 8)
+            pts = torch.empty(new_cap, hw, 3, dtype=dtype, device=device)
+            cf = torch.empty(new_cap, hw, dtype=dtype, device=device)
+            if self.points is not None:
+                pts[:cap], cf[:cap] = self.points, self.conf
+            free += list(range(max(cap, len(self.seen)), new_cap))
+            self.points, self.conf = pts, cf
+            self.seen += [None] * (new_cap - len(self.seen))
+        for i in missing:
+            slot = free.pop(0)
+            self.slot_of[i] = slot
+            self.seen[slot] = None
+        for i in ids:
+            self.slot_of[i] = self.slot_of.pop(i)  # most recently asked last
+            if versioned:
+                self._update_versioned(store, i, slot=self.slot_of[i])
+            else:
+                self._update_object(store[i], self.slot_of[i])
+        sel = torch.tensor([self.slot_of[i] for i in ids], dtype=torch.long, device=device)
+        return self.points.index_select(0, sel), self.conf.index_select(0, sel)
+
+    def _update_versioned(self, store: Any, i: int, *, slot: int | None = None) -> None:
+        s = i if slot is None else slot
         v = store.map_version(i)
-        if v is not None and isinstance(self.seen[i], int) and self.seen[i] == v:
+        if v is not None and isinstance(self.seen[s], int) and self.seen[s] == v:
             return
         X, C = store.map_arrays(i)
         assert self.points is not None and self.conf is not None
-        self.points[i].copy_(X.reshape(-1, 3))
-        self.conf[i].copy_(C.reshape(-1))
+        self.points[s].copy_(X.reshape(-1, 3))
+        self.conf[s].copy_(C.reshape(-1))
         self.n_copied += 1
         # a write that began or ended during the copy may have torn it: copy again at the next solve
-        self.seen[i] = v if v is not None and store.map_version(i) == v else None
+        self.seen[s] = v if v is not None and store.map_version(i) == v else None
 
     def _update_object(self, kf: Keyframe, i: int) -> None:
         s = self.seen[i]
@@ -252,6 +298,7 @@ class Backend:
         self._solved_corr: Correspondences | None = None  # what the last solve ran on (the solver caches on it)
         self._processed: set[int] = set()
         self._maps = _MapCache()
+        self._window_maps = _MapCache()
         self._new_edges: list[tuple[int, int]] = []  # edges added since the last solve (the window takes their ends)
         self._sub: tuple[Correspondences, tuple[int, ...], Correspondences] | None = None  # last window's corr
         self.window_stats: dict[str, float] = {"windowed_solves": 0, "solve_max_s": 0.0, "max_optimised": 0,
@@ -367,17 +414,17 @@ class Backend:
             return None
         t0 = time.perf_counter()
         n = len(self.keyframes)
-        shared = self._shared_maps(n)
-        if shared is not None:
-            points, conf = shared
-        else:
-            points, conf = self._maps.update(self.keyframes, n, device=self.device, dtype=self.dtype)
         poses64 = self.keyframes.poses().to(torch.float64)
         scfg = self.config.solver
         corr = self.graph.correspondences(max_per_edge=scfg.max_pixels_per_edge)
         plan = plan_window(corr=corr, window=scfg.window, new_edges=self._new_edges, n_fixed=scfg.n_fixed)
         self._new_edges = []
         if plan is None:
+            shared = self._shared_maps(n)
+            if shared is not None:
+                points, conf = shared
+            else:
+                points, conf = self._maps.update(self.keyframes, n, device=self.device, dtype=self.dtype)
             res = solve(poses=poses64.to(self.device, self.dtype), points=points, conf=conf, corr=corr, config=scfg,
                         intrinsics=self.K)
             self._solved_corr = corr
@@ -387,8 +434,8 @@ class Backend:
                                                     len(res.optimised))
         else:
             if plan.loop_edges and scfg.loop_pass:
-                poses64 = self._loop_pass(plan, corr, points, conf, poses64)
-            res = self._solve_window(plan, corr, points, conf, poses64)
+                poses64 = self._loop_pass(plan, corr, poses64)
+            res = self._solve_window(plan, corr, poses64)
         self.window_stats["max_optimised"] = max(self.window_stats["max_optimised"], len(res.optimised))
         self.n_solves += 1
         self.solves_by_residuals[self.residuals] = self.solves_by_residuals.get(self.residuals, 0) + 1
@@ -404,8 +451,18 @@ class Backend:
             raise BackendError("optimise: the solve produced non-finite poses (degenerate pointmaps?)")
         self.keyframes.set_poses(ids, new)
 
-    def _sub_problem(self, corr: Correspondences, edges: torch.Tensor, ids: list[int], points: torch.Tensor,
-                     conf: torch.Tensor) -> tuple[Correspondences, torch.Tensor, torch.Tensor]:
+    def _maps_of(self, ids: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Copies of the maps of keyframes ``ids`` (``points [len(ids), HW, 3]``, average confidences
+        ``[len(ids), HW]``): from the store's zero-copy view when it has one, else through the window's map cache,
+        which holds only the keyframes recent solves asked for."""
+        shared = self._shared_maps(len(self.keyframes))
+        if shared is not None:
+            sel = torch.tensor(ids, dtype=torch.long)
+            return shared[0].index_select(0, sel), shared[1].index_select(0, sel)
+        return self._window_maps.gather(self.keyframes, ids, device=self.device, dtype=self.dtype)
+
+    def _sub_problem(self, corr: Correspondences, edges: torch.Tensor, ids: list[int]
+                     ) -> tuple[Correspondences, torch.Tensor, torch.Tensor]:
         """The correspondences of ``edges`` renumbered to positions in ``ids``, and those keyframes' maps (copies of
         ``len(ids)`` maps only). The correspondences are reused while the graph and the selection are unchanged
         (the solver caches its row layout on them)."""
@@ -415,14 +472,13 @@ class Backend:
         else:
             sub = select_edges(corr, edges, ids=ids)
             self._sub = (corr, key, sub)
-        sel = torch.tensor(ids, dtype=torch.long, device=points.device)
-        return sub, points.index_select(0, sel), conf.index_select(0, sel)
+        pts, cf = self._maps_of(ids)
+        return sub, pts, cf
 
-    def _solve_window(self, plan: WindowPlan, corr: Correspondences, points: torch.Tensor, conf: torch.Tensor,
-                      poses64: torch.Tensor) -> SolveResult:
+    def _solve_window(self, plan: WindowPlan, corr: Correspondences, poses64: torch.Tensor) -> SolveResult:
         """The dense solve of the window ``plan`` (its outside neighbours fixed), written to the store."""
         scfg = self.config.solver
-        sub, pts, cf = self._sub_problem(corr, plan.edges, plan.ids, points, conf)
+        sub, pts, cf = self._sub_problem(corr, plan.edges, plan.ids)
         ids_t = torch.tensor(plan.ids, dtype=torch.long)
         r = solve(poses=poses64[ids_t].to(self.device, self.dtype), points=pts, conf=cf, corr=sub, config=scfg,
                   intrinsics=self.K, fixed=plan.local(plan.fixed))
@@ -437,8 +493,7 @@ class Backend:
         return SolveResult(poses=full.to(self.device, self.dtype), n_iters=r.n_iters, costs=r.costs,
                            step_norms=r.step_norms, fixed=[plan.ids[p] for p in r.fixed], optimised=optimised)
 
-    def _measure_edge(self, corr: Correspondences, i: int, j: int, points: torch.Tensor, conf: torch.Tensor,
-                      poses64: torch.Tensor) -> torch.Tensor | None:
+    def _measure_edge(self, corr: Correspondences, i: int, j: int, poses64: torch.Tensor) -> torch.Tensor | None:
         """``float64 [8]`` relative pose ``T_i_j`` that the correspondences of edge ``(i, j)`` alone give: the
         two-keyframe dense solve (``i`` fixed), started from the better (by the robust cost) of the current relative
         pose and the quality-weighted Umeyama alignment of the matched points; None if it is not finite."""
@@ -449,7 +504,7 @@ class Backend:
         if hit.numel() == 0:
             return None
         ids = sorted((i, j))
-        sub, pts, cf = self._sub_problem(corr, torch.cat([hit, hit + n_und]), ids, points, conf)
+        sub, pts, cf = self._sub_problem(corr, torch.cat([hit, hit + n_und]), ids)
         a, b = ids.index(i), ids.index(j)
         cfg = replace(scfg, max_iters=scfg.loop_max_iters)
         start = poses64[torch.tensor(ids)].clone()
@@ -478,8 +533,7 @@ class Backend:
         Z = sim3.normalize(sim3.relative(T[a], T[b]))
         return Z if bool(torch.isfinite(Z).all()) else None
 
-    def _loop_pass(self, plan: WindowPlan, corr: Correspondences, points: torch.Tensor, conf: torch.Tensor,
-                   poses64: torch.Tensor) -> torch.Tensor:
+    def _loop_pass(self, plan: WindowPlan, corr: Correspondences, poses64: torch.Tensor) -> torch.Tensor:
         """Correct every keyframe with a Sim(3) pose-graph solve (``backend/pose_graph.py``): the loop edges of
         ``plan`` measured by :meth:`_measure_edge`, every other edge at its current relative pose. Writes and returns
         the new poses (``float64 [N, 8]``)."""
@@ -490,7 +544,7 @@ class Backend:
         Z = sim3.relative(poses64[ii], poses64[jj])
         measured = 0
         for i, j in plan.loop_edges:
-            z = self._measure_edge(corr, i, j, points, conf, poses64)
+            z = self._measure_edge(corr, i, j, poses64)
             if z is None:
                 continue
             e = torch.nonzero(((ii == i) & (jj == j)) | ((ii == j) & (jj == i))).reshape(-1)

@@ -12,7 +12,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from backend.backend import Backend
+from backend.backend import Backend, _MapCache
 from backend.config import BackendConfig, SolverConfig
 from backend.errors import BackendError
 from backend.pose_graph import edge_residuals, solve_pose_graph
@@ -221,3 +221,61 @@ def test_pose_graph_jacobian_matches_finite_differences():
             Tp[node], Tm[node] = sim3.retract(T[node], d), sim3.retract(T[node], -d)
             num[:, k] = (edge_residuals(Tp, ii, jj, Z)[0] - edge_residuals(Tm, ii, jj, Z)[0]) / (2 * eps)
         assert torch.allclose(num, J, atol=1e-6), (node, (num - J).abs().max())
+
+
+class ChunkedStore(ArrayStore):
+    """A store whose maps span buffer chunks (no zero-copy view of them all: ``maps`` gives None), read keyframe by
+    keyframe with a write counter, as ``SharedKeyframeStore`` past its first chunk."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self.read: list[int] = []
+
+    def maps(self, n: int):  # noqa: ANN201, ARG002
+        return None
+
+    def map_version(self, i: int) -> int:  # noqa: ARG002
+        return 0
+
+    def map_arrays(self, i: int):  # noqa: ANN201
+        self.read.append(i)
+        return self.points[i].reshape(-1, 3), self.conf[i].reshape(-1)
+
+
+def test_window_solve_copies_only_the_window_maps_when_the_store_has_no_view_of_them_all():
+    """Past one buffer chunk the backend copies maps: a windowed solve copies only its keyframes' maps and keeps at
+    most about twice that many, solve after solve, and solves exactly as with the zero-copy view."""
+    n, w = 40, 6
+    sg = ray_graph(n_keyframes=n, width=16, height=12, extra_edges=1, seed=0)
+    init = drifted(sg.poses_gt, rate=0.01)
+    ref, ref_store = backend_on(sg, init, window=w)
+    ref._new_edges = [(n - 2, n - 1)]
+    ref.optimise()
+    store = ChunkedStore(init, sg.points, sg.conf)
+    be = Backend(predictor=None, keyframes=store, tokens=object(),  # type: ignore[arg-type]
+                 config=BackendConfig(solver=replace(SolverConfig(), window=w)))
+    be.graph = sg.graph
+    be._new_edges = [(n - 2, n - 1)]
+    res = be.optimise()
+    torch.testing.assert_close(store.T, ref_store.T)
+    in_solve = len(res.fixed) + len(res.optimised)
+    assert sorted(set(store.read)) == sorted(res.fixed + res.optimised)  # the window's maps, nothing else
+    assert be._maps.points is None  # the whole-map cache was never filled
+    for _ in range(3):  # unchanged maps are not copied again
+        be._new_edges = [(n - 2, n - 1)]
+        be.optimise()
+    assert be._window_maps.n_copied == in_solve
+    assert be._window_maps.points.shape[0] <= 2 * in_solve
+
+
+def test_window_map_cache_reuses_the_slots_of_keyframes_no_longer_asked_for():
+    sg = ray_graph(n_keyframes=30, width=8, height=6, seed=1)
+    store = ChunkedStore(sg.poses_gt, sg.points, sg.conf)
+    cache = _MapCache()
+    for start in range(0, 24, 2):  # a window of 6 sliding along the chain
+        ids = list(range(start, start + 6))
+        pts, conf = cache.gather(store, ids, device=torch.device("cpu"), dtype=torch.float32)
+        torch.testing.assert_close(pts, sg.points[ids].reshape(6, -1, 3).float())
+        torch.testing.assert_close(conf, sg.conf[ids].reshape(6, -1).float())
+    assert cache.points.shape[0] <= 12 and len(cache.slot_of) <= 12
+    assert cache.n_copied == 6 + 11 * 2  # each keyframe's map once
