@@ -11,7 +11,8 @@ callback as it arrives, which rewrites ``results.json`` / ``results.md``:
   task's result as its argument, so Ray starts it when the ``full`` row is done. A task whose worker or node dies is
   run again once by Ray (``max_retries=1``); a run that raises or ends with a non-zero exit code is run again once
   in its task; after that the row is reported as failed and the table goes on. Ctrl-C cancels the outstanding tasks.
-  ``local`` starts a Ray instance on this machine (every core, no dashboard, a 100 MiB object store; Ray
+  ``local`` starts a Ray instance on this machine (every core, no dashboard, a 100 MiB object store, listening on
+  127.0.0.1 only: :func:`loopback_only`; Ray
   authenticates every connection with its token, ``~/.ray/auth_token``) for the time of the table; any other
   address joins an existing cluster (``ray://HOST:10001`` through the Ray client, ``HOST:6379`` from a node of the
   cluster; ``docs/cluster.md``).
@@ -270,6 +271,7 @@ class RayExecutor:
         try:
             if self.address == "local":
                 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # a local table reports nothing anywhere
+                loopback_only(ray)
                 ray.init(address="local", num_cpus=os.cpu_count() or 1, include_dashboard=False,
                          object_store_memory=LOCAL_OBJECT_STORE_BYTES)
             else:
@@ -349,7 +351,28 @@ class RayExecutor:
                 signal.signal(signal.SIGTERM, handler)
             for k in set(os.environ) - set(env):
                 del os.environ[k]
+            if self.address == "local":
+                loopback_only(self.ray, on=False)
             print(f"online3r-bench: local Ray stopped ({time.monotonic() - t0:.1f} s)", file=sys.stderr, flush=True)
+
+
+SINGLE_NODE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+"""Ray's switch between cluster mode and single-node mode (despite its name, on every platform): ``0`` makes the
+node's address 127.0.0.1, and Ray's servers (GCS, raylet, workers) then listen on the loopback interface only."""
+
+
+def loopback_only(ray: Any, *, on: bool = True) -> None:
+    """Make a Ray instance this process starts listen on 127.0.0.1 only (``--ray local``; Ray's default is every
+    interface), or undo it. Sets :data:`SINGLE_NODE_ENV` for the processes Ray starts and the constant Ray read from
+    it at import (``ray._private.ray_constants.ENABLE_RAY_CLUSTER``) for this one."""
+    if on:
+        os.environ[SINGLE_NODE_ENV] = "0"
+    else:
+        os.environ.pop(SINGLE_NODE_ENV, None)
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    if constants is not None and hasattr(constants, "ENABLE_RAY_CLUSTER"):
+        # Ray's own default: cluster mode except on macOS and Windows
+        constants.ENABLE_RAY_CLUSTER = False if on else sys.platform not in ("darwin", "win32")
 
 
 def _last_line(exc: BaseException) -> str:

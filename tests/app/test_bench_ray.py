@@ -188,3 +188,30 @@ def test_ctrl_c_cancels_the_outstanding_tasks(tmp_path, ray_local):
     if summary.is_file():  # the app's own end of an interrupted run
         assert json.loads(summary.read_text())["frames"] < 150
     assert time.monotonic() - t0 < 240
+
+
+LOOPBACK_HEX = {"0100007F", "00000000000000000000000001000000", "0000000000000000FFFF00000100007F"}
+"""127.0.0.1 and ::1 / ::ffff:127.0.0.1 as ``/proc/net/tcp*`` write them (little-endian words)."""
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads Linux's /proc/net/tcp")
+def test_the_local_instance_listens_on_the_loopback_interface_only(ray_local):
+    """``--ray local`` serves nothing beyond this machine: the node's address is 127.0.0.1 and every socket its
+    servers listen on is a loopback one (Ray's default is every interface; catches a dropped loopback_only)."""
+    ray = ray_local.ray
+    assert [n["NodeManagerAddress"] for n in ray.nodes() if n.get("Alive")] == ["127.0.0.1"]
+    ports = set()
+    for n in ray.nodes():
+        ports |= {int(n[k]) for k in ("NodeManagerPort", "ObjectManagerPort") if n.get(k)}
+    gcs = ray.get_runtime_context().gcs_address
+    ports.add(int(gcs.rsplit(":", 1)[1]))
+    by_port: dict[int, set[str]] = {}
+    for name in ("tcp", "tcp6"):
+        for line in (Path("/proc/net") / name).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            if state == "0A":
+                addr, port = local.rsplit(":", 1)
+                by_port.setdefault(int(port, 16), set()).add(addr)
+    assert ports and ports <= set(by_port), (ports, sorted(by_port))
+    for port in ports:
+        assert by_port[port] <= LOOPBACK_HEX, (port, by_port[port])
